@@ -1,0 +1,126 @@
+//! The key space of a run, built in one place: `saferl/<run>/...`.
+
+use std::fmt;
+
+/// Key expressions of one run.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Keys {
+    prefix: String,
+}
+
+/// Roles, as they appear in keys and liveliness tokens.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    Actor,
+    Learner,
+    Planner,
+    Recorder,
+}
+
+impl fmt::Display for Role {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Role::Actor => "actor",
+            Role::Learner => "learner",
+            Role::Planner => "planner",
+            Role::Recorder => "recorder",
+        })
+    }
+}
+
+/// A run name must be one key chunk: letters, digits, '-', '_' and '.'.
+pub fn check_run_name(run: &str) -> Result<(), String> {
+    if run.is_empty()
+        || run.len() > 128
+        || !run
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+    {
+        return Err(format!(
+            "run name {run:?} must be 1-128 characters of letters, digits, '-', '_' or '.'"
+        ));
+    }
+    Ok(())
+}
+
+impl Keys {
+    pub fn new(run: &str) -> Result<Self, String> {
+        check_run_name(run)?;
+        Ok(Keys {
+            prefix: format!("saferl/{run}"),
+        })
+    }
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+    pub fn run(&self) -> &str {
+        &self.prefix["saferl/".len()..]
+    }
+    /// Every key of the run.
+    pub fn all(&self) -> String {
+        format!("{}/**", self.prefix)
+    }
+    pub fn spec(&self, actor: u32) -> String {
+        format!("{}/spec/{actor}", self.prefix)
+    }
+    pub fn specs(&self) -> String {
+        format!("{}/spec/*", self.prefix)
+    }
+    pub fn exp(&self, actor: u32) -> String {
+        format!("{}/exp/{actor}", self.prefix)
+    }
+    pub fn exps(&self) -> String {
+        format!("{}/exp/*", self.prefix)
+    }
+    pub fn episode(&self, actor: u32) -> String {
+        format!("{}/episode/{actor}", self.prefix)
+    }
+    pub fn episodes(&self) -> String {
+        format!("{}/episode/*", self.prefix)
+    }
+    pub fn weights(&self, net: &str) -> String {
+        format!("{}/weights/{net}", self.prefix)
+    }
+    pub fn all_weights(&self) -> String {
+        format!("{}/weights/*", self.prefix)
+    }
+    pub fn plan(&self) -> String {
+        format!("{}/plan", self.prefix)
+    }
+    pub fn metrics(&self, role: Role, id: u32) -> String {
+        format!("{}/metrics/{role}/{id}", self.prefix)
+    }
+    pub fn ack(&self, actor: u32) -> String {
+        format!("{}/control/ack/{actor}", self.prefix)
+    }
+    pub fn stop(&self) -> String {
+        format!("{}/control/stop", self.prefix)
+    }
+    pub fn alive(&self, role: Role, id: u32) -> String {
+        format!("{}/alive/{role}/{id}", self.prefix)
+    }
+    pub fn all_alive(&self) -> String {
+        format!("{}/alive/**", self.prefix)
+    }
+    /// Liveliness keys are not data: the recorder and replay skip them.
+    pub fn is_liveliness(&self, key: &str) -> bool {
+        key.starts_with(&format!("{}/alive/", self.prefix))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_and_names() {
+        let k = Keys::new("exp-1").unwrap();
+        assert_eq!(k.exp(3), "saferl/exp-1/exp/3");
+        assert_eq!(k.weights("actor"), "saferl/exp-1/weights/actor");
+        assert_eq!(k.metrics(Role::Learner, 0), "saferl/exp-1/metrics/learner/0");
+        assert_eq!(k.run(), "exp-1");
+        for bad in ["", "a/b", "a*", "a b", "$x"] {
+            assert!(Keys::new(bad).is_err(), "{bad:?}");
+        }
+    }
+}

@@ -1,0 +1,10 @@
+//! Neural networks on nalgebra f32: MLP with exact backward and JVP, Adam,
+//! Polyak averaging. See `mlp.rs` for the memory layout.
+
+mod adam;
+mod float;
+mod mlp;
+
+pub use adam::{Adam, AdamConfig};
+pub use float::{gemm, Float, Strided};
+pub use mlp::{polyak, reshape, Activation, Mlp, MlpSpec, Tape};

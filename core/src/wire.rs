@@ -1,0 +1,776 @@
+//! Messages that cross the wire, in a versioned envelope.
+//!
+//! A payload is `header (schema version, kind)` followed by the body, both
+//! encoded by [`crate::codec`]. [`decode`] is the only way in: it checks the
+//! version and kind, decodes, rejects trailing bytes, and validates shapes and
+//! finiteness, so a message that returns `Ok` is safe to store.
+
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::codec;
+use crate::nn::MlpSpec;
+
+/// Bumped whenever a message's layout changes.
+pub const SCHEMA_VERSION: u16 = 1;
+
+/// Largest dimension or count any message may declare (hostile-size guard).
+pub const MAX_DIM: usize = 1 << 20;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum Kind {
+    Spec = 1,
+    Transitions = 2,
+    Episode = 3,
+    Weights = 4,
+    Metrics = 5,
+    Control = 6,
+    PlanRequest = 7,
+    PlanReply = 8,
+}
+
+impl Kind {
+    pub const ALL: [Kind; 8] = [
+        Kind::Spec,
+        Kind::Transitions,
+        Kind::Episode,
+        Kind::Weights,
+        Kind::Metrics,
+        Kind::Control,
+        Kind::PlanRequest,
+        Kind::PlanReply,
+    ];
+    /// The schema name written to MCAP.
+    pub fn type_name(self) -> &'static str {
+        match self {
+            Kind::Spec => "saferl.ActorSpec",
+            Kind::Transitions => "saferl.TransitionBatch",
+            Kind::Episode => "saferl.EpisodeSummary",
+            Kind::Weights => "saferl.Weights",
+            Kind::Metrics => "saferl.Metrics",
+            Kind::Control => "saferl.Control",
+            Kind::PlanRequest => "saferl.PlanRequest",
+            Kind::PlanReply => "saferl.PlanReply",
+        }
+    }
+}
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum WireError {
+    #[error("does not decode: {0}")]
+    Malformed(String),
+    #[error("schema version {got}, this build speaks {want}")]
+    Schema { got: u16, want: u16 },
+    #[error("expected a {want:?} message, got {got:?}")]
+    WrongKind { got: Kind, want: Kind },
+    #[error("bad dimensions: {0}")]
+    Dimensions(String),
+    #[error("non-finite value in `{0}`")]
+    NonFinite(&'static str),
+}
+
+impl WireError {
+    /// A short stable label for counting rejections by cause.
+    pub fn label(&self) -> &'static str {
+        match self {
+            WireError::Malformed(_) => "malformed",
+            WireError::Schema { .. } => "schema",
+            WireError::WrongKind { .. } => "kind",
+            WireError::Dimensions(_) => "dimensions",
+            WireError::NonFinite(_) => "non_finite",
+        }
+    }
+}
+
+/// A message type: its kind tag and its own validity check.
+pub trait Message: Serialize + DeserializeOwned {
+    const KIND: Kind;
+    /// Shapes consistent, sizes sane, floats finite.
+    fn validate(&self) -> Result<(), WireError>;
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    schema: u16,
+    kind: Kind,
+}
+
+/// Encode `msg` in its envelope.
+pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
+    let mut out = Vec::new();
+    codec::encode_into(
+        &Header {
+            schema: SCHEMA_VERSION,
+            kind: M::KIND,
+        },
+        &mut out,
+    )
+    .expect("encoding a header cannot fail");
+    codec::encode_into(msg, &mut out).expect("encoding into a Vec cannot fail");
+    out
+}
+
+/// Read the envelope header: the message kind and where the body starts.
+pub fn peek_kind(bytes: &[u8]) -> Result<(Kind, usize), WireError> {
+    let (h, used): (Header, usize) =
+        codec::decode_prefix(bytes).map_err(WireError::Malformed)?;
+    if h.schema != SCHEMA_VERSION {
+        return Err(WireError::Schema {
+            got: h.schema,
+            want: SCHEMA_VERSION,
+        });
+    }
+    Ok((h.kind, used))
+}
+
+/// Decode and validate a message of type `M`.
+pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, WireError> {
+    let (kind, at) = peek_kind(bytes)?;
+    if kind != M::KIND {
+        return Err(WireError::WrongKind {
+            got: kind,
+            want: M::KIND,
+        });
+    }
+    let msg: M = codec::decode_exact(&bytes[at..]).map_err(WireError::Malformed)?;
+    msg.validate()?;
+    Ok(msg)
+}
+
+/// Any message, for tools that read every channel (recorder, inspect, replay).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "kind", content = "body")]
+pub enum AnyMessage {
+    Spec(ActorSpec),
+    Transitions(TransitionBatch),
+    Episode(EpisodeSummary),
+    Weights(Weights),
+    Metrics(Metrics),
+    Control(Control),
+    PlanRequest(PlanRequest),
+    PlanReply(PlanReply),
+}
+
+pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
+    let (kind, _) = peek_kind(bytes)?;
+    Ok(match kind {
+        Kind::Spec => AnyMessage::Spec(decode(bytes)?),
+        Kind::Transitions => AnyMessage::Transitions(decode(bytes)?),
+        Kind::Episode => AnyMessage::Episode(decode(bytes)?),
+        Kind::Weights => AnyMessage::Weights(decode(bytes)?),
+        Kind::Metrics => AnyMessage::Metrics(decode(bytes)?),
+        Kind::Control => AnyMessage::Control(decode(bytes)?),
+        Kind::PlanRequest => AnyMessage::PlanRequest(decode(bytes)?),
+        Kind::PlanReply => AnyMessage::PlanReply(decode(bytes)?),
+    })
+}
+
+fn finite(name: &'static str, xs: &[f32]) -> Result<(), WireError> {
+    if xs.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(WireError::NonFinite(name))
+    }
+}
+
+fn dim(name: &str, value: usize) -> Result<usize, WireError> {
+    if value == 0 || value > MAX_DIM {
+        Err(WireError::Dimensions(format!(
+            "{name} = {value}, must be in 1..={MAX_DIM}"
+        )))
+    } else {
+        Ok(value)
+    }
+}
+
+fn len(name: &str, got: usize, want: usize) -> Result<(), WireError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(WireError::Dimensions(format!(
+            "{name} has {got} values, expected {want}"
+        )))
+    }
+}
+
+/// What an environment looks like from outside.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    pub name: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Observation bounds; may be infinite.
+    pub obs_low: Vec<f32>,
+    pub obs_high: Vec<f32>,
+    pub act_low: Vec<f32>,
+    pub act_high: Vec<f32>,
+    /// Episode step limit (truncation).
+    pub horizon: usize,
+    pub has_cost: bool,
+}
+
+impl EnvSpec {
+    pub fn validate(&self) -> Result<(), WireError> {
+        dim("obs_dim", self.obs_dim)?;
+        dim("act_dim", self.act_dim)?;
+        dim("horizon", self.horizon)?;
+        len("obs_low", self.obs_low.len(), self.obs_dim)?;
+        len("obs_high", self.obs_high.len(), self.obs_dim)?;
+        len("act_low", self.act_low.len(), self.act_dim)?;
+        len("act_high", self.act_high.len(), self.act_dim)?;
+        if self.obs_low.iter().chain(&self.obs_high).any(|x| x.is_nan()) {
+            return Err(WireError::NonFinite("obs bounds"));
+        }
+        finite("act_low", &self.act_low)?;
+        finite("act_high", &self.act_high)?;
+        if self.act_low.iter().zip(&self.act_high).any(|(l, h)| l >= h) {
+            return Err(WireError::Dimensions("act_low must be below act_high".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Published by an actor when it starts (and on request): who it is and what it steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ActorSpec {
+    pub actor: u32,
+    pub num_envs: u32,
+    pub seed: u64,
+    pub env: EnvSpec,
+}
+
+impl Message for ActorSpec {
+    const KIND: Kind = Kind::Spec;
+    fn validate(&self) -> Result<(), WireError> {
+        dim("num_envs", self.num_envs as usize)?;
+        self.env.validate()
+    }
+}
+
+/// A batch of transitions as a struct of arrays; row i of each array is transition i.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    pub actor: u32,
+    /// Batch sequence number per actor, from 0.
+    pub seq: u64,
+    /// The actor's env steps after this batch (all its envs together).
+    pub env_steps: u64,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub cost: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    /// The MDP ended (no bootstrap).
+    pub terminated: Vec<bool>,
+    /// Cut by a time limit (bootstrap from next_obs).
+    pub truncated: Vec<bool>,
+    pub episode: Vec<u64>,
+    pub policy_version: Vec<u64>,
+}
+
+impl TransitionBatch {
+    pub fn new(actor: u32, obs_dim: usize, act_dim: usize) -> Self {
+        TransitionBatch {
+            actor,
+            obs_dim,
+            act_dim,
+            ..Default::default()
+        }
+    }
+    pub fn len(&self) -> usize {
+        self.reward.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.reward.is_empty()
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        cost: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        truncated: bool,
+        episode: u64,
+        policy_version: u64,
+    ) {
+        debug_assert_eq!(obs.len(), self.obs_dim);
+        debug_assert_eq!(action.len(), self.act_dim);
+        self.obs.extend_from_slice(obs);
+        self.action.extend_from_slice(action);
+        self.reward.push(reward);
+        self.cost.push(cost);
+        self.next_obs.extend_from_slice(next_obs);
+        self.terminated.push(terminated);
+        self.truncated.push(truncated);
+        self.episode.push(episode);
+        self.policy_version.push(policy_version);
+    }
+    pub fn clear(&mut self) {
+        self.obs.clear();
+        self.action.clear();
+        self.reward.clear();
+        self.cost.clear();
+        self.next_obs.clear();
+        self.terminated.clear();
+        self.truncated.clear();
+        self.episode.clear();
+        self.policy_version.clear();
+    }
+    /// Check against the dimensions a receiver expects.
+    pub fn check_dims(&self, obs_dim: usize, act_dim: usize) -> Result<(), WireError> {
+        if self.obs_dim != obs_dim || self.act_dim != act_dim {
+            return Err(WireError::Dimensions(format!(
+                "batch has obs_dim {} act_dim {}, run has {obs_dim} and {act_dim}",
+                self.obs_dim, self.act_dim
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl Message for TransitionBatch {
+    const KIND: Kind = Kind::Transitions;
+    fn validate(&self) -> Result<(), WireError> {
+        let n = self.reward.len();
+        dim("obs_dim", self.obs_dim)?;
+        dim("act_dim", self.act_dim)?;
+        if n > MAX_DIM {
+            return Err(WireError::Dimensions(format!("{n} transitions")));
+        }
+        len("obs", self.obs.len(), n * self.obs_dim)?;
+        len("next_obs", self.next_obs.len(), n * self.obs_dim)?;
+        len("action", self.action.len(), n * self.act_dim)?;
+        len("cost", self.cost.len(), n)?;
+        len("terminated", self.terminated.len(), n)?;
+        len("truncated", self.truncated.len(), n)?;
+        len("episode", self.episode.len(), n)?;
+        len("policy_version", self.policy_version.len(), n)?;
+        finite("obs", &self.obs)?;
+        finite("next_obs", &self.next_obs)?;
+        finite("action", &self.action)?;
+        finite("reward", &self.reward)?;
+        finite("cost", &self.cost)
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub actor: u32,
+    pub episode: u64,
+    pub env_index: u32,
+    pub ret: f64,
+    pub cost: f64,
+    pub length: u64,
+    /// The actor's env steps when the episode ended.
+    pub env_steps: u64,
+    pub policy_version: u64,
+    /// True if the MDP terminated, false if it was truncated.
+    pub terminated: bool,
+}
+
+impl Message for EpisodeSummary {
+    const KIND: Kind = Kind::Episode;
+    fn validate(&self) -> Result<(), WireError> {
+        if !self.ret.is_finite() {
+            return Err(WireError::NonFinite("ret"));
+        }
+        if !self.cost.is_finite() {
+            return Err(WireError::NonFinite("cost"));
+        }
+        Ok(())
+    }
+}
+
+/// How the actor turns a policy network's output into an action in [-1, 1]^A
+/// (then scaled to the action bounds).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum PolicyHead {
+    /// tanh(output); exploration adds Gaussian noise of this std (TD3, LBPO).
+    Deterministic { noise_std: f32 },
+    /// Output is [mean, log_std]; action = tanh(mean + std * eps) (SAC).
+    SquashedGaussian { log_std_min: f32, log_std_max: f32 },
+}
+
+/// Running mean and variance of observations, shipped with policy weights.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormaliserState {
+    pub count: f64,
+    pub mean: Vec<f32>,
+    pub var: Vec<f32>,
+}
+
+/// A network's parameters with a version that only increases.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    pub net: String,
+    pub version: u64,
+    pub spec: MlpSpec,
+    pub params: Vec<f32>,
+    pub head: Option<PolicyHead>,
+    pub normaliser: Option<NormaliserState>,
+    /// Env steps the learner had consumed when it produced these weights.
+    pub trained_steps: u64,
+    pub updates: u64,
+}
+
+impl Message for Weights {
+    const KIND: Kind = Kind::Weights;
+    fn validate(&self) -> Result<(), WireError> {
+        let s = &self.spec;
+        if s.sizes.len() < 2 || s.sizes.len() > 64 {
+            return Err(WireError::Dimensions(format!(
+                "{} layer sizes",
+                s.sizes.len()
+            )));
+        }
+        let mut total: usize = 0;
+        for (i, &n) in s.sizes.iter().enumerate() {
+            dim(&format!("sizes[{i}]"), n)?;
+        }
+        for w in s.sizes.windows(2) {
+            total = total
+                .checked_add(w[0] * w[1] + w[1])
+                .filter(|&t| t <= codec::MAX_PAYLOAD / 4)
+                .ok_or_else(|| WireError::Dimensions("network too large".into()))?;
+        }
+        len("params", self.params.len(), total)?;
+        finite("params", &self.params)?;
+        if let Some(n) = &self.normaliser {
+            len("normaliser.mean", n.mean.len(), s.sizes[0])?;
+            len("normaliser.var", n.var.len(), s.sizes[0])?;
+            finite("normaliser.mean", &n.mean)?;
+            finite("normaliser.var", &n.var)?;
+            if n.var.iter().any(|&v| v < 0.0) || !n.count.is_finite() {
+                return Err(WireError::Dimensions("negative variance".into()));
+            }
+        }
+        if let Some(PolicyHead::SquashedGaussian {
+            log_std_min,
+            log_std_max,
+        }) = self.head
+        {
+            finite("head", &[log_std_min, log_std_max])?;
+            if s.output_dim() % 2 != 0 {
+                return Err(WireError::Dimensions(
+                    "a squashed-Gaussian head needs an even output width".into(),
+                ));
+            }
+        }
+        if let Some(PolicyHead::Deterministic { noise_std }) = self.head {
+            finite("head", &[noise_std])?;
+        }
+        Ok(())
+    }
+}
+
+/// Scalar metrics from one role instance at one point in training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub role: String,
+    pub id: u32,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_s: f64,
+    pub values: Vec<(String, f64)>,
+}
+
+impl Metrics {
+    /// Only finite values cross the wire: a diverging loss is dropped here
+    /// (and logged) rather than making the whole message invalid.
+    pub fn push(&mut self, name: &str, value: f64) {
+        if value.is_finite() {
+            self.values.push((name.to_string(), value));
+        } else {
+            tracing::warn!(metric = name, value, "dropping a non-finite metric");
+        }
+    }
+    pub fn get(&self, name: &str) -> Option<f64> {
+        self.values.iter().find(|(n, _)| n == name).map(|(_, v)| *v)
+    }
+}
+
+impl Message for Metrics {
+    const KIND: Kind = Kind::Metrics;
+    fn validate(&self) -> Result<(), WireError> {
+        if !self.wall_s.is_finite() || self.values.iter().any(|(_, v)| !v.is_finite()) {
+            return Err(WireError::NonFinite("values"));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Control {
+    /// The learner has consumed `consumed_steps` of `actor`'s steps and, if it
+    /// published weights for them, their version is `weights_version`.
+    Ack {
+        actor: u32,
+        consumed_steps: u64,
+        weights_version: u64,
+    },
+    /// Every role should finish up.
+    Stop { reason: String },
+}
+
+impl Message for Control {
+    const KIND: Kind = Kind::Control;
+    fn validate(&self) -> Result<(), WireError> {
+        Ok(())
+    }
+}
+
+/// A planner query from one actor's environment.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlanRequest {
+    pub actor: u32,
+    pub env_index: u32,
+    pub episode: u64,
+    pub step: u64,
+    pub obs: Vec<f32>,
+    /// Sample the executed sequence (training) rather than take the mean (evaluation).
+    pub explore: bool,
+}
+
+impl Message for PlanRequest {
+    const KIND: Kind = Kind::PlanRequest;
+    fn validate(&self) -> Result<(), WireError> {
+        dim("obs", self.obs.len())?;
+        finite("obs", &self.obs)
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlanReply {
+    pub action: Vec<f32>,
+    pub predicted_return: f32,
+    /// Fraction of the final elites that came from the actor's own trajectories.
+    pub actor_elite_fraction: f32,
+    /// L2 distance between the planned action and the actor policy's action.
+    pub actor_distance: f32,
+    pub model_version: u64,
+    pub policy_version: u64,
+    pub value_version: u64,
+}
+
+impl Message for PlanReply {
+    const KIND: Kind = Kind::PlanReply;
+    fn validate(&self) -> Result<(), WireError> {
+        dim("action", self.action.len())?;
+        finite("action", &self.action)?;
+        finite(
+            "diagnostics",
+            &[
+                self.predicted_return,
+                self.actor_elite_fraction,
+                self.actor_distance,
+            ],
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::Activation;
+    use crate::rng::Rng;
+
+    pub(crate) fn sample_messages() -> Vec<Vec<u8>> {
+        let env = EnvSpec {
+            name: "pendulum".into(),
+            obs_dim: 3,
+            act_dim: 1,
+            obs_low: vec![-1.0, -1.0, -8.0],
+            obs_high: vec![1.0, 1.0, 8.0],
+            act_low: vec![-2.0],
+            act_high: vec![2.0],
+            horizon: 200,
+            has_cost: false,
+        };
+        let mut batch = TransitionBatch::new(0, 3, 1);
+        for i in 0..4 {
+            batch.push(
+                &[0.1, 0.2, i as f32],
+                &[0.5],
+                -1.0,
+                0.0,
+                &[0.2, 0.3, 0.4],
+                false,
+                i == 3,
+                7,
+                2,
+            );
+        }
+        let spec = MlpSpec::new(vec![3, 4, 2], Activation::Relu, Activation::Identity);
+        let weights = Weights {
+            net: "actor".into(),
+            version: 3,
+            params: vec![0.1; spec.num_params()],
+            spec,
+            head: Some(PolicyHead::SquashedGaussian {
+                log_std_min: -20.0,
+                log_std_max: 2.0,
+            }),
+            normaliser: None,
+            trained_steps: 10,
+            updates: 5,
+        };
+        vec![
+            encode(&ActorSpec {
+                actor: 1,
+                num_envs: 2,
+                seed: 9,
+                env,
+            }),
+            encode(&batch),
+            encode(&EpisodeSummary {
+                actor: 0,
+                episode: 1,
+                env_index: 0,
+                ret: -120.5,
+                cost: 0.0,
+                length: 200,
+                env_steps: 400,
+                policy_version: 3,
+                terminated: false,
+            }),
+            encode(&weights),
+            encode(&Metrics {
+                role: "learner".into(),
+                id: 0,
+                env_steps: 10,
+                updates: 3,
+                wall_s: 1.5,
+                values: vec![("critic_loss".into(), 0.25)],
+            }),
+            encode(&Control::Ack {
+                actor: 0,
+                consumed_steps: 50,
+                weights_version: 1,
+            }),
+            encode(&PlanRequest {
+                actor: 0,
+                env_index: 0,
+                episode: 0,
+                step: 0,
+                obs: vec![0.0; 3],
+                explore: true,
+            }),
+            encode(&PlanReply {
+                action: vec![0.1],
+                predicted_return: 1.0,
+                actor_elite_fraction: 0.5,
+                actor_distance: 0.1,
+                model_version: 1,
+                policy_version: 1,
+                value_version: 1,
+            }),
+        ]
+    }
+
+    #[test]
+    fn every_message_round_trips() {
+        for bytes in sample_messages() {
+            let msg = decode_any(&bytes).expect("valid message decodes");
+            let again = match &msg {
+                AnyMessage::Spec(m) => encode(m),
+                AnyMessage::Transitions(m) => encode(m),
+                AnyMessage::Episode(m) => encode(m),
+                AnyMessage::Weights(m) => encode(m),
+                AnyMessage::Metrics(m) => encode(m),
+                AnyMessage::Control(m) => encode(m),
+                AnyMessage::PlanRequest(m) => encode(m),
+                AnyMessage::PlanReply(m) => encode(m),
+            };
+            assert_eq!(bytes, again);
+        }
+    }
+
+    #[test]
+    fn wrong_kind_schema_and_trailing_bytes_are_rejected() {
+        let msgs = sample_messages();
+        assert!(matches!(
+            decode::<Weights>(&msgs[1]),
+            Err(WireError::WrongKind { .. })
+        ));
+        let mut future = msgs[1].clone();
+        future[0] = 2; // schema version 2 (one varint byte)
+        assert!(matches!(
+            decode::<TransitionBatch>(&future),
+            Err(WireError::Schema { got: 2, .. })
+        ));
+        let mut long = msgs[1].clone();
+        long.push(0);
+        assert!(matches!(
+            decode::<TransitionBatch>(&long),
+            Err(WireError::Malformed(_))
+        ));
+    }
+
+    #[test]
+    fn nan_and_bad_shapes_are_rejected() {
+        let mut batch = TransitionBatch::new(0, 2, 1);
+        batch.push(&[0.0, 0.0], &[0.0], 1.0, 0.0, &[0.0, 0.0], false, false, 0, 0);
+        batch.reward[0] = f32::NAN;
+        assert_eq!(
+            decode::<TransitionBatch>(&encode(&batch)),
+            Err(WireError::NonFinite("reward"))
+        );
+        batch.reward[0] = 1.0;
+        batch.obs.push(1.0);
+        assert!(matches!(
+            decode::<TransitionBatch>(&encode(&batch)),
+            Err(WireError::Dimensions(_))
+        ));
+        batch.obs.pop();
+        batch.action[0] = f32::INFINITY;
+        assert_eq!(
+            decode::<TransitionBatch>(&encode(&batch)),
+            Err(WireError::NonFinite("action"))
+        );
+        batch.action[0] = 0.0;
+        assert!(decode::<TransitionBatch>(&encode(&batch)).is_ok());
+        assert!(batch.check_dims(3, 1).is_err());
+    }
+
+    /// Fuzz the decoder: arbitrary bytes, and valid messages with bytes flipped,
+    /// cut or inserted. It must return (Ok or Err), never panic, never hang.
+    #[test]
+    fn decoder_survives_arbitrary_bytes() {
+        let seeds = sample_messages();
+        let mut rng = Rng::new(1234);
+        let mut decoded_ok = 0usize;
+        for round in 0..200_000 {
+            let bytes: Vec<u8> = if round % 4 == 0 {
+                let n = rng.below(64) as usize;
+                (0..n).map(|_| rng.next_u64() as u8).collect()
+            } else {
+                let mut b = seeds[rng.below(seeds.len() as u64) as usize].clone();
+                for _ in 0..=rng.below(4) {
+                    if b.is_empty() {
+                        break;
+                    }
+                    let at = rng.below(b.len() as u64) as usize;
+                    match rng.below(4) {
+                        0 => b[at] ^= 1 << rng.below(8),
+                        1 => b.truncate(at),
+                        2 => b.insert(at, rng.next_u64() as u8),
+                        // A huge length prefix in the middle of a message.
+                        _ => b.splice(at..at, [0xfc, 0xff, 0xff, 0xff, 0x7f]).for_each(drop),
+                    }
+                }
+                b
+            };
+            if decode_any(&bytes).is_ok() {
+                decoded_ok += 1;
+            }
+        }
+        // Sanity: the mutations are not all fatal (else the test proves little).
+        assert!(decoded_ok > 100, "only {decoded_ok} mutated messages decoded");
+    }
+}
