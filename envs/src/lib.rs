@@ -1,1 +1,58 @@
+//! saferl-envs: environments behind one Gymnasium-like trait, a registry by
+//! name, and vectorised stepping.
+//!
+//! Conventions shared by every environment:
+//! - `reset(Some(seed))` reseeds the environment's own generator; `reset(None)`
+//!   continues it (Gymnasium's semantics). Same seed, same trajectory, bit for bit.
+//! - Actions arrive in the environment's own bounds (`spec().act_low..act_high`)
+//!   and are clipped there; policies act in [-1, 1] and [`scale_action`] maps them.
+//! - `step` writes the next observation into a caller's buffer: stepping allocates nothing.
+//! - Truncation at `spec().horizon` is part of the environment, as Gymnasium's
+//!   `TimeLimit` wrapper would add it.
 
+mod pendulum;
+mod registry;
+mod vec_env;
+
+pub use pendulum::Pendulum;
+pub use registry::{make, names, EnvInfo, REGISTRY};
+pub use saferl_core::wire::EnvSpec;
+pub use vec_env::{VecEnv, VecStep};
+
+/// The outcome of one step, besides the observation.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Step {
+    pub reward: f32,
+    /// Constraint cost (0 for tasks without one).
+    pub cost: f32,
+    /// The MDP reached a terminal state: do not bootstrap.
+    pub terminated: bool,
+    /// Cut by the time limit: bootstrap from the observation.
+    pub truncated: bool,
+}
+
+/// A Gymnasium-like environment.
+pub trait Env: Send {
+    fn spec(&self) -> &EnvSpec;
+
+    /// Start an episode; writes the first observation into `obs`.
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]);
+
+    /// Apply `action` (in the spec's bounds); writes the next observation.
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Step;
+
+    /// Whether `obs` is a terminal state, as a function of the observation
+    /// alone (planners call this on model-predicted states).
+    fn is_terminal(&self, _obs: &[f32]) -> bool {
+        false
+    }
+}
+
+/// Map a policy action in [-1, 1] to the bounds `[low, high]` (clipping first).
+#[inline]
+pub fn scale_action(unit: &[f32], low: &[f32], high: &[f32], out: &mut [f32]) {
+    for i in 0..unit.len() {
+        let u = unit[i].clamp(-1.0, 1.0);
+        out[i] = low[i] + 0.5 * (u + 1.0) * (high[i] - low[i]);
+    }
+}

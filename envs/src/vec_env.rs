@@ -1,0 +1,160 @@
+//! N copies of one environment stepped together, with automatic reset.
+
+use saferl_core::rng::Rng;
+
+use crate::{make, scale_action, Env, EnvSpec, Step};
+
+/// Per-copy outcome of one vectorised step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VecStep {
+    pub step: Step,
+    /// The id of the episode this transition belongs to.
+    pub episode: u64,
+    /// Set when the episode ended on this step: (return, cost, length).
+    pub finished: Option<(f64, f64, u64)>,
+}
+
+/// N copies of an environment. Copy i is first reset with a seed derived
+/// from (seed, i) and afterwards continues its own generator, so the whole
+/// vector is reproducible from one seed.
+pub struct VecEnv {
+    envs: Vec<Box<dyn Env>>,
+    spec: EnvSpec,
+    /// Current observations, copy-major: `obs[i*obs_dim..]`.
+    obs: Vec<f32>,
+    /// The observation each step produced, before any automatic reset.
+    next_obs: Vec<f32>,
+    results: Vec<VecStep>,
+    scaled: Vec<f32>,
+    episode: Vec<u64>,
+    ep_return: Vec<f64>,
+    ep_cost: Vec<f64>,
+    ep_len: Vec<u64>,
+    next_episode_id: u64,
+}
+
+impl VecEnv {
+    pub fn new(name: &str, n: usize, seed: u64) -> Result<Self, String> {
+        if n == 0 {
+            return Err("a vector of environments needs at least one copy".into());
+        }
+        let envs = (0..n).map(|_| make(name)).collect::<Result<Vec<_>, _>>()?;
+        Ok(Self::from_envs(envs, seed))
+    }
+
+    pub fn from_envs(mut envs: Vec<Box<dyn Env>>, seed: u64) -> Self {
+        let spec = envs[0].spec().clone();
+        let (n, od) = (envs.len(), spec.obs_dim);
+        let mut obs = vec![0.0; n * od];
+        for (i, env) in envs.iter_mut().enumerate() {
+            let s = Rng::derive(seed, i as u64).next_u64();
+            env.reset(Some(s), &mut obs[i * od..(i + 1) * od]);
+        }
+        VecEnv {
+            spec,
+            next_obs: obs.clone(),
+            obs,
+            results: vec![VecStep::default(); n],
+            scaled: vec![0.0; spec_act(&envs)],
+            episode: (0..n as u64).collect(),
+            ep_return: vec![0.0; n],
+            ep_cost: vec![0.0; n],
+            ep_len: vec![0; n],
+            next_episode_id: n as u64,
+            envs,
+        }
+    }
+
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+    /// Current observations (after automatic resets).
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+    /// The observations the last step produced (before automatic resets):
+    /// the `next_obs` of its transitions.
+    pub fn next_obs(&self) -> &[f32] {
+        &self.next_obs
+    }
+    pub fn env(&self, i: usize) -> &dyn Env {
+        self.envs[i].as_ref()
+    }
+
+    /// Step every copy with actions in [-1, 1] (copy-major, `act_dim` each).
+    /// Copies whose episode ended are reset; `obs()` then holds their first
+    /// observation while `next_obs()` holds the final one.
+    pub fn step_unit(&mut self, unit_actions: &[f32]) -> &[VecStep] {
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
+        assert_eq!(unit_actions.len(), self.envs.len() * ad, "one action per copy");
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            scale_action(
+                &unit_actions[i * ad..(i + 1) * ad],
+                &self.spec.act_low,
+                &self.spec.act_high,
+                &mut self.scaled,
+            );
+            let next = &mut self.next_obs[i * od..(i + 1) * od];
+            let step = env.step(&self.scaled, next);
+            self.ep_return[i] += step.reward as f64;
+            self.ep_cost[i] += step.cost as f64;
+            self.ep_len[i] += 1;
+            let mut result = VecStep {
+                step,
+                episode: self.episode[i],
+                finished: None,
+            };
+            let cur = &mut self.obs[i * od..(i + 1) * od];
+            if step.terminated || step.truncated {
+                result.finished = Some((self.ep_return[i], self.ep_cost[i], self.ep_len[i]));
+                env.reset(None, cur);
+                self.episode[i] = self.next_episode_id;
+                self.next_episode_id += 1;
+                self.ep_return[i] = 0.0;
+                self.ep_cost[i] = 0.0;
+                self.ep_len[i] = 0;
+            } else {
+                cur.copy_from_slice(next);
+            }
+            self.results[i] = result;
+        }
+        &self.results
+    }
+}
+
+fn spec_act(envs: &[Box<dyn Env>]) -> usize {
+    envs[0].spec().act_dim
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resets_automatically_and_reports_episodes() {
+        let mut v = VecEnv::new("pendulum", 3, 5).unwrap();
+        let mut finished = 0;
+        for t in 1..=400 {
+            let res = v.step_unit(&[0.0, 0.5, -0.5]).to_vec();
+            for r in &res {
+                if let Some((_, _, len)) = r.finished {
+                    assert_eq!(len, 200);
+                    assert_eq!(t % 200, 0);
+                    finished += 1;
+                }
+            }
+        }
+        assert_eq!(finished, 6);
+        // Distinct copies start differently; same seed reproduces.
+        let a = VecEnv::new("pendulum", 2, 1).unwrap();
+        let b = VecEnv::new("pendulum", 2, 1).unwrap();
+        assert_eq!(a.obs(), b.obs());
+        assert_ne!(a.obs()[..3], a.obs()[3..]);
+    }
+}
