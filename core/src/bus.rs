@@ -1,0 +1,303 @@
+//! zenoh, the way every saferl role uses it: open a session for a mode,
+//! publish messages, and receive them decoded and validated.
+//!
+//! Receiving goes through [`decode_counted`]: a payload that does not decode,
+//! has the wrong dimensions, or holds NaN/inf is counted in [`Rejects`],
+//! logged (rate-limited), and dropped; it never reaches the role.
+
+use std::collections::BTreeMap;
+use std::marker::PhantomData;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::{Session, Wait};
+
+use crate::wire::{self, Kind, Message, WireError};
+
+/// How a process joins zenoh.
+#[derive(Clone, Debug, Default)]
+pub struct NetOptions {
+    /// "peer" (default), "client" or "router".
+    pub mode: Option<String>,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// A zenoh JSON5 config file (e.g. from `broker-config/`); the options above override it.
+    pub config_file: Option<PathBuf>,
+    /// Multicast scouting (off unless asked: parallel runs must not cross-talk).
+    pub multicast: bool,
+}
+
+impl NetOptions {
+    /// One isolated in-process session: no listener, no scouting, no network.
+    pub fn embedded() -> Self {
+        NetOptions::default()
+    }
+
+    pub fn zenoh_config(&self) -> Result<zenoh::Config> {
+        let mut c = match &self.config_file {
+            Some(p) => zenoh::Config::from_file(p)
+                .map_err(|e| anyhow!("zenoh config {}: {e}", p.display()))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |c: &mut zenoh::Config, k: &str, v: String| {
+            c.insert_json5(k, &v)
+                .map_err(|e| anyhow!("zenoh config key {k} = {v}: {e}"))
+        };
+        if let Some(mode) = &self.mode {
+            if !matches!(mode.as_str(), "peer" | "client" | "router") {
+                return Err(anyhow!(
+                    "zenoh mode {mode:?}: allowed values are peer, client, router"
+                ));
+            }
+            set(&mut c, "mode", format!("{mode:?}"))?;
+        }
+        if self.config_file.is_none() || !self.listen.is_empty() {
+            set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        }
+        if self.config_file.is_none() || !self.connect.is_empty() {
+            set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        }
+        if self.config_file.is_none() {
+            set(&mut c, "scouting/multicast/enabled", self.multicast.to_string())?;
+            // Gossip lets peers that met at one rendezvous endpoint find each
+            // other; without any endpoint (embedded) there is nobody to gossip with.
+            let gossip = !self.listen.is_empty() || !self.connect.is_empty();
+            set(&mut c, "scouting/gossip/enabled", gossip.to_string())?;
+        }
+        Ok(c)
+    }
+
+    pub fn open(&self) -> Result<Session> {
+        let config = self.zenoh_config()?;
+        zenoh::open(config)
+            .wait()
+            .map_err(|e| anyhow!("cannot open a zenoh session: {e}"))
+    }
+}
+
+/// Counts of rejected payloads by cause, shared by a role's subscribers.
+#[derive(Default, Debug)]
+pub struct Rejects {
+    counts: Mutex<BTreeMap<&'static str, u64>>,
+    total: AtomicU64,
+}
+
+impl Rejects {
+    pub fn new() -> Arc<Self> {
+        Arc::new(Rejects::default())
+    }
+
+    /// Count and log; the log is rate-limited so a hostile flood cannot fill the disk.
+    pub fn reject(&self, key: &str, error: &WireError) {
+        let n = self.total.fetch_add(1, Ordering::Relaxed) + 1;
+        *self.counts.lock().unwrap().entry(error.label()).or_default() += 1;
+        if n <= 10 || n.is_power_of_two() {
+            tracing::warn!(key, %error, rejected_total = n, "rejected a payload");
+        }
+    }
+
+    pub fn total(&self) -> u64 {
+        self.total.load(Ordering::Relaxed)
+    }
+
+    pub fn by_cause(&self) -> BTreeMap<&'static str, u64> {
+        self.counts.lock().unwrap().clone()
+    }
+}
+
+/// Decode a payload as `M`, apply `check`, count and log a rejection.
+pub fn decode_counted<M: Message>(
+    key: &str,
+    bytes: &[u8],
+    rejects: &Rejects,
+    check: &dyn Fn(&M) -> Result<(), WireError>,
+) -> Option<M> {
+    match wire::decode::<M>(bytes).and_then(|m| check(&m).map(|_| m)) {
+        Ok(m) => Some(m),
+        Err(e) => {
+            rejects.reject(key, &e);
+            None
+        }
+    }
+}
+
+/// A publisher of one message type on one key. Reliable and blocking under
+/// congestion: transitions and weights are never silently dropped.
+pub struct Outbox<M> {
+    publisher: Publisher<'static>,
+    _m: PhantomData<fn(&M)>,
+}
+
+impl<M: Message> Outbox<M> {
+    pub fn new(session: &Session, key: String) -> Result<Self> {
+        let priority = match M::KIND {
+            Kind::Control | Kind::PlanRequest | Kind::PlanReply => Priority::InteractiveHigh,
+            _ => Priority::Data,
+        };
+        let publisher = session
+            .declare_publisher(key.clone())
+            .congestion_control(CongestionControl::Block)
+            .priority(priority)
+            .wait()
+            .map_err(|e| anyhow!("declare publisher {key}: {e}"))?;
+        Ok(Outbox {
+            publisher,
+            _m: PhantomData,
+        })
+    }
+
+    pub fn send(&self, msg: &M) -> Result<()> {
+        self.publisher
+            .put(wire::encode(msg))
+            .wait()
+            .map_err(|e| anyhow!("publish on {}: {e}", self.publisher.key_expr()))
+    }
+}
+
+/// A received message and the key it came on.
+pub struct Received<M> {
+    pub key: String,
+    pub msg: M,
+}
+
+/// A bounded queue of decoded messages: a full queue blocks the sender
+/// (backpressure), it never drops.
+pub struct Inbox<M> {
+    rx: Receiver<Received<M>>,
+    _sub: Subscriber<()>,
+}
+
+impl<M: Message + Send + 'static> Inbox<M> {
+    pub fn new(
+        session: &Session,
+        key_expr: String,
+        capacity: usize,
+        rejects: Arc<Rejects>,
+        check: impl Fn(&M) -> Result<(), WireError> + Send + Sync + 'static,
+    ) -> Result<Self> {
+        let (tx, rx): (SyncSender<Received<M>>, _) = sync_channel(capacity);
+        let sub = session
+            .declare_subscriber(key_expr.clone())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let bytes = sample.payload().to_bytes();
+                if let Some(msg) = decode_counted::<M>(key, &bytes, &rejects, &check) {
+                    // The receiver is gone only when the role is shutting down.
+                    let _ = tx.send(Received {
+                        key: key.to_string(),
+                        msg,
+                    });
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
+        Ok(Inbox { rx, _sub: sub })
+    }
+
+    pub fn try_recv(&self) -> Option<Received<M>> {
+        self.rx.try_recv().ok()
+    }
+
+    pub fn recv_timeout(&self, timeout: Duration) -> Option<Received<M>> {
+        self.rx.recv_timeout(timeout).ok()
+    }
+}
+
+/// The latest message on a key (e.g. weights, acks): a newer one replaces an
+/// older one, and delivery never blocks the publisher.
+pub struct Latest<M> {
+    slot: Arc<(Mutex<Option<M>>, Condvar)>,
+    _sub: Subscriber<()>,
+}
+
+impl<M: Message + Send + 'static> Latest<M> {
+    /// `newer(old, new)` decides whether `new` replaces `old` (e.g. a higher version).
+    pub fn new(
+        session: &Session,
+        key_expr: String,
+        rejects: Arc<Rejects>,
+        check: impl Fn(&M) -> Result<(), WireError> + Send + Sync + 'static,
+        newer: impl Fn(&M, &M) -> bool + Send + Sync + 'static,
+    ) -> Result<Self> {
+        let slot: Arc<(Mutex<Option<M>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
+        let s = slot.clone();
+        let sub = session
+            .declare_subscriber(key_expr.clone())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let bytes = sample.payload().to_bytes();
+                if let Some(msg) = decode_counted::<M>(key, &bytes, &rejects, &check) {
+                    let mut cur = s.0.lock().unwrap();
+                    if cur.as_ref().is_none_or(|old| newer(old, &msg)) {
+                        *cur = Some(msg);
+                        s.1.notify_all();
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
+        Ok(Latest { slot, _sub: sub })
+    }
+
+    /// Apply `f` to the current message, if any.
+    pub fn with<R>(&self, f: impl FnOnce(Option<&M>) -> R) -> R {
+        f(self.slot.0.lock().unwrap().as_ref())
+    }
+
+    /// Wait until `ready(current)` holds or the timeout passes; returns whether it held.
+    pub fn wait_until(&self, timeout: Duration, ready: impl Fn(Option<&M>) -> bool) -> bool {
+        let deadline = Instant::now() + timeout;
+        let mut cur = self.slot.0.lock().unwrap();
+        loop {
+            if ready(cur.as_ref()) {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            cur = self.slot.1.wait_timeout(cur, deadline - now).unwrap().0;
+        }
+    }
+
+    /// Wake any waiter (e.g. on shutdown) without a new message.
+    pub fn notify(&self) {
+        self.slot.1.notify_all();
+    }
+}
+
+/// Wait until a liveliness token matching `key_expr` exists (a role has joined).
+pub fn wait_for_liveliness(session: &Session, key_expr: &str, timeout: Duration) -> Result<bool> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        let replies = session
+            .liveliness()
+            .get(key_expr)
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(|e| anyhow!("liveliness query {key_expr}: {e}"))?;
+        if replies.recv_timeout(Duration::from_millis(600)).ok().flatten().is_some() {
+            return Ok(true);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Ok(false)
+}
+
+/// Declare this process's liveliness token for `key`; it lives as long as the returned value.
+pub fn declare_alive(session: &Session, key: String) -> Result<zenoh::liveliness::LivelinessToken> {
+    session
+        .liveliness()
+        .declare_token(key.clone())
+        .wait()
+        .map_err(|e| anyhow!("liveliness token {key}: {e}"))
+        .context("joining the run")
+}

@@ -1,0 +1,558 @@
+//! Experiment configuration: TOML files in `configs/`, overridable from the
+//! command line with `--set key=value`.
+//!
+//! Unknown keys are errors, and so are values out of range; every message
+//! names the key (`agent.gamma`) and what is allowed. The README documents
+//! every key; the defaults here are the documented defaults.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use crate::nn::Activation;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
+fn err<T>(msg: impl Into<String>) -> Result<T, ConfigError> {
+    Err(ConfigError(msg.into()))
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub run: RunConfig,
+    pub env: EnvConfig,
+    pub agent: AgentConfig,
+    /// SAC settings; only with `agent.algo = "sac"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sac: Option<SacConfig>,
+    /// TD3 settings; only with `agent.algo = "td3"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub td3: Option<Td3Config>,
+    #[serde(default)]
+    pub actor: ActorConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+    #[serde(default)]
+    pub record: RecordConfig,
+    #[serde(default)]
+    pub checkpoint: CheckpointConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run name: the key prefix `saferl/<name>/` and the output folder's name.
+    pub name: String,
+    #[serde(default)]
+    pub seed: u64,
+    /// Total environment steps over all actors.
+    pub env_steps: u64,
+    /// One actor waits for the learner after every batch: bit-identical runs.
+    #[serde(default)]
+    pub lockstep: bool,
+    /// Number of actor processes (`saferl launch`) or threads (`saferl run`).
+    #[serde(default = "one_u32")]
+    pub actors: u32,
+    /// An actor may run at most this many of its env steps ahead of what the
+    /// learner has consumed (async mode); keeps the updates-to-data ratio honest.
+    #[serde(default = "default_max_lag")]
+    pub max_lag_steps: u64,
+    /// Where run folders (recording, checkpoints, summary) are created.
+    #[serde(default = "default_out_dir")]
+    pub out_dir: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    /// A registered environment (`saferl envs` lists them).
+    pub name: String,
+    /// Copies stepped together by each actor.
+    #[serde(default = "one_usize")]
+    pub num_envs: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    Sac,
+    Td3,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    pub algo: Algo,
+    /// Hidden layer widths of actor and critics.
+    #[serde(default = "default_hidden")]
+    pub hidden: Vec<usize>,
+    #[serde(default = "default_activation")]
+    pub activation: Activation,
+    #[serde(default = "default_gamma")]
+    pub gamma: f64,
+    /// Polyak rate of the target networks.
+    #[serde(default = "default_tau")]
+    pub tau: f64,
+    #[serde(default = "default_batch")]
+    pub batch_size: usize,
+    #[serde(default = "default_lr")]
+    pub actor_lr: f32,
+    #[serde(default = "default_lr")]
+    pub critic_lr: f32,
+    #[serde(default = "default_capacity")]
+    pub buffer_capacity: usize,
+    /// Env steps of uniform-random actions before the policy acts and updates start.
+    #[serde(default = "default_warmup")]
+    pub warmup_steps: u64,
+    /// Gradient updates per env step after warm-up (updates-to-data ratio).
+    #[serde(default = "default_utd")]
+    pub updates_per_step: f64,
+    /// Publish policy weights every this many updates.
+    #[serde(default = "default_publish_every")]
+    pub publish_every: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SacConfig {
+    /// Initial entropy temperature.
+    #[serde(default = "one_f64")]
+    pub init_alpha: f64,
+    /// Learn the temperature towards `target_entropy`; else keep `init_alpha`.
+    #[serde(default = "yes")]
+    pub autotune: bool,
+    /// Entropy target; default -|A|.
+    #[serde(default)]
+    pub target_entropy: Option<f64>,
+    #[serde(default = "default_lr")]
+    pub alpha_lr: f32,
+    #[serde(default = "default_log_std_min")]
+    pub log_std_min: f32,
+    #[serde(default = "default_log_std_max")]
+    pub log_std_max: f32,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            init_alpha: 1.0,
+            autotune: true,
+            target_entropy: None,
+            alpha_lr: 1e-3,
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Td3Config {
+    /// Target policy smoothing noise (std, in [-1, 1] action units).
+    #[serde(default = "default_policy_noise")]
+    pub policy_noise: f32,
+    /// Clip of the smoothing noise.
+    #[serde(default = "default_noise_clip")]
+    pub noise_clip: f32,
+    /// Actor and targets update every this many critic updates.
+    #[serde(default = "default_policy_delay")]
+    pub policy_delay: u64,
+    /// Gaussian exploration noise std of the actor (in [-1, 1] action units).
+    #[serde(default = "default_exploration_noise")]
+    pub exploration_noise: f32,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Td3Config {
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_delay: 2,
+            exploration_noise: 0.1,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Env steps per published transition batch (and lockstep round).
+    #[serde(default = "default_batch_steps")]
+    pub batch_steps: u64,
+    /// How long an actor waits for the learner before giving up, seconds.
+    #[serde(default = "default_wait_timeout")]
+    pub wait_timeout_s: f64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            batch_steps: default_batch_steps(),
+            wait_timeout_s: default_wait_timeout(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Deterministic evaluation episodes at the end (and at each periodic evaluation).
+    #[serde(default = "default_eval_episodes")]
+    pub episodes: usize,
+    /// Evaluate every this many consumed env steps during training (0: only at the end).
+    #[serde(default)]
+    pub every_steps: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            episodes: default_eval_episodes(),
+            every_steps: 0,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    Zstd,
+    None,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordConfig {
+    pub enabled: bool,
+    /// Recording file; default `<run folder>/recording.mcap`.
+    #[serde(default)]
+    pub path: Option<String>,
+    pub compression: Compression,
+    /// Target uncompressed chunk size, KiB.
+    pub chunk_kib: u64,
+    /// Close the current chunk at least this often, so a crash loses at most this much.
+    pub flush_every_s: f64,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        RecordConfig {
+            enabled: true,
+            path: None,
+            compression: Compression::Zstd,
+            chunk_kib: 1024,
+            flush_every_s: 1.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointConfig {
+    /// Also write a checkpoint every this many updates (0: only at the end).
+    #[serde(default)]
+    pub every_updates: u64,
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        CheckpointConfig { every_updates: 0 }
+    }
+}
+
+fn one_u32() -> u32 {
+    1
+}
+fn one_usize() -> usize {
+    1
+}
+fn one_f64() -> f64 {
+    1.0
+}
+fn yes() -> bool {
+    true
+}
+fn default_max_lag() -> u64 {
+    1000
+}
+fn default_out_dir() -> String {
+    "runs".into()
+}
+fn default_hidden() -> Vec<usize> {
+    vec![256, 256]
+}
+fn default_activation() -> Activation {
+    Activation::Relu
+}
+fn default_gamma() -> f64 {
+    0.99
+}
+fn default_tau() -> f64 {
+    0.005
+}
+fn default_batch() -> usize {
+    256
+}
+fn default_lr() -> f32 {
+    1e-3
+}
+fn default_capacity() -> usize {
+    1_000_000
+}
+fn default_warmup() -> u64 {
+    1000
+}
+fn default_utd() -> f64 {
+    1.0
+}
+fn default_publish_every() -> u64 {
+    50
+}
+fn default_log_std_min() -> f32 {
+    -20.0
+}
+fn default_log_std_max() -> f32 {
+    2.0
+}
+fn default_policy_noise() -> f32 {
+    0.2
+}
+fn default_noise_clip() -> f32 {
+    0.5
+}
+fn default_policy_delay() -> u64 {
+    2
+}
+fn default_exploration_noise() -> f32 {
+    0.1
+}
+fn default_batch_steps() -> u64 {
+    50
+}
+fn default_wait_timeout() -> f64 {
+    60.0
+}
+fn default_eval_episodes() -> usize {
+    10
+}
+
+impl Config {
+    /// Parse TOML text, apply `key=value` overrides, check every value.
+    /// `env_names` are the registered environments (core cannot see the registry).
+    pub fn from_toml(
+        text: &str,
+        overrides: &[String],
+        env_names: &[&str],
+    ) -> Result<Self, ConfigError> {
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError(format!("config is not valid TOML: {e}")))?;
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let value = toml::Value::Table(table);
+        let config: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+            let path = e.path().to_string();
+            ConfigError(format!("config key `{path}`: {}", e.into_inner()))
+        })?;
+        config.validate(env_names)?;
+        Ok(config)
+    }
+
+    pub fn load(path: &Path, overrides: &[String], env_names: &[&str]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError(format!("cannot read config {}: {e}", path.display())))?;
+        Self::from_toml(&text, overrides, env_names)
+            .map_err(|e| ConfigError(format!("{}: {}", path.display(), e.0)))
+    }
+
+    /// The config as TOML (for checkpoints and summaries).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config always serialises")
+    }
+
+    pub fn sac(&self) -> SacConfig {
+        self.sac.clone().unwrap_or_default()
+    }
+    pub fn td3(&self) -> Td3Config {
+        self.td3.clone().unwrap_or_default()
+    }
+
+    /// Range checks that types alone cannot express.
+    pub fn validate(&self, env_names: &[&str]) -> Result<(), ConfigError> {
+        crate::keys::check_run_name(&self.run.name)
+            .or_else(|e| err(format!("config key `run.name`: {e}")))?;
+        positive("run.env_steps", self.run.env_steps as f64)?;
+        positive("run.actors", self.run.actors as f64)?;
+        if self.run.lockstep && self.run.actors != 1 {
+            return err("config key `run.lockstep`: lockstep needs exactly one actor (`run.actors = 1`)");
+        }
+        if !env_names.is_empty() && !env_names.contains(&self.env.name.as_str()) {
+            return err(format!(
+                "config key `env.name`: unknown environment {:?}; allowed: {}",
+                self.env.name,
+                env_names.join(", ")
+            ));
+        }
+        positive("env.num_envs", self.env.num_envs as f64)?;
+        let a = &self.agent;
+        if a.hidden.is_empty() || a.hidden.contains(&0) {
+            return err("config key `agent.hidden`: a non-empty list of positive widths, e.g. [256, 256]");
+        }
+        in_range("agent.gamma", a.gamma, "(0, 1]", |g| g > 0.0 && g <= 1.0)?;
+        in_range("agent.tau", a.tau, "(0, 1]", |t| t > 0.0 && t <= 1.0)?;
+        positive("agent.batch_size", a.batch_size as f64)?;
+        positive("agent.actor_lr", a.actor_lr as f64)?;
+        positive("agent.critic_lr", a.critic_lr as f64)?;
+        if a.buffer_capacity < a.batch_size {
+            return err(format!(
+                "config key `agent.buffer_capacity`: {} is smaller than agent.batch_size {}",
+                a.buffer_capacity, a.batch_size
+            ));
+        }
+        positive("agent.updates_per_step", a.updates_per_step)?;
+        positive("agent.publish_every", a.publish_every as f64)?;
+        match a.algo {
+            Algo::Sac if self.td3.is_some() => {
+                return err("config table `td3` given but `agent.algo` is \"sac\"; remove one");
+            }
+            Algo::Td3 if self.sac.is_some() => {
+                return err("config table `sac` given but `agent.algo` is \"td3\"; remove one");
+            }
+            _ => {}
+        }
+        let s = self.sac();
+        positive("sac.init_alpha", s.init_alpha)?;
+        positive("sac.alpha_lr", s.alpha_lr as f64)?;
+        if s.log_std_min >= s.log_std_max {
+            return err("config keys `sac.log_std_min` and `sac.log_std_max`: min must be below max");
+        }
+        let t = self.td3();
+        non_negative("td3.policy_noise", t.policy_noise as f64)?;
+        non_negative("td3.noise_clip", t.noise_clip as f64)?;
+        positive("td3.policy_delay", t.policy_delay as f64)?;
+        non_negative("td3.exploration_noise", t.exploration_noise as f64)?;
+        positive("actor.batch_steps", self.actor.batch_steps as f64)?;
+        positive("actor.wait_timeout_s", self.actor.wait_timeout_s)?;
+        positive("record.chunk_kib", self.record.chunk_kib as f64)?;
+        positive("record.flush_every_s", self.record.flush_every_s)?;
+        Ok(())
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        err(format!("config key `{key}`: {v} must be a positive number"))
+    }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        err(format!("config key `{key}`: {v} must be zero or positive"))
+    }
+}
+
+fn in_range(key: &str, v: f64, allowed: &str, ok: impl Fn(f64) -> bool) -> Result<(), ConfigError> {
+    if ok(v) {
+        Ok(())
+    } else {
+        err(format!("config key `{key}`: {v} is outside {allowed}"))
+    }
+}
+
+/// Apply `a.b.c=value`: the value is read as TOML (`0.98`, `true`, `[64, 64]`,
+/// `"text"`), or as a plain string if it is not valid TOML.
+pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
+    let Some((key, raw)) = assignment.split_once('=') else {
+        return err(format!("--set {assignment:?}: expected key=value, e.g. agent.gamma=0.98"));
+    };
+    let key = key.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return err(format!("--set {assignment:?}: empty key segment"));
+    }
+    let value = match toml::from_str::<toml::Table>(&format!("v = {}", raw.trim())) {
+        Ok(mut t) => t.remove("v").expect("parsed one key"),
+        Err(_) => toml::Value::String(raw.trim().to_string()),
+    };
+    let mut node = table;
+    for p in &parts[..parts.len() - 1] {
+        let entry = node
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        node = match entry {
+            toml::Value::Table(t) => t,
+            _ => return err(format!("--set {key}: `{p}` is a value, not a table")),
+        };
+    }
+    node.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = r#"
+        [run]
+        name = "t"
+        env_steps = 1000
+        [env]
+        name = "pendulum"
+        [agent]
+        algo = "sac"
+    "#;
+
+    fn load(text: &str, overrides: &[&str]) -> Result<Config, ConfigError> {
+        let o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+        Config::from_toml(text, &o, &["pendulum", "inverted-pendulum"])
+    }
+
+    #[test]
+    fn defaults_fill_in() {
+        let c = load(BASE, &[]).unwrap();
+        assert_eq!(c.agent.hidden, vec![256, 256]);
+        assert_eq!(c.agent.batch_size, 256);
+        assert_eq!(c.sac().log_std_max, 2.0);
+        assert_eq!(c.td3().policy_delay, 2);
+        assert!(c.record.enabled);
+        // Round trip through TOML.
+        assert_eq!(load(&c.to_toml(), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn overrides_apply_and_are_checked() {
+        let c = load(BASE, &["agent.gamma=0.98", "agent.hidden=[64, 64]", "run.name=other"]).unwrap();
+        assert_eq!(c.agent.gamma, 0.98);
+        assert_eq!(c.agent.hidden, vec![64, 64]);
+        assert_eq!(c.run.name, "other");
+        let e = load(BASE, &["agent.gamma=1.5"]).unwrap_err().0;
+        assert!(e.contains("agent.gamma") && e.contains("(0, 1]"), "{e}");
+        let e = load(BASE, &["agent.gama=0.9"]).unwrap_err().0;
+        assert!(e.contains("gama"), "{e}");
+        assert!(load(BASE, &["nonsense"]).is_err());
+    }
+
+    #[test]
+    fn bad_input_names_the_key_and_the_allowed_values() {
+        let e = load(&BASE.replace("\"sac\"", "\"ppo\""), &[]).unwrap_err().0;
+        assert!(e.contains("agent.algo") && e.contains("sac") && e.contains("td3"), "{e}");
+        let e = load(&BASE.replace("\"pendulum\"", "\"cartpole\""), &[]).unwrap_err().0;
+        assert!(e.contains("env.name") && e.contains("inverted-pendulum"), "{e}");
+        let e = load(&format!("{BASE}\nbogus = 1\n"), &[]).unwrap_err().0;
+        assert!(e.contains("bogus"), "{e}");
+        let e = load(BASE, &["agent.batch_size=\"big\""]).unwrap_err().0;
+        assert!(e.contains("agent.batch_size"), "{e}");
+        let e = load(&format!("{BASE}\n[td3]\npolicy_delay = 2\n"), &[]).unwrap_err().0;
+        assert!(e.contains("td3") && e.contains("sac"), "{e}");
+        let e = load(BASE, &["run.name=a/b"]).unwrap_err().0;
+        assert!(e.contains("run.name"), "{e}");
+        let e = load(BASE, &["agent.activation=\"gelu\""]).unwrap_err().0;
+        assert!(e.contains("agent.activation") && e.contains("silu"), "{e}");
+    }
+}

@@ -1,0 +1,560 @@
+//! Recording a run's key space to MCAP, reading it back, and replaying it.
+//!
+//! Layout of a recording:
+//! - one channel per key expression, message encoding `saferl-bincode`, the
+//!   raw envelope bytes as they crossed the wire; its schema is named after
+//!   the message type (`saferl.TransitionBatch`, ...);
+//! - episode summaries and metrics also on a mirror channel `<key>/json`
+//!   (encoding `json`, schema encoding `jsonschema`) so that Foxglove plots
+//!   them without plugins;
+//! - a `saferl` metadata record with the run's name and config.
+//!
+//! Chunks are closed at least every `flush_every_s`, so a process that
+//! crashes leaves a file that reads up to its last complete chunk.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{anyhow, Context, Result};
+use serde::Serialize;
+use zenoh::{Session, Wait};
+
+use crate::bus::Rejects;
+use crate::config::{Compression, RecordConfig};
+use crate::keys::Keys;
+use crate::wire::{self, AnyMessage, Control, Kind};
+
+pub const BINARY_ENCODING: &str = "saferl-bincode";
+pub const SCHEMA_ENCODING: &str = "saferl-serde";
+pub const JSON_SUFFIX: &str = "/json";
+
+pub fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// Writes samples into one MCAP file.
+pub struct McapRecorder {
+    writer: mcap::Writer<BufWriter<File>>,
+    path: PathBuf,
+    channels: HashMap<String, u16>,
+    schemas: HashMap<Kind, u16>,
+    json_schemas: HashMap<Kind, u16>,
+    sequence: u32,
+    flush_every: Duration,
+    last_flush: Instant,
+    counts: BTreeMap<String, u64>,
+}
+
+/// What a schema record says about the message layout (for humans and tools).
+fn schema_text(kind: Kind) -> String {
+    format!(
+        "{}: serde struct encoded by bincode 2 (standard config, varint) after a header \
+         (schema_version u16 = {}, kind u8 = {}); see saferl core/src/wire.rs",
+        kind.type_name(),
+        wire::SCHEMA_VERSION,
+        kind as u8
+    )
+}
+
+fn json_schema(kind: Kind) -> serde_json::Value {
+    let int = serde_json::json!({"type": "integer"});
+    let num = serde_json::json!({"type": "number"});
+    match kind {
+        Kind::Episode => serde_json::json!({
+            "title": "saferl.EpisodeSummary",
+            "type": "object",
+            "properties": {
+                "actor": int, "episode": int, "env_index": int, "ret": num, "cost": num,
+                "length": int, "env_steps": int, "policy_version": int,
+                "terminated": {"type": "boolean"}
+            }
+        }),
+        _ => serde_json::json!({
+            "title": "saferl.Metrics",
+            "type": "object",
+            "properties": {
+                "role": {"type": "string"}, "id": int, "env_steps": int, "updates": int,
+                "wall_s": num,
+                "values": {"type": "object", "additionalProperties": num}
+            }
+        }),
+    }
+}
+
+/// The JSON mirror of a message, for the kinds that have one.
+pub fn json_mirror(msg: &AnyMessage) -> Option<serde_json::Value> {
+    match msg {
+        AnyMessage::Episode(e) => serde_json::to_value(e).ok(),
+        AnyMessage::Metrics(m) => {
+            let values: serde_json::Map<String, serde_json::Value> = m
+                .values
+                .iter()
+                .map(|(k, v)| (k.clone(), serde_json::json!(v)))
+                .collect();
+            Some(serde_json::json!({
+                "role": m.role, "id": m.id, "env_steps": m.env_steps, "updates": m.updates,
+                "wall_s": m.wall_s, "values": values
+            }))
+        }
+        _ => None,
+    }
+}
+
+impl McapRecorder {
+    pub fn create(path: &Path, cfg: &RecordConfig, metadata: BTreeMap<String, String>) -> Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+        }
+        let file = File::create(path).with_context(|| format!("create {}", path.display()))?;
+        let compression = match cfg.compression {
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::None => None,
+        };
+        let mut writer = mcap::WriteOptions::new()
+            .compression(compression)
+            .chunk_size(Some(cfg.chunk_kib * 1024))
+            .profile("saferl")
+            .library(concat!("saferl ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(|e| anyhow!("start MCAP {}: {e}", path.display()))?;
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "saferl".into(),
+                metadata,
+            })
+            .map_err(|e| anyhow!("MCAP metadata: {e}"))?;
+        Ok(McapRecorder {
+            writer,
+            path: path.to_path_buf(),
+            channels: HashMap::new(),
+            schemas: HashMap::new(),
+            json_schemas: HashMap::new(),
+            sequence: 0,
+            flush_every: Duration::from_secs_f64(cfg.flush_every_s),
+            last_flush: Instant::now(),
+            counts: BTreeMap::new(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn channel(&mut self, topic: &str, kind: Kind, json: bool) -> Result<u16> {
+        if let Some(&id) = self.channels.get(topic) {
+            return Ok(id);
+        }
+        let schema = if json {
+            match self.json_schemas.get(&kind) {
+                Some(&s) => s,
+                None => {
+                    let data = serde_json::to_vec(&json_schema(kind))?;
+                    let s = self
+                        .writer
+                        .add_schema(kind.type_name(), "jsonschema", &data)
+                        .map_err(|e| anyhow!("MCAP schema: {e}"))?;
+                    self.json_schemas.insert(kind, s);
+                    s
+                }
+            }
+        } else {
+            match self.schemas.get(&kind) {
+                Some(&s) => s,
+                None => {
+                    let s = self
+                        .writer
+                        .add_schema(kind.type_name(), SCHEMA_ENCODING, schema_text(kind).as_bytes())
+                        .map_err(|e| anyhow!("MCAP schema: {e}"))?;
+                    self.schemas.insert(kind, s);
+                    s
+                }
+            }
+        };
+        let encoding = if json { "json" } else { BINARY_ENCODING };
+        let id = self
+            .writer
+            .add_channel(schema, topic, encoding, &BTreeMap::new())
+            .map_err(|e| anyhow!("MCAP channel {topic}: {e}"))?;
+        self.channels.insert(topic.to_string(), id);
+        Ok(id)
+    }
+
+    fn write_raw(&mut self, topic: &str, kind: Kind, json: bool, data: &[u8], log_time: u64) -> Result<()> {
+        let channel_id = self.channel(topic, kind, json)?;
+        self.sequence = self.sequence.wrapping_add(1);
+        self.writer
+            .write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id,
+                    sequence: self.sequence,
+                    log_time,
+                    publish_time: log_time,
+                },
+                data,
+            )
+            .map_err(|e| anyhow!("MCAP write {topic}: {e}"))?;
+        *self.counts.entry(topic.to_string()).or_default() += 1;
+        Ok(())
+    }
+
+    /// Record one validated message (and its JSON mirror, if it has one).
+    pub fn write(&mut self, key: &str, bytes: &[u8], msg: &AnyMessage, log_time: u64) -> Result<()> {
+        let (kind, _) = wire::peek_kind(bytes).map_err(|e| anyhow!("{e}"))?;
+        self.write_raw(key, kind, false, bytes, log_time)?;
+        if let Some(json) = json_mirror(msg) {
+            let topic = format!("{key}{JSON_SUFFIX}");
+            self.write_raw(&topic, kind, true, &serde_json::to_vec(&json)?, log_time)?;
+        }
+        if self.last_flush.elapsed() >= self.flush_every {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Close the current chunk and push it to the file.
+    pub fn flush(&mut self) -> Result<()> {
+        self.writer.flush().map_err(|e| anyhow!("MCAP flush: {e}"))?;
+        self.last_flush = Instant::now();
+        Ok(())
+    }
+
+    /// Write the summary and footer. Returns message counts per channel.
+    pub fn finish(mut self) -> Result<BTreeMap<String, u64>> {
+        self.writer.finish().map_err(|e| anyhow!("MCAP finish: {e}"))?;
+        Ok(self.counts)
+    }
+}
+
+/// One message read back from a recording.
+#[derive(Clone, Debug)]
+pub struct RecordedMessage {
+    pub topic: String,
+    pub encoding: String,
+    pub schema: String,
+    pub log_time: u64,
+    pub data: Vec<u8>,
+}
+
+/// A recording read back; a file cut off mid-write yields every message up
+/// to its last complete chunk, and `truncated` says what was wrong at the end.
+#[derive(Clone, Debug, Default)]
+pub struct Recording {
+    pub messages: Vec<RecordedMessage>,
+    pub metadata: BTreeMap<String, String>,
+    pub truncated: Option<String>,
+}
+
+impl Recording {
+    pub fn read(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
+        Self::from_bytes(&bytes)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let mut rec = Recording::default();
+        let stream = mcap::MessageStream::new_with_options(
+            bytes,
+            mcap::read::Options::IgnoreEndMagic.into(),
+        )
+        .map_err(|e| anyhow!("not an MCAP file: {e}"))?;
+        for m in stream {
+            match m {
+                Ok(m) => rec.messages.push(RecordedMessage {
+                    topic: m.channel.topic.clone(),
+                    encoding: m.channel.message_encoding.clone(),
+                    schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    log_time: m.log_time,
+                    data: m.data.into_owned(),
+                }),
+                Err(e) => {
+                    rec.truncated = Some(e.to_string());
+                    break;
+                }
+            }
+        }
+        // Metadata records, read linearly so a truncated file still gives them.
+        for r in mcap::read::LinearReader::new_with_options(
+            bytes,
+            mcap::read::Options::IgnoreEndMagic.into(),
+        )
+        .map_err(|e| anyhow!("not an MCAP file: {e}"))?
+        {
+            match r {
+                Ok(mcap::records::Record::Metadata(m)) if m.name == "saferl" => {
+                    rec.metadata = m.metadata;
+                }
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        Ok(rec)
+    }
+
+    /// The raw (wire) messages, decoded; JSON mirrors are skipped.
+    pub fn decoded(&self) -> impl Iterator<Item = (&RecordedMessage, Result<AnyMessage, wire::WireError>)> {
+        self.messages
+            .iter()
+            .filter(|m| m.encoding == BINARY_ENCODING)
+            .map(|m| (m, wire::decode_any(&m.data)))
+    }
+
+    /// Messages per channel, in first-seen order.
+    pub fn channel_counts(&self) -> Vec<(String, u64)> {
+        let mut order: Vec<String> = Vec::new();
+        let mut counts: HashMap<&str, u64> = HashMap::new();
+        for m in &self.messages {
+            let c = counts.entry(&m.topic).or_insert_with(|| {
+                order.push(m.topic.clone());
+                0
+            });
+            *c += 1;
+        }
+        order.into_iter().map(|t| {
+            let n = counts[t.as_str()];
+            (t, n)
+        }).collect()
+    }
+}
+
+/// Statistics of a finished recorder.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RecorderReport {
+    pub path: PathBuf,
+    pub messages: u64,
+    pub rejected: u64,
+    pub channels: BTreeMap<String, u64>,
+}
+
+/// The recorder role: every sample under the run's key space into one MCAP
+/// file, until a `control/stop` message (plus a short quiet period) or `stop`.
+pub fn run_recorder(
+    session: &Session,
+    keys: &Keys,
+    cfg: &RecordConfig,
+    path: &Path,
+    metadata: BTreeMap<String, String>,
+    stop: Arc<AtomicBool>,
+    ready: Option<mpsc::Sender<()>>,
+) -> Result<RecorderReport> {
+    let (tx, rx) = mpsc::channel::<(String, Vec<u8>, u64)>();
+    let sub = session
+        .declare_subscriber(keys.all())
+        .callback(move |sample| {
+            let _ = tx.send((
+                sample.key_expr().as_str().to_string(),
+                sample.payload().to_bytes().into_owned(),
+                now_ns(),
+            ));
+        })
+        .wait()
+        .map_err(|e| anyhow!("subscribe {}: {e}", keys.all()))?;
+    let _alive = crate::bus::declare_alive(session, keys.alive(crate::keys::Role::Recorder, 0))?;
+    let mut recorder = McapRecorder::create(path, cfg, metadata)?;
+    if let Some(r) = ready {
+        let _ = r.send(());
+    }
+    let rejects = Rejects::new();
+    let mut messages = 0u64;
+    let stop_key = keys.stop();
+    let mut stopping_since: Option<Instant> = None;
+    let quiet = Duration::from_millis(500);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok((key, bytes, t)) => {
+                match wire::decode_any(&bytes) {
+                    Ok(msg) => {
+                        recorder.write(&key, &bytes, &msg, t)?;
+                        messages += 1;
+                        if key == stop_key && matches!(msg, AnyMessage::Control(Control::Stop { .. })) {
+                            stopping_since = Some(Instant::now());
+                        }
+                    }
+                    Err(e) => rejects.reject(&key, &e),
+                }
+                if stopping_since.is_some() {
+                    stopping_since = Some(Instant::now());
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                if recorder.last_flush.elapsed() >= recorder.flush_every {
+                    recorder.flush()?;
+                }
+                if stopping_since.is_some_and(|s| s.elapsed() >= quiet) {
+                    break;
+                }
+                if stop.load(Ordering::Relaxed) {
+                    // Drain what already arrived, then stop.
+                    while let Ok((key, bytes, t)) = rx.try_recv() {
+                        if let Ok(msg) = wire::decode_any(&bytes) {
+                            recorder.write(&key, &bytes, &msg, t)?;
+                            messages += 1;
+                        }
+                    }
+                    break;
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    drop(sub);
+    let path = recorder.path().to_path_buf();
+    let channels = recorder.finish()?;
+    Ok(RecorderReport {
+        path,
+        messages,
+        rejected: rejects.total(),
+        channels,
+    })
+}
+
+/// Republish a recording's wire messages onto zenoh, at recorded pace scaled
+/// by `speed` (None: as fast as possible). `rename` maps the recorded run
+/// prefix to another (replay into a new run name). Returns messages sent.
+pub fn replay(
+    session: &Session,
+    recording: &Recording,
+    speed: Option<f64>,
+    rename: Option<(String, String)>,
+    stop: &AtomicBool,
+) -> Result<u64> {
+    let start = Instant::now();
+    let first = recording.messages.first().map(|m| m.log_time).unwrap_or(0);
+    let mut sent = 0;
+    for m in recording.messages.iter().filter(|m| m.encoding == BINARY_ENCODING) {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if let Some(speed) = speed {
+            let due = Duration::from_nanos(((m.log_time.saturating_sub(first)) as f64 / speed) as u64);
+            let now = start.elapsed();
+            if due > now {
+                std::thread::sleep(due - now);
+            }
+        }
+        let topic = match &rename {
+            Some((from, to)) if m.topic.starts_with(from.as_str()) => {
+                format!("{to}{}", &m.topic[from.len()..])
+            }
+            _ => m.topic.clone(),
+        };
+        session
+            .put(topic.clone(), m.data.clone())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow!("replay put {topic}: {e}"))?;
+        sent += 1;
+    }
+    Ok(sent)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{EpisodeSummary, Metrics};
+
+    fn episode(i: u64) -> EpisodeSummary {
+        EpisodeSummary {
+            actor: 0,
+            episode: i,
+            env_index: 0,
+            ret: -100.0 - i as f64,
+            cost: 0.0,
+            length: 200,
+            env_steps: 200 * (i + 1),
+            policy_version: i,
+            terminated: false,
+        }
+    }
+
+    fn write_file(path: &Path, n: u64, flush_each: bool) {
+        let cfg = RecordConfig {
+            chunk_kib: 1,
+            ..Default::default()
+        };
+        let mut r = McapRecorder::create(path, &cfg, BTreeMap::from([("run".into(), "t".into())])).unwrap();
+        for i in 0..n {
+            let e = episode(i);
+            let bytes = wire::encode(&e);
+            r.write("saferl/t/episode/0", &bytes, &AnyMessage::Episode(e), i).unwrap();
+            let m = Metrics {
+                role: "learner".into(),
+                id: 0,
+                env_steps: i,
+                updates: i,
+                wall_s: 0.0,
+                values: vec![("loss".into(), 1.0 / (i + 1) as f64)],
+            };
+            r.write("saferl/t/metrics/learner/0", &wire::encode(&m), &AnyMessage::Metrics(m), i)
+                .unwrap();
+            if flush_each {
+                r.flush().unwrap();
+            }
+        }
+        r.finish().unwrap();
+    }
+
+    #[test]
+    fn writes_channels_mirrors_and_metadata() {
+        let dir = std::env::temp_dir().join(format!("saferl-rec-{}", std::process::id()));
+        let path = dir.join("a.mcap");
+        write_file(&path, 20, false);
+        let rec = Recording::read(&path).unwrap();
+        assert!(rec.truncated.is_none(), "{:?}", rec.truncated);
+        assert_eq!(rec.metadata.get("run").map(String::as_str), Some("t"));
+        let counts: BTreeMap<String, u64> = rec.channel_counts().into_iter().collect();
+        assert_eq!(counts["saferl/t/episode/0"], 20);
+        assert_eq!(counts["saferl/t/episode/0/json"], 20);
+        assert_eq!(counts["saferl/t/metrics/learner/0/json"], 20);
+        let returns: Vec<f64> = rec
+            .decoded()
+            .filter_map(|(_, m)| match m {
+                Ok(AnyMessage::Episode(e)) => Some(e.ret),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(returns, (0..20).map(|i| -100.0 - i as f64).collect::<Vec<_>>());
+        let json: serde_json::Value = serde_json::from_slice(
+            &rec.messages.iter().find(|m| m.topic.ends_with("learner/0/json")).unwrap().data,
+        )
+        .unwrap();
+        assert_eq!(json["values"]["loss"], 1.0);
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    /// Cut a file at every length: reading never fails outright, and yields
+    /// a prefix of the messages that grows with the length.
+    #[test]
+    fn a_file_cut_off_mid_write_reads_up_to_its_last_complete_chunk() {
+        let dir = std::env::temp_dir().join(format!("saferl-cut-{}", std::process::id()));
+        let path = dir.join("full.mcap");
+        write_file(&path, 30, true);
+        let full = std::fs::read(&path).unwrap();
+        let complete = Recording::from_bytes(&full).unwrap().messages.len();
+        assert_eq!(complete, 120);
+        let mut last = 0;
+        let mut saw_partial = false;
+        for cut in (8..full.len()).step_by(7) {
+            let rec = Recording::from_bytes(&full[..cut]).unwrap();
+            let n = rec.messages.len();
+            assert!(n >= last, "cut at {cut}: {n} messages after {last}");
+            // A cut that lands on a record boundary reads cleanly; any other is reported.
+            if n > 0 && n < complete && rec.truncated.is_some() {
+                saw_partial = true;
+            }
+            last = n;
+        }
+        assert!(saw_partial);
+        // Just past the data section every message is there.
+        assert!(last >= complete - 4);
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
