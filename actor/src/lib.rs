@@ -1,1 +1,320 @@
+//! saferl-actor: steps a vector of environments with the latest broadcast
+//! policy and publishes transitions and episode summaries.
+//!
+//! - Warm-up: uniform random actions in [-1, 1] for the first
+//!   `agent.warmup_steps` env steps (split evenly across actors).
+//! - Then the policy: SAC samples, TD3 adds Gaussian noise (the weights'
+//!   head says which). New weights are swapped in between steps.
+//! - Every `actor.batch_steps` env steps a batch goes out; in lockstep the
+//!   actor then waits for the learner's acknowledgement and the weights it
+//!   names, otherwise it only stays within `run.max_lag_steps` of the learner.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Result};
+use saferl_core::bus::{declare_alive, decode_counted, wait_for_liveliness, Latest, Outbox, Rejects};
+use saferl_core::config::Config;
+use saferl_core::keys::{Keys, Role};
+use saferl_core::policy::Policy;
+use saferl_core::rng::Rng;
+use saferl_core::wire::{ActorSpec, Control, EpisodeSummary, Metrics, TransitionBatch, Weights};
+use saferl_envs::VecEnv;
+use zenoh::{Session, Wait};
+
+/// Actor i's random stream is derived from (seed, ACTOR_STREAM + i).
+pub const ACTOR_STREAM: u64 = 0xAC70;
+
+pub struct ActorOptions {
+    pub config: Config,
+    pub keys: Keys,
+    pub id: u32,
+    pub stop: Arc<AtomicBool>,
+    /// Roles whose liveliness tokens must exist before the first step
+    /// (the learner, and the recorder when recording), so nothing is lost.
+    pub wait_for: Vec<Role>,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ActorReport {
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub wall_s: f64,
+    pub batches: u64,
+    pub rejected: u64,
+}
+
+/// This actor's share of a total: actor 0 takes the remainder.
+pub fn share(total: u64, actors: u32, id: u32) -> u64 {
+    let base = total / actors as u64;
+    if id == 0 {
+        base + total % actors as u64
+    } else {
+        base
+    }
+}
+
+pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
+    let cfg = &opts.config;
+    let keys = &opts.keys;
+    let id = opts.id;
+    let seed = Rng::derive(cfg.run.seed, ACTOR_STREAM + id as u64).next_u64();
+    let mut envs = VecEnv::new(&cfg.env.name, cfg.env.num_envs, seed).map_err(|e| anyhow!(e))?;
+    let spec = envs.spec().clone();
+    let (od, ad, n) = (spec.obs_dim, spec.act_dim, envs.len());
+    let mut rng = Rng::derive(seed, 1);
+
+    let rejects = Rejects::new();
+    let weights: Latest<Weights> = Latest::new(
+        session,
+        keys.weights("actor"),
+        rejects.clone(),
+        move |w: &Weights| {
+            if w.spec.input() != od {
+                return Err(saferl_core::wire::WireError::Dimensions(format!(
+                    "policy takes {} inputs, environment gives {od}",
+                    w.spec.input()
+                )));
+            }
+            Ok(())
+        },
+        |old, new| new.version > old.version,
+    )?;
+    let ack: Latest<Control> = Latest::new(
+        session,
+        keys.ack(id),
+        rejects.clone(),
+        |_| Ok(()),
+        |old, new| match (old, new) {
+            (Control::Ack { consumed_steps: a, .. }, Control::Ack { consumed_steps: b, .. }) => b > a,
+            _ => false,
+        },
+    )?;
+    let stop_msg: Latest<Control> = Latest::new(session, keys.stop(), rejects.clone(), |_| Ok(()), |_, _| true)?;
+    let exp_out: Outbox<TransitionBatch> = Outbox::new(session, keys.exp(id))?;
+    let episode_out: Outbox<EpisodeSummary> = Outbox::new(session, keys.episode(id))?;
+    let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Actor, id))?;
+    let _alive = declare_alive(session, keys.alive(Role::Actor, id))?;
+
+    let timeout = Duration::from_secs_f64(cfg.actor.wait_timeout_s);
+    for role in &opts.wait_for {
+        let key = format!("{}/alive/{role}/*", keys.prefix());
+        if !wait_for_liveliness(session, &key, timeout)? {
+            bail!("actor {id}: no {role} joined run {:?} within {timeout:?}", keys.run());
+        }
+    }
+    Outbox::<ActorSpec>::new(session, keys.spec(id))?.send(&ActorSpec {
+        actor: id,
+        num_envs: n as u32,
+        seed,
+        env: spec.clone(),
+    })?;
+
+    // A late joiner asks for the current weights rather than waiting for the next ones.
+    let mut policy: Option<Policy> = None;
+    if let Ok(replies) = session.get(keys.weights("actor")).timeout(Duration::from_secs(1)).wait() {
+        while let Ok(reply) = replies.recv_timeout(Duration::from_millis(1100)) {
+            let Some(reply) = reply else { break };
+            if let Ok(sample) = reply.result() {
+                let bytes = sample.payload().to_bytes();
+                if let Some(w) = decode_counted::<Weights>(sample.key_expr().as_str(), &bytes, &rejects, &|_| Ok(())) {
+                    if policy.as_ref().is_none_or(|p| w.version > p.version) {
+                        policy = Some(Policy::from_weights(&w)?);
+                    }
+                }
+            }
+        }
+    }
+
+    let budget = share(cfg.run.env_steps, cfg.run.actors, id);
+    let warmup = share(cfg.agent.warmup_steps, cfg.run.actors, id);
+    let batch_steps = cfg.actor.batch_steps;
+    let mut batch = TransitionBatch::new(id, od, ad);
+    let mut actions = vec![0.0f32; n * ad];
+    let mut obs_before = vec![0.0f32; n * od];
+    let mut steps: u64 = 0;
+    let mut episodes: u64 = 0;
+    let mut seq: u64 = 0;
+    let start = Instant::now();
+    let mut last_metrics = Instant::now();
+
+    while steps < budget {
+        if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+            break;
+        }
+        // Swap in newer weights between steps.
+        weights.with(|w| -> Result<()> {
+            if let Some(w) = w {
+                match &mut policy {
+                    Some(p) if w.version > p.version => p.update_from(w)?,
+                    None => policy = Some(Policy::from_weights(w)?),
+                    _ => {}
+                }
+            }
+            Ok(())
+        })?;
+        let version = policy.as_ref().map_or(0, |p| p.version);
+        obs_before.copy_from_slice(envs.obs());
+        if steps < warmup {
+            for a in actions.iter_mut() {
+                *a = rng.uniform_f32(-1.0, 1.0);
+            }
+        } else {
+            let p = match policy.as_mut() {
+                Some(p) => p,
+                None => {
+                    if !weights.wait_until(timeout, |w| w.is_some()) {
+                        bail!("actor {id}: no policy weights within {timeout:?}");
+                    }
+                    continue;
+                }
+            };
+            p.act(&obs_before, true, &mut rng, &mut actions);
+        }
+        envs.step_unit(&actions);
+        let (results, next) = (envs.results(), envs.next_obs());
+        for (i, r) in results.iter().enumerate() {
+            batch.push(
+                &obs_before[i * od..(i + 1) * od],
+                &actions[i * ad..(i + 1) * ad],
+                r.step.reward,
+                r.step.cost,
+                &next[i * od..(i + 1) * od],
+                r.step.terminated,
+                r.step.truncated,
+                r.episode,
+                version,
+            );
+        }
+        steps += n as u64;
+        for (i, r) in results.iter().enumerate() {
+            if let Some((ret, cost, length)) = r.finished {
+                episodes += 1;
+                episode_out.send(&EpisodeSummary {
+                    actor: id,
+                    episode: r.episode,
+                    env_index: i as u32,
+                    ret,
+                    cost,
+                    length,
+                    env_steps: steps,
+                    policy_version: version,
+                    terminated: r.step.terminated,
+                })?;
+            }
+        }
+        if batch.len() as u64 >= batch_steps || steps >= budget {
+            batch.seq = seq;
+            batch.env_steps = steps;
+            exp_out.send(&batch)?;
+            batch.clear();
+            seq += 1;
+            wait_for_learner(&ack, &weights, cfg, steps, timeout, &opts.stop)
+                .map_err(|e| anyhow!("actor {id}: {e}"))?;
+            if cfg.run.lockstep {
+                // Use exactly the weights the learner acknowledged.
+                weights.with(|w| -> Result<()> {
+                    if let (Some(w), Some(p)) = (w, policy.as_mut()) {
+                        if w.version > p.version {
+                            p.update_from(w)?;
+                        }
+                    }
+                    Ok(())
+                })?;
+            }
+        }
+        if last_metrics.elapsed() > Duration::from_secs(1) {
+            last_metrics = Instant::now();
+            let mut m = Metrics {
+                role: "actor".into(),
+                id,
+                env_steps: steps,
+                updates: 0,
+                wall_s: start.elapsed().as_secs_f64(),
+                values: Vec::new(),
+            };
+            m.push("steps_per_s", steps as f64 / start.elapsed().as_secs_f64());
+            m.push("episodes", episodes as f64);
+            m.push("policy_version", version as f64);
+            m.push("rejected", rejects.total() as f64);
+            metrics_out.send(&m)?;
+        }
+    }
+    if !batch.is_empty() {
+        batch.seq = seq;
+        batch.env_steps = steps;
+        exp_out.send(&batch)?;
+    }
+    Ok(ActorReport {
+        env_steps: steps,
+        episodes,
+        wall_s: start.elapsed().as_secs_f64(),
+        batches: seq,
+        rejected: rejects.total(),
+    })
+}
+
+/// Block until the learner has consumed enough: all of `steps` (and the
+/// acknowledged weights have arrived) in lockstep, or all but
+/// `max_lag_steps` otherwise.
+fn wait_for_learner(
+    ack: &Latest<Control>,
+    weights: &Latest<Weights>,
+    cfg: &Config,
+    steps: u64,
+    timeout: Duration,
+    stop: &AtomicBool,
+) -> Result<()> {
+    let lag = if cfg.run.lockstep { 0 } else { cfg.run.max_lag_steps };
+    let needed = steps.saturating_sub(lag);
+    if needed == 0 {
+        return Ok(());
+    }
+    let deadline = Instant::now() + timeout;
+    let mut acked_version = 0;
+    loop {
+        let ok = ack.wait_until(Duration::from_millis(200), |m| match m {
+            Some(Control::Ack {
+                consumed_steps,
+                weights_version,
+                ..
+            }) => {
+                acked_version = *weights_version;
+                *consumed_steps >= needed
+            }
+            _ => false,
+        });
+        if ok {
+            break;
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        if Instant::now() >= deadline {
+            bail!("the learner acknowledged no batch up to step {needed} within {timeout:?}");
+        }
+    }
+    if cfg.run.lockstep {
+        let remaining = deadline.saturating_duration_since(Instant::now());
+        if !weights.wait_until(remaining, |w| w.is_some_and(|w| w.version >= acked_version)) {
+            bail!("weights version {acked_version} did not arrive within {timeout:?}");
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::share;
+
+    #[test]
+    fn shares_add_up() {
+        for total in [0u64, 1, 999, 1000, 15_000] {
+            for actors in 1..5u32 {
+                let sum: u64 = (0..actors).map(|i| share(total, actors, i)).sum();
+                assert_eq!(sum, total);
+            }
+        }
+    }
+}

@@ -253,7 +253,7 @@ impl<M: Message + Send + 'static> Latest<M> {
     }
 
     /// Wait until `ready(current)` holds or the timeout passes; returns whether it held.
-    pub fn wait_until(&self, timeout: Duration, ready: impl Fn(Option<&M>) -> bool) -> bool {
+    pub fn wait_until(&self, timeout: Duration, mut ready: impl FnMut(Option<&M>) -> bool) -> bool {
         let deadline = Instant::now() + timeout;
         let mut cur = self.slot.0.lock().unwrap();
         loop {

@@ -13,6 +13,7 @@ pub mod config;
 pub mod keys;
 pub mod nn;
 pub mod plot;
+pub mod policy;
 pub mod record;
 pub mod rng;
 pub mod wire;

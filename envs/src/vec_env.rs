@@ -83,6 +83,10 @@ impl VecEnv {
     pub fn next_obs(&self) -> &[f32] {
         &self.next_obs
     }
+    /// The per-copy outcomes of the last step.
+    pub fn results(&self) -> &[VecStep] {
+        &self.results
+    }
     pub fn env(&self, i: usize) -> &dyn Env {
         self.envs[i].as_ref()
     }

@@ -1,0 +1,166 @@
+//! A policy network as actors, evaluators and `saferl eval` run it: the
+//! network, its head (how outputs become actions in [-1, 1]) and an optional
+//! observation normaliser, with preallocated buffers.
+
+use anyhow::{anyhow, Result};
+use nalgebra::DMatrix;
+
+use crate::nn::{Mlp, Tape};
+use crate::rng::Rng;
+use crate::wire::{NormaliserState, PolicyHead, Weights};
+
+/// Clip of normalised observations, as in common RL practice.
+const NORM_CLIP: f32 = 10.0;
+
+pub struct Policy {
+    net: Mlp,
+    head: PolicyHead,
+    normaliser: Option<NormaliserState>,
+    pub version: u64,
+    act_dim: usize,
+    tape: Tape,
+}
+
+impl Policy {
+    pub fn new(net: Mlp, head: PolicyHead, normaliser: Option<NormaliserState>, version: u64) -> Result<Self> {
+        let out = net.spec().output_dim();
+        let act_dim = match head {
+            PolicyHead::Deterministic { .. } => out,
+            PolicyHead::SquashedGaussian { .. } => {
+                if out % 2 != 0 {
+                    return Err(anyhow!("a squashed-Gaussian policy needs an even output width"));
+                }
+                out / 2
+            }
+        };
+        let tape = net.new_tape();
+        Ok(Policy {
+            net,
+            head,
+            normaliser,
+            version,
+            act_dim,
+            tape,
+        })
+    }
+
+    pub fn from_weights(w: &Weights) -> Result<Self> {
+        let head = w.head.ok_or_else(|| anyhow!("weights {:?} carry no policy head", w.net))?;
+        let net = Mlp::from_params(w.spec.clone(), w.params.clone()).map_err(|e| anyhow!(e))?;
+        Policy::new(net, head, w.normaliser.clone(), w.version)
+    }
+
+    /// Replace the parameters in place (same shape), keeping the buffers.
+    pub fn update_from(&mut self, w: &Weights) -> Result<()> {
+        if w.spec != *self.net.spec() {
+            *self = Policy::from_weights(w)?;
+            return Ok(());
+        }
+        self.net.params_mut().copy_from_slice(&w.params);
+        self.head = w.head.unwrap_or(self.head);
+        self.normaliser = w.normaliser.clone();
+        self.version = w.version;
+        Ok(())
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.net.spec().input()
+    }
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+    pub fn net(&self) -> &Mlp {
+        &self.net
+    }
+
+    /// Actions in [-1, 1] for `n` observations (row-major, `obs_dim` each).
+    /// `explore` samples (SAC) or adds Gaussian noise (deterministic heads);
+    /// otherwise the action is deterministic (evaluation).
+    pub fn act(&mut self, obs: &[f32], explore: bool, rng: &mut Rng, out: &mut [f32]) {
+        let od = self.obs_dim();
+        let n = obs.len() / od;
+        assert_eq!(obs.len(), n * od);
+        assert_eq!(out.len(), n * self.act_dim);
+        let input: &mut DMatrix<f32> = self.tape.input_mut(self.net.spec(), n);
+        let x = input.as_mut_slice();
+        x.copy_from_slice(obs);
+        if let Some(norm) = &self.normaliser {
+            for col in x.chunks_exact_mut(od) {
+                for ((v, m), var) in col.iter_mut().zip(&norm.mean).zip(&norm.var) {
+                    *v = ((*v - m) / (var + 1e-8).sqrt()).clamp(-NORM_CLIP, NORM_CLIP);
+                }
+            }
+        }
+        let y = self.net.forward_tape(&mut self.tape).as_slice();
+        let ad = self.act_dim;
+        match self.head {
+            PolicyHead::Deterministic { noise_std } => {
+                for (o, &v) in out.iter_mut().zip(y) {
+                    let noise = if explore && noise_std > 0.0 {
+                        noise_std * rng.normal_f32()
+                    } else {
+                        0.0
+                    };
+                    *o = (v + noise).clamp(-1.0, 1.0);
+                }
+            }
+            PolicyHead::SquashedGaussian {
+                log_std_min,
+                log_std_max,
+            } => {
+                for (col, o) in y.chunks_exact(2 * ad).zip(out.chunks_exact_mut(ad)) {
+                    let (mean, log_std) = col.split_at(ad);
+                    for i in 0..ad {
+                        let u = if explore {
+                            let std = log_std[i].clamp(log_std_min, log_std_max).exp();
+                            mean[i] + std * rng.normal_f32()
+                        } else {
+                            mean[i]
+                        };
+                        o[i] = u.tanh();
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{Activation, MlpSpec};
+
+    #[test]
+    fn heads_shape_actions_into_the_unit_box() {
+        let mut rng = Rng::new(0);
+        let spec = MlpSpec::new(vec![3, 16, 2], Activation::Relu, Activation::Identity);
+        let net = Mlp::new(spec, &mut rng);
+        let mut sac = Policy::new(
+            net.clone(),
+            PolicyHead::SquashedGaussian {
+                log_std_min: -20.0,
+                log_std_max: 2.0,
+            },
+            None,
+            1,
+        )
+        .unwrap();
+        assert_eq!(sac.act_dim(), 1);
+        let obs = [0.5f32, -0.2, 3.0, 1.0, 1.0, 1.0];
+        let mut a = [0.0f32; 2];
+        let mut b = [0.0f32; 2];
+        sac.act(&obs, false, &mut rng, &mut a);
+        sac.act(&obs, false, &mut rng, &mut b);
+        assert_eq!(a, b, "deterministic mode is deterministic");
+        let mut tape = net.new_tape();
+        let y = net.forward(&mut tape, &DMatrix::from_column_slice(3, 2, &obs)).clone();
+        assert_eq!(a[0], y[(0, 0)].tanh());
+        sac.act(&obs, true, &mut rng, &mut b);
+        assert_ne!(a, b);
+        assert!(b.iter().all(|v| v.abs() <= 1.0));
+        let mut td3 = Policy::new(net, PolicyHead::Deterministic { noise_std: 5.0 }, None, 1).unwrap();
+        let mut c = [0.0f32; 4];
+        td3.act(&obs, true, &mut rng, &mut c);
+        assert!(c.iter().all(|v| v.abs() <= 1.0));
+    }
+}

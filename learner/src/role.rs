@@ -1,0 +1,324 @@
+//! The learner role: transitions in, gradient updates, weights and metrics out.
+//!
+//! Schedule: after warm-up, the learner owes `updates_per_step` updates per
+//! consumed env step. After each batch it performs the updates it owes, then
+//! acknowledges the batch (`control/ack/<actor>`) with the current weights
+//! version. A lockstep actor waits for that acknowledgement, which makes a
+//! seeded run bit-identical; an async actor only stays within
+//! `run.max_lag_steps` of it.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use saferl_core::bus::{declare_alive, Inbox, Outbox, Rejects};
+use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
+use saferl_core::config::{Algo, Config};
+use saferl_core::keys::{Keys, Role};
+use saferl_core::policy::Policy;
+use saferl_core::rng::Rng;
+use saferl_core::wire::{self, Control, EnvSpec, EpisodeSummary, Metrics, TransitionBatch, Weights};
+use zenoh::{Session, Wait};
+
+use crate::agent::{make_agent, Agent, UpdateStats};
+use crate::eval::{evaluate, EvalResult};
+use crate::replay::{Batch, ReplayBuffer};
+
+/// The learner's random stream (minibatches, policy noise), apart from the actors'.
+pub const LEARNER_STREAM: u64 = 0x1EA2;
+
+pub struct LearnerOptions {
+    pub config: Config,
+    pub keys: Keys,
+    /// The run folder: checkpoints go to `<run_dir>/checkpoints/`.
+    pub run_dir: PathBuf,
+    /// Set to stop early (Ctrl-C); the learner still checkpoints and evaluates.
+    pub stop: Arc<AtomicBool>,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LearnerReport {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_s: f64,
+    pub weights_version: u64,
+    pub eval: EvalResult,
+    pub checkpoint: PathBuf,
+    pub rejected: u64,
+    /// Achieved GFLOP/s of the update work (GEMM FLOPs over update time).
+    pub update_gflops: f64,
+}
+
+struct Published {
+    version: u64,
+    bytes: Option<Vec<u8>>,
+}
+
+pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
+    let cfg = &opts.config;
+    let keys = &opts.keys;
+    let mut eval_env = saferl_envs::make(&cfg.env.name).map_err(|e| anyhow!(e))?;
+    let spec: EnvSpec = eval_env.spec().clone();
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
+    let mut agent = make_agent(cfg, od, ad, &mut rng);
+    let mut buffer = ReplayBuffer::new(od, ad, cfg.agent.buffer_capacity);
+    let mut batch = Batch::new();
+
+    let rejects = Rejects::new();
+    let exp: Inbox<TransitionBatch> = Inbox::new(session, keys.exps(), 64, rejects.clone(), move |b: &TransitionBatch| {
+        b.check_dims(od, ad)
+    })?;
+    let episodes: Inbox<EpisodeSummary> = Inbox::new(session, keys.episodes(), 4096, rejects.clone(), |_| Ok(()))?;
+    let weights_out: Outbox<Weights> = Outbox::new(session, keys.weights("actor"))?;
+    let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
+    let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
+    let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
+
+    // Late joiners ask for the latest weights instead of waiting for the next publication.
+    let published = Arc::new(Mutex::new(Published { version: 0, bytes: None }));
+    let p = published.clone();
+    let _weights_queryable = session
+        .declare_queryable(keys.weights("actor"))
+        .callback(move |query| {
+            if let Some(bytes) = p.lock().unwrap().bytes.clone() {
+                let key = query.key_expr().clone();
+                if let Err(e) = query.reply(key, bytes).wait() {
+                    tracing::warn!("weights query reply failed: {e}");
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow!("declare weights queryable: {e}"))?;
+    let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
+
+    let publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<u64> {
+        let (net, head) = agent.policy();
+        let mut p = published.lock().unwrap();
+        let w = Weights {
+            net: "actor".into(),
+            version: p.version + 1,
+            spec: net.spec().clone(),
+            params: net.params().to_vec(),
+            head: Some(head),
+            normaliser: None,
+            trained_steps: consumed,
+            updates,
+        };
+        weights_out.send(&w)?;
+        p.version = w.version;
+        p.bytes = Some(wire::encode(&w));
+        Ok(w.version)
+    };
+    let mut version = publish(agent.as_ref(), 0, 0)?;
+
+    let start = Instant::now();
+    let mut consumed: BTreeMap<u32, u64> = BTreeMap::new();
+    let mut updates: u64 = 0;
+    let mut update_time = Duration::ZERO;
+    let mut last_stats = UpdateStats::default();
+    let mut recent_returns: Vec<f64> = Vec::new();
+    let mut last_metrics = Instant::now();
+    let mut next_eval = if cfg.eval.every_steps > 0 { cfg.eval.every_steps } else { u64::MAX };
+    let flops = agent.flops_per_update(cfg.agent.batch_size);
+    let budget = cfg.run.env_steps;
+    let mut last_data = Instant::now();
+
+    let total = |c: &BTreeMap<u32, u64>| c.values().sum::<u64>();
+    loop {
+        while let Some(ep) = episodes.try_recv() {
+            recent_returns.push(ep.msg.ret);
+            if recent_returns.len() > 100 {
+                recent_returns.remove(0);
+            }
+        }
+        if opts.stop.load(Ordering::Relaxed) {
+            tracing::info!("learner stopping early at {} env steps", total(&consumed));
+            break;
+        }
+        let Some(received) = exp.recv_timeout(Duration::from_millis(50)) else {
+            if total(&consumed) >= budget {
+                break;
+            }
+            if last_data.elapsed() > Duration::from_secs_f64(cfg.actor.wait_timeout_s * 2.0)
+                && !consumed.is_empty()
+            {
+                tracing::warn!("no transitions for a while; finishing with what arrived");
+                break;
+            }
+            continue;
+        };
+        last_data = Instant::now();
+        let b = received.msg;
+        buffer.extend(&b);
+        let c = consumed.entry(b.actor).or_default();
+        *c = (*c).max(b.env_steps);
+        let now_consumed = total(&consumed);
+        let due = if now_consumed > cfg.agent.warmup_steps {
+            (cfg.agent.updates_per_step * (now_consumed - cfg.agent.warmup_steps) as f64) as u64
+        } else {
+            0
+        };
+        let t0 = Instant::now();
+        while updates < due && !buffer.is_empty() {
+            buffer.sample(cfg.agent.batch_size, &mut rng, &mut batch);
+            last_stats = agent.update(&batch, &mut rng);
+            updates += 1;
+            if updates % cfg.agent.publish_every == 0 {
+                version = publish(agent.as_ref(), now_consumed, updates)?;
+            }
+            if cfg.checkpoint.every_updates > 0 && updates % cfg.checkpoint.every_updates == 0 {
+                let dir = opts.run_dir.join("checkpoints").join(format!("update-{updates}"));
+                save_checkpoint(agent.as_ref(), cfg, &spec, &dir, now_consumed, updates, version)?;
+            }
+            if opts.stop.load(Ordering::Relaxed) {
+                break;
+            }
+        }
+        update_time += t0.elapsed();
+        let ack = acks.entry(b.actor).or_insert_with(|| {
+            Outbox::new(session, keys.ack(b.actor)).expect("declare ack publisher")
+        });
+        ack.send(&Control::Ack {
+            actor: b.actor,
+            consumed_steps: b.env_steps,
+            weights_version: version,
+        })?;
+        if now_consumed >= next_eval {
+            next_eval += cfg.eval.every_steps;
+            let mut policy = current_policy(agent.as_ref(), version)?;
+            let r = evaluate(eval_env.as_mut(), &mut policy, cfg.eval.episodes, cfg.run.seed);
+            let mut m = metrics(now_consumed, updates, start, &last_stats, &recent_returns, &rejects, update_time, flops);
+            m.push("eval_return_mean", r.return_mean());
+            m.push("eval_return_std", r.return_std());
+            m.push("eval_cost_mean", r.cost_mean());
+            metrics_out.send(&m)?;
+        } else if last_metrics.elapsed() > Duration::from_secs(1) {
+            last_metrics = Instant::now();
+            let m = metrics(now_consumed, updates, start, &last_stats, &recent_returns, &rejects, update_time, flops);
+            metrics_out.send(&m)?;
+        }
+        if now_consumed >= budget && updates >= due {
+            break;
+        }
+    }
+
+    // Finish: final weights, checkpoint, deterministic evaluation, stop.
+    let consumed_total = total(&consumed);
+    if published.lock().unwrap().version == 0 || updates % cfg.agent.publish_every != 0 {
+        version = publish(agent.as_ref(), consumed_total, updates)?;
+    }
+    let ck_dir = opts.run_dir.join("checkpoints").join("final");
+    save_checkpoint(agent.as_ref(), cfg, &spec, &ck_dir, consumed_total, updates, version)?;
+    let mut policy = current_policy(agent.as_ref(), version)?;
+    let eval = evaluate(eval_env.as_mut(), &mut policy, cfg.eval.episodes, cfg.run.seed);
+    let mut m = metrics(consumed_total, updates, start, &last_stats, &recent_returns, &rejects, update_time, flops);
+    m.push("eval_return_mean", eval.return_mean());
+    m.push("eval_return_std", eval.return_std());
+    m.push("eval_cost_mean", eval.cost_mean());
+    metrics_out.send(&m)?;
+    stop_out.send(&Control::Stop {
+        reason: "learner finished".into(),
+    })?;
+    let wall_s = start.elapsed().as_secs_f64();
+    Ok(LearnerReport {
+        env_steps: consumed_total,
+        updates,
+        wall_s,
+        weights_version: version,
+        eval,
+        checkpoint: ck_dir,
+        rejected: rejects.total(),
+        update_gflops: if update_time.is_zero() {
+            0.0
+        } else {
+            flops * updates as f64 / update_time.as_secs_f64() / 1e9
+        },
+    })
+}
+
+fn current_policy(agent: &dyn Agent, version: u64) -> Result<Policy> {
+    let (net, head) = agent.policy();
+    Policy::new(net.clone(), head, None, version)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn metrics(
+    env_steps: u64,
+    updates: u64,
+    start: Instant,
+    s: &UpdateStats,
+    recent: &[f64],
+    rejects: &Rejects,
+    update_time: Duration,
+    flops: f64,
+) -> Metrics {
+    let wall_s = start.elapsed().as_secs_f64();
+    let mut m = Metrics {
+        role: "learner".into(),
+        id: 0,
+        env_steps,
+        updates,
+        wall_s,
+        values: Vec::new(),
+    };
+    m.push("updates_per_s", updates as f64 / update_time.as_secs_f64().max(1e-9));
+    m.push("critic_loss", s.critic_loss as f64);
+    m.push("q_mean", s.q_mean as f64);
+    if let Some(a) = s.actor_loss {
+        m.push("actor_loss", a as f64);
+    }
+    if let Some(a) = s.alpha {
+        m.push("alpha", a as f64);
+    }
+    if let Some(e) = s.entropy {
+        m.push("entropy", e as f64);
+    }
+    if !recent.is_empty() {
+        m.push("recent_return", recent.iter().sum::<f64>() / recent.len() as f64);
+    }
+    m.push("rejected", rejects.total() as f64);
+    if !update_time.is_zero() {
+        m.push("update_gflops", flops * updates as f64 / update_time.as_secs_f64() / 1e9);
+    }
+    m
+}
+
+/// Write the agent's networks and state as a checkpoint folder.
+pub fn save_checkpoint(
+    agent: &dyn Agent,
+    cfg: &Config,
+    env: &EnvSpec,
+    dir: &Path,
+    env_steps: u64,
+    updates: u64,
+    version: u64,
+) -> Result<PathBuf> {
+    let (_, head) = agent.policy();
+    let nets: BTreeMap<String, saferl_core::nn::Mlp> =
+        agent.nets().into_iter().map(|(n, m)| (n, m.clone())).collect();
+    let ck = Checkpoint {
+        meta: CheckpointMeta {
+            saferl_version: env!("CARGO_PKG_VERSION").into(),
+            algo: match cfg.agent.algo {
+                Algo::Sac => "sac".into(),
+                Algo::Td3 => "td3".into(),
+            },
+            env: env.clone(),
+            nets: nets.iter().map(|(n, m)| (n.clone(), m.spec().clone())).collect(),
+            policy_net: "actor".into(),
+            policy_head: head,
+            normaliser: None,
+            env_steps,
+            updates,
+            weights_version: version,
+            config: cfg.to_toml(),
+        },
+        nets,
+        extra: agent.extra_state().into_iter().collect(),
+    };
+    ck.save(dir)
+}

@@ -1,0 +1,164 @@
+//! TD3 (Fujimoto et al. 2018) with the paper's defaults: twin critics,
+//! target policy smoothing (noise 0.2 clipped at 0.5), the actor and the
+//! targets updated every second critic update, tau 0.005.
+//!
+//! 1. a' = clip(pi'(s') + clip(N(0, 0.2), -0.5, 0.5), -1, 1);
+//! 2. critics: y = r + gamma (1 - terminated) min_k Q'_k(s', a');
+//! 3. every `policy_delay` updates: actor ascends Q1(s, pi(s)), then Polyak
+//!    averaging of the actor's and the critics' targets.
+
+use nalgebra::DMatrix;
+use saferl_core::config::{AgentConfig, Td3Config};
+use saferl_core::nn::{polyak, reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
+use saferl_core::rng::Rng;
+use saferl_core::wire::PolicyHead;
+
+use crate::agent::{Agent, UpdateStats};
+use crate::critic::TwinCritic;
+use crate::replay::Batch;
+
+pub struct Td3 {
+    actor: Mlp,
+    actor_target: Mlp,
+    critic: TwinCritic,
+    actor_adam: Adam,
+    actor_grad: Vec<f32>,
+    actor_tape: Tape,
+    target_tape: Tape,
+    cfg: Td3Config,
+    gamma: f32,
+    tau: f32,
+    updates: u64,
+    next_a: DMatrix<f32>,
+    q_next: Vec<f32>,
+    y: Vec<f32>,
+    a_pi: DMatrix<f32>,
+    dq_da: DMatrix<f32>,
+}
+
+impl Td3 {
+    pub fn new(obs_dim: usize, act_dim: usize, agent: &AgentConfig, cfg: &Td3Config, rng: &mut Rng) -> Self {
+        let mut sizes = vec![obs_dim];
+        sizes.extend_from_slice(&agent.hidden);
+        sizes.push(act_dim);
+        let actor = Mlp::new(MlpSpec::new(sizes, agent.activation, Activation::Tanh), rng);
+        let critic = TwinCritic::new(obs_dim, act_dim, &agent.hidden, agent.activation, agent.critic_lr, rng);
+        let n = actor.num_params();
+        Td3 {
+            actor_target: actor.clone(),
+            actor_adam: Adam::new(n, AdamConfig::lr(agent.actor_lr)),
+            actor_grad: vec![0.0; n],
+            actor_tape: actor.new_tape(),
+            target_tape: actor.new_tape(),
+            actor,
+            critic,
+            cfg: cfg.clone(),
+            gamma: agent.gamma as f32,
+            tau: agent.tau as f32,
+            updates: 0,
+            next_a: DMatrix::zeros(0, 0),
+            q_next: Vec::new(),
+            y: Vec::new(),
+            a_pi: DMatrix::zeros(0, 0),
+            dq_da: DMatrix::zeros(0, 0),
+        }
+    }
+}
+
+impl Agent for Td3 {
+    fn update(&mut self, batch: &Batch, rng: &mut Rng) -> UpdateStats {
+        let n = batch.len();
+        let ad = self.actor.spec().output_dim();
+        // 1. Smoothed target action.
+        self.target_tape
+            .input_mut(self.actor.spec(), n)
+            .as_mut_slice()
+            .copy_from_slice(batch.next_obs.as_slice());
+        let a_next = self.actor_target.forward_tape(&mut self.target_tape).as_slice();
+        reshape(&mut self.next_a, ad, n);
+        let clip = self.cfg.noise_clip;
+        for (o, &a) in self.next_a.as_mut_slice().iter_mut().zip(a_next) {
+            let noise = (self.cfg.policy_noise * rng.normal_f32()).clamp(-clip, clip);
+            *o = (a + noise).clamp(-1.0, 1.0);
+        }
+        // 2. Critics.
+        self.critic.target_min(&batch.next_obs, &self.next_a, &mut self.q_next);
+        self.y.clear();
+        for b in 0..n {
+            self.y.push(batch.reward[b] + self.gamma * (1.0 - batch.terminated[b]) * self.q_next[b]);
+        }
+        let (critic_loss, q_mean) = self.critic.update(&batch.obs, &batch.action, &self.y, 1.0);
+        self.updates += 1;
+        // 3. Delayed actor and targets.
+        let mut actor_loss = None;
+        if self.updates % self.cfg.policy_delay == 0 {
+            self.actor_tape
+                .input_mut(self.actor.spec(), n)
+                .as_mut_slice()
+                .copy_from_slice(batch.obs.as_slice());
+            let a = self.actor.forward_tape(&mut self.actor_tape);
+            reshape(&mut self.a_pi, ad, n);
+            self.a_pi.as_mut_slice().copy_from_slice(a.as_slice());
+            let q1 = self.critic.action_gradient(&batch.obs, &self.a_pi, false, &mut self.dq_da);
+            let inv_n = 1.0 / n as f32;
+            for v in self.dq_da.as_mut_slice() {
+                *v *= -inv_n;
+            }
+            self.actor_grad.fill(0.0);
+            self.actor.backward(&mut self.actor_tape, &self.dq_da, Some(&mut self.actor_grad), None);
+            self.actor_adam.step(self.actor.params_mut(), &self.actor_grad);
+            polyak(self.actor_target.params_mut(), self.actor.params(), self.tau);
+            self.critic.update_targets(self.tau);
+            actor_loss = Some(-q1);
+        }
+        UpdateStats {
+            critic_loss,
+            actor_loss,
+            q_mean,
+            alpha: None,
+            entropy: None,
+        }
+    }
+
+    fn policy(&self) -> (&Mlp, PolicyHead) {
+        (
+            &self.actor,
+            PolicyHead::Deterministic {
+                noise_std: self.cfg.exploration_noise,
+            },
+        )
+    }
+
+    fn nets(&self) -> Vec<(String, &Mlp)> {
+        vec![
+            ("actor".into(), &self.actor),
+            ("actor_target".into(), &self.actor_target),
+            ("q1".into(), &self.critic.q[0]),
+            ("q2".into(), &self.critic.q[1]),
+            ("q1_target".into(), &self.critic.target[0]),
+            ("q2_target".into(), &self.critic.target[1]),
+        ]
+    }
+
+    fn extra_state(&self) -> Vec<(String, Vec<f32>)> {
+        let (t, m, s) = self.actor_adam.state();
+        let mut v = vec![
+            ("actor.adam.m".to_string(), m.to_vec()),
+            ("actor.adam.v".to_string(), s.to_vec()),
+            ("actor.adam.t".to_string(), vec![t as f32]),
+            ("updates".to_string(), vec![self.updates as f32]),
+        ];
+        v.extend(self.critic.optimiser_state(""));
+        v
+    }
+
+    fn flops_per_update(&self, batch: usize) -> f64 {
+        let fa = self.actor.spec().forward_flops_per_sample() as f64;
+        let fq = self.critic.spec().forward_flops_per_sample() as f64;
+        // Every update: target actor, 2 target Qs, 2 Qs forward + backward (~2x).
+        let critic = fa + 2.0 * fq + 2.0 * fq + 2.0 * 2.0 * fq;
+        // Every `policy_delay` updates: actor forward + backward, Q1 forward + input gradient.
+        let actor = (3.0 * fa + 2.0 * fq) / self.cfg.policy_delay as f64;
+        (critic + actor) * batch as f64
+    }
+}
