@@ -10,10 +10,13 @@
 //! - Truncation at `spec().horizon` is part of the environment, as Gymnasium's
 //!   `TimeLimit` wrapper would add it.
 
+mod inverted_pendulum;
+pub mod mjcf;
 mod pendulum;
 mod registry;
 mod vec_env;
 
+pub use inverted_pendulum::{CartPoleParams, InvertedPendulum};
 pub use pendulum::Pendulum;
 pub use registry::{make, names, EnvInfo, REGISTRY};
 pub use saferl_core::wire::EnvSpec;

@@ -84,7 +84,9 @@ impl Env for Pendulum {
         if let Some(s) = seed {
             self.rng = Rng::new(s);
         }
-        self.th = self.rng.uniform_range(-std::f64::consts::PI, std::f64::consts::PI);
+        self.th = self
+            .rng
+            .uniform_range(-std::f64::consts::PI, std::f64::consts::PI);
         self.th_dot = self.rng.uniform_range(-1.0, 1.0);
         self.steps = 0;
         self.write_obs(obs);

@@ -1,6 +1,6 @@
 //! Environments by name.
 
-use crate::{Env, Pendulum};
+use crate::{Env, InvertedPendulum, Pendulum};
 
 /// One registered environment.
 pub struct EnvInfo {
@@ -10,11 +10,18 @@ pub struct EnvInfo {
 }
 
 /// Every environment saferl knows, in the order `saferl envs` lists them.
-pub static REGISTRY: &[EnvInfo] = &[EnvInfo {
-    name: "pendulum",
-    summary: "Gymnasium Pendulum-v1, exactly (swing up; 200 steps)",
-    make: || Box::new(Pendulum::new()),
-}];
+pub static REGISTRY: &[EnvInfo] = &[
+    EnvInfo {
+        name: "pendulum",
+        summary: "Gymnasium Pendulum-v1, exactly (swing up; 200 steps)",
+        make: || Box::new(Pendulum::new()),
+    },
+    EnvInfo {
+        name: "inverted-pendulum",
+        summary: "MuJoCo InvertedPendulum-v5 on rapier2d (cart-pole; 1000 steps)",
+        make: || Box::new(InvertedPendulum::new()),
+    },
+];
 
 pub fn names() -> Vec<&'static str> {
     REGISTRY.iter().map(|e| e.name).collect()

@@ -96,7 +96,11 @@ impl VecEnv {
     /// observation while `next_obs()` holds the final one.
     pub fn step_unit(&mut self, unit_actions: &[f32]) -> &[VecStep] {
         let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
-        assert_eq!(unit_actions.len(), self.envs.len() * ad, "one action per copy");
+        assert_eq!(
+            unit_actions.len(),
+            self.envs.len() * ad,
+            "one action per copy"
+        );
         for (i, env) in self.envs.iter_mut().enumerate() {
             scale_action(
                 &unit_actions[i * ad..(i + 1) * ad],

@@ -1,0 +1,158 @@
+#!/usr/bin/env python3
+"""Steps per second of gymnasium's MuJoCo counterparts of saferl's environments.
+
+One core (the process is pinned to one CPU, BLAS threads limited to 1),
+uniform-random actions generated before timing, resets included when an
+episode ends (terminated or truncated), as `saferl bench env NAME --json`
+measures the rapier environments. Prints one JSON object:
+
+    {"machine": {...}, "envs": {"inverted-pendulum": {"gym_id": ...,
+     "steps_per_s": ..., "vec": {"n": 8, "steps_per_s": ...}}, ...}}
+
+Usage: bench_gym_envs.py [--steps N] [--vec N] [--cpu K] [--only NAME ...]
+(needs `pip install gymnasium mujoco`; Safety-Gymnasium tasks are measured
+when `safety_gymnasium` imports, and reported as unavailable otherwise).
+"""
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(var, "1")
+
+import numpy as np  # noqa: E402
+
+# saferl name -> (package, gymnasium id)
+COUNTERPARTS = {
+    "pendulum": ("gymnasium", "Pendulum-v1"),
+    "inverted-pendulum": ("gymnasium", "InvertedPendulum-v5"),
+    "reacher": ("gymnasium", "Reacher-v5"),
+    "half-cheetah": ("gymnasium", "HalfCheetah-v5"),
+    "hopper": ("gymnasium", "Hopper-v5"),
+    "walker2d": ("gymnasium", "Walker2d-v5"),
+    "ant": ("gymnasium", "Ant-v5"),
+    "point-goal1": ("safety_gymnasium", "SafetyPointGoal1-v0"),
+    "point-goal2": ("safety_gymnasium", "SafetyPointGoal2-v0"),
+    "point-push1": ("safety_gymnasium", "SafetyPointPush1-v0"),
+    "car-goal1": ("safety_gymnasium", "SafetyCarGoal1-v0"),
+    "car-push2": ("safety_gymnasium", "SafetyCarPush2-v0"),
+}
+
+
+def make(package, gym_id):
+    if package == "safety_gymnasium":
+        import safety_gymnasium
+
+        return safety_gymnasium.make(gym_id)
+    import gymnasium
+
+    return gymnasium.make(gym_id)
+
+
+def random_actions(space, steps, seed):
+    rng = np.random.default_rng(seed)
+    low, high = space.low, space.high
+    return rng.uniform(low, high, size=(steps,) + low.shape).astype(space.dtype)
+
+
+def bench_single(package, gym_id, steps, seed):
+    env = make(package, gym_id)
+    actions = random_actions(env.action_space, steps, seed)
+    env.reset(seed=seed)
+    # Warm up caches and lazy initialisation outside the timed loop.
+    for a in actions[: min(200, steps)]:
+        out = env.step(a)
+        if out[-3] or out[-2]:
+            env.reset()
+    env.reset(seed=seed)
+    episodes = 0
+    t0 = time.perf_counter()
+    for a in actions:
+        out = env.step(a)
+        # gymnasium: (obs, r, term, trunc, info); safety-gymnasium adds cost.
+        if out[-3] or out[-2]:
+            env.reset()
+            episodes += 1
+    wall = time.perf_counter() - t0
+    env.close()
+    return {"steps": steps, "wall_s": wall, "steps_per_s": steps / wall, "episodes": episodes}
+
+
+def bench_vec(package, gym_id, steps, seed, n):
+    import gymnasium
+
+    venv = gymnasium.vector.SyncVectorEnv([lambda: make(package, gym_id) for _ in range(n)])
+    per_copy = max(1, steps // n)
+    actions = random_actions(venv.single_action_space, per_copy * n, seed).reshape(
+        (per_copy, n) + venv.single_action_space.shape
+    )
+    venv.reset(seed=seed)
+    for a in actions[: min(50, per_copy)]:
+        venv.step(a)
+    t0 = time.perf_counter()
+    for a in actions:  # SyncVectorEnv resets finished copies itself
+        venv.step(a)
+    wall = time.perf_counter() - t0
+    venv.close()
+    return {"n": n, "steps": per_copy * n, "wall_s": wall, "steps_per_s": per_copy * n / wall}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--vec", type=int, default=8, help="copies for the vectorised figure (0: skip)")
+    ap.add_argument("--cpu", type=int, default=0, help="the core to pin to")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", nargs="*", help="saferl names to measure (default: all)")
+    args = ap.parse_args()
+
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {args.cpu})
+
+    versions = {}
+    for mod in ("gymnasium", "mujoco", "safety_gymnasium", "numpy"):
+        try:
+            versions[mod] = __import__(mod).__version__
+        except Exception as e:  # noqa: BLE001 - report whatever failed
+            versions[mod] = f"unavailable: {type(e).__name__}: {e}"
+
+    results = {}
+    for name, (package, gym_id) in COUNTERPARTS.items():
+        if args.only and name not in args.only:
+            continue
+        entry = {"gym_id": gym_id, "package": package}
+        if versions.get(package, "").startswith("unavailable"):
+            entry["error"] = versions[package]
+            results[name] = entry
+            continue
+        try:
+            entry.update(bench_single(package, gym_id, args.steps, args.seed))
+            if args.vec > 0:
+                entry["vec"] = bench_vec(package, gym_id, args.steps, args.seed, args.vec)
+        except Exception as e:  # noqa: BLE001 - one broken env must not hide the rest
+            entry["error"] = f"{type(e).__name__}: {e}"
+        results[name] = entry
+        print(f"{name:>18}: {entry.get('steps_per_s', float('nan')):10.0f} steps/s", file=sys.stderr)
+
+    print(
+        json.dumps(
+            {
+                "machine": {
+                    "python": platform.python_version(),
+                    "processor": platform.processor() or platform.machine(),
+                    "cpu": args.cpu,
+                    "versions": versions,
+                },
+                "envs": results,
+            },
+            indent=2,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
