@@ -1,1 +1,206 @@
-fn main() {}
+//! `saferl`: run, launch, record, replay, inspect, evaluate and benchmark.
+
+mod bench;
+mod common;
+mod inspect;
+mod launch;
+mod roles;
+mod run;
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "saferl", version, about = "Safe and efficient deep RL over zenoh: LOOP, f-IRL, LBPO, TD3, SAC")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Options every command that reads an experiment config takes.
+#[derive(Args, Clone, Debug, Default)]
+pub struct ExperimentArgs {
+    /// Experiment file (TOML), e.g. configs/sac-pendulum.toml.
+    pub config: PathBuf,
+    /// Seed (overrides run.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Env-step budget over all actors (overrides run.env_steps).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// One actor in lockstep with the learner: bit-identical runs.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Override any config key, e.g. --set agent.gamma=0.98 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Run name to join or create (overrides run.name; the key prefix saferl/<run>/).
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Run folder (default: <run.out_dir>/<run.name>/<time>-s<seed>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// How a process joins zenoh.
+#[derive(Args, Clone, Debug, Default)]
+pub struct NetArgs {
+    /// zenoh mode: peer, client or router (default: peer).
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to (repeatable).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// zenoh JSON5 config file (see broker-config/).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Enable multicast scouting (off by default so parallel runs never cross-talk).
+    #[arg(long)]
+    pub multicast: bool,
+    /// Pin this process to one CPU core.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run every role in one process on one embedded zenoh session (no router, no network).
+    Run {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        #[command(flatten)]
+        net: NetArgs,
+        /// Write machine-readable results (JSON) here.
+        #[arg(long)]
+        summary: Option<PathBuf>,
+        /// No progress bar or progress lines.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Start the roles as separate processes on this machine, pinned apart; Ctrl-C stops them cleanly.
+    Launch {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        /// Loopback port of the rendezvous endpoint (the learner listens there).
+        #[arg(long, default_value_t = 17447)]
+        port: u16,
+        #[arg(long)]
+        summary: Option<PathBuf>,
+    },
+    /// Run one actor process, joining a run by its name.
+    Actor {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        #[command(flatten)]
+        net: NetArgs,
+        /// Actor id (0-based).
+        #[arg(long, default_value_t = 0)]
+        id: u32,
+    },
+    /// Run the learner process, joining a run by its name.
+    Learner {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        #[command(flatten)]
+        net: NetArgs,
+        #[arg(long)]
+        summary: Option<PathBuf>,
+    },
+    /// Record a run's key space to MCAP.
+    Record {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        #[command(flatten)]
+        net: NetArgs,
+        /// Recording file (default: <run folder>/recording.mcap).
+        #[arg(long)]
+        path: Option<PathBuf>,
+    },
+    /// Republish a recording onto zenoh.
+    Replay {
+        file: PathBuf,
+        #[command(flatten)]
+        net: NetArgs,
+        /// As fast as possible instead of at recorded pace.
+        #[arg(long)]
+        fast: bool,
+        /// Pace multiplier (2 = twice as fast as recorded).
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Publish under this run name instead of the recorded one.
+        #[arg(long)]
+        run: Option<String>,
+    },
+    /// Print a recording's channels, counts, episodes and returns; draw its learning curve.
+    Inspect {
+        file: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+        /// Learning-curve picture (.png or .svg); default: next to the recording.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
+    /// Evaluate a checkpoint with deterministic actions.
+    Eval {
+        checkpoint: PathBuf,
+        /// Environment (default: the checkpoint's).
+        #[arg(long)]
+        env: Option<String>,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// List the registered environments.
+    Envs {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks: `nn` (sgemm, SAC/TD3 updates), `codec`, `env NAME`.
+    Bench {
+        /// nn, codec or env.
+        what: String,
+        /// Environment name for `env`.
+        name: Option<String>,
+        #[arg(long)]
+        json: bool,
+        /// Copies stepped together (env).
+        #[arg(long, default_value_t = 1)]
+        vec: usize,
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+    },
+}
+
+fn main() {
+    common::init_tracing();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Run { exp, net, summary, quiet } => run::run(&exp, &net, summary.as_deref(), quiet),
+        Command::Launch { exp, port, summary } => launch::launch(&exp, port, summary.as_deref()),
+        Command::Actor { exp, net, id } => roles::actor(&exp, &net, id),
+        Command::Learner { exp, net, summary } => roles::learner(&exp, &net, summary.as_deref()),
+        Command::Record { exp, net, path } => roles::record(&exp, &net, path.as_deref()),
+        Command::Replay { file, net, fast, speed, run } => {
+            inspect::replay(&file, &net, if fast { None } else { Some(speed) }, run)
+        }
+        Command::Inspect { file, json, plot } => inspect::inspect(&file, json, plot.as_deref()),
+        Command::Eval { checkpoint, env, episodes, seed, json } => {
+            roles::eval(&checkpoint, env.as_deref(), episodes, seed, json)
+        }
+        Command::Envs { json } => roles::envs(json),
+        Command::Bench { what, name, json, vec, seconds } => bench::bench(&what, name.as_deref(), json, vec, seconds),
+    };
+    if let Err(e) = result {
+        eprintln!("saferl: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -66,11 +66,9 @@ impl NetOptions {
             set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
         }
         if self.config_file.is_none() {
+            // Gossip (on by default) lets peers that met at one rendezvous
+            // endpoint find each other; multicast stays off unless asked for.
             set(&mut c, "scouting/multicast/enabled", self.multicast.to_string())?;
-            // Gossip lets peers that met at one rendezvous endpoint find each
-            // other; without any endpoint (embedded) there is nobody to gossip with.
-            let gossip = !self.listen.is_empty() || !self.connect.is_empty();
-            set(&mut c, "scouting/gossip/enabled", gossip.to_string())?;
         }
         Ok(c)
     }

@@ -1,0 +1,223 @@
+//! `saferl bench nn|codec|env NAME`: the figures BENCHMARKS.md quotes.
+//!
+//! Every measurement runs on the calling thread (one core) for about
+//! `--seconds` after a short warm-up.
+
+use std::time::Instant;
+
+use anyhow::{anyhow, Result};
+use saferl_core::config::{Algo, Config};
+use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
+use saferl_core::rng::Rng;
+use saferl_core::wire::{self, TransitionBatch, Weights};
+use saferl_learner::{make_agent, Batch, ReplayBuffer};
+use saferl_envs::VecEnv;
+use serde_json::{json, Value};
+
+/// Run `f` repeatedly for about `seconds` (after one call to warm up); returns calls per second.
+fn rate(seconds: f64, mut f: impl FnMut()) -> f64 {
+    f();
+    let start = Instant::now();
+    let mut n = 0u64;
+    while start.elapsed().as_secs_f64() < seconds {
+        f();
+        n += 1;
+    }
+    n as f64 / start.elapsed().as_secs_f64()
+}
+
+pub fn bench(what: &str, name: Option<&str>, json_out: bool, vec: usize, seconds: f64) -> Result<()> {
+    let value = match what {
+        "nn" => bench_nn(seconds),
+        "codec" => bench_codec(seconds),
+        "env" => {
+            let name = name.ok_or_else(|| anyhow!("bench env needs an environment name, e.g. saferl bench env pendulum"))?;
+            bench_env(name, vec, seconds)?
+        }
+        other => return Err(anyhow!("bench {other:?}: allowed values are nn, codec, env")),
+    };
+    if json_out {
+        println!("{}", serde_json::to_string_pretty(&value)?);
+    } else {
+        print_flat("", &value);
+    }
+    Ok(())
+}
+
+fn print_flat(prefix: &str, v: &Value) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                print_flat(&p, x);
+            }
+        }
+        Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                print_flat(&format!("{prefix}[{i}]"), x);
+            }
+        }
+        Value::Number(n) => match n.as_f64() {
+            Some(f) if f.fract() != 0.0 => println!("{prefix}: {f:.3}"),
+            _ => println!("{prefix}: {n}"),
+        },
+        other => println!("{prefix}: {other}"),
+    }
+}
+
+/// matrixmultiply's sgemm at (m, k, n), GFLOP/s.
+pub fn sgemm_gflops(m: usize, k: usize, n: usize, seconds: f64) -> f64 {
+    let a = vec![0.5f32; m * k];
+    let b = vec![0.25f32; k * n];
+    let mut c = vec![0.0f32; m * n];
+    let calls = rate(seconds, || {
+        gemm(1.0, &a, Strided::row_major(m, k), &b, Strided::row_major(k, n), 0.0, &mut c, Strided::row_major(m, n));
+    });
+    calls * 2.0 * (m * k * n) as f64 / 1e9
+}
+
+fn agent_config(algo: &str, hidden: &[usize]) -> Config {
+    let text = format!(
+        "[run]\nname = \"bench\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\nhidden = {hidden:?}\nbatch_size = 256\n"
+    );
+    Config::from_toml(&text, &[], &[]).expect("a valid benchmark config")
+}
+
+/// Updates per second of one algorithm at (obs_dim, act_dim), 256x256 networks, batch 256.
+fn bench_update(algo: Algo, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
+    let name = match algo {
+        Algo::Sac => "sac",
+        Algo::Td3 => "td3",
+    };
+    let cfg = agent_config(name, &[256, 256]);
+    let mut rng = Rng::new(0);
+    let mut agent = make_agent(&cfg, obs_dim, act_dim, &mut rng);
+    let mut buffer = ReplayBuffer::new(obs_dim, act_dim, 10_000);
+    let (mut o, mut a, mut no) = (vec![0.0; obs_dim], vec![0.0; act_dim], vec![0.0; obs_dim]);
+    for _ in 0..10_000 {
+        rng.fill_normal(&mut o, 1.0);
+        rng.fill_normal(&mut no, 1.0);
+        for x in a.iter_mut() {
+            *x = rng.uniform_f32(-1.0, 1.0);
+        }
+        buffer.push(&o, &a, rng.normal_f32(), 0.0, &no, rng.uniform() < 0.01);
+    }
+    let mut batch = Batch::new();
+    // Time the gradient steps alone; sampling is reported separately.
+    buffer.sample(256, &mut rng, &mut batch);
+    let ups = rate(seconds, || {
+        agent.update(&batch, &mut rng);
+    });
+    let sample_per_s = rate(seconds.min(1.0), || buffer.sample(256, &mut rng, &mut batch));
+    let flops = agent.flops_per_update(256);
+    let gflops = ups * flops / 1e9;
+    json!({
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "hidden": [256, 256],
+        "batch": 256,
+        "updates_per_s": ups,
+        "ms_per_update": 1e3 / ups,
+        "gflop_per_update": flops / 1e9,
+        "gflops": gflops,
+        "fraction_of_sgemm": gflops / peak,
+        "buffer_samples_per_s": sample_per_s,
+    })
+}
+
+fn bench_nn(seconds: f64) -> Value {
+    let shapes = [(256, 256, 256), (256, 4, 256), (1, 256, 256), (200, 200, 400)];
+    let sgemm: Vec<Value> = shapes
+        .iter()
+        .map(|&(m, k, n)| json!({"m": m, "k": k, "n": n, "gflops": sgemm_gflops(m, k, n, seconds / 2.0)}))
+        .collect();
+    let peak = sgemm[0]["gflops"].as_f64().unwrap();
+    // Acting latency: one observation through a 256x256 policy.
+    let mut rng = Rng::new(1);
+    let net: Mlp = Mlp::new(MlpSpec::new(vec![17, 256, 256, 12], Activation::Relu, Activation::Identity), &mut rng);
+    let mut tape = net.new_tape();
+    let x = nalgebra::DMatrix::from_element(17, 1, 0.1f32);
+    let fwd = rate(seconds / 2.0, || {
+        net.forward(&mut tape, &x);
+    });
+    json!({
+        "sgemm_gflops": peak,
+        "sgemm": sgemm,
+        "policy_forward_batch1_us": 1e6 / fwd,
+        "sac": bench_update(Algo::Sac, 3, 1, seconds, peak),
+        "td3": bench_update(Algo::Td3, 3, 1, seconds, peak),
+        "sac_17x6": bench_update(Algo::Sac, 17, 6, seconds, peak),
+        "td3_17x6": bench_update(Algo::Td3, 17, 6, seconds, peak),
+    })
+}
+
+fn bench_codec(seconds: f64) -> Value {
+    let mut rng = Rng::new(2);
+    let (od, ad, n) = (17, 6, 1000);
+    let mut b = TransitionBatch::new(0, od, ad);
+    let (mut o, mut a, mut no) = (vec![0.0; od], vec![0.0; ad], vec![0.0; od]);
+    for i in 0..n {
+        rng.fill_normal(&mut o, 1.0);
+        rng.fill_normal(&mut a, 1.0);
+        rng.fill_normal(&mut no, 1.0);
+        b.push(&o, &a, 1.0, 0.0, &no, false, i == n - 1, 3, 7);
+    }
+    let spec = MlpSpec::new(vec![17, 256, 256, 12], Activation::Relu, Activation::Identity);
+    let net: Mlp = Mlp::new(spec.clone(), &mut rng);
+    let w = Weights {
+        net: "actor".into(),
+        version: 1,
+        spec,
+        params: net.params().to_vec(),
+        head: None,
+        normaliser: None,
+        trained_steps: 0,
+        updates: 0,
+    };
+    let measure = |bytes: Vec<u8>, enc: &dyn Fn() -> Vec<u8>, dec: &dyn Fn(&[u8]) -> bool| {
+        let size = bytes.len();
+        let e = rate(seconds / 2.0, || {
+            std::hint::black_box(enc());
+        });
+        let d = rate(seconds / 2.0, || {
+            assert!(dec(&bytes));
+        });
+        json!({
+            "bytes": size,
+            "encode_per_s": e, "encode_mb_per_s": e * size as f64 / 1e6,
+            "decode_per_s": d, "decode_mb_per_s": d * size as f64 / 1e6,
+        })
+    };
+    json!({
+        "transitions_1000x17x6": measure(
+            wire::encode(&b),
+            &|| wire::encode(&b),
+            &|x| wire::decode::<TransitionBatch>(x).is_ok(),
+        ),
+        "weights_17_256_256_12": measure(
+            wire::encode(&w),
+            &|| wire::encode(&w),
+            &|x| wire::decode::<Weights>(x).is_ok(),
+        ),
+    })
+}
+
+/// Env steps per second on one core: pre-generated random actions, resets included.
+pub fn bench_env(name: &str, copies: usize, seconds: f64) -> Result<Value> {
+    let mut envs = VecEnv::new(name, copies, 0).map_err(|e| anyhow!(e))?;
+    let ad = envs.spec().act_dim;
+    let mut rng = Rng::new(3);
+    let pool: Vec<f32> = (0..4096 * ad * copies).map(|_| rng.uniform_f32(-1.0, 1.0)).collect();
+    let chunk = ad * copies;
+    let mut i = 0;
+    let calls = rate(seconds, || {
+        let at = (i % 4096) * chunk;
+        envs.step_unit(&pool[at..at + chunk]);
+        i += 1;
+    });
+    Ok(json!({
+        "env": name,
+        "copies": copies,
+        "steps_per_s": calls * copies as f64,
+    }))
+}

@@ -1,0 +1,144 @@
+//! What every command shares: config loading, run folders, zenoh options,
+//! Ctrl-C, CPU pinning, logging.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+
+use anyhow::{anyhow, Result};
+use saferl_core::bus::NetOptions;
+use saferl_core::config::Config;
+
+use crate::{ExperimentArgs, NetArgs};
+
+pub fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_env("SAFERL_LOG").unwrap_or_else(|_| EnvFilter::new("warn,saferl=info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+/// The config file with every command-line override applied, in this order:
+/// `--set` entries, then `--seed`, `--steps`, `--lockstep`, `--run`.
+pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
+    let mut overrides = exp.set.clone();
+    if let Some(s) = exp.seed {
+        overrides.push(format!("run.seed={s}"));
+    }
+    if let Some(s) = exp.steps {
+        overrides.push(format!("run.env_steps={s}"));
+    }
+    if exp.lockstep {
+        overrides.push("run.lockstep=true".into());
+    }
+    if let Some(r) = &exp.run {
+        overrides.push(format!("run.name=\"{r}\""));
+    }
+    let names = saferl_envs::names();
+    Config::load(&exp.config, &overrides, &names).map_err(|e| anyhow!("{e}"))
+}
+
+/// `<out_dir>/<name>/<UTC time>-s<seed>`, or `--out`.
+pub fn run_dir(config: &Config, exp: &ExperimentArgs) -> PathBuf {
+    if let Some(o) = &exp.out {
+        return o.clone();
+    }
+    Path::new(&config.run.out_dir)
+        .join(&config.run.name)
+        .join(format!("{}-s{}", utc_stamp(), config.run.seed))
+}
+
+/// YYYYmmdd-HHMMSS in UTC, without a date library.
+fn utc_stamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    // Howard Hinnant's civil_from_days.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    )
+}
+
+pub fn net_options(net: &NetArgs) -> NetOptions {
+    NetOptions {
+        mode: net.mode.clone(),
+        listen: net.listen.clone(),
+        connect: net.connect.clone(),
+        config_file: net.zenoh_config.clone(),
+        multicast: net.multicast,
+    }
+}
+
+pub fn pin(cpu: Option<usize>) {
+    if let Some(id) = cpu {
+        if !core_affinity::set_for_current(core_affinity::CoreId { id }) {
+            tracing::warn!("could not pin to CPU {id}");
+        }
+    }
+}
+
+/// A flag set by Ctrl-C or SIGTERM; the handler is installed once per process.
+pub fn stop_flag() -> Arc<AtomicBool> {
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        let _ = ctrlc::set_handler(move || {
+            if f.swap(true, Ordering::SeqCst) {
+                eprintln!("saferl: second interrupt, exiting now");
+                std::process::exit(130);
+            }
+            eprintln!("saferl: stopping (finishing the checkpoint and the recording)...");
+        });
+        flag
+    })
+    .clone()
+}
+
+/// Metadata written into recordings.
+pub fn recording_metadata(config: &Config) -> std::collections::BTreeMap<String, String> {
+    std::collections::BTreeMap::from([
+        ("run".to_string(), config.run.name.clone()),
+        ("seed".to_string(), config.run.seed.to_string()),
+        ("env".to_string(), config.env.name.clone()),
+        ("saferl_version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        ("config".to_string(), config.to_toml()),
+    ])
+}
+
+pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        if !dir.as_os_str().is_empty() {
+            std::fs::create_dir_all(dir)?;
+        }
+    }
+    std::fs::write(path, serde_json::to_vec_pretty(value)?)
+        .map_err(|e| anyhow!("write {}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn stamp_has_the_right_shape() {
+        let s = super::utc_stamp();
+        assert_eq!(s.len(), 15);
+        assert!(s.starts_with("20"));
+    }
+}

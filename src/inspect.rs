@@ -1,0 +1,160 @@
+//! `saferl inspect` and `saferl replay`: reading recordings back.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, Result};
+use saferl_core::plot::{line_chart, smooth, Series};
+use saferl_core::record::{replay as replay_recording, Recording};
+use saferl_core::wire::AnyMessage;
+use serde_json::json;
+use zenoh::Wait;
+
+use crate::common::{net_options, stop_flag};
+use crate::NetArgs;
+
+/// What a recording says about training, in recorded order.
+#[derive(Default)]
+pub struct Curves {
+    /// (total env steps when it ended, return) per episode.
+    pub episodes: Vec<(f64, f64)>,
+    /// (env steps, mean evaluation return).
+    pub evals: Vec<(f64, f64)>,
+    pub undecodable: u64,
+}
+
+pub fn curves(rec: &Recording) -> Curves {
+    let mut c = Curves::default();
+    let mut actor_steps: BTreeMap<u32, u64> = BTreeMap::new();
+    for (_, msg) in rec.decoded() {
+        match msg {
+            Ok(AnyMessage::Episode(e)) => {
+                actor_steps.insert(e.actor, e.env_steps);
+                let total: u64 = actor_steps.values().sum();
+                c.episodes.push((total as f64, e.ret));
+            }
+            Ok(AnyMessage::Metrics(m)) if m.role == "learner" => {
+                if let Some(v) = m.get("eval_return_mean") {
+                    c.evals.push((m.env_steps as f64, v));
+                }
+            }
+            Ok(_) => {}
+            Err(_) => c.undecodable += 1,
+        }
+    }
+    c
+}
+
+pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
+    let rec = Recording::read(file)?;
+    let channels = rec.channel_counts();
+    let mut encodings: BTreeMap<&str, (&str, &str)> = BTreeMap::new();
+    for m in &rec.messages {
+        encodings.entry(&m.topic).or_insert((&m.encoding, &m.schema));
+    }
+    let c = curves(&rec);
+    let plot_path: PathBuf = plot.map(Path::to_path_buf).unwrap_or_else(|| {
+        let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or("recording");
+        file.with_file_name(format!("{stem}-curve.png"))
+    });
+    let title = rec
+        .metadata
+        .get("run")
+        .map(|r| format!("{r} ({})", rec.metadata.get("env").cloned().unwrap_or_default()))
+        .unwrap_or_else(|| file.display().to_string());
+    let mut series = vec![];
+    if !c.episodes.is_empty() {
+        series.push(Series {
+            name: "episode return (mean of 10)".into(),
+            points: smooth(&c.episodes, 10),
+            markers: false,
+        });
+    }
+    if !c.evals.is_empty() {
+        series.push(Series {
+            name: "evaluation return".into(),
+            points: c.evals.clone(),
+            markers: true,
+        });
+    }
+    line_chart(&plot_path, &title, "env steps", "return", &series)?;
+    let returns: Vec<f64> = c.episodes.iter().map(|e| e.1).collect();
+    if json_out {
+        let value = json!({
+            "file": file,
+            "truncated": rec.truncated,
+            "metadata": rec.metadata.iter().filter(|(k, _)| *k != "config").collect::<BTreeMap<_, _>>(),
+            "channels": channels.iter().map(|(k, n)| json!({
+                "key": k,
+                "messages": n,
+                "encoding": encodings.get(k.as_str()).map(|e| e.0),
+                "schema": encodings.get(k.as_str()).map(|e| e.1),
+            })).collect::<Vec<_>>(),
+            "episodes": returns.len(),
+            "episode_returns": returns,
+            "eval": c.evals.iter().map(|(s, r)| json!({"env_steps": s, "return_mean": r})).collect::<Vec<_>>(),
+            "undecodable": c.undecodable,
+            "plot": plot_path,
+        });
+        println!("{}", serde_json::to_string_pretty(&value)?);
+        return Ok(());
+    }
+    println!("{}", file.display());
+    if let Some(t) = &rec.truncated {
+        println!("  note: the file ends early ({t}); read up to its last complete chunk");
+    }
+    for (k, v) in rec.metadata.iter().filter(|(k, _)| *k != "config") {
+        println!("  {k}: {v}");
+    }
+    println!("  {:<48} {:>9}  encoding / schema", "channel", "messages");
+    for (k, n) in &channels {
+        let (e, s) = encodings.get(k.as_str()).copied().unwrap_or(("", ""));
+        println!("  {k:<48} {n:>9}  {e} / {s}");
+    }
+    if !returns.is_empty() {
+        let last: Vec<f64> = returns[returns.len().saturating_sub(10)..].to_vec();
+        println!(
+            "  episodes: {} (returns: first {:.1}, best {:.1}, mean of last {} {:.1})",
+            returns.len(),
+            returns[0],
+            returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+            last.len(),
+            last.iter().sum::<f64>() / last.len() as f64
+        );
+    }
+    for (s, r) in &c.evals {
+        println!("  evaluation at {s:.0} env steps: {r:.1}");
+    }
+    println!("  learning curve: {}", plot_path.display());
+    Ok(())
+}
+
+pub fn replay(file: &Path, net: &NetArgs, speed: Option<f64>, run: Option<String>) -> Result<()> {
+    if let Some(s) = speed {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(anyhow!("--speed {s}: must be a positive number"));
+        }
+    }
+    let rec = Recording::read(file)?;
+    if let Some(t) = &rec.truncated {
+        eprintln!("replay: the file ends early ({t}); replaying what it holds");
+    }
+    let rename = match run {
+        Some(new) => {
+            saferl_core::keys::check_run_name(&new).map_err(|e| anyhow!("--run: {e}"))?;
+            let old = rec
+                .metadata
+                .get("run")
+                .ok_or_else(|| anyhow!("the recording names no run; cannot rename it"))?;
+            Some((format!("saferl/{old}/"), format!("saferl/{new}/")))
+        }
+        None => None,
+    };
+    let session = net_options(net).open()?;
+    // Let subscribers that connect to us discover us before the first message.
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let sent = replay_recording(&session, &rec, speed, rename, &stop_flag())?;
+    println!("replayed {sent} messages from {}", file.display());
+    session.close().wait().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}

@@ -1,0 +1,170 @@
+//! `saferl launch`: the roles as separate processes on this machine.
+//!
+//! The learner listens on a loopback rendezvous endpoint; the recorder and
+//! the actors connect to it and find each other by gossip. On two or more
+//! cores the learner gets its own core and the actors and recorder share
+//! the other. Ctrl-C (or SIGTERM) is passed on to every child, which then
+//! finishes its checkpoint or recording before exiting.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+
+use crate::common::{load_config, run_dir, stop_flag, write_json};
+use crate::run::recording_path;
+use crate::ExperimentArgs;
+
+struct Proc {
+    name: String,
+    child: Child,
+    status: Option<std::process::ExitStatus>,
+}
+
+fn forward_args(exp: &ExperimentArgs, dir: &Path) -> Vec<String> {
+    let mut a = vec![exp.config.display().to_string()];
+    for s in &exp.set {
+        a.push("--set".into());
+        a.push(s.clone());
+    }
+    if let Some(s) = exp.seed {
+        a.extend(["--seed".into(), s.to_string()]);
+    }
+    if let Some(s) = exp.steps {
+        a.extend(["--steps".into(), s.to_string()]);
+    }
+    if exp.lockstep {
+        a.push("--lockstep".into());
+    }
+    if let Some(r) = &exp.run {
+        a.extend(["--run".into(), r.clone()]);
+    }
+    a.extend(["--out".into(), dir.display().to_string()]);
+    a
+}
+
+fn interrupt(child: &Child) {
+    // SAFETY: kill(2) with a pid we spawned and still own (not yet reaped).
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+}
+
+pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result<()> {
+    let config = load_config(exp)?;
+    let dir = run_dir(&config, exp);
+    std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
+    std::fs::write(dir.join("config.toml"), config.to_toml())?;
+    let exe = std::env::current_exe()?;
+    let rendezvous = format!("tcp/127.0.0.1:{port}");
+    let cores = core_affinity::get_core_ids().map_or(1, |c| c.len());
+    let (learner_cpu, actor_cpu) = if cores >= 2 { (Some(1), Some(0)) } else { (None, None) };
+    let common = forward_args(exp, &dir);
+    let learner_summary = dir.join("learner-summary.json");
+    let stop = stop_flag();
+
+    let spawn = |name: &str, role: &str, extra: Vec<String>, cpu: Option<usize>| -> Result<Proc> {
+        let mut cmd = Command::new(&exe);
+        cmd.arg(role).args(&common).args(&extra);
+        if let Some(c) = cpu {
+            cmd.args(["--cpu", &c.to_string()]);
+        }
+        let child = cmd.spawn().with_context(|| format!("start {name}"))?;
+        eprintln!("launch: {name} (pid {})", child.id());
+        Ok(Proc {
+            name: name.into(),
+            child,
+            status: None,
+        })
+    };
+    let peer = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = vec![
+            "--connect".into(),
+            rendezvous.clone(),
+            "--listen".into(),
+            "tcp/127.0.0.1:0".into(),
+        ];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let mut procs = vec![spawn(
+        "learner",
+        "learner",
+        vec![
+            "--listen".into(),
+            rendezvous.clone(),
+            "--summary".into(),
+            learner_summary.display().to_string(),
+        ],
+        learner_cpu,
+    )?];
+    if config.record.enabled {
+        procs.push(spawn("recorder", "record", peer(&[]), actor_cpu)?);
+    }
+    for id in 0..config.run.actors {
+        procs.push(spawn(
+            &format!("actor-{id}"),
+            "actor",
+            peer(&["--id", &id.to_string()]),
+            actor_cpu,
+        )?);
+    }
+
+    let start = Instant::now();
+    let mut interrupted_at: Option<Instant> = None;
+    loop {
+        for p in procs.iter_mut().filter(|p| p.status.is_none()) {
+            if let Some(s) = p.child.try_wait()? {
+                if !s.success() {
+                    eprintln!("launch: {} exited with {s}", p.name);
+                }
+                p.status = Some(s);
+            }
+        }
+        if procs.iter().all(|p| p.status.is_some()) {
+            break;
+        }
+        // A failed role cannot be waited for: stop the others cleanly.
+        let failed = procs.iter().any(|p| p.status.is_some_and(|s| !s.success()));
+        if (stop.load(Ordering::SeqCst) || failed) && interrupted_at.is_none() {
+            interrupted_at = Some(Instant::now());
+            for p in procs.iter().filter(|p| p.status.is_none()) {
+                interrupt(&p.child);
+            }
+        }
+        if interrupted_at.is_some_and(|t| t.elapsed() > Duration::from_secs(60)) {
+            for p in procs.iter_mut().filter(|p| p.status.is_none()) {
+                eprintln!("launch: {} did not stop; killing it", p.name);
+                let _ = p.child.kill();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let wall_s = start.elapsed().as_secs_f64();
+    let failed: Vec<String> = procs
+        .iter()
+        .filter(|p| !p.status.is_some_and(|s| s.success()))
+        .map(|p| format!("{} ({})", p.name, p.status.map_or("unknown".into(), |s| s.to_string())))
+        .collect();
+    let recording: Option<PathBuf> = recording_path(&config, &dir).filter(|p| p.exists());
+    if let Ok(bytes) = std::fs::read(&learner_summary) {
+        let mut value: serde_json::Value = serde_json::from_slice(&bytes)?;
+        value["wall_s"] = serde_json::json!(wall_s);
+        value["recording"] = serde_json::json!(recording);
+        value["mode"] = serde_json::json!("processes");
+        write_json(&dir.join("summary.json"), &value)?;
+        if let Some(p) = summary {
+            write_json(p, &value)?;
+        }
+    }
+    if let Some(r) = &recording {
+        println!("recording: {}", r.display());
+    }
+    if failed.is_empty() {
+        Ok(())
+    } else {
+        Err(anyhow!("roles that did not finish cleanly: {}", failed.join(", ")))
+    }
+}
