@@ -16,9 +16,10 @@ pub struct Series {
     pub markers: bool,
 }
 
-/// Fonts for bitmap output. SVG needs none (the viewer draws text); PNG text
-/// needs a TrueType font at run time, looked up in the usual places.
-fn png_font_available() -> bool {
+/// Text needs a TrueType font at run time (plotters measures text with it,
+/// for SVG too), looked up in the usual places; without one, pictures are
+/// drawn without text rather than not at all.
+fn font_available() -> bool {
     static FONT: OnceLock<bool> = OnceLock::new();
     *FONT.get_or_init(|| {
         let candidates = [
@@ -36,7 +37,7 @@ fn png_font_available() -> bool {
                 }
             }
         }
-        tracing::warn!("no TrueType font found: PNG plots will have no text (set SAFERL_FONT)");
+        tracing::warn!("no TrueType font found: plots will have no text (set SAFERL_FONT to a .ttf)");
         false
     })
 }
@@ -63,12 +64,13 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
     let size = (960, 600);
     match ext.as_str() {
         "svg" => {
+            let text = font_available();
             let root = SVGBackend::new(path, size).into_drawing_area();
-            draw(&root, title, x_label, y_label, series, true)?;
+            draw(&root, title, x_label, y_label, series, text)?;
             root.present().map_err(|e| anyhow!("write {}: {e}", path.display()))
         }
         "png" => {
-            let text = png_font_available();
+            let text = font_available();
             let root = BitMapBackend::new(path, size).into_drawing_area();
             draw(&root, title, x_label, y_label, series, text)?;
             root.present().map_err(|e| anyhow!("write {}: {e}", path.display()))

@@ -102,7 +102,6 @@ impl TwinCritic {
             if k == 0 {
                 q_mean = q.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
             }
-            self.grad.fill(0.0);
             self.q[k].backward(tape, &self.dq, Some(&mut self.grad), None);
             self.adam[k].step(self.q[k].params_mut(), &self.grad);
         }

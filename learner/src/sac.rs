@@ -221,7 +221,6 @@ impl Agent for Sac {
                 d_ls,
             );
         }
-        self.actor_grad.fill(0.0);
         self.actor.backward(&mut self.actor_tape, &self.d_out, Some(&mut self.actor_grad), None);
         self.actor_adam.step(self.actor.params_mut(), &self.actor_grad);
         // 5. Targets.

@@ -104,7 +104,6 @@ impl Agent for Td3 {
             for v in self.dq_da.as_mut_slice() {
                 *v *= -inv_n;
             }
-            self.actor_grad.fill(0.0);
             self.actor.backward(&mut self.actor_tape, &self.dq_da, Some(&mut self.actor_grad), None);
             self.actor_adam.step(self.actor.params_mut(), &self.actor_grad);
             polyak(self.actor_target.params_mut(), self.actor.params(), self.tau);

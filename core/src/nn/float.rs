@@ -173,6 +173,13 @@ impl Strided {
     }
 }
 
+/// A product whose output has at most this many rows or columns (or whose
+/// inner dimension is 1) is done by [`small_gemm`]: matrixmultiply's packed
+/// kernels run a 1-row or 1-column product at a few GFLOP/s, plain dot
+/// products and axpys at tens. (A small inner dimension with a large output,
+/// like a first layer, stays with matrixmultiply, which is faster there.)
+const THIN: usize = 2;
+
 /// Checked GEMM: `c <- alpha * a b + beta * c`. Panics on shape or bounds
 /// mismatch (a programming error, never a data error).
 #[allow(clippy::too_many_arguments)]
@@ -192,6 +199,10 @@ pub fn gemm<T: Float>(
     assert_eq!(sb.cols, sc.cols, "gemm: column counts differ");
     assert!(a.len() >= sa.span() && b.len() >= sb.span() && c.len() >= sc.span());
     if sc.rows == 0 || sc.cols == 0 {
+        return;
+    }
+    if sa.rows <= THIN || sb.cols <= THIN || sa.cols == 1 {
+        small_gemm(alpha, a, sa, b, sb, beta, c, sc);
         return;
     }
     // SAFETY: the bounds were checked above; c is a unique borrow, so it
@@ -216,9 +227,120 @@ pub fn gemm<T: Float>(
     }
 }
 
+/// Dot product with 16 independent accumulators, so that it vectorises.
+#[inline(always)]
+fn dot<T: Float>(x: &[T], y: &[T]) -> T {
+    let mut acc = [T::ZERO; 16];
+    let (xc, yc) = (x.chunks_exact(16), y.chunks_exact(16));
+    let (xr, yr) = (xc.remainder(), yc.remainder());
+    for (a, b) in xc.zip(yc) {
+        for i in 0..16 {
+            acc[i] += a[i] * b[i];
+        }
+    }
+    let mut s = T::ZERO;
+    for (a, b) in xr.iter().zip(yr) {
+        s += *a * *b;
+    }
+    for v in acc {
+        s += v;
+    }
+    s
+}
+
+/// GEMM for a thin output (or k = 1) by dot products
+/// or axpys along whichever operand is contiguous.
+#[allow(clippy::too_many_arguments)]
+fn small_gemm<T: Float>(alpha: T, a: &[T], sa: Strided, b: &[T], sb: Strided, beta: T, c: &mut [T], sc: Strided) {
+    let (m, k, n) = (sa.rows, sa.cols, sb.cols);
+    let scale = |c: &mut T| {
+        *c = if beta == T::ZERO { T::ZERO } else { beta * *c };
+    };
+    if sa.cs == 1 && sb.rs == 1 {
+        // Rows of A and columns of B are contiguous: one dot product per entry.
+        for i in 0..m {
+            let ar = &a[i * sa.rs..i * sa.rs + k];
+            for j in 0..n {
+                let ci = &mut c[i * sc.rs + j * sc.cs];
+                scale(ci);
+                *ci += alpha * dot(ar, &b[j * sb.cs..j * sb.cs + k]);
+            }
+        }
+    } else if sa.rs == 1 && sc.rs == 1 {
+        // Columns of A and C are contiguous: C[:, j] += sum_p A[:, p] B[p, j].
+        for j in 0..n {
+            let cj = &mut c[j * sc.cs..j * sc.cs + m];
+            cj.iter_mut().for_each(scale);
+            for p in 0..k {
+                let w = alpha * b[p * sb.rs + j * sb.cs];
+                let ap = &a[p * sa.cs..p * sa.cs + m];
+                for (cv, &av) in cj.iter_mut().zip(ap) {
+                    *cv += w * av;
+                }
+            }
+        }
+    } else if sb.cs == 1 && sc.cs == 1 {
+        // Rows of B and C are contiguous: C[i, :] += sum_p A[i, p] B[p, :].
+        for i in 0..m {
+            let ci = &mut c[i * sc.rs..i * sc.rs + n];
+            ci.iter_mut().for_each(scale);
+            for p in 0..k {
+                let w = alpha * a[i * sa.rs + p * sa.cs];
+                let bp = &b[p * sb.rs..p * sb.rs + n];
+                for (cv, &bv) in ci.iter_mut().zip(bp) {
+                    *cv += w * bv;
+                }
+            }
+        }
+    } else {
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = T::ZERO;
+                for p in 0..k {
+                    s += a[i * sa.rs + p * sa.cs] * b[p * sb.rs + j * sb.cs];
+                }
+                let ci = &mut c[i * sc.rs + j * sc.cs];
+                scale(ci);
+                *ci += alpha * s;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every layout and every thin shape (the small-GEMM paths) against a naive product.
+    #[test]
+    fn thin_and_strided_products_match_naive() {
+        let mut seed = 1u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 33) as f64 / (1u64 << 31) as f64) - 0.5
+        };
+        for &(m, k, n) in &[(1, 7, 9), (9, 1, 7), (7, 9, 1), (3, 40, 17), (33, 2, 5), (6, 6, 6), (2, 2, 2)] {
+            let a: Vec<f64> = (0..m * k).map(|_| next()).collect();
+            let b: Vec<f64> = (0..k * n).map(|_| next()).collect();
+            let c0: Vec<f64> = (0..m * n).map(|_| next()).collect();
+            let layouts = |r, c| [Strided::row_major(r, c), Strided::col_major(r, c)];
+            for sa in layouts(m, k) {
+                for sb in layouts(k, n) {
+                    for sc in layouts(m, n) {
+                        let mut c = c0.clone();
+                        gemm(0.5, &a, sa, &b, sb, 2.0, &mut c, sc);
+                        for i in 0..m {
+                            for j in 0..n {
+                                let want: f64 = 2.0 * c0[i * sc.rs + j * sc.cs]
+                                    + 0.5 * (0..k).map(|p| a[i * sa.rs + p * sa.cs] * b[p * sb.rs + j * sb.cs]).sum::<f64>();
+                                assert!((c[i * sc.rs + j * sc.cs] - want).abs() < 1e-12, "{m}x{k}x{n}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn gemm_matches_naive_with_transposes() {

@@ -28,39 +28,12 @@ pub enum Activation {
     Silu,
 }
 
-impl Activation {
-    /// Whether the derivative needs the pre-activation (otherwise the output suffices).
-    fn needs_pre(self) -> bool {
-        matches!(self, Activation::Silu)
-    }
-
-    #[inline]
-    fn apply<T: Float>(self, z: T) -> T {
-        match self {
-            Activation::Identity => z,
-            Activation::Relu => z.max(T::ZERO),
-            Activation::Tanh => z.tanh(),
-            Activation::Silu => z * sigmoid(z),
-        }
-    }
-
-    /// d act / d z, from the pre-activation `z` (used only when `needs_pre`) and output `y`.
-    #[inline]
-    fn derivative<T: Float>(self, z: T, y: T) -> T {
-        match self {
-            Activation::Identity => T::ONE,
-            Activation::Relu => {
-                if y > T::ZERO {
-                    T::ONE
-                } else {
-                    T::ZERO
-                }
-            }
-            Activation::Tanh => T::ONE - y * y,
-            Activation::Silu => {
-                let s = sigmoid(z);
-                s * (T::ONE + z * (T::ONE - s))
-            }
+/// y <- f(y + bias) per column (bias broadcast over the batch).
+#[inline(always)]
+fn bias_then<T: Float>(y: &mut [T], bias: &[T], f: impl Fn(T) -> T) {
+    for col in y.chunks_exact_mut(bias.len()) {
+        for (v, &b) in col.iter_mut().zip(bias) {
+            *v = f(*v + b);
         }
     }
 }
@@ -302,23 +275,20 @@ impl<T: Float> Mlp<T> {
                 Strided::col_major(s.output, batch),
             );
             let bias = &self.params[s.b..s.b + s.output];
-            if s.act.needs_pre() {
-                let z = &mut tape.zs[l];
-                reshape(z, s.output, batch);
-                for (ycol, zcol) in y
-                    .as_mut_slice()
-                    .chunks_exact_mut(s.output)
-                    .zip(z.as_mut_slice().chunks_exact_mut(s.output))
-                {
-                    for ((yv, zv), &bv) in ycol.iter_mut().zip(zcol.iter_mut()).zip(bias) {
-                        *zv = *yv + bv;
-                        *yv = s.act.apply(*zv);
-                    }
-                }
-            } else {
-                for ycol in y.as_mut_slice().chunks_exact_mut(s.output) {
-                    for (yv, &bv) in ycol.iter_mut().zip(bias) {
-                        *yv = s.act.apply(*yv + bv);
+            let y = y.as_mut_slice();
+            match s.act {
+                Activation::Identity => bias_then(y, bias, |z| z),
+                Activation::Relu => bias_then(y, bias, |z| z.max(T::ZERO)),
+                Activation::Tanh => bias_then(y, bias, |z| z.tanh()),
+                Activation::Silu => {
+                    let z = &mut tape.zs[l];
+                    reshape(z, s.output, batch);
+                    let z = z.as_mut_slice();
+                    for (yc, zc) in y.chunks_exact_mut(s.output).zip(z.chunks_exact_mut(s.output)) {
+                        for ((yv, zv), &bv) in yc.iter_mut().zip(zc.iter_mut()).zip(bias) {
+                            *zv = *yv + bv;
+                            *yv = *zv * sigmoid(*zv);
+                        }
                     }
                 }
             }
@@ -328,15 +298,26 @@ impl<T: Float> Mlp<T> {
 
     /// Backward pass after [`forward`](Self::forward) on the same tape.
     ///
-    /// `dy` is dLoss/dOutput (output, batch). Parameter gradients are *added*
+    /// `dy` is dLoss/dOutput (output, batch). Parameter gradients are written
     /// into `grad` (flat, same layout as the parameters) when given; the input
-    /// gradient is written into `dx` when given. Skipping either skips its GEMMs.
-    pub fn backward(
+    /// gradient into `dx` when given. Skipping either skips its GEMMs.
+    pub fn backward(&self, tape: &mut Tape<T>, dy: &DMatrix<T>, grad: Option<&mut [T]>, dx: Option<&mut DMatrix<T>>) {
+        self.backward_impl(tape, dy, grad, dx, false);
+    }
+
+    /// Like [`backward`](Self::backward), but *adds* the parameter gradients
+    /// into `grad` (for losses summed over several passes).
+    pub fn backward_acc(&self, tape: &mut Tape<T>, dy: &DMatrix<T>, grad: Option<&mut [T]>, dx: Option<&mut DMatrix<T>>) {
+        self.backward_impl(tape, dy, grad, dx, true);
+    }
+
+    fn backward_impl(
         &self,
         tape: &mut Tape<T>,
         dy: &DMatrix<T>,
         mut grad: Option<&mut [T]>,
         dx: Option<&mut DMatrix<T>>,
+        accumulate: bool,
     ) {
         let batch = tape.batch();
         assert_eq!(dy.nrows(), self.spec.output_dim(), "dy rows");
@@ -354,15 +335,22 @@ impl<T: Float> Mlp<T> {
             let d = cur.as_mut_slice();
             match s.act {
                 Activation::Identity => {}
-                Activation::Silu => {
-                    let z = tape.zs[l].as_slice();
-                    for ((dv, &zv), &yv) in d.iter_mut().zip(z).zip(y) {
-                        *dv *= s.act.derivative(zv, yv);
+                Activation::Relu => {
+                    // A select, not a branch, so that it vectorises.
+                    for (dv, &yv) in d.iter_mut().zip(y) {
+                        *dv = if yv > T::ZERO { *dv } else { T::ZERO };
                     }
                 }
-                act => {
+                Activation::Tanh => {
                     for (dv, &yv) in d.iter_mut().zip(y) {
-                        *dv *= act.derivative(yv, yv);
+                        *dv *= T::ONE - yv * yv;
+                    }
+                }
+                Activation::Silu => {
+                    let z = tape.zs[l].as_slice();
+                    for (dv, &zv) in d.iter_mut().zip(z) {
+                        let sg = sigmoid(zv);
+                        *dv *= sg * (T::ONE + zv * (T::ONE - sg));
                     }
                 }
             }
@@ -374,11 +362,14 @@ impl<T: Float> Mlp<T> {
                     Strided::col_major(s.output, batch),
                     x,
                     Strided::col_major(s.input, batch).t(),
-                    T::ONE,
+                    if accumulate { T::ONE } else { T::ZERO },
                     &mut g[s.w..s.b],
                     Strided::row_major(s.output, s.input),
                 );
                 let gb = &mut g[s.b..s.b + s.output];
+                if !accumulate {
+                    gb.fill(T::ZERO);
+                }
                 for col in d.chunks_exact(s.output) {
                     for (gv, &dv) in gb.iter_mut().zip(col) {
                         *gv += dv;
@@ -455,12 +446,31 @@ impl<T: Float> Mlp<T> {
             }
             let db = &dparams[s.b..s.b + s.output];
             let y = tape.xs[l + 1].as_slice();
-            let z = tape.zs[l].as_slice();
-            for (c, col) in next.as_mut_slice().chunks_exact_mut(s.output).enumerate() {
-                for (o, v) in col.iter_mut().enumerate() {
-                    let i = c * s.output + o;
-                    let zv = if s.act.needs_pre() { z[i] } else { y[i] };
-                    *v = (*v + db[o]) * s.act.derivative(zv, y[i]);
+            let t = next.as_mut_slice();
+            match s.act {
+                Activation::Identity => bias_then(t, db, |v| v),
+                Activation::Relu => {
+                    for (col, ycol) in t.chunks_exact_mut(s.output).zip(y.chunks_exact(s.output)) {
+                        for ((v, &bv), &yv) in col.iter_mut().zip(db).zip(ycol) {
+                            *v = if yv > T::ZERO { *v + bv } else { T::ZERO };
+                        }
+                    }
+                }
+                Activation::Tanh => {
+                    for (col, ycol) in t.chunks_exact_mut(s.output).zip(y.chunks_exact(s.output)) {
+                        for ((v, &bv), &yv) in col.iter_mut().zip(db).zip(ycol) {
+                            *v = (*v + bv) * (T::ONE - yv * yv);
+                        }
+                    }
+                }
+                Activation::Silu => {
+                    let z = tape.zs[l].as_slice();
+                    for (col, zcol) in t.chunks_exact_mut(s.output).zip(z.chunks_exact(s.output)) {
+                        for ((v, &bv), &zv) in col.iter_mut().zip(db).zip(zcol) {
+                            let sg = sigmoid(zv);
+                            *v = (*v + bv) * sg * (T::ONE + zv * (T::ONE - sg));
+                        }
+                    }
                 }
             }
             std::mem::swap(&mut cur, &mut next);
@@ -527,7 +537,7 @@ mod tests {
             let w_out = random_matrix(spec.output_dim(), batch, &mut rng);
             let mut tape = net.new_tape();
             net.forward(&mut tape, &x);
-            let mut grad = vec![0.0; net.num_params()];
+            let mut grad = vec![f64::NAN; net.num_params()];
             let mut dx = DMatrix::zeros(0, 0);
             net.backward(&mut tape, &w_out, Some(&mut grad), Some(&mut dx));
             let h = 1e-6;
@@ -555,9 +565,9 @@ mod tests {
                 let fd = (up - down) / (2.0 * h);
                 assert!((fd - dx.as_slice()[i]).abs() < 1e-6 * (1.0 + fd.abs()));
             }
-            // Gradients accumulate: a second backward doubles them.
+            // backward_acc accumulates: on top of one gradient it doubles it.
             let mut twice = grad.clone();
-            net.backward(&mut tape, &w_out, Some(&mut twice), None);
+            net.backward_acc(&mut tape, &w_out, Some(&mut twice), None);
             for (a, b) in twice.iter().zip(&grad) {
                 assert!((a - 2.0 * b).abs() < 1e-12);
             }

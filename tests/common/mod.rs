@@ -1,0 +1,145 @@
+//! Helpers for the end-to-end tests: the `saferl` binary, scratch folders,
+//! small fast configs and processes that are always cleaned up.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+pub fn saferl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_saferl"))
+}
+
+/// A fresh folder under the target directory, removed first if it exists.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A small, fast SAC/TD3 pendulum config (tiny networks: these tests check plumbing).
+pub fn small_config(dir: &Path, name: &str, algo: &str, steps: u64) -> PathBuf {
+    let text = format!(
+        r#"
+[run]
+name = "{name}"
+seed = 3
+env_steps = {steps}
+[env]
+name = "pendulum"
+[agent]
+algo = "{algo}"
+hidden = [32, 32]
+batch_size = 32
+warmup_steps = 200
+publish_every = 20
+[actor]
+batch_steps = 50
+wait_timeout_s = 30
+[eval]
+episodes = 2
+"#
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Run to completion; panic with its output if it fails.
+pub fn run_ok(cmd: &mut Command) -> Output {
+    let out = cmd.output().expect("start saferl");
+    if !out.status.success() {
+        panic!(
+            "{:?} failed ({}):\nstdout:\n{}\nstderr:\n{}",
+            cmd,
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    out
+}
+
+/// A child process killed on drop, so a failing test leaves nothing running.
+pub struct Proc {
+    pub name: String,
+    pub child: Option<Child>,
+}
+
+impl Proc {
+    pub fn spawn(name: &str, cmd: &mut Command) -> Proc {
+        let child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {name}: {e}"));
+        Proc {
+            name: name.into(),
+            child: Some(child),
+        }
+    }
+
+    /// Wait up to `timeout` for a clean exit; panic with the output otherwise.
+    pub fn wait_ok(&mut self, timeout: Duration) -> Output {
+        let start = Instant::now();
+        loop {
+            let child = self.child.as_mut().unwrap();
+            if child.try_wait().unwrap().is_some() {
+                break;
+            }
+            if start.elapsed() > timeout {
+                let _ = child.kill();
+                let out = self.child.take().unwrap().wait_with_output().unwrap();
+                panic!(
+                    "{} did not finish within {timeout:?}:\nstdout:\n{}\nstderr:\n{}",
+                    self.name,
+                    String::from_utf8_lossy(&out.stdout),
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let out = self.child.take().unwrap().wait_with_output().unwrap();
+        if !out.status.success() {
+            panic!(
+                "{} failed ({}):\nstdout:\n{}\nstderr:\n{}",
+                self.name,
+                out.status,
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        out
+    }
+
+    pub fn signal(&self, sig: i32) {
+        if let Some(c) = &self.child {
+            // SAFETY: kill(2) on a child we own and have not reaped.
+            unsafe {
+                libc::kill(c.id() as libc::pid_t, sig);
+            }
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Episode returns in recorded order, from a recording.
+pub fn episode_returns(path: &Path) -> Vec<f64> {
+    let rec = saferl_core::record::Recording::read(path).unwrap();
+    rec.decoded()
+        .filter_map(|(_, m)| match m {
+            Ok(saferl_core::wire::AnyMessage::Episode(e)) => Some(e.ret),
+            _ => None,
+        })
+        .collect()
+}

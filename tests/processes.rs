@@ -1,0 +1,117 @@
+//! Actor, learner and recorder as three OS processes over zenoh on loopback
+//! (fixed ports, multicast off), and `saferl launch` stopping on Ctrl-C.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use saferl_core::record::Recording;
+use saferl_core::wire::AnyMessage;
+
+#[test]
+fn actor_learner_and_recorder_as_separate_processes() {
+    let dir = scratch("three-processes");
+    let cfg = small_config(&dir, "three-procs", "sac", 1500);
+    let rendezvous = "tcp/127.0.0.1:27411";
+    let out = dir.to_str().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        saferl()
+            .args(["learner", cfg.to_str().unwrap(), "--out", out, "--listen", rendezvous])
+            .args(["--summary", dir.join("learner.json").to_str().unwrap()]),
+    );
+    let mut recorder = Proc::spawn(
+        "recorder",
+        saferl().args([
+            "record",
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--connect",
+            rendezvous,
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ]),
+    );
+    let mut actor = Proc::spawn(
+        "actor",
+        saferl().args([
+            "actor",
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--connect",
+            rendezvous,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--id",
+            "0",
+        ]),
+    );
+    actor.wait_ok(Duration::from_secs(180));
+    learner.wait_ok(Duration::from_secs(180));
+    recorder.wait_ok(Duration::from_secs(60));
+
+    let rec = Recording::read(&dir.join("recording.mcap")).unwrap();
+    assert!(rec.truncated.is_none(), "{:?}", rec.truncated);
+    let mut transitions = 0;
+    let mut versions = Vec::new();
+    for (m, msg) in rec.decoded() {
+        match msg.expect("every recorded message decodes") {
+            AnyMessage::Transitions(b) => {
+                assert_eq!(m.topic, "saferl/three-procs/exp/0");
+                assert_eq!(b.actor, 0);
+                transitions += b.len();
+            }
+            AnyMessage::Weights(w) => versions.push(w.version),
+            _ => {}
+        }
+    }
+    assert_eq!(transitions, 1500, "every transition the actor produced is recorded");
+    assert!(versions.len() >= 10, "weights were published: {versions:?}");
+    assert!(versions.windows(2).all(|w| w[0] < w[1]), "weights versions increase: {versions:?}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("learner.json")).unwrap()).unwrap();
+    assert_eq!(summary["env_steps"], 1500);
+    assert_eq!(summary["updates"], 1300);
+}
+
+#[test]
+fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
+    let dir = scratch("launch-ctrl-c");
+    // A budget far beyond what the test waits for: it must be interrupted.
+    let cfg = small_config(&dir, "launch-ctrl-c", "td3", 1_000_000);
+    let mut launch = Proc::spawn(
+        "launch",
+        saferl().args([
+            "launch",
+            cfg.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+            "--port",
+            "27412",
+        ]),
+    );
+    // Wait until training is visibly under way: the recorder has written chunks.
+    let rec_path = dir.join("recording.mcap");
+    let start = std::time::Instant::now();
+    loop {
+        let n = Recording::read(&rec_path).map(|r| r.messages.len()).unwrap_or(0);
+        if n > 50 {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "no training progress within 120 s");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    launch.signal(libc::SIGINT);
+    let out = launch.wait_ok(Duration::from_secs(90));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("recording:"), "{stdout}");
+    // A clean stop: the recording is complete (summary and footer written)
+    // and the learner left its final checkpoint.
+    let rec = Recording::read(&rec_path).unwrap();
+    assert!(rec.truncated.is_none(), "recording cut off: {:?}", rec.truncated);
+    assert!(dir.join("checkpoints/final/model.safetensors").exists());
+    assert!(dir.join("checkpoints/final/checkpoint.json").exists());
+}
