@@ -207,7 +207,7 @@ impl Monitor {
             .declare_subscriber(keys.episodes())
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes();
-                if let Some(e) = decode_counted::<EpisodeSummary>(sample.key_expr().as_str(), &bytes, &r1, &|_| Ok(())) {
+                if let Some(e) = decode_counted::<EpisodeSummary>(sample.key_expr().as_str(), &bytes, &r1, &saferl_core::bus::any) {
                     let mut p = s1.lock().unwrap();
                     p.returns.push(e.ret);
                     let c = p.actor_steps.entry(e.actor).or_default();
@@ -221,7 +221,7 @@ impl Monitor {
             .declare_subscriber(format!("{}/metrics/**", keys.prefix()))
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes();
-                if let Some(m) = decode_counted::<Metrics>(sample.key_expr().as_str(), &bytes, &rejects, &|_| Ok(())) {
+                if let Some(m) = decode_counted::<Metrics>(sample.key_expr().as_str(), &bytes, &rejects, &saferl_core::bus::any) {
                     let mut p = s2.lock().unwrap();
                     match m.role.as_str() {
                         "actor" => {

@@ -15,7 +15,8 @@ use zenoh::Wait;
 #[test]
 fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     let dir = scratch("hostile");
-    let cfg = small_config(&dir, "hostile", "sac", 3000);
+    // Long enough (several seconds) for the hostile peer to connect and send.
+    let cfg = small_config(&dir, "hostile", "sac", 30_000);
     let summary = dir.join("summary.json");
     let mut run = Proc::spawn(
         "run",
@@ -68,7 +69,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     }
     run.wait_ok(Duration::from_secs(180));
     let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
-    assert_eq!(s["env_steps"], 3000, "the run finished its budget");
+    assert_eq!(s["env_steps"], 30_000, "the run finished its budget");
     assert!(s["eval_return_mean"].as_f64().unwrap().is_finite());
     // learner: 60 exp payloads; actor: 20 weights; recorder: all 100.
     assert!(s["rejected"].as_u64().unwrap() >= 80, "rejections counted: {s}");
@@ -78,5 +79,5 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         assert!(msg.is_ok(), "{} holds an invalid message", m.topic);
     }
     let n_exp = rec.messages.iter().filter(|m| m.topic == "saferl/hostile/exp/0").count();
-    assert_eq!(n_exp, 3000 / 50, "only the actor's batches are recorded");
+    assert_eq!(n_exp, 30_000 / 50, "only the actor's batches are recorded");
 }

@@ -48,6 +48,7 @@ fn a_killed_recorder_leaves_a_readable_recording() {
         );
         let session = NetOptions {
             connect: vec![endpoint.clone()],
+            listen: vec!["tcp/127.0.0.1:0".into()],
             ..Default::default()
         }
         .open()

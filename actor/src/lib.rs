@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_core::bus::{declare_alive, decode_counted, wait_for_liveliness, Latest, Outbox, Rejects};
+use saferl_core::bus::{any, declare_alive, decode_counted, wait_for_liveliness, Latest, Outbox, Rejects};
 use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::policy::Policy;
@@ -70,7 +70,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         session,
         keys.weights("actor"),
         rejects.clone(),
-        move |w: &Weights| {
+        move |_, w: &Weights| {
             if w.spec.input() != od {
                 return Err(saferl_core::wire::WireError::Dimensions(format!(
                     "policy takes {} inputs, environment gives {od}",
@@ -85,13 +85,13 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         session,
         keys.ack(id),
         rejects.clone(),
-        |_| Ok(()),
+        any,
         |old, new| match (old, new) {
             (Control::Ack { consumed_steps: a, .. }, Control::Ack { consumed_steps: b, .. }) => b > a,
             _ => false,
         },
     )?;
-    let stop_msg: Latest<Control> = Latest::new(session, keys.stop(), rejects.clone(), |_| Ok(()), |_, _| true)?;
+    let stop_msg: Latest<Control> = Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
     let exp_out: Outbox<TransitionBatch> = Outbox::new(session, keys.exp(id))?;
     let episode_out: Outbox<EpisodeSummary> = Outbox::new(session, keys.episode(id))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Actor, id))?;
@@ -118,7 +118,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             let Some(reply) = reply else { break };
             if let Ok(sample) = reply.result() {
                 let bytes = sample.payload().to_bytes();
-                if let Some(w) = decode_counted::<Weights>(sample.key_expr().as_str(), &bytes, &rejects, &|_| Ok(())) {
+                if let Some(w) = decode_counted::<Weights>(sample.key_expr().as_str(), &bytes, &rejects, &any) {
                     if policy.as_ref().is_none_or(|p| w.version > p.version) {
                         policy = Some(Policy::from_weights(&w)?);
                     }
@@ -210,15 +210,18 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             exp_out.send(&batch)?;
             batch.clear();
             seq += 1;
-            wait_for_learner(&ack, &weights, cfg, steps, timeout, &opts.stop)
+            let acked = wait_for_learner(&ack, cfg, steps, timeout, &opts.stop)
                 .map_err(|e| anyhow!("actor {id}: {e}"))?;
-            if cfg.run.lockstep {
-                // Use exactly the weights the learner acknowledged.
+            if cfg.run.lockstep && policy.as_ref().map_or(0, |p| p.version) < acked {
+                // Act with exactly the weights the learner acknowledged.
+                if !weights.wait_until(timeout, |w| w.is_some_and(|w| w.version >= acked)) {
+                    bail!("actor {id}: weights version {acked} did not arrive within {timeout:?}");
+                }
                 weights.with(|w| -> Result<()> {
-                    if let (Some(w), Some(p)) = (w, policy.as_mut()) {
-                        if w.version > p.version {
-                            p.update_from(w)?;
-                        }
+                    match (w, policy.as_mut()) {
+                        (Some(w), Some(p)) => p.update_from(w)?,
+                        (Some(w), None) => policy = Some(Policy::from_weights(w)?),
+                        _ => {}
                     }
                     Ok(())
                 })?;
@@ -255,21 +258,14 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     })
 }
 
-/// Block until the learner has consumed enough: all of `steps` (and the
-/// acknowledged weights have arrived) in lockstep, or all but
-/// `max_lag_steps` otherwise.
-fn wait_for_learner(
-    ack: &Latest<Control>,
-    weights: &Latest<Weights>,
-    cfg: &Config,
-    steps: u64,
-    timeout: Duration,
-    stop: &AtomicBool,
-) -> Result<()> {
+/// Block until the learner has consumed enough: all of `steps` in lockstep,
+/// all but `max_lag_steps` otherwise. Returns the weights version the
+/// learner acknowledged with.
+fn wait_for_learner(ack: &Latest<Control>, cfg: &Config, steps: u64, timeout: Duration, stop: &AtomicBool) -> Result<u64> {
     let lag = if cfg.run.lockstep { 0 } else { cfg.run.max_lag_steps };
     let needed = steps.saturating_sub(lag);
     if needed == 0 {
-        return Ok(());
+        return Ok(0);
     }
     let deadline = Instant::now() + timeout;
     let mut acked_version = 0;
@@ -286,22 +282,15 @@ fn wait_for_learner(
             _ => false,
         });
         if ok {
-            break;
+            return Ok(acked_version);
         }
         if stop.load(Ordering::Relaxed) {
-            return Ok(());
+            return Ok(0);
         }
         if Instant::now() >= deadline {
             bail!("the learner acknowledged no batch up to step {needed} within {timeout:?}");
         }
     }
-    if cfg.run.lockstep {
-        let remaining = deadline.saturating_duration_since(Instant::now());
-        if !weights.wait_until(remaining, |w| w.is_some_and(|w| w.version >= acked_version)) {
-            bail!("weights version {acked_version} did not arrive within {timeout:?}");
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -111,14 +111,18 @@ impl Rejects {
     }
 }
 
+/// A receiver's own check of a decoded message and the key it came on
+/// (dimensions against its environment, the actor id against the key, ...).
+pub type Check<M> = dyn Fn(&str, &M) -> Result<(), WireError> + Send + Sync;
+
+/// Accept every message that decodes and validates.
+pub fn any<M>(_: &str, _: &M) -> Result<(), WireError> {
+    Ok(())
+}
+
 /// Decode a payload as `M`, apply `check`, count and log a rejection.
-pub fn decode_counted<M: Message>(
-    key: &str,
-    bytes: &[u8],
-    rejects: &Rejects,
-    check: &dyn Fn(&M) -> Result<(), WireError>,
-) -> Option<M> {
-    match wire::decode::<M>(bytes).and_then(|m| check(&m).map(|_| m)) {
+pub fn decode_counted<M: Message>(key: &str, bytes: &[u8], rejects: &Rejects, check: &Check<M>) -> Option<M> {
+    match wire::decode::<M>(bytes).and_then(|m| check(key, &m).map(|_| m)) {
         Ok(m) => Some(m),
         Err(e) => {
             rejects.reject(key, &e);
@@ -179,7 +183,7 @@ impl<M: Message + Send + 'static> Inbox<M> {
         key_expr: String,
         capacity: usize,
         rejects: Arc<Rejects>,
-        check: impl Fn(&M) -> Result<(), WireError> + Send + Sync + 'static,
+        check: impl Fn(&str, &M) -> Result<(), WireError> + Send + Sync + 'static,
     ) -> Result<Self> {
         let (tx, rx): (SyncSender<Received<M>>, _) = sync_channel(capacity);
         let sub = session
@@ -222,7 +226,7 @@ impl<M: Message + Send + 'static> Latest<M> {
         session: &Session,
         key_expr: String,
         rejects: Arc<Rejects>,
-        check: impl Fn(&M) -> Result<(), WireError> + Send + Sync + 'static,
+        check: impl Fn(&str, &M) -> Result<(), WireError> + Send + Sync + 'static,
         newer: impl Fn(&M, &M) -> bool + Send + Sync + 'static,
     ) -> Result<Self> {
         let slot: Arc<(Mutex<Option<M>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));

@@ -115,22 +115,16 @@ pub struct AgentConfig {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
     /// Initial entropy temperature.
-    #[serde(default = "one_f64")]
     pub init_alpha: f64,
     /// Learn the temperature towards `target_entropy`; else keep `init_alpha`.
-    #[serde(default = "yes")]
     pub autotune: bool,
     /// Entropy target; default -|A|.
-    #[serde(default)]
     pub target_entropy: Option<f64>,
-    #[serde(default = "default_lr")]
     pub alpha_lr: f32,
-    #[serde(default = "default_log_std_min")]
     pub log_std_min: f32,
-    #[serde(default = "default_log_std_max")]
     pub log_std_max: f32,
 }
 
@@ -148,19 +142,15 @@ impl Default for SacConfig {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct Td3Config {
     /// Target policy smoothing noise (std, in [-1, 1] action units).
-    #[serde(default = "default_policy_noise")]
     pub policy_noise: f32,
     /// Clip of the smoothing noise.
-    #[serde(default = "default_noise_clip")]
     pub noise_clip: f32,
     /// Actor and targets update every this many critic updates.
-    #[serde(default = "default_policy_delay")]
     pub policy_delay: u64,
     /// Gaussian exploration noise std of the actor (in [-1, 1] action units).
-    #[serde(default = "default_exploration_noise")]
     pub exploration_noise: f32,
 }
 
@@ -176,13 +166,11 @@ impl Default for Td3Config {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
     /// Env steps per published transition batch (and lockstep round).
-    #[serde(default = "default_batch_steps")]
     pub batch_steps: u64,
     /// How long an actor waits for the learner before giving up, seconds.
-    #[serde(default = "default_wait_timeout")]
     pub wait_timeout_s: f64,
 }
 
@@ -196,13 +184,11 @@ impl Default for ActorConfig {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct EvalConfig {
     /// Deterministic evaluation episodes at the end (and at each periodic evaluation).
-    #[serde(default = "default_eval_episodes")]
     pub episodes: usize,
     /// Evaluate every this many consumed env steps during training (0: only at the end).
-    #[serde(default)]
     pub every_steps: u64,
 }
 
@@ -223,7 +209,7 @@ pub enum Compression {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct RecordConfig {
     pub enabled: bool,
     /// Recording file; default `<run folder>/recording.mcap`.
@@ -249,10 +235,9 @@ impl Default for RecordConfig {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct CheckpointConfig {
     /// Also write a checkpoint every this many updates (0: only at the end).
-    #[serde(default)]
     pub every_updates: u64,
 }
 
@@ -267,12 +252,6 @@ fn one_u32() -> u32 {
 }
 fn one_usize() -> usize {
     1
-}
-fn one_f64() -> f64 {
-    1.0
-}
-fn yes() -> bool {
-    true
 }
 fn default_max_lag() -> u64 {
     1000
@@ -309,24 +288,6 @@ fn default_utd() -> f64 {
 }
 fn default_publish_every() -> u64 {
     50
-}
-fn default_log_std_min() -> f32 {
-    -20.0
-}
-fn default_log_std_max() -> f32 {
-    2.0
-}
-fn default_policy_noise() -> f32 {
-    0.2
-}
-fn default_noise_clip() -> f32 {
-    0.5
-}
-fn default_policy_delay() -> u64 {
-    2
-}
-fn default_exploration_noise() -> f32 {
-    0.1
 }
 fn default_batch_steps() -> u64 {
     50
@@ -523,6 +484,16 @@ mod tests {
         assert!(c.record.enabled);
         // Round trip through TOML.
         assert_eq!(load(&c.to_toml(), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn partial_tables_keep_the_other_defaults() {
+        let c = load(&format!("{BASE}\n[record]\nflush_every_s = 0.2\n[sac]\nalpha_lr = 3e-4\n"), &[]).unwrap();
+        assert_eq!(c.record.flush_every_s, 0.2);
+        assert!(c.record.enabled);
+        assert_eq!(c.record.chunk_kib, 1024);
+        assert_eq!(c.sac().alpha_lr, 3e-4);
+        assert!(c.sac().autotune);
     }
 
     #[test]

@@ -102,6 +102,22 @@ impl Keys {
     pub fn all_alive(&self) -> String {
         format!("{}/alive/**", self.prefix)
     }
+    /// The actor id at the end of an actor's key (`.../exp/3` -> 3).
+    pub fn actor_of(key: &str) -> Option<u32> {
+        key.rsplit('/').next()?.parse().ok()
+    }
+
+    /// Reject a message whose `actor` field disagrees with the key it came on
+    /// (a forged or misrouted message).
+    pub fn check_actor(key: &str, actor: u32) -> Result<(), crate::wire::WireError> {
+        match Self::actor_of(key) {
+            Some(id) if id == actor => Ok(()),
+            _ => Err(crate::wire::WireError::Dimensions(format!(
+                "message from actor {actor} on key {key}"
+            ))),
+        }
+    }
+
     /// Liveliness keys are not data: the recorder and replay skip them.
     pub fn is_liveliness(&self, key: &str) -> bool {
         key.starts_with(&format!("{}/alive/", self.prefix))

@@ -334,6 +334,34 @@ pub struct RecorderReport {
     pub channels: BTreeMap<String, u64>,
 }
 
+/// What the recorder checks beyond a message's own validity: actor ids agree
+/// with their keys, and transitions have the dimensions their actor's spec
+/// announced (when it has announced one).
+#[derive(Default)]
+struct Consistency {
+    dims: HashMap<u32, (usize, usize)>,
+}
+
+impl Consistency {
+    fn check(&mut self, key: &str, msg: &AnyMessage) -> Result<(), wire::WireError> {
+        match msg {
+            AnyMessage::Spec(s) => {
+                Keys::check_actor(key, s.actor)?;
+                self.dims.insert(s.actor, (s.env.obs_dim, s.env.act_dim));
+            }
+            AnyMessage::Transitions(b) => {
+                Keys::check_actor(key, b.actor)?;
+                if let Some(&(od, ad)) = self.dims.get(&b.actor) {
+                    b.check_dims(od, ad)?;
+                }
+            }
+            AnyMessage::Episode(e) => Keys::check_actor(key, e.actor)?,
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
 /// The recorder role: every sample under the run's key space into one MCAP
 /// file, until a `control/stop` message (plus a short quiet period) or `stop`.
 pub fn run_recorder(
@@ -363,6 +391,7 @@ pub fn run_recorder(
         let _ = r.send(());
     }
     let rejects = Rejects::new();
+    let mut consistency = Consistency::default();
     let mut messages = 0u64;
     let stop_key = keys.stop();
     let mut stopping_since: Option<Instant> = None;
@@ -370,7 +399,7 @@ pub fn run_recorder(
     loop {
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok((key, bytes, t)) => {
-                match wire::decode_any(&bytes) {
+                match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m)) {
                     Ok(msg) => {
                         recorder.write(&key, &bytes, &msg, t)?;
                         messages += 1;
@@ -394,9 +423,12 @@ pub fn run_recorder(
                 if stop.load(Ordering::Relaxed) {
                     // Drain what already arrived, then stop.
                     while let Ok((key, bytes, t)) = rx.try_recv() {
-                        if let Ok(msg) = wire::decode_any(&bytes) {
-                            recorder.write(&key, &bytes, &msg, t)?;
-                            messages += 1;
+                        match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m)) {
+                            Ok(msg) => {
+                                recorder.write(&key, &bytes, &msg, t)?;
+                                messages += 1;
+                            }
+                            Err(e) => rejects.reject(&key, &e),
                         }
                     }
                     break;

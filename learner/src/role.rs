@@ -69,10 +69,15 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let mut batch = Batch::new();
 
     let rejects = Rejects::new();
-    let exp: Inbox<TransitionBatch> = Inbox::new(session, keys.exps(), 64, rejects.clone(), move |b: &TransitionBatch| {
-        b.check_dims(od, ad)
-    })?;
-    let episodes: Inbox<EpisodeSummary> = Inbox::new(session, keys.episodes(), 4096, rejects.clone(), |_| Ok(()))?;
+    let exp: Inbox<TransitionBatch> =
+        Inbox::new(session, keys.exps(), 64, rejects.clone(), move |key, b: &TransitionBatch| {
+            Keys::check_actor(key, b.actor)?;
+            b.check_dims(od, ad)
+        })?;
+    let episodes: Inbox<EpisodeSummary> =
+        Inbox::new(session, keys.episodes(), 4096, rejects.clone(), |key, e: &EpisodeSummary| {
+            Keys::check_actor(key, e.actor)
+        })?;
     let weights_out: Outbox<Weights> = Outbox::new(session, keys.weights("actor"))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
