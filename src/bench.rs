@@ -14,6 +14,23 @@ use saferl_learner::{make_agent, Batch, ReplayBuffer};
 use saferl_envs::VecEnv;
 use serde_json::{json, Value};
 
+/// Calls per second over about `seconds`: the mean, and the best of chunks of
+/// `chunk` calls (robust to other work on the machine).
+fn rates(seconds: f64, chunk: usize, mut f: impl FnMut()) -> (f64, f64) {
+    f();
+    let start = Instant::now();
+    let (mut n, mut best) = (0u64, 0.0f64);
+    while start.elapsed().as_secs_f64() < seconds {
+        let t = Instant::now();
+        for _ in 0..chunk {
+            f();
+        }
+        n += chunk as u64;
+        best = best.max(chunk as f64 / t.elapsed().as_secs_f64());
+    }
+    (n as f64 / start.elapsed().as_secs_f64(), best)
+}
+
 /// Run `f` repeatedly for about `seconds` (after one call to warm up); returns calls per second.
 fn rate(seconds: f64, mut f: impl FnMut()) -> f64 {
     f();
@@ -65,15 +82,15 @@ fn print_flat(prefix: &str, v: &Value) {
     }
 }
 
-/// matrixmultiply's sgemm at (m, k, n), GFLOP/s.
+/// matrixmultiply's sgemm at (m, k, n), GFLOP/s (best of chunks: the machine's rate).
 pub fn sgemm_gflops(m: usize, k: usize, n: usize, seconds: f64) -> f64 {
     let a = vec![0.5f32; m * k];
     let b = vec![0.25f32; k * n];
     let mut c = vec![0.0f32; m * n];
-    let calls = rate(seconds, || {
+    let (_, best) = rates(seconds, 10, || {
         gemm(1.0, &a, Strided::row_major(m, k), &b, Strided::row_major(k, n), 0.0, &mut c, Strided::row_major(m, n));
     });
-    calls * 2.0 * (m * k * n) as f64 / 1e9
+    best * 2.0 * (m * k * n) as f64 / 1e9
 }
 
 fn agent_config(algo: &str, hidden: &[usize]) -> Config {
@@ -105,7 +122,7 @@ fn bench_update(algo: Algo, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
     let mut batch = Batch::new();
     // Time the gradient steps alone; sampling is reported separately.
     buffer.sample(256, &mut rng, &mut batch);
-    let ups = rate(seconds, || {
+    let (ups, best) = rates(seconds, 10, || {
         agent.update(&batch, &mut rng);
     });
     let sample_per_s = rate(seconds.min(1.0), || buffer.sample(256, &mut rng, &mut batch));
@@ -117,10 +134,13 @@ fn bench_update(algo: Algo, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
         "hidden": [256, 256],
         "batch": 256,
         "updates_per_s": ups,
+        "best_updates_per_s": best,
         "ms_per_update": 1e3 / ups,
         "gflop_per_update": flops / 1e9,
         "gflops": gflops,
+        "best_gflops": best * flops / 1e9,
         "fraction_of_sgemm": gflops / peak,
+        "best_fraction_of_sgemm": best * flops / 1e9 / peak,
         "buffer_samples_per_s": sample_per_s,
     })
 }
