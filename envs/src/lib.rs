@@ -10,12 +10,16 @@
 //! - Truncation at `spec().horizon` is part of the environment, as Gymnasium's
 //!   `TimeLimit` wrapper would add it.
 
+mod half_cheetah;
 mod inverted_pendulum;
 pub mod mjcf;
 mod pendulum;
+pub mod planar;
 mod registry;
+pub mod sim2d;
 mod vec_env;
 
+pub use half_cheetah::HalfCheetah;
 pub use inverted_pendulum::{CartPoleParams, InvertedPendulum};
 pub use pendulum::Pendulum;
 pub use registry::{make, names, EnvInfo, REGISTRY};

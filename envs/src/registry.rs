@@ -1,6 +1,6 @@
 //! Environments by name.
 
-use crate::{Env, InvertedPendulum, Pendulum};
+use crate::{Env, HalfCheetah, InvertedPendulum, Pendulum};
 
 /// One registered environment.
 pub struct EnvInfo {
@@ -20,6 +20,11 @@ pub static REGISTRY: &[EnvInfo] = &[
         name: "inverted-pendulum",
         summary: "MuJoCo InvertedPendulum-v5 on rapier2d (cart-pole; 1000 steps)",
         make: || Box::new(InvertedPendulum::new()),
+    },
+    EnvInfo {
+        name: "half-cheetah",
+        summary: "MuJoCo HalfCheetah-v5 on a rapier2d multibody (run forward; 1000 steps)",
+        make: || Box::new(HalfCheetah::new()),
     },
 ];
 

@@ -1,0 +1,431 @@
+//! Planar articulated bodies the way MuJoCo's half-cheetah, hopper and
+//! walker2d are built, on one rapier2d multibody (reduced coordinates).
+//!
+//! A [`Model`] is the MJCF, transcribed: bodies with their positions in the
+//! parent frame, hinges with MuJoCo's range, damping, stiffness, armature and
+//! gear, and capsule geoms. [`PlanarBody`] simulates it:
+//! - the root is MuJoCo's `rootx`/`rootz`/`rooty` triple as one 3-DoF rapier
+//!   joint from the world to the torso, so the generalized coordinates and
+//!   velocities are exactly MuJoCo's `qpos`/`qvel` (up to the sign of the
+//!   angles: MuJoCo's x-z plane is rapier's x-y plane, and a rotation about
+//!   MuJoCo's +y is a rotation about rapier's -z);
+//! - masses and inertias come from the geoms as MuJoCo's `inertiafromgeom`
+//!   computes them (scaled to `settotalmass` where the model sets it);
+//! - hinge damping and armature are rapier's per-DoF multibody damping and
+//!   armature, stiffness its implicit joint spring (rest angle 0), motors are
+//!   generalized torques `gear * clip(ctrl, -1, 1)`;
+//! - geoms collide with the floor only (MuJoCo's `contype`/`conaffinity`
+//!   leave these models without self-collision, hopper's non-adjacent links
+//!   aside), with MuJoCo's pair friction, the larger of the two geoms'.
+//!
+//! Reset restores a snapshot of the freshly built world and sets the
+//! coordinates, so a seed determines the trajectory bit for bit.
+
+use rapier2d::prelude::*;
+
+use crate::mjcf::Planar;
+use crate::sim2d::World;
+
+/// A capsule geom in its body's frame, in MuJoCo's (x, z) coordinates.
+#[derive(Clone, Copy, Debug)]
+pub struct Capsule {
+    pub from: [f64; 2],
+    pub to: [f64; 2],
+    pub radius: f64,
+    /// Friction against the floor (MuJoCo takes the pair's larger value).
+    pub friction: f32,
+}
+
+impl Capsule {
+    /// MuJoCo's `fromto`.
+    pub fn fromto(from: [f64; 2], to: [f64; 2], radius: f64, friction: f32) -> Self {
+        Capsule {
+            from,
+            to,
+            radius,
+            friction,
+        }
+    }
+
+    /// MuJoCo's `pos` + `size="radius half_length"` rotated by `angle` about
+    /// +y (`axisangle="0 1 0 angle"`): the capsule's axis is the rotated z.
+    pub fn centred(
+        pos: [f64; 2],
+        angle: f64,
+        half_length: f64,
+        radius: f64,
+        friction: f32,
+    ) -> Self {
+        let d = [half_length * angle.sin(), half_length * angle.cos()];
+        Capsule {
+            from: [pos[0] - d[0], pos[1] - d[1]],
+            to: [pos[0] + d[0], pos[1] + d[1]],
+            radius,
+            friction,
+        }
+    }
+}
+
+/// A hinge about MuJoCo's y axis with its actuator.
+#[derive(Clone, Copy, Debug)]
+pub struct Hinge {
+    /// Joint position in the child body's frame.
+    pub pos: [f64; 2],
+    /// +1 for `axis="0 1 0"`, -1 for `axis="0 -1 0"`.
+    pub axis_y: f64,
+    /// Range in radians, in MuJoCo's sign convention for this axis.
+    pub range: [f64; 2],
+    pub damping: f64,
+    pub stiffness: f64,
+    pub armature: f64,
+    /// Motor gear (0: unactuated).
+    pub gear: f64,
+}
+
+/// A body below the torso.
+#[derive(Clone, Debug)]
+pub struct Link {
+    pub name: &'static str,
+    /// 0 for the torso, `i + 1` for `links[i]`.
+    pub parent: usize,
+    /// Body position in the parent's frame.
+    pub pos: [f64; 2],
+    pub hinge: Hinge,
+    pub geoms: Vec<Capsule>,
+}
+
+/// A planar MJCF model.
+#[derive(Clone, Debug)]
+pub struct Model {
+    /// Height of the torso body at `qpos0`.
+    pub torso_height: f64,
+    /// `ref` of `rootz`: `qpos[1]` is this plus the torso's height change.
+    pub rootz_ref: f64,
+    pub torso: Vec<Capsule>,
+    pub links: Vec<Link>,
+    pub density: f64,
+    /// MuJoCo's `settotalmass`: masses and inertias scaled to this total.
+    pub total_mass: Option<f64>,
+    /// One environment step: MuJoCo's timestep times the frame skip.
+    pub dt: f32,
+    /// Rapier pipeline steps per environment step (collision detection runs
+    /// once per pipeline step).
+    pub reps: usize,
+    /// Solver substeps per pipeline step.
+    pub substeps: usize,
+}
+
+/// Floor and robot collision groups: robot geoms touch the floor only.
+const ROBOT: Group = Group::GROUP_1;
+const FLOOR: Group = Group::GROUP_2;
+
+/// A [`Model`] simulated in rapier2d.
+pub struct PlanarBody {
+    world: World,
+    template: World,
+    pipeline: PhysicsPipeline,
+    root: MultibodyJointHandle,
+    reps: usize,
+    /// Torso first, then the links in model order.
+    bodies: Vec<RigidBodyHandle>,
+    /// The multibody link id of each body.
+    link_ids: Vec<usize>,
+    parents: Vec<usize>,
+    /// rapier angle = `signs[i] * MuJoCo angle` for hinge i.
+    signs: Vec<f32>,
+    gears: Vec<f32>,
+    rootz_ref: f32,
+    /// Every geom with the index of its body, for rendering.
+    geoms: Vec<(usize, Capsule)>,
+}
+
+fn v(p: [f64; 2]) -> Vector {
+    Vector::new(p[0] as f32, p[1] as f32)
+}
+
+impl PlanarBody {
+    pub fn new(model: &Model) -> Self {
+        let mut world = World::new(
+            Vector::new(0.0, -9.81),
+            model.dt / model.reps as f32,
+            model.substeps,
+        );
+        let floor = world.insert(RigidBodyBuilder::fixed());
+        world.attach(
+            ColliderBuilder::new(SharedShape::halfspace(Vector::Y))
+                .friction(0.0)
+                .friction_combine_rule(CoefficientCombineRule::Max)
+                .collision_groups(InteractionGroups::new(
+                    FLOOR,
+                    ROBOT,
+                    InteractionTestMode::And,
+                )),
+            floor,
+        );
+
+        // Mass properties per body, MuJoCo-style, then the settotalmass scale.
+        let mass_of = |geoms: &[Capsule]| {
+            geoms.iter().fold(Planar::default(), |p, g| {
+                p.capsule(g.from, g.to, g.radius, model.density)
+            })
+        };
+        let mut props: Vec<Planar> = std::iter::once(mass_of(&model.torso))
+            .chain(model.links.iter().map(|l| mass_of(&l.geoms)))
+            .collect();
+        if let Some(total) = model.total_mass {
+            let scale = total / props.iter().map(|p| p.mass).sum::<f64>();
+            for p in &mut props {
+                p.mass *= scale;
+                p.inertia *= scale;
+            }
+        }
+        // World positions of the body frames at qpos0 (no body is rotated).
+        let mut origins = vec![[0.0, model.torso_height]];
+        for l in &model.links {
+            let p = origins[l.parent];
+            origins.push([p[0] + l.pos[0], p[1] + l.pos[1]]);
+        }
+
+        let all_geoms: Vec<(usize, Capsule)> = std::iter::once(&model.torso)
+            .chain(model.links.iter().map(|l| &l.geoms))
+            .enumerate()
+            .flat_map(|(i, gs)| gs.iter().map(move |g| (i, *g)))
+            .collect();
+        let mut bodies = Vec::new();
+        for (i, p) in props.iter().enumerate() {
+            let body = world.insert(
+                RigidBodyBuilder::dynamic()
+                    .translation(v(origins[i]))
+                    .can_sleep(false)
+                    .allow_fast_rotation(true)
+                    .additional_mass_properties(MassProperties::new(
+                        v(p.com),
+                        p.mass as f32,
+                        p.inertia as f32,
+                    )),
+            );
+            for (_, g) in all_geoms.iter().filter(|(b, _)| *b == i) {
+                world.attach(
+                    ColliderBuilder::capsule_from_endpoints(v(g.from), v(g.to), g.radius as f32)
+                        .density(0.0)
+                        .friction(g.friction)
+                        .friction_combine_rule(CoefficientCombineRule::Max)
+                        .restitution(0.0)
+                        .collision_groups(InteractionGroups::new(
+                            ROBOT,
+                            FLOOR,
+                            InteractionTestMode::And,
+                        )),
+                    body,
+                );
+            }
+            bodies.push(body);
+        }
+
+        // rootx, rootz, rooty: one joint with all three planar DoFs free.
+        let root = world
+            .multibody_joints
+            .insert(
+                floor,
+                bodies[0],
+                GenericJointBuilder::new(JointAxesMask::empty())
+                    .local_anchor1(v(origins[0]))
+                    .local_anchor2(Vector::ZERO),
+                true,
+            )
+            .expect("root joint");
+        let mut signs = Vec::new();
+        let mut gears = Vec::new();
+        for (i, l) in model.links.iter().enumerate() {
+            let h = &l.hinge;
+            // Rotation about MuJoCo's +y is rotation about rapier's -z.
+            let sign = -h.axis_y as f32;
+            let (a, b) = (sign * h.range[0] as f32, sign * h.range[1] as f32);
+            let parent_origin = origins[l.parent];
+            let anchor = [
+                origins[i + 1][0] + h.pos[0] - parent_origin[0],
+                origins[i + 1][1] + h.pos[1] - parent_origin[1],
+            ];
+            world
+                .multibody_joints
+                .insert(
+                    bodies[l.parent],
+                    bodies[i + 1],
+                    RevoluteJointBuilder::new()
+                        .local_anchor1(v(anchor))
+                        .local_anchor2(v(h.pos))
+                        .limits([a.min(b), a.max(b)]),
+                    true,
+                )
+                .expect("hinge");
+            signs.push(sign);
+            gears.push(h.gear as f32);
+        }
+
+        let link_ids: Vec<usize> = bodies
+            .iter()
+            .map(|b| world.multibody_joints.rigid_body_link(*b).expect("link").id)
+            .collect();
+        {
+            let (mb, _) = world.multibody_joints.get_mut(root).expect("multibody");
+            // The multibody assumes a free root until it sees the fixed floor.
+            mb.forward_kinematics(&world.bodies, true);
+            assert_eq!(mb.ndofs(), 3 + model.links.len());
+            mb.damping_mut().fill(0.0);
+            mb.armature_mut().fill(0.0);
+            for (i, l) in model.links.iter().enumerate() {
+                let link = mb.link(link_ids[i + 1]).expect("link");
+                let dof = link.assembly_id();
+                mb.damping_mut()[dof] = l.hinge.damping as f32;
+                mb.armature_mut()[dof] = l.hinge.armature as f32;
+                if l.hinge.stiffness != 0.0 {
+                    let link = mb.link_mut(link_ids[i + 1]).expect("link");
+                    link.joint.set_spring(2, l.hinge.stiffness as f32, 0.0);
+                }
+            }
+        }
+
+        PlanarBody {
+            template: world.clone(),
+            world,
+            pipeline: PhysicsPipeline::new(),
+            root,
+            reps: model.reps,
+            bodies,
+            link_ids,
+            parents: model.links.iter().map(|l| l.parent).collect(),
+            signs,
+            gears,
+            rootz_ref: model.rootz_ref as f32,
+            geoms: all_geoms,
+        }
+    }
+
+    /// Change the integration parameters (substeps, contact softness, ...)
+    /// for experiments; takes effect from the next reset.
+    pub fn tune(&mut self, f: impl FnOnce(&mut World)) {
+        f(&mut self.template);
+        self.world.clone_from(&self.template);
+    }
+
+    /// Number of generalized coordinates (= velocities): 3 root + one per hinge.
+    pub fn nq(&self) -> usize {
+        3 + self.signs.len()
+    }
+
+    /// MuJoCo's `qpos`: rootx, rootz, rooty, then the hinges in model order.
+    pub fn qpos(&self, out: &mut [f32]) {
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get(self.root)
+            .expect("multibody");
+        let c = mb.link(self.link_ids[0]).expect("torso").joint().coords();
+        out[0] = c[0];
+        out[1] = c[1] + self.rootz_ref;
+        out[2] = -c[2];
+        for (i, s) in self.signs.iter().enumerate() {
+            out[3 + i] = mb
+                .link(self.link_ids[i + 1])
+                .expect("link")
+                .joint()
+                .coords()[2]
+                * s;
+        }
+    }
+
+    /// MuJoCo's `qvel`, in the order of [`Self::qpos`].
+    pub fn qvel(&self, out: &mut [f32]) {
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get(self.root)
+            .expect("multibody");
+        let v = mb.generalized_velocity();
+        let dof = |id: usize| mb.link(id).expect("link").assembly_id();
+        let r = dof(self.link_ids[0]);
+        out[0] = v[r];
+        out[1] = v[r + 1];
+        out[2] = -v[r + 2];
+        for (i, s) in self.signs.iter().enumerate() {
+            out[3 + i] = v[dof(self.link_ids[i + 1])] * s;
+        }
+    }
+
+    /// Restore the freshly built world and set MuJoCo's `qpos`/`qvel`.
+    pub fn set_state(&mut self, qpos: &[f32], qvel: &[f32]) {
+        self.world.clone_from(&self.template);
+        let n = self.nq();
+        let mut disp = vec![0.0f32; n];
+        let mut vel = vec![0.0f32; n];
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get_mut(self.root)
+            .expect("multibody");
+        let r = mb.link(self.link_ids[0]).expect("torso").assembly_id();
+        disp[r] = qpos[0];
+        disp[r + 1] = qpos[1] - self.rootz_ref;
+        disp[r + 2] = -qpos[2];
+        vel[r] = qvel[0];
+        vel[r + 1] = qvel[1];
+        vel[r + 2] = -qvel[2];
+        for (i, s) in self.signs.iter().enumerate() {
+            let d = mb.link(self.link_ids[i + 1]).expect("link").assembly_id();
+            disp[d] = qpos[3 + i] * s;
+            vel[d] = qvel[3 + i] * s;
+        }
+        // The template's coordinates are all zero, so this sets them exactly.
+        mb.apply_displacements(&disp);
+        mb.generalized_velocity_mut().copy_from_slice(&vel);
+        mb.forward_kinematics(&self.world.bodies, false);
+        mb.update_rigid_bodies(&mut self.world.bodies, true);
+    }
+
+    /// One environment step with motor controls `ctrl` (clipped to [-1, 1]).
+    pub fn step(&mut self, ctrl: &[f32]) {
+        for b in &self.bodies {
+            self.world.bodies[*b].reset_forces(false);
+            self.world.bodies[*b].reset_torques(false);
+        }
+        for (i, a) in ctrl.iter().enumerate() {
+            // A generalized torque on hinge i: equal and opposite torques on
+            // the child and its parent.
+            let tau = self.signs[i] * self.gears[i] * a.clamp(-1.0, 1.0);
+            self.world.bodies[self.bodies[i + 1]].add_torque(tau, false);
+            self.world.bodies[self.bodies[self.parents[i]]].add_torque(-tau, false);
+        }
+        for _ in 0..self.reps {
+            self.world.step(&mut self.pipeline);
+        }
+    }
+
+    /// Pose of body `i` (0 = torso) in MuJoCo's frame: (x, z, angle about +y).
+    pub fn body_pose(&self, i: usize) -> [f32; 3] {
+        let p = self.world.bodies[self.bodies[i]].position();
+        [p.translation.x, p.translation.y, -p.rotation.angle()]
+    }
+
+    /// Every geom with the index of its body, in the body's frame.
+    pub fn geoms(&self) -> &[(usize, Capsule)] {
+        &self.geoms
+    }
+
+    /// Number of bodies (torso included).
+    pub fn num_bodies(&self) -> usize {
+        self.bodies.len()
+    }
+
+    /// Kinetic energy of the whole body (for sanity checks).
+    pub fn kinetic_energy(&self) -> f32 {
+        self.bodies
+            .iter()
+            .map(|b| {
+                let rb = &self.world.bodies[*b];
+                let m = rb.mass();
+                let i = rb.mass_properties().effective_angular_inertia();
+                0.5 * m * rb.linvel().length_squared() + 0.5 * i * rb.angvel() * rb.angvel()
+            })
+            .sum()
+    }
+}
