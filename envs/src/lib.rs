@@ -10,7 +10,9 @@
 //! - Truncation at `spec().horizon` is part of the environment, as Gymnasium's
 //!   `TimeLimit` wrapper would add it.
 
+pub mod bench;
 mod half_cheetah;
+mod hopper;
 mod inverted_pendulum;
 pub mod mjcf;
 mod pendulum;
@@ -18,13 +20,16 @@ pub mod planar;
 mod registry;
 pub mod sim2d;
 mod vec_env;
+mod walker2d;
 
 pub use half_cheetah::HalfCheetah;
+pub use hopper::Hopper;
 pub use inverted_pendulum::{CartPoleParams, InvertedPendulum};
 pub use pendulum::Pendulum;
 pub use registry::{make, names, EnvInfo, REGISTRY};
 pub use saferl_core::wire::EnvSpec;
 pub use vec_env::{VecEnv, VecStep};
+pub use walker2d::Walker2d;
 
 /// The outcome of one step, besides the observation.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -1,6 +1,6 @@
 //! Environments by name.
 
-use crate::{Env, HalfCheetah, InvertedPendulum, Pendulum};
+use crate::{Env, HalfCheetah, Hopper, InvertedPendulum, Pendulum, Walker2d};
 
 /// One registered environment.
 pub struct EnvInfo {
@@ -25,6 +25,16 @@ pub static REGISTRY: &[EnvInfo] = &[
         name: "half-cheetah",
         summary: "MuJoCo HalfCheetah-v5 on a rapier2d multibody (run forward; 1000 steps)",
         make: || Box::new(HalfCheetah::new()),
+    },
+    EnvInfo {
+        name: "hopper",
+        summary: "MuJoCo Hopper-v5 on a rapier2d multibody (hop forward, healthy termination; 1000 steps)",
+        make: || Box::new(Hopper::new()),
+    },
+    EnvInfo {
+        name: "walker2d",
+        summary: "MuJoCo Walker2d-v5 on a rapier2d multibody (walk forward, healthy termination; 1000 steps)",
+        make: || Box::new(Walker2d::new()),
     },
 ];
 
