@@ -11,21 +11,27 @@
 //!   `TimeLimit` wrapper would add it.
 
 pub mod bench;
-mod half_cheetah;
-mod hopper;
-mod inverted_pendulum;
+pub mod half_cheetah;
+pub mod hopper;
+pub mod inverted_pendulum;
+pub mod lbpo_didactic;
 pub mod mjcf;
-mod pendulum;
+pub mod pendulum;
 pub mod planar;
+pub mod point_mass;
+pub mod reacher;
 mod registry;
 pub mod sim2d;
 mod vec_env;
-mod walker2d;
+pub mod walker2d;
 
 pub use half_cheetah::HalfCheetah;
 pub use hopper::Hopper;
 pub use inverted_pendulum::{CartPoleParams, InvertedPendulum};
+pub use lbpo_didactic::LbpoDidactic;
 pub use pendulum::Pendulum;
+pub use point_mass::{PointMass, PointTask};
+pub use reacher::{Reacher, ReacherTask};
 pub use registry::{make, names, EnvInfo, REGISTRY};
 pub use saferl_core::wire::EnvSpec;
 pub use vec_env::{VecEnv, VecStep};

@@ -1,6 +1,9 @@
 //! Environments by name.
 
-use crate::{Env, HalfCheetah, Hopper, InvertedPendulum, Pendulum, Walker2d};
+use crate::{
+    Env, HalfCheetah, Hopper, InvertedPendulum, LbpoDidactic, Pendulum, PointMass, PointTask,
+    Reacher, ReacherTask, Walker2d,
+};
 
 /// One registered environment.
 pub struct EnvInfo {
@@ -36,6 +39,36 @@ pub static REGISTRY: &[EnvInfo] = &[
         summary: "MuJoCo Walker2d-v5 on a rapier2d multibody (walk forward, healthy termination; 1000 steps)",
         make: || Box::new(Walker2d::new()),
     },
+    EnvInfo {
+        name: "reacher",
+        summary: "MuJoCo Reacher-v5 on a rapier2d multibody (fingertip to a random target; 50 steps)",
+        make: || Box::new(Reacher::new(ReacherTask::Target)),
+    },
+    EnvInfo {
+        name: "reacher-trace",
+        summary: "Reacher without target, fingertip x-y as density domain (thesis 3.7.2; 30 steps)",
+        make: || Box::new(Reacher::new(ReacherTask::Fingertip)),
+    },
+    EnvInfo {
+        name: "point-mass",
+        summary: "2-D point, 6x6 room, goal + two distractor goals (thesis 3.7.3; 30 steps)",
+        make: || Box::new(PointMass::hard_exploration()),
+    },
+    EnvInfo {
+        name: "point-mass-room6",
+        summary: "2-D point, 6x6 room, no task reward (f-IRL prior, thesis 3.6.3; 30 steps)",
+        make: || Box::new(PointMass::new("point-mass-room6", 6.0, PointTask::Free)),
+    },
+    EnvInfo {
+        name: "point-mass-room4",
+        summary: "2-D point, 4x4 room, no task reward (density matching, thesis 3.7.5; 30 steps)",
+        make: || Box::new(PointMass::new("point-mass-room4", 4.0, PointTask::Free)),
+    },
+    EnvInfo {
+        name: "lbpo-didactic",
+        summary: "LBPO's didactic CMDP, reward = cost = distance from origin (thesis 4.4.3; 10 steps)",
+        make: || Box::new(LbpoDidactic::new()),
+    },
 ];
 
 pub fn names() -> Vec<&'static str> {
@@ -69,6 +102,19 @@ mod tests {
             assert_eq!(spec.name, info.name);
             spec.validate().unwrap();
             let (mut oa, mut ob) = (vec![0.0; spec.obs_dim], vec![0.0; spec.obs_dim]);
+            // `b` has a history first: a reset with a seed must erase it.
+            b.reset(Some(7), &mut ob);
+            let mut rng = saferl_core::rng::Rng::new(3);
+            let mut act = vec![0.0; spec.act_dim];
+            for _ in 0..123 {
+                for (i, x) in act.iter_mut().enumerate() {
+                    *x = rng.uniform_f32(spec.act_low[i], spec.act_high[i]);
+                }
+                let s = b.step(&act, &mut ob);
+                if s.terminated || s.truncated {
+                    b.reset(None, &mut ob);
+                }
+            }
             a.reset(Some(42), &mut oa);
             b.reset(Some(42), &mut ob);
             assert_eq!(oa, ob);
@@ -86,6 +132,12 @@ mod tests {
                     ob.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
                 );
                 assert!(oa.iter().all(|x| x.is_finite()));
+                assert_eq!(
+                    a.is_terminal(&oa),
+                    sa.terminated,
+                    "{}: is_terminal",
+                    info.name
+                );
                 if sa.terminated || sa.truncated {
                     a.reset(None, &mut oa);
                     b.reset(None, &mut ob);
