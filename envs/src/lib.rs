@@ -10,17 +10,32 @@
 //! - Truncation at `spec().horizon` is part of the environment, as Gymnasium's
 //!   `TimeLimit` wrapper would add it.
 
-mod inverted_pendulum;
+pub mod bench;
+pub mod half_cheetah;
+pub mod hopper;
+pub mod inverted_pendulum;
+pub mod lbpo_didactic;
 pub mod mjcf;
-mod pendulum;
+pub mod pendulum;
+pub mod planar;
+pub mod point_mass;
+pub mod reacher;
 mod registry;
+pub mod sim2d;
 mod vec_env;
+pub mod walker2d;
 
+pub use half_cheetah::HalfCheetah;
+pub use hopper::Hopper;
 pub use inverted_pendulum::{CartPoleParams, InvertedPendulum};
+pub use lbpo_didactic::LbpoDidactic;
 pub use pendulum::Pendulum;
+pub use point_mass::{PointMass, PointTask};
+pub use reacher::{Reacher, ReacherTask};
 pub use registry::{make, names, EnvInfo, REGISTRY};
 pub use saferl_core::wire::EnvSpec;
 pub use vec_env::{VecEnv, VecStep};
+pub use walker2d::Walker2d;
 
 /// The outcome of one step, besides the observation.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
