@@ -11,7 +11,6 @@ use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
 use saferl_core::wire::{self, TransitionBatch, Weights};
 use saferl_learner::{make_agent, Batch, ReplayBuffer};
-use saferl_envs::VecEnv;
 use serde_json::{json, Value};
 
 /// Calls per second over about `seconds`: the mean, and the best of chunks of
@@ -43,15 +42,27 @@ fn rate(seconds: f64, mut f: impl FnMut()) -> f64 {
     n as f64 / start.elapsed().as_secs_f64()
 }
 
-pub fn bench(what: &str, name: Option<&str>, json_out: bool, vec: usize, seconds: f64) -> Result<()> {
+pub fn bench(
+    what: &str,
+    name: Option<&str>,
+    json_out: bool,
+    vec: usize,
+    seconds: f64,
+) -> Result<()> {
     let value = match what {
         "nn" => bench_nn(seconds),
         "codec" => bench_codec(seconds),
         "env" => {
-            let name = name.ok_or_else(|| anyhow!("bench env needs an environment name, e.g. saferl bench env pendulum"))?;
+            let name = name.ok_or_else(|| {
+                anyhow!("bench env needs an environment name, e.g. saferl bench env pendulum")
+            })?;
             bench_env(name, vec, seconds)?
         }
-        other => return Err(anyhow!("bench {other:?}: allowed values are nn, codec, env")),
+        other => {
+            return Err(anyhow!(
+                "bench {other:?}: allowed values are nn, codec, env"
+            ))
+        }
     };
     if json_out {
         println!("{}", serde_json::to_string_pretty(&value)?);
@@ -65,7 +76,11 @@ fn print_flat(prefix: &str, v: &Value) {
     match v {
         Value::Object(m) => {
             for (k, x) in m {
-                let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                let p = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
                 print_flat(&p, x);
             }
         }
@@ -88,7 +103,16 @@ pub fn sgemm_gflops(m: usize, k: usize, n: usize, seconds: f64) -> f64 {
     let b = vec![0.25f32; k * n];
     let mut c = vec![0.0f32; m * n];
     let (_, best) = rates(seconds, 10, || {
-        gemm(1.0, &a, Strided::row_major(m, k), &b, Strided::row_major(k, n), 0.0, &mut c, Strided::row_major(m, n));
+        gemm(
+            1.0,
+            &a,
+            Strided::row_major(m, k),
+            &b,
+            Strided::row_major(k, n),
+            0.0,
+            &mut c,
+            Strided::row_major(m, n),
+        );
     });
     best * 2.0 * (m * k * n) as f64 / 1e9
 }
@@ -125,7 +149,9 @@ fn bench_update(algo: Algo, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
     let (ups, best) = rates(seconds, 10, || {
         agent.update(&batch, &mut rng);
     });
-    let sample_per_s = rate(seconds.min(1.0), || buffer.sample(256, &mut rng, &mut batch));
+    let sample_per_s = rate(seconds.min(1.0), || {
+        buffer.sample(256, &mut rng, &mut batch)
+    });
     let flops = agent.flops_per_update(256);
     let gflops = ups * flops / 1e9;
     json!({
@@ -146,7 +172,12 @@ fn bench_update(algo: Algo, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
 }
 
 fn bench_nn(seconds: f64) -> Value {
-    let shapes = [(256, 256, 256), (256, 4, 256), (1, 256, 256), (200, 200, 400)];
+    let shapes = [
+        (256, 256, 256),
+        (256, 4, 256),
+        (1, 256, 256),
+        (200, 200, 400),
+    ];
     let sgemm: Vec<Value> = shapes
         .iter()
         .map(|&(m, k, n)| json!({"m": m, "k": k, "n": n, "gflops": sgemm_gflops(m, k, n, seconds / 2.0)}))
@@ -154,7 +185,14 @@ fn bench_nn(seconds: f64) -> Value {
     let peak = sgemm[0]["gflops"].as_f64().unwrap();
     // Acting latency: one observation through a 256x256 policy.
     let mut rng = Rng::new(1);
-    let net: Mlp = Mlp::new(MlpSpec::new(vec![17, 256, 256, 12], Activation::Relu, Activation::Identity), &mut rng);
+    let net: Mlp = Mlp::new(
+        MlpSpec::new(
+            vec![17, 256, 256, 12],
+            Activation::Relu,
+            Activation::Identity,
+        ),
+        &mut rng,
+    );
     let mut tape = net.new_tape();
     let x = nalgebra::DMatrix::from_element(17, 1, 0.1f32);
     let fwd = rate(seconds / 2.0, || {
@@ -182,7 +220,11 @@ fn bench_codec(seconds: f64) -> Value {
         rng.fill_normal(&mut no, 1.0);
         b.push(&o, &a, 1.0, 0.0, &no, false, i == n - 1, 3, 7);
     }
-    let spec = MlpSpec::new(vec![17, 256, 256, 12], Activation::Relu, Activation::Identity);
+    let spec = MlpSpec::new(
+        vec![17, 256, 256, 12],
+        Activation::Relu,
+        Activation::Identity,
+    );
     let net: Mlp = Mlp::new(spec.clone(), &mut rng);
     let w = Weights {
         net: "actor".into(),
@@ -222,22 +264,18 @@ fn bench_codec(seconds: f64) -> Value {
     })
 }
 
-/// Env steps per second on one core: pre-generated random actions, resets included.
+/// Env steps per second on one core: pre-generated random actions, resets
+/// included (saferl_envs::bench, calibrated to last about `seconds`).
 pub fn bench_env(name: &str, copies: usize, seconds: f64) -> Result<Value> {
-    let mut envs = VecEnv::new(name, copies, 0).map_err(|e| anyhow!(e))?;
-    let ad = envs.spec().act_dim;
-    let mut rng = Rng::new(3);
-    let pool: Vec<f32> = (0..4096 * ad * copies).map(|_| rng.uniform_f32(-1.0, 1.0)).collect();
-    let chunk = ad * copies;
-    let mut i = 0;
-    let calls = rate(seconds, || {
-        let at = (i % 4096) * chunk;
-        envs.step_unit(&pool[at..at + chunk]);
-        i += 1;
-    });
+    let probe = saferl_envs::bench::steps_per_s(name, 1000, 0, copies).map_err(|e| anyhow!(e))?;
+    let steps = ((probe.steps_per_s * seconds) as u64).max(1000);
+    let b = saferl_envs::bench::steps_per_s(name, steps, 0, copies).map_err(|e| anyhow!(e))?;
     Ok(json!({
         "env": name,
         "copies": copies,
-        "steps_per_s": calls * copies as f64,
+        "steps": b.steps,
+        "episodes": b.episodes,
+        "wall_s": b.wall_s,
+        "steps_per_s": b.steps_per_s,
     }))
 }

@@ -13,7 +13,8 @@ use crate::{ExperimentArgs, NetArgs};
 
 pub fn init_tracing() {
     use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_env("SAFERL_LOG").unwrap_or_else(|_| EnvFilter::new("warn,saferl=info"));
+    let filter = EnvFilter::try_from_env("SAFERL_LOG")
+        .unwrap_or_else(|_| EnvFilter::new("warn,saferl=info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -118,7 +119,10 @@ pub fn recording_metadata(config: &Config) -> std::collections::BTreeMap<String,
         ("run".to_string(), config.run.name.clone()),
         ("seed".to_string(), config.run.seed.to_string()),
         ("env".to_string(), config.env.name.clone()),
-        ("saferl_version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        (
+            "saferl_version".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        ),
         ("config".to_string(), config.to_toml()),
     ])
 }

@@ -50,17 +50,27 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
     let channels = rec.channel_counts();
     let mut encodings: BTreeMap<&str, (&str, &str)> = BTreeMap::new();
     for m in &rec.messages {
-        encodings.entry(&m.topic).or_insert((&m.encoding, &m.schema));
+        encodings
+            .entry(&m.topic)
+            .or_insert((&m.encoding, &m.schema));
     }
     let c = curves(&rec);
     let plot_path: PathBuf = plot.map(Path::to_path_buf).unwrap_or_else(|| {
-        let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or("recording");
+        let stem = file
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("recording");
         file.with_file_name(format!("{stem}-curve.png"))
     });
     let title = rec
         .metadata
         .get("run")
-        .map(|r| format!("{r} ({})", rec.metadata.get("env").cloned().unwrap_or_default()))
+        .map(|r| {
+            format!(
+                "{r} ({})",
+                rec.metadata.get("env").cloned().unwrap_or_default()
+            )
+        })
         .unwrap_or_else(|| file.display().to_string());
     let mut series = vec![];
     if !c.episodes.is_empty() {

@@ -60,7 +60,11 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     let exe = std::env::current_exe()?;
     let rendezvous = format!("tcp/127.0.0.1:{port}");
     let cores = core_affinity::get_core_ids().map_or(1, |c| c.len());
-    let (learner_cpu, actor_cpu) = if cores >= 2 { (Some(1), Some(0)) } else { (None, None) };
+    let (learner_cpu, actor_cpu) = if cores >= 2 {
+        (Some(1), Some(0))
+    } else {
+        (None, None)
+    };
     let common = forward_args(exp, &dir);
     let learner_summary = dir.join("learner-summary.json");
     let stop = stop_flag();
@@ -146,7 +150,13 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     let failed: Vec<String> = procs
         .iter()
         .filter(|p| !p.status.is_some_and(|s| s.success()))
-        .map(|p| format!("{} ({})", p.name, p.status.map_or("unknown".into(), |s| s.to_string())))
+        .map(|p| {
+            format!(
+                "{} ({})",
+                p.name,
+                p.status.map_or("unknown".into(), |s| s.to_string())
+            )
+        })
         .collect();
     let recording: Option<PathBuf> = recording_path(&config, &dir).filter(|p| p.exists());
     if let Ok(bytes) = std::fs::read(&learner_summary) {
@@ -165,6 +175,9 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     if failed.is_empty() {
         Ok(())
     } else {
-        Err(anyhow!("roles that did not finish cleanly: {}", failed.join(", ")))
+        Err(anyhow!(
+            "roles that did not finish cleanly: {}",
+            failed.join(", ")
+        ))
     }
 }

@@ -12,7 +12,11 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "saferl", version, about = "Safe and efficient deep RL over zenoh: LOOP, f-IRL, LBPO, TD3, SAC")]
+#[command(
+    name = "saferl",
+    version,
+    about = "Safe and efficient deep RL over zenoh: LOOP, f-IRL, LBPO, TD3, SAC"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -184,20 +188,39 @@ fn main() {
     common::init_tracing();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Run { exp, net, summary, quiet } => run::run(&exp, &net, summary.as_deref(), quiet),
+        Command::Run {
+            exp,
+            net,
+            summary,
+            quiet,
+        } => run::run(&exp, &net, summary.as_deref(), quiet),
         Command::Launch { exp, port, summary } => launch::launch(&exp, port, summary.as_deref()),
         Command::Actor { exp, net, id } => roles::actor(&exp, &net, id),
         Command::Learner { exp, net, summary } => roles::learner(&exp, &net, summary.as_deref()),
         Command::Record { exp, net, path } => roles::record(&exp, &net, path.as_deref()),
-        Command::Replay { file, net, fast, speed, run } => {
-            inspect::replay(&file, &net, if fast { None } else { Some(speed) }, run)
-        }
+        Command::Replay {
+            file,
+            net,
+            fast,
+            speed,
+            run,
+        } => inspect::replay(&file, &net, if fast { None } else { Some(speed) }, run),
         Command::Inspect { file, json, plot } => inspect::inspect(&file, json, plot.as_deref()),
-        Command::Eval { checkpoint, env, episodes, seed, json } => {
-            roles::eval(&checkpoint, env.as_deref(), episodes, seed, json)
-        }
+        Command::Eval {
+            checkpoint,
+            env,
+            episodes,
+            seed,
+            json,
+        } => roles::eval(&checkpoint, env.as_deref(), episodes, seed, json),
         Command::Envs { json } => roles::envs(json),
-        Command::Bench { what, name, json, vec, seconds } => bench::bench(&what, name.as_deref(), json, vec, seconds),
+        Command::Bench {
+            what,
+            name,
+            json,
+            vec,
+            seconds,
+        } => bench::bench(&what, name.as_deref(), json, vec, seconds),
     };
     if let Err(e) = result {
         eprintln!("saferl: error: {e:#}");

@@ -13,7 +13,9 @@ use saferl_learner::{evaluate, run_learner, LearnerOptions};
 use serde_json::json;
 use zenoh::Wait;
 
-use crate::common::{load_config, net_options, pin, recording_metadata, run_dir, stop_flag, write_json};
+use crate::common::{
+    load_config, net_options, pin, recording_metadata, run_dir, stop_flag, write_json,
+};
 use crate::run::recording_path;
 use crate::{ExperimentArgs, NetArgs};
 
@@ -21,7 +23,11 @@ pub fn actor(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
     pin(net.cpu);
     let config = load_config(exp)?;
     if id >= config.run.actors {
-        return Err(anyhow!("--id {id}: the run has run.actors = {} (ids 0..{})", config.run.actors, config.run.actors));
+        return Err(anyhow!(
+            "--id {id}: the run has run.actors = {} (ids 0..{})",
+            config.run.actors,
+            config.run.actors
+        ));
     }
     let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
     let session = net_options(net).open()?;
@@ -129,8 +135,15 @@ pub fn record(exp: &ExperimentArgs, net: &NetArgs, path: Option<&Path>) -> Resul
     Ok(())
 }
 
-pub fn eval(checkpoint: &Path, env: Option<&str>, episodes: usize, seed: u64, json_out: bool) -> Result<()> {
-    let ck = Checkpoint::load(checkpoint).with_context(|| format!("load checkpoint {}", checkpoint.display()))?;
+pub fn eval(
+    checkpoint: &Path,
+    env: Option<&str>,
+    episodes: usize,
+    seed: u64,
+    json_out: bool,
+) -> Result<()> {
+    let ck = Checkpoint::load(checkpoint)
+        .with_context(|| format!("load checkpoint {}", checkpoint.display()))?;
     let name = env.unwrap_or(&ck.meta.env.name);
     let mut env = saferl_envs::make(name).map_err(|e| anyhow!(e))?;
     let spec = env.spec();
@@ -199,7 +212,10 @@ pub fn envs(json_out: bool) -> Result<()> {
     if json_out {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        println!("{:<22} {:>4} {:>4} {:>8} {:>5}  summary", "name", "obs", "act", "horizon", "cost");
+        println!(
+            "{:<22} {:>4} {:>4} {:>8} {:>5}  summary",
+            "name", "obs", "act", "horizon", "cost"
+        );
         for info in saferl_envs::REGISTRY {
             let env = (info.make)();
             let s = env.spec();

@@ -25,7 +25,8 @@ use crate::{ExperimentArgs, NetArgs};
 pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: bool) -> Result<()> {
     let config = load_config(exp)?;
     let dir = run_dir(&config, exp);
-    std::fs::create_dir_all(&dir).with_context(|| format!("create run folder {}", dir.display()))?;
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("create run folder {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), config.to_toml())?;
     let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
     let session = net_options(net).open()?;
@@ -67,7 +68,9 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
                 stop: stop.clone(),
             },
         );
-        thread::Builder::new().name("learner".into()).spawn(move || run_learner(&s, opts))?
+        thread::Builder::new()
+            .name("learner".into())
+            .spawn(move || run_learner(&s, opts))?
     };
     let mut actors = Vec::new();
     for id in 0..config.run.actors {
@@ -98,15 +101,31 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
             }
         }
     }
-    let learner_report = learner.join().map_err(|_| anyhow!("the learner thread panicked"))??;
+    let learner_report = learner
+        .join()
+        .map_err(|_| anyhow!("the learner thread panicked"))??;
     let recorder_report = match recorder {
-        Some(h) => Some(h.join().map_err(|_| anyhow!("the recorder thread panicked"))??),
+        Some(h) => Some(
+            h.join()
+                .map_err(|_| anyhow!("the recorder thread panicked"))??,
+        ),
         None => None,
     };
     monitor.finish();
     let wall_s = start.elapsed().as_secs_f64();
-    report(&config, &dir, wall_s, &learner_report, &actor_reports, recorder_report.as_ref(), summary)?;
-    session.close().wait().map_err(|e| anyhow!("close zenoh session: {e}"))?;
+    report(
+        &config,
+        &dir,
+        wall_s,
+        &learner_report,
+        &actor_reports,
+        recorder_report.as_ref(),
+        summary,
+    )?;
+    session
+        .close()
+        .wait()
+        .map_err(|e| anyhow!("close zenoh session: {e}"))?;
     Ok(())
 }
 
@@ -207,7 +226,12 @@ impl Monitor {
             .declare_subscriber(keys.episodes())
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes();
-                if let Some(e) = decode_counted::<EpisodeSummary>(sample.key_expr().as_str(), &bytes, &r1, &saferl_core::bus::any) {
+                if let Some(e) = decode_counted::<EpisodeSummary>(
+                    sample.key_expr().as_str(),
+                    &bytes,
+                    &r1,
+                    &saferl_core::bus::any,
+                ) {
                     let mut p = s1.lock().unwrap();
                     p.returns.push(e.ret);
                     let c = p.actor_steps.entry(e.actor).or_default();
@@ -221,7 +245,12 @@ impl Monitor {
             .declare_subscriber(format!("{}/metrics/**", keys.prefix()))
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes();
-                if let Some(m) = decode_counted::<Metrics>(sample.key_expr().as_str(), &bytes, &rejects, &saferl_core::bus::any) {
+                if let Some(m) = decode_counted::<Metrics>(
+                    sample.key_expr().as_str(),
+                    &bytes,
+                    &rejects,
+                    &saferl_core::bus::any,
+                ) {
                     let mut p = s2.lock().unwrap();
                     match m.role.as_str() {
                         "actor" => {
@@ -254,8 +283,10 @@ impl Monitor {
                 let bar = if tty {
                     let b = ProgressBar::new(total);
                     b.set_style(
-                        ProgressStyle::with_template("{bar:30} {pos}/{len} env steps {elapsed_precise} {msg}")
-                            .unwrap(),
+                        ProgressStyle::with_template(
+                            "{bar:30} {pos}/{len} env steps {elapsed_precise} {msg}",
+                        )
+                        .unwrap(),
                     );
                     Some(b)
                 } else {

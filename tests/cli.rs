@@ -7,9 +7,8 @@ use common::*;
 use serde_json::Value;
 
 fn json_of(out: &std::process::Output) -> Value {
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout))
-    })
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
 }
 
 fn fails_with(args: &[&str], needles: &[&str]) {
@@ -26,9 +25,18 @@ fn malformed_configs_name_the_key_and_the_allowed_values() {
     let dir = scratch("cli-bad-config");
     let cfg = small_config(&dir, "bad", "sac", 100);
     let c = cfg.to_str().unwrap();
-    fails_with(&["run", c, "--set", "agent.gamma=1.5"], &["agent.gamma", "(0, 1]"]);
-    fails_with(&["run", c, "--set", "agent.algo=\"ppo\""], &["agent.algo", "sac", "td3"]);
-    fails_with(&["run", c, "--set", "env.name=\"cartpole\""], &["env.name", "pendulum", "inverted-pendulum"]);
+    fails_with(
+        &["run", c, "--set", "agent.gamma=1.5"],
+        &["agent.gamma", "(0, 1]"],
+    );
+    fails_with(
+        &["run", c, "--set", "agent.algo=\"ppo\""],
+        &["agent.algo", "sac", "td3"],
+    );
+    fails_with(
+        &["run", c, "--set", "env.name=\"cartpole\""],
+        &["env.name", "pendulum", "inverted-pendulum"],
+    );
     fails_with(&["run", c, "--set", "agent.colour=1"], &["colour"]);
     fails_with(&["run", c, "--set", "run.name=\"a/b\""], &["run.name"]);
     let bad = dir.join("syntax.toml");
@@ -75,12 +83,22 @@ fn run_summary_inspect_and_eval_give_documented_json() {
     }
     assert_eq!(s["env_steps"], 800, "--steps overrides run.env_steps");
     assert_eq!(s["seed"], 11, "--seed overrides run.seed");
-    assert_eq!(s["eval_returns"].as_array().unwrap().len(), 3, "--set eval.episodes=3");
+    assert_eq!(
+        s["eval_returns"].as_array().unwrap().len(),
+        3,
+        "--set eval.episodes=3"
+    );
     assert!(s["eval_return_mean"].as_f64().unwrap() < 0.0);
 
     let rec = s["recording"].as_str().unwrap();
     let plot = dir.join("curve.svg");
-    let i = json_of(&run_ok(saferl().args(["inspect", rec, "--json", "--plot", plot.to_str().unwrap()])));
+    let i = json_of(&run_ok(saferl().args([
+        "inspect",
+        rec,
+        "--json",
+        "--plot",
+        plot.to_str().unwrap(),
+    ])));
     let channels = i["channels"].as_array().unwrap();
     let count = |key: &str| {
         channels
@@ -96,24 +114,81 @@ fn run_summary_inspect_and_eval_give_documented_json() {
     assert!(std::fs::metadata(&plot).unwrap().len() > 1000);
 
     let ck = s["checkpoint"].as_str().unwrap();
-    let e = json_of(&run_ok(saferl().args(["eval", ck, "--episodes", "3", "--seed", "0", "--json"])));
+    let e = json_of(&run_ok(saferl().args([
+        "eval",
+        ck,
+        "--episodes",
+        "3",
+        "--seed",
+        "0",
+        "--json",
+    ])));
     assert_eq!(e["returns"].as_array().unwrap().len(), 3);
     // Deterministic evaluation: the same seed gives the same returns.
-    let e2 = json_of(&run_ok(saferl().args(["eval", ck, "--episodes", "3", "--seed", "0", "--json"])));
+    let e2 = json_of(&run_ok(saferl().args([
+        "eval",
+        ck,
+        "--episodes",
+        "3",
+        "--seed",
+        "0",
+        "--json",
+    ])));
     assert_eq!(e["returns"], e2["returns"]);
-    fails_with(&["eval", ck, "--env", "inverted-pendulum"], &["observations"]);
+    fails_with(
+        &["eval", ck, "--env", "inverted-pendulum"],
+        &["observations"],
+    );
 }
 
 #[test]
 fn envs_and_benchmarks_print_json() {
     let envs = json_of(&run_ok(saferl().args(["envs", "--json"])));
-    let names: Vec<&str> = envs.as_array().unwrap().iter().map(|e| e["name"].as_str().unwrap()).collect();
-    assert!(names.contains(&"pendulum") && names.contains(&"inverted-pendulum"), "{names:?}");
-    let pend = envs.as_array().unwrap().iter().find(|e| e["name"] == "pendulum").unwrap();
-    assert_eq!((pend["obs_dim"].as_u64(), pend["act_dim"].as_u64(), pend["horizon"].as_u64()), (Some(3), Some(1), Some(200)));
+    let names: Vec<&str> = envs
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["name"].as_str().unwrap())
+        .collect();
+    assert!(
+        names.contains(&"pendulum") && names.contains(&"inverted-pendulum"),
+        "{names:?}"
+    );
+    let pend = envs
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["name"] == "pendulum")
+        .unwrap();
+    assert_eq!(
+        (
+            pend["obs_dim"].as_u64(),
+            pend["act_dim"].as_u64(),
+            pend["horizon"].as_u64()
+        ),
+        (Some(3), Some(1), Some(200))
+    );
 
-    let b = json_of(&run_ok(saferl().args(["bench", "env", "inverted-pendulum", "--json", "--seconds", "0.2"])));
+    let b = json_of(&run_ok(saferl().args([
+        "bench",
+        "env",
+        "inverted-pendulum",
+        "--json",
+        "--seconds",
+        "0.2",
+    ])));
     assert!(b["steps_per_s"].as_f64().unwrap() > 100.0);
-    let c = json_of(&run_ok(saferl().args(["bench", "codec", "--json", "--seconds", "0.2"])));
-    assert!(c["transitions_1000x17x6"]["decode_mb_per_s"].as_f64().unwrap() > 1.0);
+    let c = json_of(&run_ok(saferl().args([
+        "bench",
+        "codec",
+        "--json",
+        "--seconds",
+        "0.2",
+    ])));
+    assert!(
+        c["transitions_1000x17x6"]["decode_mb_per_s"]
+            .as_f64()
+            .unwrap()
+            > 1.0
+    );
 }

@@ -40,12 +40,27 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     .open()
     .unwrap();
     assert!(
-        saferl_core::bus::wait_for_liveliness(&session, "saferl/hostile/alive/learner/*", Duration::from_secs(30)).unwrap(),
+        saferl_core::bus::wait_for_liveliness(
+            &session,
+            "saferl/hostile/alive/learner/*",
+            Duration::from_secs(30)
+        )
+        .unwrap(),
         "the run's learner never appeared"
     );
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let mut nan = TransitionBatch::new(0, 3, 1);
-    nan.push(&[0.0, 1.0, 0.0], &[0.1], f32::NAN, 0.0, &[0.0, 1.0, 0.0], false, false, 0, 0);
+    nan.push(
+        &[0.0, 1.0, 0.0],
+        &[0.1],
+        f32::NAN,
+        0.0,
+        &[0.0, 1.0, 0.0],
+        false,
+        false,
+        0,
+        0,
+    );
     let mut wrong_dims = TransitionBatch::new(0, 5, 1);
     wrong_dims.push(&[0.0; 5], &[0.1], 1.0, 0.0, &[0.0; 5], false, false, 0, 0);
     let spec = MlpSpec::new(vec![3, 4, 2], Activation::Relu, Activation::Identity);
@@ -72,12 +87,19 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     assert_eq!(s["env_steps"], 30_000, "the run finished its budget");
     assert!(s["eval_return_mean"].as_f64().unwrap().is_finite());
     // learner: 60 exp payloads; actor: 20 weights; recorder: all 100.
-    assert!(s["rejected"].as_u64().unwrap() >= 80, "rejections counted: {s}");
+    assert!(
+        s["rejected"].as_u64().unwrap() >= 80,
+        "rejections counted: {s}"
+    );
     // Nothing hostile was recorded: every stored message decodes and validates.
     let rec = Recording::read(std::path::Path::new(s["recording"].as_str().unwrap())).unwrap();
     for (m, msg) in rec.decoded() {
         assert!(msg.is_ok(), "{} holds an invalid message", m.topic);
     }
-    let n_exp = rec.messages.iter().filter(|m| m.topic == "saferl/hostile/exp/0").count();
+    let n_exp = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == "saferl/hostile/exp/0")
+        .count();
     assert_eq!(n_exp, 30_000 / 50, "only the actor's batches are recorded");
 }

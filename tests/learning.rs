@@ -30,5 +30,8 @@ fn sac_solves_pendulum_within_15000_steps() {
     assert_eq!(s["env_steps"], 15000);
     let ret = s["eval_return_mean"].as_f64().unwrap();
     assert_eq!(s["eval_returns"].as_array().unwrap().len(), 10);
-    assert!(ret >= -250.0, "mean evaluation return {ret} < -250 after 15,000 steps");
+    assert!(
+        ret >= -250.0,
+        "mean evaluation return {ret} < -250 after 15,000 steps"
+    );
 }

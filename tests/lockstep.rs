@@ -39,13 +39,31 @@ fn two_lockstep_runs_are_bit_identical() {
         let a = run_once(&dir, &cfg, &format!("{algo}-a"));
         let b = run_once(&dir, &cfg, &format!("{algo}-b"));
         let (ra, rb) = (episode_returns(&a), episode_returns(&b));
-        assert_eq!(ra.len(), 10, "{algo}: 2000 steps of pendulum are 10 episodes");
+        assert_eq!(
+            ra.len(),
+            10,
+            "{algo}: 2000 steps of pendulum are 10 episodes"
+        );
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&ra), bits(&rb), "{algo}: episode returns differ between seeded lockstep runs");
-        assert_eq!(last_weights(&a), last_weights(&b), "{algo}: final weights differ");
+        assert_eq!(
+            bits(&ra),
+            bits(&rb),
+            "{algo}: episode returns differ between seeded lockstep runs"
+        );
+        assert_eq!(
+            last_weights(&a),
+            last_weights(&b),
+            "{algo}: final weights differ"
+        );
         // A different seed gives a different run (the comparison can fail).
         let other = dir.join(format!("lockstep-{algo}-other.toml"));
-        std::fs::write(&other, std::fs::read_to_string(&cfg).unwrap().replace("seed = 3", "seed = 4")).unwrap();
+        std::fs::write(
+            &other,
+            std::fs::read_to_string(&cfg)
+                .unwrap()
+                .replace("seed = 3", "seed = 4"),
+        )
+        .unwrap();
         let c = run_once(&dir, &other, &format!("{algo}-c"));
         assert_ne!(bits(&ra), bits(&episode_returns(&c)));
     }

@@ -18,7 +18,14 @@ fn actor_learner_and_recorder_as_separate_processes() {
     let mut learner = Proc::spawn(
         "learner",
         saferl()
-            .args(["learner", cfg.to_str().unwrap(), "--out", out, "--listen", rendezvous])
+            .args([
+                "learner",
+                cfg.to_str().unwrap(),
+                "--out",
+                out,
+                "--listen",
+                rendezvous,
+            ])
             .args(["--summary", dir.join("learner.json").to_str().unwrap()]),
     );
     let mut recorder = Proc::spawn(
@@ -68,9 +75,15 @@ fn actor_learner_and_recorder_as_separate_processes() {
             _ => {}
         }
     }
-    assert_eq!(transitions, 1500, "every transition the actor produced is recorded");
+    assert_eq!(
+        transitions, 1500,
+        "every transition the actor produced is recorded"
+    );
     assert!(versions.len() >= 10, "weights were published: {versions:?}");
-    assert!(versions.windows(2).all(|w| w[0] < w[1]), "weights versions increase: {versions:?}");
+    assert!(
+        versions.windows(2).all(|w| w[0] < w[1]),
+        "weights versions increase: {versions:?}"
+    );
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("learner.json")).unwrap()).unwrap();
     assert_eq!(summary["env_steps"], 1500);
@@ -97,11 +110,16 @@ fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
     let rec_path = dir.join("recording.mcap");
     let start = std::time::Instant::now();
     loop {
-        let n = Recording::read(&rec_path).map(|r| r.messages.len()).unwrap_or(0);
+        let n = Recording::read(&rec_path)
+            .map(|r| r.messages.len())
+            .unwrap_or(0);
         if n > 50 {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(120), "no training progress within 120 s");
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no training progress within 120 s"
+        );
         std::thread::sleep(Duration::from_millis(500));
     }
     launch.signal(libc::SIGINT);
@@ -111,7 +129,75 @@ fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
     // A clean stop: the recording is complete (summary and footer written)
     // and the learner left its final checkpoint.
     let rec = Recording::read(&rec_path).unwrap();
-    assert!(rec.truncated.is_none(), "recording cut off: {:?}", rec.truncated);
+    assert!(
+        rec.truncated.is_none(),
+        "recording cut off: {:?}",
+        rec.truncated
+    );
     assert!(dir.join("checkpoints/final/model.safetensors").exists());
     assert!(dir.join("checkpoints/final/checkpoint.json").exists());
+}
+
+/// The multi-host shape on one machine: the learner as a zenoh router, actor
+/// and recorder as clients configured by broker-config/client.json5.
+#[test]
+fn roles_meet_through_a_router_as_clients() {
+    let dir = scratch("router-clients");
+    let cfg = small_config(&dir, "router-clients", "td3", 600);
+    let router = "tcp/127.0.0.1:27413";
+    let client_cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/broker-config/client.json5");
+    let out = dir.to_str().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        saferl().args([
+            "learner",
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--mode",
+            "router",
+            "--listen",
+            router,
+        ]),
+    );
+    let client = |role: &str, extra: &[&str]| {
+        let mut c = saferl();
+        c.args([
+            role,
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--zenoh-config",
+            client_cfg,
+            "--connect",
+            router,
+        ]);
+        c.args(extra);
+        c
+    };
+    let mut recorder = Proc::spawn("recorder", &mut client("record", &[]));
+    let mut actor = Proc::spawn("actor", &mut client("actor", &["--id", "0"]));
+    actor.wait_ok(Duration::from_secs(120));
+    learner.wait_ok(Duration::from_secs(120));
+    recorder.wait_ok(Duration::from_secs(60));
+    assert_eq!(episode_returns(&dir.join("recording.mcap")).len(), 3);
+}
+
+#[test]
+fn every_broker_config_parses() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("broker-config");
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "json5") {
+            saferl_core::bus::NetOptions {
+                config_file: Some(path.clone()),
+                ..Default::default()
+            }
+            .zenoh_config()
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            n += 1;
+        }
+    }
+    assert!(n >= 3);
 }

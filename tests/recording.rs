@@ -53,22 +53,40 @@ fn a_killed_recorder_leaves_a_readable_recording() {
         }
         .open()
         .unwrap();
-        assert!(saferl_core::bus::wait_for_liveliness(&session, "saferl/crash/alive/recorder/*", Duration::from_secs(30)).unwrap());
+        assert!(saferl_core::bus::wait_for_liveliness(
+            &session,
+            "saferl/crash/alive/recorder/*",
+            Duration::from_secs(30)
+        )
+        .unwrap());
         for i in 0..300 {
-            session.put("saferl/crash/episode/0", episode(i)).wait().unwrap();
+            session
+                .put("saferl/crash/episode/0", episode(i))
+                .wait()
+                .unwrap();
         }
         // Past a flush interval: those 300 are in complete chunks.
         std::thread::sleep(Duration::from_millis(1500));
         for i in 300..310 {
-            session.put("saferl/crash/episode/0", episode(i)).wait().unwrap();
+            session
+                .put("saferl/crash/episode/0", episode(i))
+                .wait()
+                .unwrap();
         }
         std::thread::sleep(Duration::from_millis(50));
         rec.signal(sig);
         let status = rec.child.take().unwrap().wait().unwrap();
         let file = Recording::read(&path).unwrap();
         let returns: Vec<f64> = episode_returns(&path);
-        assert!(returns.len() >= 300, "signal {sig}: only {} episodes survived", returns.len());
-        assert_eq!(returns[..300], (0..300).map(|i| i as f64).collect::<Vec<_>>()[..]);
+        assert!(
+            returns.len() >= 300,
+            "signal {sig}: only {} episodes survived",
+            returns.len()
+        );
+        assert_eq!(
+            returns[..300],
+            (0..300).map(|i| i as f64).collect::<Vec<_>>()[..]
+        );
         if sig == libc::SIGINT {
             assert!(status.success(), "SIGINT is a clean stop: {status}");
             assert!(file.truncated.is_none(), "{:?}", file.truncated);
@@ -83,7 +101,13 @@ fn a_killed_recorder_leaves_a_readable_recording() {
 fn replay_republishes_a_recording_under_a_new_run_name() {
     let dir = scratch("replay");
     let cfg = small_config(&dir, "original", "sac", 600);
-    run_ok(saferl().args(["run", cfg.to_str().unwrap(), "--quiet", "--out", dir.join("orig").to_str().unwrap()]));
+    run_ok(saferl().args([
+        "run",
+        cfg.to_str().unwrap(),
+        "--quiet",
+        "--out",
+        dir.join("orig").to_str().unwrap(),
+    ]));
     let original = dir.join("orig/recording.mcap");
     let copy = dir.join("copy.mcap");
     let endpoint = "tcp/127.0.0.1:27441";

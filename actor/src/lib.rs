@@ -14,7 +14,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_core::bus::{any, declare_alive, decode_counted, wait_for_liveliness, Latest, Outbox, Rejects};
+use saferl_core::bus::{
+    any, declare_alive, decode_counted, wait_for_liveliness, Latest, Outbox, Rejects,
+};
 use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::policy::Policy;
@@ -87,11 +89,19 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         rejects.clone(),
         any,
         |old, new| match (old, new) {
-            (Control::Ack { consumed_steps: a, .. }, Control::Ack { consumed_steps: b, .. }) => b > a,
+            (
+                Control::Ack {
+                    consumed_steps: a, ..
+                },
+                Control::Ack {
+                    consumed_steps: b, ..
+                },
+            ) => b > a,
             _ => false,
         },
     )?;
-    let stop_msg: Latest<Control> = Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
+    let stop_msg: Latest<Control> =
+        Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
     let exp_out: Outbox<TransitionBatch> = Outbox::new(session, keys.exp(id))?;
     let episode_out: Outbox<EpisodeSummary> = Outbox::new(session, keys.episode(id))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Actor, id))?;
@@ -101,7 +111,10 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     for role in &opts.wait_for {
         let key = format!("{}/alive/{role}/*", keys.prefix());
         if !wait_for_liveliness(session, &key, timeout)? {
-            bail!("actor {id}: no {role} joined run {:?} within {timeout:?}", keys.run());
+            bail!(
+                "actor {id}: no {role} joined run {:?} within {timeout:?}",
+                keys.run()
+            );
         }
     }
     Outbox::<ActorSpec>::new(session, keys.spec(id))?.send(&ActorSpec {
@@ -113,12 +126,18 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
 
     // A late joiner asks for the current weights rather than waiting for the next ones.
     let mut policy: Option<Policy> = None;
-    if let Ok(replies) = session.get(keys.weights("actor")).timeout(Duration::from_secs(1)).wait() {
+    if let Ok(replies) = session
+        .get(keys.weights("actor"))
+        .timeout(Duration::from_secs(1))
+        .wait()
+    {
         while let Ok(reply) = replies.recv_timeout(Duration::from_millis(1100)) {
             let Some(reply) = reply else { break };
             if let Ok(sample) = reply.result() {
                 let bytes = sample.payload().to_bytes();
-                if let Some(w) = decode_counted::<Weights>(sample.key_expr().as_str(), &bytes, &rejects, &any) {
+                if let Some(w) =
+                    decode_counted::<Weights>(sample.key_expr().as_str(), &bytes, &rejects, &any)
+                {
                     if policy.as_ref().is_none_or(|p| w.version > p.version) {
                         policy = Some(Policy::from_weights(&w)?);
                     }
@@ -261,8 +280,18 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
 /// Block until the learner has consumed enough: all of `steps` in lockstep,
 /// all but `max_lag_steps` otherwise. Returns the weights version the
 /// learner acknowledged with.
-fn wait_for_learner(ack: &Latest<Control>, cfg: &Config, steps: u64, timeout: Duration, stop: &AtomicBool) -> Result<u64> {
-    let lag = if cfg.run.lockstep { 0 } else { cfg.run.max_lag_steps };
+fn wait_for_learner(
+    ack: &Latest<Control>,
+    cfg: &Config,
+    steps: u64,
+    timeout: Duration,
+    stop: &AtomicBool,
+) -> Result<u64> {
+    let lag = if cfg.run.lockstep {
+        0
+    } else {
+        cfg.run.max_lag_steps
+    };
     let needed = steps.saturating_sub(lag);
     if needed == 0 {
         return Ok(0);

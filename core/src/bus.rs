@@ -58,17 +58,33 @@ impl NetOptions {
                 ));
             }
             set(&mut c, "mode", format!("{mode:?}"))?;
+            if mode == "client" && self.config_file.is_none() {
+                // A client gives up at once by default; the router may start after us.
+                set(&mut c, "connect/timeout_ms", "60000".into())?;
+            }
         }
         if self.config_file.is_none() || !self.listen.is_empty() {
-            set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+            set(
+                &mut c,
+                "listen/endpoints",
+                serde_json::to_string(&self.listen)?,
+            )?;
         }
         if self.config_file.is_none() || !self.connect.is_empty() {
-            set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+            set(
+                &mut c,
+                "connect/endpoints",
+                serde_json::to_string(&self.connect)?,
+            )?;
         }
         if self.config_file.is_none() {
             // Gossip (on by default) lets peers that met at one rendezvous
             // endpoint find each other; multicast stays off unless asked for.
-            set(&mut c, "scouting/multicast/enabled", self.multicast.to_string())?;
+            set(
+                &mut c,
+                "scouting/multicast/enabled",
+                self.multicast.to_string(),
+            )?;
         }
         Ok(c)
     }
@@ -96,7 +112,12 @@ impl Rejects {
     /// Count and log; the log is rate-limited so a hostile flood cannot fill the disk.
     pub fn reject(&self, key: &str, error: &WireError) {
         let n = self.total.fetch_add(1, Ordering::Relaxed) + 1;
-        *self.counts.lock().unwrap().entry(error.label()).or_default() += 1;
+        *self
+            .counts
+            .lock()
+            .unwrap()
+            .entry(error.label())
+            .or_default() += 1;
         if n <= 10 || n.is_power_of_two() {
             tracing::warn!(key, %error, rejected_total = n, "rejected a payload");
         }
@@ -121,7 +142,12 @@ pub fn any<M>(_: &str, _: &M) -> Result<(), WireError> {
 }
 
 /// Decode a payload as `M`, apply `check`, count and log a rejection.
-pub fn decode_counted<M: Message>(key: &str, bytes: &[u8], rejects: &Rejects, check: &Check<M>) -> Option<M> {
+pub fn decode_counted<M: Message>(
+    key: &str,
+    bytes: &[u8],
+    rejects: &Rejects,
+    check: &Check<M>,
+) -> Option<M> {
     match wire::decode::<M>(bytes).and_then(|m| check(key, &m).map(|_| m)) {
         Ok(m) => Some(m),
         Err(e) => {
@@ -286,7 +312,12 @@ pub fn wait_for_liveliness(session: &Session, key_expr: &str, timeout: Duration)
             .timeout(Duration::from_millis(500))
             .wait()
             .map_err(|e| anyhow!("liveliness query {key_expr}: {e}"))?;
-        if replies.recv_timeout(Duration::from_millis(600)).ok().flatten().is_some() {
+        if replies
+            .recv_timeout(Duration::from_millis(600))
+            .ok()
+            .flatten()
+            .is_some()
+        {
             return Ok(true);
         }
         std::thread::sleep(Duration::from_millis(100));

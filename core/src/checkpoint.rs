@@ -110,12 +110,19 @@ impl Checkpoint {
         )
         .with_context(|| format!("parse {}", meta_path.display()))?;
         let model_path = dir.join(MODEL_FILE);
-        let bytes = std::fs::read(&model_path).with_context(|| format!("read {}", model_path.display()))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| anyhow!("{}: {e}", model_path.display()))?;
+        let bytes =
+            std::fs::read(&model_path).with_context(|| format!("read {}", model_path.display()))?;
+        let st = SafeTensors::deserialize(&bytes)
+            .map_err(|e| anyhow!("{}: {e}", model_path.display()))?;
         let get = |name: &str, want: &[usize]| -> Result<Vec<f32>> {
             let t = st.tensor(name).map_err(|e| anyhow!("tensor {name}: {e}"))?;
             if t.dtype() != Dtype::F32 || t.shape() != want {
-                bail!("tensor {name}: {:?} {:?}, expected F32 {:?}", t.dtype(), t.shape(), want);
+                bail!(
+                    "tensor {name}: {:?} {:?}, expected F32 {:?}",
+                    t.dtype(),
+                    t.shape(),
+                    want
+                );
             }
             Ok(from_le(t.data()))
         };
@@ -129,7 +136,10 @@ impl Checkpoint {
             }
             let net = Mlp::from_params(spec.clone(), params).map_err(|e| anyhow!("{name}: {e}"))?;
             if net.params().iter().any(|p| !p.is_finite()) {
-                bail!("network {name} in {} holds non-finite parameters", model_path.display());
+                bail!(
+                    "network {name} in {} holds non-finite parameters",
+                    model_path.display()
+                );
             }
             nets.insert(name.clone(), net);
         }
@@ -141,7 +151,10 @@ impl Checkpoint {
             }
         }
         if !nets.contains_key(&meta.policy_net) {
-            bail!("checkpoint names policy network {:?} but does not hold it", meta.policy_net);
+            bail!(
+                "checkpoint names policy network {:?} but does not hold it",
+                meta.policy_net
+            );
         }
         Ok(Checkpoint { meta, nets, extra })
     }

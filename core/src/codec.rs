@@ -29,7 +29,10 @@ pub fn encode<T: Serialize>(value: &T) -> Result<Vec<u8>, String> {
 /// Decode a value from the front of `bytes`; returns it and the bytes consumed.
 pub fn decode_prefix<T: DeserializeOwned>(bytes: &[u8]) -> Result<(T, usize), String> {
     if bytes.len() > MAX_PAYLOAD {
-        return Err(format!("payload of {} bytes exceeds {MAX_PAYLOAD}", bytes.len()));
+        return Err(format!(
+            "payload of {} bytes exceeds {MAX_PAYLOAD}",
+            bytes.len()
+        ));
     }
     bincode::serde::decode_from_slice(bytes, config()).map_err(|e| e.to_string())
 }

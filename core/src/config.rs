@@ -234,17 +234,11 @@ impl Default for RecordConfig {
     }
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CheckpointConfig {
     /// Also write a checkpoint every this many updates (0: only at the end).
     pub every_updates: u64,
-}
-
-impl Default for CheckpointConfig {
-    fn default() -> Self {
-        CheckpointConfig { every_updates: 0 }
-    }
 }
 
 fn one_u32() -> u32 {
@@ -307,8 +301,8 @@ impl Config {
         overrides: &[String],
         env_names: &[&str],
     ) -> Result<Self, ConfigError> {
-        let mut table: toml::Table =
-            toml::from_str(text).map_err(|e| ConfigError(format!("config is not valid TOML: {e}")))?;
+        let mut table: toml::Table = toml::from_str(text)
+            .map_err(|e| ConfigError(format!("config is not valid TOML: {e}")))?;
         for o in overrides {
             apply_override(&mut table, o)?;
         }
@@ -321,7 +315,11 @@ impl Config {
         Ok(config)
     }
 
-    pub fn load(path: &Path, overrides: &[String], env_names: &[&str]) -> Result<Self, ConfigError> {
+    pub fn load(
+        path: &Path,
+        overrides: &[String],
+        env_names: &[&str],
+    ) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| ConfigError(format!("cannot read config {}: {e}", path.display())))?;
         Self::from_toml(&text, overrides, env_names)
@@ -347,7 +345,9 @@ impl Config {
         positive("run.env_steps", self.run.env_steps as f64)?;
         positive("run.actors", self.run.actors as f64)?;
         if self.run.lockstep && self.run.actors != 1 {
-            return err("config key `run.lockstep`: lockstep needs exactly one actor (`run.actors = 1`)");
+            return err(
+                "config key `run.lockstep`: lockstep needs exactly one actor (`run.actors = 1`)",
+            );
         }
         if !env_names.is_empty() && !env_names.contains(&self.env.name.as_str()) {
             return err(format!(
@@ -359,7 +359,9 @@ impl Config {
         positive("env.num_envs", self.env.num_envs as f64)?;
         let a = &self.agent;
         if a.hidden.is_empty() || a.hidden.contains(&0) {
-            return err("config key `agent.hidden`: a non-empty list of positive widths, e.g. [256, 256]");
+            return err(
+                "config key `agent.hidden`: a non-empty list of positive widths, e.g. [256, 256]",
+            );
         }
         in_range("agent.gamma", a.gamma, "(0, 1]", |g| g > 0.0 && g <= 1.0)?;
         in_range("agent.tau", a.tau, "(0, 1]", |t| t > 0.0 && t <= 1.0)?;
@@ -387,7 +389,9 @@ impl Config {
         positive("sac.init_alpha", s.init_alpha)?;
         positive("sac.alpha_lr", s.alpha_lr as f64)?;
         if s.log_std_min >= s.log_std_max {
-            return err("config keys `sac.log_std_min` and `sac.log_std_max`: min must be below max");
+            return err(
+                "config keys `sac.log_std_min` and `sac.log_std_max`: min must be below max",
+            );
         }
         let t = self.td3();
         non_negative("td3.policy_noise", t.policy_noise as f64)?;
@@ -430,7 +434,9 @@ fn in_range(key: &str, v: f64, allowed: &str, ok: impl Fn(f64) -> bool) -> Resul
 /// `"text"`), or as a plain string if it is not valid TOML.
 pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
     let Some((key, raw)) = assignment.split_once('=') else {
-        return err(format!("--set {assignment:?}: expected key=value, e.g. agent.gamma=0.98"));
+        return err(format!(
+            "--set {assignment:?}: expected key=value, e.g. agent.gamma=0.98"
+        ));
     };
     let key = key.trim();
     let parts: Vec<&str> = key.split('.').collect();
@@ -488,7 +494,11 @@ mod tests {
 
     #[test]
     fn partial_tables_keep_the_other_defaults() {
-        let c = load(&format!("{BASE}\n[record]\nflush_every_s = 0.2\n[sac]\nalpha_lr = 3e-4\n"), &[]).unwrap();
+        let c = load(
+            &format!("{BASE}\n[record]\nflush_every_s = 0.2\n[sac]\nalpha_lr = 3e-4\n"),
+            &[],
+        )
+        .unwrap();
         assert_eq!(c.record.flush_every_s, 0.2);
         assert!(c.record.enabled);
         assert_eq!(c.record.chunk_kib, 1024);
@@ -498,7 +508,15 @@ mod tests {
 
     #[test]
     fn overrides_apply_and_are_checked() {
-        let c = load(BASE, &["agent.gamma=0.98", "agent.hidden=[64, 64]", "run.name=other"]).unwrap();
+        let c = load(
+            BASE,
+            &[
+                "agent.gamma=0.98",
+                "agent.hidden=[64, 64]",
+                "run.name=other",
+            ],
+        )
+        .unwrap();
         assert_eq!(c.agent.gamma, 0.98);
         assert_eq!(c.agent.hidden, vec![64, 64]);
         assert_eq!(c.run.name, "other");
@@ -511,15 +529,27 @@ mod tests {
 
     #[test]
     fn bad_input_names_the_key_and_the_allowed_values() {
-        let e = load(&BASE.replace("\"sac\"", "\"ppo\""), &[]).unwrap_err().0;
-        assert!(e.contains("agent.algo") && e.contains("sac") && e.contains("td3"), "{e}");
-        let e = load(&BASE.replace("\"pendulum\"", "\"cartpole\""), &[]).unwrap_err().0;
-        assert!(e.contains("env.name") && e.contains("inverted-pendulum"), "{e}");
+        let e = load(&BASE.replace("\"sac\"", "\"ppo\""), &[])
+            .unwrap_err()
+            .0;
+        assert!(
+            e.contains("agent.algo") && e.contains("sac") && e.contains("td3"),
+            "{e}"
+        );
+        let e = load(&BASE.replace("\"pendulum\"", "\"cartpole\""), &[])
+            .unwrap_err()
+            .0;
+        assert!(
+            e.contains("env.name") && e.contains("inverted-pendulum"),
+            "{e}"
+        );
         let e = load(&format!("{BASE}\nbogus = 1\n"), &[]).unwrap_err().0;
         assert!(e.contains("bogus"), "{e}");
         let e = load(BASE, &["agent.batch_size=\"big\""]).unwrap_err().0;
         assert!(e.contains("agent.batch_size"), "{e}");
-        let e = load(&format!("{BASE}\n[td3]\npolicy_delay = 2\n"), &[]).unwrap_err().0;
+        let e = load(&format!("{BASE}\n[td3]\npolicy_delay = 2\n"), &[])
+            .unwrap_err()
+            .0;
         assert!(e.contains("td3") && e.contains("sac"), "{e}");
         let e = load(BASE, &["run.name=a/b"]).unwrap_err().0;
         assert!(e.contains("run.name"), "{e}");

@@ -133,7 +133,10 @@ mod tests {
         let k = Keys::new("exp-1").unwrap();
         assert_eq!(k.exp(3), "saferl/exp-1/exp/3");
         assert_eq!(k.weights("actor"), "saferl/exp-1/weights/actor");
-        assert_eq!(k.metrics(Role::Learner, 0), "saferl/exp-1/metrics/learner/0");
+        assert_eq!(
+            k.metrics(Role::Learner, 0),
+            "saferl/exp-1/metrics/learner/0"
+        );
         assert_eq!(k.run(), "exp-1");
         for bad in ["", "a/b", "a*", "a b", "$x"] {
             assert!(Keys::new(bad).is_err(), "{bad:?}");

@@ -37,7 +37,9 @@ fn font_available() -> bool {
                 }
             }
         }
-        tracing::warn!("no TrueType font found: plots will have no text (set SAFERL_FONT to a .ttf)");
+        tracing::warn!(
+            "no TrueType font found: plots will have no text (set SAFERL_FONT to a .ttf)"
+        );
         false
     })
 }
@@ -52,7 +54,13 @@ const COLORS: [RGBColor; 6] = [
 ];
 
 /// Draw `series` into `path` (.png or .svg).
-pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<()> {
+pub fn line_chart(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+) -> Result<()> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -67,13 +75,15 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
             let text = font_available();
             let root = SVGBackend::new(path, size).into_drawing_area();
             draw(&root, title, x_label, y_label, series, text)?;
-            root.present().map_err(|e| anyhow!("write {}: {e}", path.display()))
+            root.present()
+                .map_err(|e| anyhow!("write {}: {e}", path.display()))
         }
         "png" => {
             let text = font_available();
             let root = BitMapBackend::new(path, size).into_drawing_area();
             draw(&root, title, x_label, y_label, series, text)?;
-            root.present().map_err(|e| anyhow!("write {}: {e}", path.display()))
+            root.present()
+                .map_err(|e| anyhow!("write {}: {e}", path.display()))
         }
         other => Err(anyhow!(
             "picture format {other:?} of {}: allowed extensions are .png and .svg",
@@ -95,9 +105,17 @@ where
 {
     let e = |err: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("plot: {err:?}");
     root.fill(&WHITE).map_err(e)?;
-    let all: Vec<(f64, f64)> = series.iter().flat_map(|s| s.points.iter().copied()).collect();
+    let all: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|s| s.points.iter().copied())
+        .collect();
     let (mut x0, mut x1, mut y0, mut y1) = all.iter().fold(
-        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY),
+        (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ),
         |(a, b, c, d), &(x, y)| (a.min(x), b.max(x), c.min(y), d.max(y)),
     );
     if all.is_empty() {
@@ -123,7 +141,9 @@ where
         .map_err(e)?;
     let mut mesh = chart.configure_mesh();
     if text {
-        mesh.x_desc(x_label).y_desc(y_label).label_style(("sans-serif", 16));
+        mesh.x_desc(x_label)
+            .y_desc(y_label)
+            .label_style(("sans-serif", 16));
     } else {
         mesh.x_labels(0).y_labels(0);
     }
@@ -136,13 +156,16 @@ where
                 .map_err(e)?
         } else {
             chart
-                .draw_series(LineSeries::new(s.points.iter().copied(), color.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    s.points.iter().copied(),
+                    color.stroke_width(2),
+                ))
                 .map_err(e)?
         };
         if text {
-            drawn
-                .label(s.name.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3)));
+            drawn.label(s.name.clone()).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+            });
         }
     }
     if text && !series.is_empty() {

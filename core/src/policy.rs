@@ -22,13 +22,20 @@ pub struct Policy {
 }
 
 impl Policy {
-    pub fn new(net: Mlp, head: PolicyHead, normaliser: Option<NormaliserState>, version: u64) -> Result<Self> {
+    pub fn new(
+        net: Mlp,
+        head: PolicyHead,
+        normaliser: Option<NormaliserState>,
+        version: u64,
+    ) -> Result<Self> {
         let out = net.spec().output_dim();
         let act_dim = match head {
             PolicyHead::Deterministic { .. } => out,
             PolicyHead::SquashedGaussian { .. } => {
-                if out % 2 != 0 {
-                    return Err(anyhow!("a squashed-Gaussian policy needs an even output width"));
+                if !out.is_multiple_of(2) {
+                    return Err(anyhow!(
+                        "a squashed-Gaussian policy needs an even output width"
+                    ));
                 }
                 out / 2
             }
@@ -45,7 +52,9 @@ impl Policy {
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self> {
-        let head = w.head.ok_or_else(|| anyhow!("weights {:?} carry no policy head", w.net))?;
+        let head = w
+            .head
+            .ok_or_else(|| anyhow!("weights {:?} carry no policy head", w.net))?;
         let net = Mlp::from_params(w.spec.clone(), w.params.clone()).map_err(|e| anyhow!(e))?;
         Policy::new(net, head, w.normaliser.clone(), w.version)
     }
@@ -153,12 +162,15 @@ mod tests {
         sac.act(&obs, false, &mut rng, &mut b);
         assert_eq!(a, b, "deterministic mode is deterministic");
         let mut tape = net.new_tape();
-        let y = net.forward(&mut tape, &DMatrix::from_column_slice(3, 2, &obs)).clone();
+        let y = net
+            .forward(&mut tape, &DMatrix::from_column_slice(3, 2, &obs))
+            .clone();
         assert_eq!(a[0], y[(0, 0)].tanh());
         sac.act(&obs, true, &mut rng, &mut b);
         assert_ne!(a, b);
         assert!(b.iter().all(|v| v.abs() <= 1.0));
-        let mut td3 = Policy::new(net, PolicyHead::Deterministic { noise_std: 5.0 }, None, 1).unwrap();
+        let mut td3 =
+            Policy::new(net, PolicyHead::Deterministic { noise_std: 5.0 }, None, 1).unwrap();
         let mut c = [0.0f32; 4];
         td3.act(&obs, true, &mut rng, &mut c);
         assert!(c.iter().all(|v| v.abs() <= 1.0));

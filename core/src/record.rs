@@ -110,7 +110,11 @@ pub fn json_mirror(msg: &AnyMessage) -> Option<serde_json::Value> {
 }
 
 impl McapRecorder {
-    pub fn create(path: &Path, cfg: &RecordConfig, metadata: BTreeMap<String, String>) -> Result<Self> {
+    pub fn create(
+        path: &Path,
+        cfg: &RecordConfig,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
         }
@@ -172,7 +176,11 @@ impl McapRecorder {
                 None => {
                     let s = self
                         .writer
-                        .add_schema(kind.type_name(), SCHEMA_ENCODING, schema_text(kind).as_bytes())
+                        .add_schema(
+                            kind.type_name(),
+                            SCHEMA_ENCODING,
+                            schema_text(kind).as_bytes(),
+                        )
                         .map_err(|e| anyhow!("MCAP schema: {e}"))?;
                     self.schemas.insert(kind, s);
                     s
@@ -188,7 +196,14 @@ impl McapRecorder {
         Ok(id)
     }
 
-    fn write_raw(&mut self, topic: &str, kind: Kind, json: bool, data: &[u8], log_time: u64) -> Result<()> {
+    fn write_raw(
+        &mut self,
+        topic: &str,
+        kind: Kind,
+        json: bool,
+        data: &[u8],
+        log_time: u64,
+    ) -> Result<()> {
         let channel_id = self.channel(topic, kind, json)?;
         self.sequence = self.sequence.wrapping_add(1);
         self.writer
@@ -207,7 +222,13 @@ impl McapRecorder {
     }
 
     /// Record one validated message (and its JSON mirror, if it has one).
-    pub fn write(&mut self, key: &str, bytes: &[u8], msg: &AnyMessage, log_time: u64) -> Result<()> {
+    pub fn write(
+        &mut self,
+        key: &str,
+        bytes: &[u8],
+        msg: &AnyMessage,
+        log_time: u64,
+    ) -> Result<()> {
         let (kind, _) = wire::peek_kind(bytes).map_err(|e| anyhow!("{e}"))?;
         self.write_raw(key, kind, false, bytes, log_time)?;
         if let Some(json) = json_mirror(msg) {
@@ -222,14 +243,18 @@ impl McapRecorder {
 
     /// Close the current chunk and push it to the file.
     pub fn flush(&mut self) -> Result<()> {
-        self.writer.flush().map_err(|e| anyhow!("MCAP flush: {e}"))?;
+        self.writer
+            .flush()
+            .map_err(|e| anyhow!("MCAP flush: {e}"))?;
         self.last_flush = Instant::now();
         Ok(())
     }
 
     /// Write the summary and footer. Returns message counts per channel.
     pub fn finish(mut self) -> Result<BTreeMap<String, u64>> {
-        self.writer.finish().map_err(|e| anyhow!("MCAP finish: {e}"))?;
+        self.writer
+            .finish()
+            .map_err(|e| anyhow!("MCAP finish: {e}"))?;
         Ok(self.counts)
     }
 }
@@ -271,7 +296,12 @@ impl Recording {
                 Ok(m) => rec.messages.push(RecordedMessage {
                     topic: m.channel.topic.clone(),
                     encoding: m.channel.message_encoding.clone(),
-                    schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    schema: m
+                        .channel
+                        .schema
+                        .as_ref()
+                        .map(|s| s.name.clone())
+                        .unwrap_or_default(),
                     log_time: m.log_time,
                     data: m.data.into_owned(),
                 }),
@@ -300,7 +330,9 @@ impl Recording {
     }
 
     /// The raw (wire) messages, decoded; JSON mirrors are skipped.
-    pub fn decoded(&self) -> impl Iterator<Item = (&RecordedMessage, Result<AnyMessage, wire::WireError>)> {
+    pub fn decoded(
+        &self,
+    ) -> impl Iterator<Item = (&RecordedMessage, Result<AnyMessage, wire::WireError>)> {
         self.messages
             .iter()
             .filter(|m| m.encoding == BINARY_ENCODING)
@@ -318,10 +350,13 @@ impl Recording {
             });
             *c += 1;
         }
-        order.into_iter().map(|t| {
-            let n = counts[t.as_str()];
-            (t, n)
-        }).collect()
+        order
+            .into_iter()
+            .map(|t| {
+                let n = counts[t.as_str()];
+                (t, n)
+            })
+            .collect()
     }
 }
 
@@ -399,11 +434,14 @@ pub fn run_recorder(
     loop {
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok((key, bytes, t)) => {
-                match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m)) {
+                match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m))
+                {
                     Ok(msg) => {
                         recorder.write(&key, &bytes, &msg, t)?;
                         messages += 1;
-                        if key == stop_key && matches!(msg, AnyMessage::Control(Control::Stop { .. })) {
+                        if key == stop_key
+                            && matches!(msg, AnyMessage::Control(Control::Stop { .. }))
+                        {
                             stopping_since = Some(Instant::now());
                         }
                     }
@@ -423,7 +461,9 @@ pub fn run_recorder(
                 if stop.load(Ordering::Relaxed) {
                     // Drain what already arrived, then stop.
                     while let Ok((key, bytes, t)) = rx.try_recv() {
-                        match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m)) {
+                        match wire::decode_any(&bytes)
+                            .and_then(|m| consistency.check(&key, &m).map(|_| m))
+                        {
                             Ok(msg) => {
                                 recorder.write(&key, &bytes, &msg, t)?;
                                 messages += 1;
@@ -461,12 +501,17 @@ pub fn replay(
     let start = Instant::now();
     let first = recording.messages.first().map(|m| m.log_time).unwrap_or(0);
     let mut sent = 0;
-    for m in recording.messages.iter().filter(|m| m.encoding == BINARY_ENCODING) {
+    for m in recording
+        .messages
+        .iter()
+        .filter(|m| m.encoding == BINARY_ENCODING)
+    {
         if stop.load(Ordering::Relaxed) {
             break;
         }
         if let Some(speed) = speed {
-            let due = Duration::from_nanos(((m.log_time.saturating_sub(first)) as f64 / speed) as u64);
+            let due =
+                Duration::from_nanos(((m.log_time.saturating_sub(first)) as f64 / speed) as u64);
             let now = start.elapsed();
             if due > now {
                 std::thread::sleep(due - now);
@@ -512,11 +557,13 @@ mod tests {
             chunk_kib: 1,
             ..Default::default()
         };
-        let mut r = McapRecorder::create(path, &cfg, BTreeMap::from([("run".into(), "t".into())])).unwrap();
+        let mut r =
+            McapRecorder::create(path, &cfg, BTreeMap::from([("run".into(), "t".into())])).unwrap();
         for i in 0..n {
             let e = episode(i);
             let bytes = wire::encode(&e);
-            r.write("saferl/t/episode/0", &bytes, &AnyMessage::Episode(e), i).unwrap();
+            r.write("saferl/t/episode/0", &bytes, &AnyMessage::Episode(e), i)
+                .unwrap();
             let m = Metrics {
                 role: "learner".into(),
                 id: 0,
@@ -525,8 +572,13 @@ mod tests {
                 wall_s: 0.0,
                 values: vec![("loss".into(), 1.0 / (i + 1) as f64)],
             };
-            r.write("saferl/t/metrics/learner/0", &wire::encode(&m), &AnyMessage::Metrics(m), i)
-                .unwrap();
+            r.write(
+                "saferl/t/metrics/learner/0",
+                &wire::encode(&m),
+                &AnyMessage::Metrics(m),
+                i,
+            )
+            .unwrap();
             if flush_each {
                 r.flush().unwrap();
             }
@@ -553,9 +605,16 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert_eq!(returns, (0..20).map(|i| -100.0 - i as f64).collect::<Vec<_>>());
+        assert_eq!(
+            returns,
+            (0..20).map(|i| -100.0 - i as f64).collect::<Vec<_>>()
+        );
         let json: serde_json::Value = serde_json::from_slice(
-            &rec.messages.iter().find(|m| m.topic.ends_with("learner/0/json")).unwrap().data,
+            &rec.messages
+                .iter()
+                .find(|m| m.topic.ends_with("learner/0/json"))
+                .unwrap()
+                .data,
         )
         .unwrap();
         assert_eq!(json["values"]["loss"], 1.0);

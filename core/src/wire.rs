@@ -113,8 +113,7 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
 
 /// Read the envelope header: the message kind and where the body starts.
 pub fn peek_kind(bytes: &[u8]) -> Result<(Kind, usize), WireError> {
-    let (h, used): (Header, usize) =
-        codec::decode_prefix(bytes).map_err(WireError::Malformed)?;
+    let (h, used): (Header, usize) = codec::decode_prefix(bytes).map_err(WireError::Malformed)?;
     if h.schema != SCHEMA_VERSION {
         return Err(WireError::Schema {
             got: h.schema,
@@ -219,13 +218,20 @@ impl EnvSpec {
         len("obs_high", self.obs_high.len(), self.obs_dim)?;
         len("act_low", self.act_low.len(), self.act_dim)?;
         len("act_high", self.act_high.len(), self.act_dim)?;
-        if self.obs_low.iter().chain(&self.obs_high).any(|x| x.is_nan()) {
+        if self
+            .obs_low
+            .iter()
+            .chain(&self.obs_high)
+            .any(|x| x.is_nan())
+        {
             return Err(WireError::NonFinite("obs bounds"));
         }
         finite("act_low", &self.act_low)?;
         finite("act_high", &self.act_high)?;
         if self.act_low.iter().zip(&self.act_high).any(|(l, h)| l >= h) {
-            return Err(WireError::Dimensions("act_low must be below act_high".into()));
+            return Err(WireError::Dimensions(
+                "act_low must be below act_high".into(),
+            ));
         }
         Ok(())
     }
@@ -456,7 +462,7 @@ impl Message for Weights {
         }) = self.head
         {
             finite("head", &[log_std_min, log_std_max])?;
-            if s.output_dim() % 2 != 0 {
+            if !s.output_dim().is_multiple_of(2) {
                 return Err(WireError::Dimensions(
                     "a squashed-Gaussian head needs an even output width".into(),
                 ));
@@ -715,7 +721,17 @@ mod tests {
     #[test]
     fn nan_and_bad_shapes_are_rejected() {
         let mut batch = TransitionBatch::new(0, 2, 1);
-        batch.push(&[0.0, 0.0], &[0.0], 1.0, 0.0, &[0.0, 0.0], false, false, 0, 0);
+        batch.push(
+            &[0.0, 0.0],
+            &[0.0],
+            1.0,
+            0.0,
+            &[0.0, 0.0],
+            false,
+            false,
+            0,
+            0,
+        );
         batch.reward[0] = f32::NAN;
         assert_eq!(
             decode::<TransitionBatch>(&encode(&batch)),
@@ -761,7 +777,9 @@ mod tests {
                         1 => b.truncate(at),
                         2 => b.insert(at, rng.next_u64() as u8),
                         // A huge length prefix in the middle of a message.
-                        _ => b.splice(at..at, [0xfc, 0xff, 0xff, 0xff, 0x7f]).for_each(drop),
+                        _ => b
+                            .splice(at..at, [0xfc, 0xff, 0xff, 0xff, 0x7f])
+                            .for_each(drop),
                     }
                 }
                 b
@@ -771,6 +789,9 @@ mod tests {
             }
         }
         // Sanity: the mutations are not all fatal (else the test proves little).
-        assert!(decoded_ok > 100, "only {decoded_ok} mutated messages decoded");
+        assert!(
+            decoded_ok > 100,
+            "only {decoded_ok} mutated messages decoded"
+        );
     }
 }

@@ -29,5 +29,9 @@ fn main() {
         }
         best = best.min(t.elapsed().as_secs_f64() / chunk as f64);
     }
-    println!("{algo}: best {:.2} ms/update, {:.1} GFLOP/s", 1e3 * best, agent.flops_per_update(256) / best / 1e9);
+    println!(
+        "{algo}: best {:.2} ms/update, {:.1} GFLOP/s",
+        1e3 * best,
+        agent.flops_per_update(256) / best / 1e9
+    );
 }

@@ -33,9 +33,26 @@ pub trait Agent: Send {
 }
 
 /// The agent a config asks for.
-pub fn make_agent(config: &Config, obs_dim: usize, act_dim: usize, rng: &mut Rng) -> Box<dyn Agent> {
+pub fn make_agent(
+    config: &Config,
+    obs_dim: usize,
+    act_dim: usize,
+    rng: &mut Rng,
+) -> Box<dyn Agent> {
     match config.agent.algo {
-        Algo::Sac => Box::new(Sac::new(obs_dim, act_dim, &config.agent, &config.sac(), rng)),
-        Algo::Td3 => Box::new(Td3::new(obs_dim, act_dim, &config.agent, &config.td3(), rng)),
+        Algo::Sac => Box::new(Sac::new(
+            obs_dim,
+            act_dim,
+            &config.agent,
+            &config.sac(),
+            rng,
+        )),
+        Algo::Td3 => Box::new(Td3::new(
+            obs_dim,
+            act_dim,
+            &config.agent,
+            &config.td3(),
+            rng,
+        )),
     }
 }

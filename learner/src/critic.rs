@@ -38,7 +38,14 @@ fn fill_input(input: &mut DMatrix<f32>, obs: &DMatrix<f32>, act: &DMatrix<f32>) 
 }
 
 impl TwinCritic {
-    pub fn new(obs_dim: usize, act_dim: usize, hidden: &[usize], act: Activation, lr: f32, rng: &mut Rng) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: &[usize],
+        act: Activation,
+        lr: f32,
+        rng: &mut Rng,
+    ) -> Self {
         let mut sizes = vec![obs_dim + act_dim];
         sizes.extend_from_slice(hidden);
         sizes.push(1);
@@ -50,7 +57,10 @@ impl TwinCritic {
             tapes: [q[0].new_tape(), q[1].new_tape()],
             target_tapes: [q[0].new_tape(), q[1].new_tape()],
             grad: vec![0.0; n],
-            adam: [Adam::new(n, AdamConfig::lr(lr)), Adam::new(n, AdamConfig::lr(lr))],
+            adam: [
+                Adam::new(n, AdamConfig::lr(lr)),
+                Adam::new(n, AdamConfig::lr(lr)),
+            ],
             q,
             target,
             obs_dim,
@@ -85,7 +95,13 @@ impl TwinCritic {
 
     /// One Adam step of both critics on loss `scale * sum_k mean_b (Q_k - y)^2`.
     /// Returns (loss, mean Q1).
-    pub fn update(&mut self, obs: &DMatrix<f32>, act: &DMatrix<f32>, y: &[f32], scale: f32) -> (f32, f32) {
+    pub fn update(
+        &mut self,
+        obs: &DMatrix<f32>,
+        act: &DMatrix<f32>,
+        y: &[f32],
+        scale: f32,
+    ) -> (f32, f32) {
         let n = obs.ncols();
         let mut loss = 0.0f64;
         let mut q_mean = 0.0f64;
@@ -110,7 +126,13 @@ impl TwinCritic {
 
     /// d/da of Q1(s, a) (`both = false`) or of min(Q1, Q2)(s, a) (`both = true`),
     /// written into `out` (act_dim x n). Also returns the mean of that Q.
-    pub fn action_gradient(&mut self, obs: &DMatrix<f32>, act: &DMatrix<f32>, both: bool, out: &mut DMatrix<f32>) -> f32 {
+    pub fn action_gradient(
+        &mut self,
+        obs: &DMatrix<f32>,
+        act: &DMatrix<f32>,
+        both: bool,
+        out: &mut DMatrix<f32>,
+    ) -> f32 {
         let n = obs.ncols();
         let (od, ad) = (self.obs_dim, self.act_dim);
         let heads = if both { 2 } else { 1 };
@@ -226,7 +248,11 @@ mod tests {
             let (qu, qd) = (minq(&mut c, &up), minq(&mut c, &down));
             for b in 0..n {
                 let fd = (qu[b] - qd[b]) / (2.0 * h);
-                assert!((fd - g[(i, b)]).abs() < 2e-3, "dim {i} sample {b}: {fd} vs {}", g[(i, b)]);
+                assert!(
+                    (fd - g[(i, b)]).abs() < 2e-3,
+                    "dim {i} sample {b}: {fd} vs {}",
+                    g[(i, b)]
+                );
             }
         }
     }

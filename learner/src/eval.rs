@@ -30,7 +30,14 @@ impl EvalResult {
     /// Population standard deviation (numpy's default, as SB3 reports).
     pub fn return_std(&self) -> f64 {
         let m = self.return_mean();
-        mean(&self.returns.iter().map(|r| (r - m).powi(2)).collect::<Vec<_>>()).sqrt()
+        mean(
+            &self
+                .returns
+                .iter()
+                .map(|r| (r - m).powi(2))
+                .collect::<Vec<_>>(),
+        )
+        .sqrt()
     }
     pub fn cost_mean(&self) -> f64 {
         mean(&self.costs)
@@ -47,7 +54,10 @@ pub fn evaluate(env: &mut dyn Env, policy: &mut Policy, episodes: usize, seed: u
     let mut no_rng = Rng::new(0);
     let mut result = EvalResult::default();
     for k in 0..episodes {
-        env.reset(Some(Rng::derive(seed ^ EVAL_STREAM, k as u64).next_u64()), &mut obs);
+        env.reset(
+            Some(Rng::derive(seed ^ EVAL_STREAM, k as u64).next_u64()),
+            &mut obs,
+        );
         let (mut ret, mut cost, mut len) = (0.0, 0.0, 0);
         loop {
             policy.act(&obs, false, &mut no_rng, &mut unit);

@@ -87,7 +87,15 @@ impl ReplayBuffer {
         self.capacity
     }
 
-    pub fn push(&mut self, obs: &[f32], action: &[f32], reward: f32, cost: f32, next_obs: &[f32], terminated: bool) {
+    pub fn push(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        cost: f32,
+        next_obs: &[f32],
+        terminated: bool,
+    ) {
         let (od, ad) = (self.obs_dim, self.act_dim);
         if self.reward.len() < self.capacity {
             self.obs.extend_from_slice(obs);

@@ -20,7 +20,9 @@ use saferl_core::config::{Algo, Config};
 use saferl_core::keys::{Keys, Role};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
-use saferl_core::wire::{self, Control, EnvSpec, EpisodeSummary, Metrics, TransitionBatch, Weights};
+use saferl_core::wire::{
+    self, Control, EnvSpec, EpisodeSummary, Metrics, TransitionBatch, Weights,
+};
 use zenoh::{Session, Wait};
 
 use crate::agent::{make_agent, Agent, UpdateStats};
@@ -69,22 +71,33 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let mut batch = Batch::new();
 
     let rejects = Rejects::new();
-    let exp: Inbox<TransitionBatch> =
-        Inbox::new(session, keys.exps(), 64, rejects.clone(), move |key, b: &TransitionBatch| {
+    let exp: Inbox<TransitionBatch> = Inbox::new(
+        session,
+        keys.exps(),
+        64,
+        rejects.clone(),
+        move |key, b: &TransitionBatch| {
             Keys::check_actor(key, b.actor)?;
             b.check_dims(od, ad)
-        })?;
-    let episodes: Inbox<EpisodeSummary> =
-        Inbox::new(session, keys.episodes(), 4096, rejects.clone(), |key, e: &EpisodeSummary| {
-            Keys::check_actor(key, e.actor)
-        })?;
+        },
+    )?;
+    let episodes: Inbox<EpisodeSummary> = Inbox::new(
+        session,
+        keys.episodes(),
+        4096,
+        rejects.clone(),
+        |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
+    )?;
     let weights_out: Outbox<Weights> = Outbox::new(session, keys.weights("actor"))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
     // Late joiners ask for the latest weights instead of waiting for the next publication.
-    let published = Arc::new(Mutex::new(Published { version: 0, bytes: None }));
+    let published = Arc::new(Mutex::new(Published {
+        version: 0,
+        bytes: None,
+    }));
     let p = published.clone();
     let _weights_queryable = session
         .declare_queryable(keys.weights("actor"))
@@ -127,7 +140,11 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let mut last_stats = UpdateStats::default();
     let mut recent_returns: Vec<f64> = Vec::new();
     let mut last_metrics = Instant::now();
-    let mut next_eval = if cfg.eval.every_steps > 0 { cfg.eval.every_steps } else { u64::MAX };
+    let mut next_eval = if cfg.eval.every_steps > 0 {
+        cfg.eval.every_steps
+    } else {
+        u64::MAX
+    };
     let flops = agent.flops_per_update(cfg.agent.batch_size);
     let budget = cfg.run.env_steps;
     let mut last_data = Instant::now();
@@ -172,12 +189,25 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             buffer.sample(cfg.agent.batch_size, &mut rng, &mut batch);
             last_stats = agent.update(&batch, &mut rng);
             updates += 1;
-            if updates % cfg.agent.publish_every == 0 {
+            if updates.is_multiple_of(cfg.agent.publish_every) {
                 version = publish(agent.as_ref(), now_consumed, updates)?;
             }
-            if cfg.checkpoint.every_updates > 0 && updates % cfg.checkpoint.every_updates == 0 {
-                let dir = opts.run_dir.join("checkpoints").join(format!("update-{updates}"));
-                save_checkpoint(agent.as_ref(), cfg, &spec, &dir, now_consumed, updates, version)?;
+            if cfg.checkpoint.every_updates > 0
+                && updates.is_multiple_of(cfg.checkpoint.every_updates)
+            {
+                let dir = opts
+                    .run_dir
+                    .join("checkpoints")
+                    .join(format!("update-{updates}"));
+                save_checkpoint(
+                    agent.as_ref(),
+                    cfg,
+                    &spec,
+                    &dir,
+                    now_consumed,
+                    updates,
+                    version,
+                )?;
             }
             if opts.stop.load(Ordering::Relaxed) {
                 break;
@@ -195,15 +225,38 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         if now_consumed >= next_eval {
             next_eval += cfg.eval.every_steps;
             let mut policy = current_policy(agent.as_ref(), version)?;
-            let r = evaluate(eval_env.as_mut(), &mut policy, cfg.eval.episodes, cfg.run.seed);
-            let mut m = metrics(now_consumed, updates, start, &last_stats, &recent_returns, &rejects, update_time, flops);
+            let r = evaluate(
+                eval_env.as_mut(),
+                &mut policy,
+                cfg.eval.episodes,
+                cfg.run.seed,
+            );
+            let mut m = metrics(
+                now_consumed,
+                updates,
+                start,
+                &last_stats,
+                &recent_returns,
+                &rejects,
+                update_time,
+                flops,
+            );
             m.push("eval_return_mean", r.return_mean());
             m.push("eval_return_std", r.return_std());
             m.push("eval_cost_mean", r.cost_mean());
             metrics_out.send(&m)?;
         } else if last_metrics.elapsed() > Duration::from_secs(1) {
             last_metrics = Instant::now();
-            let m = metrics(now_consumed, updates, start, &last_stats, &recent_returns, &rejects, update_time, flops);
+            let m = metrics(
+                now_consumed,
+                updates,
+                start,
+                &last_stats,
+                &recent_returns,
+                &rejects,
+                update_time,
+                flops,
+            );
             metrics_out.send(&m)?;
         }
         if now_consumed >= budget && updates >= due {
@@ -213,14 +266,36 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
 
     // Finish: final weights, checkpoint, deterministic evaluation, stop.
     let consumed_total = total(&consumed);
-    if published.lock().unwrap().version == 0 || updates % cfg.agent.publish_every != 0 {
+    if published.lock().unwrap().version == 0 || !updates.is_multiple_of(cfg.agent.publish_every) {
         version = publish(agent.as_ref(), consumed_total, updates)?;
     }
     let ck_dir = opts.run_dir.join("checkpoints").join("final");
-    save_checkpoint(agent.as_ref(), cfg, &spec, &ck_dir, consumed_total, updates, version)?;
+    save_checkpoint(
+        agent.as_ref(),
+        cfg,
+        &spec,
+        &ck_dir,
+        consumed_total,
+        updates,
+        version,
+    )?;
     let mut policy = current_policy(agent.as_ref(), version)?;
-    let eval = evaluate(eval_env.as_mut(), &mut policy, cfg.eval.episodes, cfg.run.seed);
-    let mut m = metrics(consumed_total, updates, start, &last_stats, &recent_returns, &rejects, update_time, flops);
+    let eval = evaluate(
+        eval_env.as_mut(),
+        &mut policy,
+        cfg.eval.episodes,
+        cfg.run.seed,
+    );
+    let mut m = metrics(
+        consumed_total,
+        updates,
+        start,
+        &last_stats,
+        &recent_returns,
+        &rejects,
+        update_time,
+        flops,
+    );
     m.push("eval_return_mean", eval.return_mean());
     m.push("eval_return_std", eval.return_std());
     m.push("eval_cost_mean", eval.cost_mean());
@@ -270,7 +345,10 @@ fn metrics(
         wall_s,
         values: Vec::new(),
     };
-    m.push("updates_per_s", updates as f64 / update_time.as_secs_f64().max(1e-9));
+    m.push(
+        "updates_per_s",
+        updates as f64 / update_time.as_secs_f64().max(1e-9),
+    );
     m.push("critic_loss", s.critic_loss as f64);
     m.push("q_mean", s.q_mean as f64);
     if let Some(a) = s.actor_loss {
@@ -283,11 +361,17 @@ fn metrics(
         m.push("entropy", e as f64);
     }
     if !recent.is_empty() {
-        m.push("recent_return", recent.iter().sum::<f64>() / recent.len() as f64);
+        m.push(
+            "recent_return",
+            recent.iter().sum::<f64>() / recent.len() as f64,
+        );
     }
     m.push("rejected", rejects.total() as f64);
     if !update_time.is_zero() {
-        m.push("update_gflops", flops * updates as f64 / update_time.as_secs_f64() / 1e9);
+        m.push(
+            "update_gflops",
+            flops * updates as f64 / update_time.as_secs_f64() / 1e9,
+        );
     }
     m
 }
@@ -303,8 +387,11 @@ pub fn save_checkpoint(
     version: u64,
 ) -> Result<PathBuf> {
     let (_, head) = agent.policy();
-    let nets: BTreeMap<String, saferl_core::nn::Mlp> =
-        agent.nets().into_iter().map(|(n, m)| (n, m.clone())).collect();
+    let nets: BTreeMap<String, saferl_core::nn::Mlp> = agent
+        .nets()
+        .into_iter()
+        .map(|(n, m)| (n, m.clone()))
+        .collect();
     let ck = Checkpoint {
         meta: CheckpointMeta {
             saferl_version: env!("CARGO_PKG_VERSION").into(),
@@ -313,7 +400,10 @@ pub fn save_checkpoint(
                 Algo::Td3 => "td3".into(),
             },
             env: env.clone(),
-            nets: nets.iter().map(|(n, m)| (n.clone(), m.spec().clone())).collect(),
+            nets: nets
+                .iter()
+                .map(|(n, m)| (n.clone(), m.spec().clone()))
+                .collect(),
             policy_net: "actor".into(),
             policy_head: head,
             normaliser: None,

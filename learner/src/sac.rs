@@ -25,13 +25,22 @@ const SQUASH_EPS: f64 = 1e-6;
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// a = tanh(mean + exp(clamp(raw_log_std)) * eps); returns log pi(a).
-pub fn squash_forward<T: Float>(mean: &[T], raw_log_std: &[T], eps: &[T], ls_min: T, ls_max: T, a: &mut [T]) -> T {
+pub fn squash_forward<T: Float>(
+    mean: &[T],
+    raw_log_std: &[T],
+    eps: &[T],
+    ls_min: T,
+    ls_max: T,
+    a: &mut [T],
+) -> T {
     let mut logp = T::ZERO;
     for i in 0..mean.len() {
         let ls = raw_log_std[i].max(ls_min).min(ls_max);
         let u = mean[i] + ls.exp() * eps[i];
         a[i] = u.tanh();
-        logp += T::from_f64(-0.5) * eps[i] * eps[i] - ls - T::from_f64(HALF_LOG_2PI)
+        logp += T::from_f64(-0.5) * eps[i] * eps[i]
+            - ls
+            - T::from_f64(HALF_LOG_2PI)
             - (T::ONE - a[i] * a[i] + T::from_f64(SQUASH_EPS)).ln();
     }
     logp
@@ -96,12 +105,28 @@ pub struct Sac {
 }
 
 impl Sac {
-    pub fn new(obs_dim: usize, act_dim: usize, agent: &AgentConfig, sac: &SacConfig, rng: &mut Rng) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        sac: &SacConfig,
+        rng: &mut Rng,
+    ) -> Self {
         let mut sizes = vec![obs_dim];
         sizes.extend_from_slice(&agent.hidden);
         sizes.push(2 * act_dim);
-        let actor = Mlp::new(MlpSpec::new(sizes, agent.activation, Activation::Identity), rng);
-        let critic = TwinCritic::new(obs_dim, act_dim, &agent.hidden, agent.activation, agent.critic_lr, rng);
+        let actor = Mlp::new(
+            MlpSpec::new(sizes, agent.activation, Activation::Identity),
+            rng,
+        );
+        let critic = TwinCritic::new(
+            obs_dim,
+            act_dim,
+            &agent.hidden,
+            agent.activation,
+            agent.critic_lr,
+            rng,
+        );
         let n = actor.num_params();
         Sac {
             actor_adam: Adam::new(n, AdamConfig::lr(agent.actor_lr)),
@@ -111,7 +136,9 @@ impl Sac {
             actor,
             critic,
             log_alpha: sac.init_alpha.ln() as f32,
-            alpha_adam: sac.autotune.then(|| Adam::new(1, AdamConfig::lr(sac.alpha_lr))),
+            alpha_adam: sac
+                .autotune
+                .then(|| Adam::new(1, AdamConfig::lr(sac.alpha_lr))),
             target_entropy: sac.target_entropy.unwrap_or(-(act_dim as f64)) as f32,
             gamma: agent.gamma as f32,
             tau: agent.tau as f32,
@@ -140,9 +167,19 @@ impl Sac {
     fn sample(&mut self, next: bool, rng: &mut Rng) {
         let ad = self.act_dim;
         let (tape, a, logp, eps) = if next {
-            (&mut self.next_tape, &mut self.next_a, &mut self.next_logp, &mut self.next_eps)
+            (
+                &mut self.next_tape,
+                &mut self.next_a,
+                &mut self.next_logp,
+                &mut self.next_eps,
+            )
         } else {
-            (&mut self.actor_tape, &mut self.a_pi, &mut self.logp_pi, &mut self.eps)
+            (
+                &mut self.actor_tape,
+                &mut self.a_pi,
+                &mut self.logp_pi,
+                &mut self.eps,
+            )
         };
         let n = tape.batch();
         let out = self.actor.forward_tape(tape).as_slice();
@@ -189,15 +226,19 @@ impl Agent for Sac {
             .as_mut_slice()
             .copy_from_slice(batch.next_obs.as_slice());
         self.sample(true, rng);
-        self.critic.target_min(&batch.next_obs, &self.next_a, &mut self.q_next);
+        self.critic
+            .target_min(&batch.next_obs, &self.next_a, &mut self.q_next);
         self.y.clear();
         for b in 0..n {
             let soft = self.q_next[b] - alpha * self.next_logp[b];
-            self.y.push(batch.reward[b] + self.gamma * (1.0 - batch.terminated[b]) * soft);
+            self.y
+                .push(batch.reward[b] + self.gamma * (1.0 - batch.terminated[b]) * soft);
         }
         let (critic_loss, q_mean) = self.critic.update(&batch.obs, &batch.action, &self.y, 0.5);
         // 4. Actor, through the updated critics.
-        let q_pi = self.critic.action_gradient(&batch.obs, &self.a_pi, true, &mut self.dq_da);
+        let q_pi = self
+            .critic
+            .action_gradient(&batch.obs, &self.a_pi, true, &mut self.dq_da);
         reshape(&mut self.d_out, 2 * ad, n);
         let out = self.actor_tape.output().as_slice();
         let inv_n = 1.0 / n as f32;
@@ -221,8 +262,14 @@ impl Agent for Sac {
                 d_ls,
             );
         }
-        self.actor.backward(&mut self.actor_tape, &self.d_out, Some(&mut self.actor_grad), None);
-        self.actor_adam.step(self.actor.params_mut(), &self.actor_grad);
+        self.actor.backward(
+            &mut self.actor_tape,
+            &self.d_out,
+            Some(&mut self.actor_grad),
+            None,
+        );
+        self.actor_adam
+            .step(self.actor.params_mut(), &self.actor_grad);
         // 5. Targets.
         self.critic.update_targets(self.tau);
         UpdateStats {
@@ -308,13 +355,21 @@ mod tests {
                 let mut down = mean.clone();
                 down[i] -= h;
                 let fd = (loss(&up, &ls) - loss(&down, &ls)) / (2.0 * h);
-                assert!((fd - dm[i]).abs() < 1e-5 * (1.0 + fd.abs()), "mean {i}: {fd} vs {}", dm[i]);
+                assert!(
+                    (fd - dm[i]).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "mean {i}: {fd} vs {}",
+                    dm[i]
+                );
                 let mut up = ls.clone();
                 up[i] += h;
                 let mut down = ls.clone();
                 down[i] -= h;
                 let fd = (loss(&mean, &up) - loss(&mean, &down)) / (2.0 * h);
-                assert!((fd - dl[i]).abs() < 1e-5 * (1.0 + fd.abs()), "log_std {i}: {fd} vs {}", dl[i]);
+                assert!(
+                    (fd - dl[i]).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "log_std {i}: {fd} vs {}",
+                    dl[i]
+                );
             }
         }
     }

@@ -37,12 +37,25 @@ pub struct Td3 {
 }
 
 impl Td3 {
-    pub fn new(obs_dim: usize, act_dim: usize, agent: &AgentConfig, cfg: &Td3Config, rng: &mut Rng) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        cfg: &Td3Config,
+        rng: &mut Rng,
+    ) -> Self {
         let mut sizes = vec![obs_dim];
         sizes.extend_from_slice(&agent.hidden);
         sizes.push(act_dim);
         let actor = Mlp::new(MlpSpec::new(sizes, agent.activation, Activation::Tanh), rng);
-        let critic = TwinCritic::new(obs_dim, act_dim, &agent.hidden, agent.activation, agent.critic_lr, rng);
+        let critic = TwinCritic::new(
+            obs_dim,
+            act_dim,
+            &agent.hidden,
+            agent.activation,
+            agent.critic_lr,
+            rng,
+        );
         let n = actor.num_params();
         Td3 {
             actor_target: actor.clone(),
@@ -74,7 +87,10 @@ impl Agent for Td3 {
             .input_mut(self.actor.spec(), n)
             .as_mut_slice()
             .copy_from_slice(batch.next_obs.as_slice());
-        let a_next = self.actor_target.forward_tape(&mut self.target_tape).as_slice();
+        let a_next = self
+            .actor_target
+            .forward_tape(&mut self.target_tape)
+            .as_slice();
         reshape(&mut self.next_a, ad, n);
         let clip = self.cfg.noise_clip;
         for (o, &a) in self.next_a.as_mut_slice().iter_mut().zip(a_next) {
@@ -82,16 +98,18 @@ impl Agent for Td3 {
             *o = (a + noise).clamp(-1.0, 1.0);
         }
         // 2. Critics.
-        self.critic.target_min(&batch.next_obs, &self.next_a, &mut self.q_next);
+        self.critic
+            .target_min(&batch.next_obs, &self.next_a, &mut self.q_next);
         self.y.clear();
         for b in 0..n {
-            self.y.push(batch.reward[b] + self.gamma * (1.0 - batch.terminated[b]) * self.q_next[b]);
+            self.y
+                .push(batch.reward[b] + self.gamma * (1.0 - batch.terminated[b]) * self.q_next[b]);
         }
         let (critic_loss, q_mean) = self.critic.update(&batch.obs, &batch.action, &self.y, 1.0);
         self.updates += 1;
         // 3. Delayed actor and targets.
         let mut actor_loss = None;
-        if self.updates % self.cfg.policy_delay == 0 {
+        if self.updates.is_multiple_of(self.cfg.policy_delay) {
             self.actor_tape
                 .input_mut(self.actor.spec(), n)
                 .as_mut_slice()
@@ -99,14 +117,26 @@ impl Agent for Td3 {
             let a = self.actor.forward_tape(&mut self.actor_tape);
             reshape(&mut self.a_pi, ad, n);
             self.a_pi.as_mut_slice().copy_from_slice(a.as_slice());
-            let q1 = self.critic.action_gradient(&batch.obs, &self.a_pi, false, &mut self.dq_da);
+            let q1 = self
+                .critic
+                .action_gradient(&batch.obs, &self.a_pi, false, &mut self.dq_da);
             let inv_n = 1.0 / n as f32;
             for v in self.dq_da.as_mut_slice() {
                 *v *= -inv_n;
             }
-            self.actor.backward(&mut self.actor_tape, &self.dq_da, Some(&mut self.actor_grad), None);
-            self.actor_adam.step(self.actor.params_mut(), &self.actor_grad);
-            polyak(self.actor_target.params_mut(), self.actor.params(), self.tau);
+            self.actor.backward(
+                &mut self.actor_tape,
+                &self.dq_da,
+                Some(&mut self.actor_grad),
+                None,
+            );
+            self.actor_adam
+                .step(self.actor.params_mut(), &self.actor_grad);
+            polyak(
+                self.actor_target.params_mut(),
+                self.actor.params(),
+                self.tau,
+            );
             self.critic.update_targets(self.tau);
             actor_loss = Some(-q1);
         }

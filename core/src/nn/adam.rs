@@ -168,7 +168,10 @@ mod tests {
         let mut x = vec![1.0f32, 1.0];
         let mut adam = Adam::new(2, AdamConfig::lr(0.1));
         adam.step(&mut x, &[5.0, -0.01]);
-        assert!((x[0] - 0.9).abs() < 1e-6 && (x[1] - 1.1).abs() < 1e-5, "{x:?}");
+        assert!(
+            (x[0] - 0.9).abs() < 1e-6 && (x[1] - 1.1).abs() < 1e-5,
+            "{x:?}"
+        );
     }
 
     /// With L2 decay and zero gradient, the optimum of wd/2 |x|^2 is 0.

@@ -251,7 +251,16 @@ fn dot<T: Float>(x: &[T], y: &[T]) -> T {
 /// GEMM for a thin output (or k = 1) by dot products
 /// or axpys along whichever operand is contiguous.
 #[allow(clippy::too_many_arguments)]
-fn small_gemm<T: Float>(alpha: T, a: &[T], sa: Strided, b: &[T], sb: Strided, beta: T, c: &mut [T], sc: Strided) {
+fn small_gemm<T: Float>(
+    alpha: T,
+    a: &[T],
+    sa: Strided,
+    b: &[T],
+    sb: Strided,
+    beta: T,
+    c: &mut [T],
+    sc: Strided,
+) {
     let (m, k, n) = (sa.rows, sa.cols, sb.cols);
     let scale = |c: &mut T| {
         *c = if beta == T::ZERO { T::ZERO } else { beta * *c };
@@ -316,10 +325,20 @@ mod tests {
     fn thin_and_strided_products_match_naive() {
         let mut seed = 1u64;
         let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 33) as f64 / (1u64 << 31) as f64) - 0.5
         };
-        for &(m, k, n) in &[(1, 7, 9), (9, 1, 7), (7, 9, 1), (3, 40, 17), (33, 2, 5), (6, 6, 6), (2, 2, 2)] {
+        for &(m, k, n) in &[
+            (1, 7, 9),
+            (9, 1, 7),
+            (7, 9, 1),
+            (3, 40, 17),
+            (33, 2, 5),
+            (6, 6, 6),
+            (2, 2, 2),
+        ] {
             let a: Vec<f64> = (0..m * k).map(|_| next()).collect();
             let b: Vec<f64> = (0..k * n).map(|_| next()).collect();
             let c0: Vec<f64> = (0..m * n).map(|_| next()).collect();
@@ -332,8 +351,16 @@ mod tests {
                         for i in 0..m {
                             for j in 0..n {
                                 let want: f64 = 2.0 * c0[i * sc.rs + j * sc.cs]
-                                    + 0.5 * (0..k).map(|p| a[i * sa.rs + p * sa.cs] * b[p * sb.rs + j * sb.cs]).sum::<f64>();
-                                assert!((c[i * sc.rs + j * sc.cs] - want).abs() < 1e-12, "{m}x{k}x{n}");
+                                    + 0.5
+                                        * (0..k)
+                                            .map(|p| {
+                                                a[i * sa.rs + p * sa.cs] * b[p * sb.rs + j * sb.cs]
+                                            })
+                                            .sum::<f64>();
+                                assert!(
+                                    (c[i * sc.rs + j * sc.cs] - want).abs() < 1e-12,
+                                    "{m}x{k}x{n}"
+                                );
                             }
                         }
                     }
@@ -359,7 +386,16 @@ mod tests {
         }
         // (A B)^T = B^T A^T, written column-major.
         let mut ct = vec![0.0; m * n];
-        gemm(1.0, &b, sb.t(), &a, sa.t(), 0.0, &mut ct, Strided::col_major(n, m));
+        gemm(
+            1.0,
+            &b,
+            sb.t(),
+            &a,
+            sa.t(),
+            0.0,
+            &mut ct,
+            Strided::col_major(n, m),
+        );
         for i in 0..m {
             for j in 0..n {
                 assert!((ct[i * n + j] - c[i * n + j]).abs() < 1e-12);

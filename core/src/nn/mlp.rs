@@ -240,10 +240,7 @@ impl<T: Float> Mlp<T> {
     /// Layer `l`'s weight `[out, in]` row-major and bias, as slices.
     pub fn layer(&self, l: usize) -> (&[T], &[T]) {
         let s = &self.slots[l];
-        (
-            &self.params[s.w..s.b],
-            &self.params[s.b..s.b + s.output],
-        )
+        (&self.params[s.w..s.b], &self.params[s.b..s.b + s.output])
     }
 
     /// Forward pass of `x` (input, batch); returns the output (output, batch).
@@ -284,7 +281,10 @@ impl<T: Float> Mlp<T> {
                     let z = &mut tape.zs[l];
                     reshape(z, s.output, batch);
                     let z = z.as_mut_slice();
-                    for (yc, zc) in y.chunks_exact_mut(s.output).zip(z.chunks_exact_mut(s.output)) {
+                    for (yc, zc) in y
+                        .chunks_exact_mut(s.output)
+                        .zip(z.chunks_exact_mut(s.output))
+                    {
                         for ((yv, zv), &bv) in yc.iter_mut().zip(zc.iter_mut()).zip(bias) {
                             *zv = *yv + bv;
                             *yv = *zv * sigmoid(*zv);
@@ -301,13 +301,25 @@ impl<T: Float> Mlp<T> {
     /// `dy` is dLoss/dOutput (output, batch). Parameter gradients are written
     /// into `grad` (flat, same layout as the parameters) when given; the input
     /// gradient into `dx` when given. Skipping either skips its GEMMs.
-    pub fn backward(&self, tape: &mut Tape<T>, dy: &DMatrix<T>, grad: Option<&mut [T]>, dx: Option<&mut DMatrix<T>>) {
+    pub fn backward(
+        &self,
+        tape: &mut Tape<T>,
+        dy: &DMatrix<T>,
+        grad: Option<&mut [T]>,
+        dx: Option<&mut DMatrix<T>>,
+    ) {
         self.backward_impl(tape, dy, grad, dx, false);
     }
 
     /// Like [`backward`](Self::backward), but *adds* the parameter gradients
     /// into `grad` (for losses summed over several passes).
-    pub fn backward_acc(&self, tape: &mut Tape<T>, dy: &DMatrix<T>, grad: Option<&mut [T]>, dx: Option<&mut DMatrix<T>>) {
+    pub fn backward_acc(
+        &self,
+        tape: &mut Tape<T>,
+        dy: &DMatrix<T>,
+        grad: Option<&mut [T]>,
+        dx: Option<&mut DMatrix<T>>,
+    ) {
         self.backward_impl(tape, dy, grad, dx, true);
     }
 
@@ -598,7 +610,10 @@ mod tests {
             };
             let fd = (eval(1.0) - eval(-1.0)) / (2.0 * h);
             for (a, b) in fd.iter().zip(jv.iter()) {
-                assert!((a - b).abs() < 1e-6 * (1.0 + a.abs()), "{spec:?}: {a} vs {b}");
+                assert!(
+                    (a - b).abs() < 1e-6 * (1.0 + a.abs()),
+                    "{spec:?}: {a} vs {b}"
+                );
             }
             // Parameter-only tangent.
             let mut jp = DMatrix::zeros(0, 0);
@@ -659,7 +674,10 @@ mod tests {
             net.forward(&mut tape, &x);
         }
         let again: Vec<*const f32> = tape.xs.iter().map(|m| m.as_slice().as_ptr()).collect();
-        assert_eq!(ptrs, again, "a forward at the same batch size must not reallocate");
+        assert_eq!(
+            ptrs, again,
+            "a forward at the same batch size must not reallocate"
+        );
     }
 
     #[test]
