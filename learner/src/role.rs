@@ -222,7 +222,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             consumed_steps: b.env_steps,
             weights_version: version,
         })?;
-        if now_consumed >= next_eval {
+        if now_consumed >= next_eval && now_consumed < budget {
             next_eval += cfg.eval.every_steps;
             let mut policy = current_policy(agent.as_ref(), version)?;
             let r = evaluate(
