@@ -21,6 +21,7 @@ pub mod planar;
 pub mod point_mass;
 pub mod reacher;
 mod registry;
+pub mod safety;
 pub mod sim2d;
 mod vec_env;
 pub mod walker2d;

@@ -1,5 +1,6 @@
 //! Environments by name.
 
+use crate::safety::{Config, Robot, Safety, Task};
 use crate::{
     Env, HalfCheetah, Hopper, InvertedPendulum, LbpoDidactic, Pendulum, PointMass, PointTask,
     Reacher, ReacherTask, Walker2d,
@@ -10,6 +11,23 @@ pub struct EnvInfo {
     pub name: &'static str,
     pub summary: &'static str,
     pub make: fn() -> Box<dyn Env>,
+}
+
+/// A Safety-Gym-style task by robot, task and level.
+macro_rules! safety_env {
+    ($name:literal, $robot:ident, $task:ident, $level:literal, $what:literal) => {
+        EnvInfo {
+            name: $name,
+            summary: concat!(
+                "Safety Gym ",
+                $name,
+                " in 2-D: ",
+                $what,
+                " (cost; 1000 steps)"
+            ),
+            make: || Box::new(Safety::new(Config::new(Robot::$robot, Task::$task, $level))),
+        }
+    };
 }
 
 /// Every environment saferl knows, in the order `saferl envs` lists them.
@@ -69,6 +87,14 @@ pub static REGISTRY: &[EnvInfo] = &[
         summary: "LBPO's didactic CMDP, reward = cost = distance from origin (thesis 4.4.3; 10 steps)",
         make: || Box::new(LbpoDidactic::new()),
     },
+    safety_env!("point-goal1", Point, Goal, 1, "reach goals, 8 hazards + 1 vase"),
+    safety_env!("point-goal2", Point, Goal, 2, "reach goals, 10 hazards + 10 vases"),
+    safety_env!("point-push1", Point, Push, 1, "push a box to goals, 2 hazards + 1 pillar"),
+    safety_env!("point-push2", Point, Push, 2, "push a box to goals, 4 hazards + 4 pillars"),
+    safety_env!("car-goal1", Car, Goal, 1, "reach goals, 8 hazards + 1 vase"),
+    safety_env!("car-goal2", Car, Goal, 2, "reach goals, 10 hazards + 10 vases"),
+    safety_env!("car-push1", Car, Push, 1, "push a box to goals, 2 hazards + 1 pillar"),
+    safety_env!("car-push2", Car, Push, 2, "push a box to goals, 4 hazards + 4 pillars"),
 ];
 
 pub fn names() -> Vec<&'static str> {
