@@ -10,6 +10,7 @@
 //! - Truncation at `spec().horizon` is part of the environment, as Gymnasium's
 //!   `TimeLimit` wrapper would add it.
 
+pub mod ant;
 pub mod bench;
 pub mod half_cheetah;
 pub mod hopper;
@@ -26,6 +27,7 @@ pub mod sim2d;
 mod vec_env;
 pub mod walker2d;
 
+pub use ant::Ant;
 pub use half_cheetah::HalfCheetah;
 pub use hopper::Hopper;
 pub use inverted_pendulum::{CartPoleParams, InvertedPendulum};

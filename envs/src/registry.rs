@@ -2,7 +2,7 @@
 
 use crate::safety::{Config, Robot, Safety, Task};
 use crate::{
-    Env, HalfCheetah, Hopper, InvertedPendulum, LbpoDidactic, Pendulum, PointMass, PointTask,
+    Ant, Env, HalfCheetah, Hopper, InvertedPendulum, LbpoDidactic, Pendulum, PointMass, PointTask,
     Reacher, ReacherTask, Walker2d,
 };
 
@@ -56,6 +56,16 @@ pub static REGISTRY: &[EnvInfo] = &[
         name: "walker2d",
         summary: "MuJoCo Walker2d-v5 on a rapier2d multibody (walk forward, healthy termination; 1000 steps)",
         make: || Box::new(Walker2d::new()),
+    },
+    EnvInfo {
+        name: "ant",
+        summary: "MuJoCo Ant-v5 on a rapier3d multibody (27-d observation; run forward; 1000 steps)",
+        make: || Box::new(Ant::new(false)),
+    },
+    EnvInfo {
+        name: "ant-disabled",
+        summary: "Ant with the back legs shrunk and geared 1 (thesis 3.6.3 transfer; 1000 steps)",
+        make: || Box::new(Ant::new(true)),
     },
     EnvInfo {
         name: "reacher",
