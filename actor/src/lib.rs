@@ -14,16 +14,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_core::bus::{
-    any, declare_alive, decode_counted, wait_for_liveliness, Latest, Outbox, Rejects,
-};
+use saferl_core::bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
 use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
 use saferl_core::wire::{ActorSpec, Control, EpisodeSummary, Metrics, TransitionBatch, Weights};
 use saferl_envs::VecEnv;
-use zenoh::{Session, Wait};
+use zenoh::Session;
 
 /// Actor i's random stream is derived from (seed, ACTOR_STREAM + i).
 pub const ACTOR_STREAM: u64 = 0xAC70;
@@ -117,34 +115,16 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             );
         }
     }
-    Outbox::<ActorSpec>::new(session, keys.spec(id))?.send(&ActorSpec {
+    let spec_board: Board<ActorSpec> = Board::new(session, keys.spec(id))?;
+    spec_board.publish(&ActorSpec {
         actor: id,
         num_envs: n as u32,
         seed,
         env: spec.clone(),
     })?;
 
-    // A late joiner asks for the current weights rather than waiting for the next ones.
+    // Latest::new already asked for the current weights (late joiners get them at once).
     let mut policy: Option<Policy> = None;
-    if let Ok(replies) = session
-        .get(keys.weights("actor"))
-        .timeout(Duration::from_secs(1))
-        .wait()
-    {
-        while let Ok(reply) = replies.recv_timeout(Duration::from_millis(1100)) {
-            let Some(reply) = reply else { break };
-            if let Ok(sample) = reply.result() {
-                let bytes = sample.payload().to_bytes();
-                if let Some(w) =
-                    decode_counted::<Weights>(sample.key_expr().as_str(), &bytes, &rejects, &any)
-                {
-                    if policy.as_ref().is_none_or(|p| w.version > p.version) {
-                        policy = Some(Policy::from_weights(&w)?);
-                    }
-                }
-            }
-        }
-    }
 
     let budget = share(cfg.run.env_steps, cfg.run.actors, id);
     let warmup = share(cfg.agent.warmup_steps, cfg.run.actors, id);

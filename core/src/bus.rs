@@ -183,8 +183,13 @@ impl<M: Message> Outbox<M> {
     }
 
     pub fn send(&self, msg: &M) -> Result<()> {
+        self.send_bytes(wire::encode(msg))
+    }
+
+    /// Publish an already-encoded message of this type.
+    fn send_bytes(&self, bytes: Vec<u8>) -> Result<()> {
         self.publisher
-            .put(wire::encode(msg))
+            .put(bytes)
             .wait()
             .map_err(|e| anyhow!("publish on {}: {e}", self.publisher.key_expr()))
     }
@@ -247,7 +252,10 @@ pub struct Latest<M> {
 }
 
 impl<M: Message + Send + 'static> Latest<M> {
-    /// `newer(old, new)` decides whether `new` replaces `old` (e.g. a higher version).
+    /// Subscribe to `key_expr`, then ask for the current message (a late
+    /// joiner gets it from the publisher's [`Board`] instead of waiting for
+    /// the next publication). `newer(old, new)` decides whether `new`
+    /// replaces `old` (e.g. a higher version).
     pub fn new(
         session: &Session,
         key_expr: String,
@@ -256,13 +264,10 @@ impl<M: Message + Send + 'static> Latest<M> {
         newer: impl Fn(&M, &M) -> bool + Send + Sync + 'static,
     ) -> Result<Self> {
         let slot: Arc<(Mutex<Option<M>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
-        let s = slot.clone();
-        let sub = session
-            .declare_subscriber(key_expr.clone())
-            .callback(move |sample| {
-                let key = sample.key_expr().as_str();
-                let bytes = sample.payload().to_bytes();
-                if let Some(msg) = decode_counted::<M>(key, &bytes, &rejects, &check) {
+        let offer: Arc<dyn Fn(&str, &[u8]) + Send + Sync> = {
+            let s = slot.clone();
+            Arc::new(move |key: &str, bytes: &[u8]| {
+                if let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &check) {
                     let mut cur = s.0.lock().unwrap();
                     if cur.as_ref().is_none_or(|old| newer(old, &msg)) {
                         *cur = Some(msg);
@@ -270,8 +275,26 @@ impl<M: Message + Send + 'static> Latest<M> {
                     }
                 }
             })
+        };
+        let on_sample = offer.clone();
+        let sub = session
+            .declare_subscriber(key_expr.clone())
+            .callback(move |sample| {
+                on_sample(sample.key_expr().as_str(), &sample.payload().to_bytes());
+            })
             .wait()
             .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
+        let on_reply = offer;
+        session
+            .get(key_expr.clone())
+            .callback(move |reply| {
+                if let Ok(sample) = reply.result() {
+                    on_reply(sample.key_expr().as_str(), &sample.payload().to_bytes());
+                }
+            })
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(|e| anyhow!("query {key_expr}: {e}"))?;
         Ok(Latest { slot, _sub: sub })
     }
 
@@ -299,6 +322,45 @@ impl<M: Message + Send + 'static> Latest<M> {
     /// Wake any waiter (e.g. on shutdown) without a new message.
     pub fn notify(&self) {
         self.slot.1.notify_all();
+    }
+}
+
+/// A publisher of a message whose latest value matters (weights, specs):
+/// every publication also becomes the answer to queries on its key, so a
+/// role that joins late gets the current value at once (see [`Latest::new`]).
+pub struct Board<M> {
+    outbox: Outbox<M>,
+    latest: Arc<Mutex<Option<Vec<u8>>>>,
+    _queryable: zenoh::query::Queryable<()>,
+}
+
+impl<M: Message> Board<M> {
+    pub fn new(session: &Session, key: String) -> Result<Self> {
+        let latest: Arc<Mutex<Option<Vec<u8>>>> = Arc::new(Mutex::new(None));
+        let l = latest.clone();
+        let queryable = session
+            .declare_queryable(key.clone())
+            .callback(move |query| {
+                if let Some(bytes) = l.lock().unwrap().clone() {
+                    let key = query.key_expr().clone();
+                    if let Err(e) = query.reply(key, bytes).wait() {
+                        tracing::warn!("reply to a query on {}: {e}", query.key_expr());
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("declare queryable {key}: {e}"))?;
+        Ok(Board {
+            outbox: Outbox::new(session, key)?,
+            latest,
+            _queryable: queryable,
+        })
+    }
+
+    pub fn publish(&self, msg: &M) -> Result<()> {
+        let bytes = wire::encode(msg);
+        *self.latest.lock().unwrap() = Some(bytes.clone());
+        self.outbox.send_bytes(bytes)
     }
 }
 
@@ -333,4 +395,59 @@ pub fn declare_alive(session: &Session, key: String) -> Result<zenoh::liveliness
         .wait()
         .map_err(|e| anyhow!("liveliness token {key}: {e}"))
         .context("joining the run")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::Metrics;
+
+    fn metrics(step: u64) -> Metrics {
+        Metrics {
+            role: "test".into(),
+            id: 0,
+            env_steps: step,
+            updates: 0,
+            wall_s: 0.0,
+            values: vec![],
+        }
+    }
+
+    /// A late joiner gets the latest value from the board at once; later
+    /// publications replace it; hostile bytes on the key are counted, not kept.
+    #[test]
+    fn late_joiners_get_the_latest_value_and_bad_payloads_are_counted() {
+        let session = NetOptions::embedded().open().unwrap();
+        let board: Board<Metrics> = Board::new(&session, "saferl/t/weights/x".into()).unwrap();
+        board.publish(&metrics(1)).unwrap();
+        board.publish(&metrics(2)).unwrap();
+        let rejects = Rejects::new();
+        let latest: Latest<Metrics> = Latest::new(
+            &session,
+            "saferl/t/weights/x".into(),
+            rejects.clone(),
+            any,
+            |old: &Metrics, new: &Metrics| new.env_steps > old.env_steps,
+        )
+        .unwrap();
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m.is_some_and(|m| m.env_steps == 2)));
+        // Header says schema 1 and kind Transitions: a wrong kind for this key.
+        session.put("saferl/t/weights/x", vec![1u8, 2, 3]).wait().unwrap();
+        board.publish(&metrics(3)).unwrap();
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m.is_some_and(|m| m.env_steps == 3)));
+        assert_eq!(rejects.total(), 1);
+        assert_eq!(rejects.by_cause().get("kind"), Some(&1));
+    }
+
+    #[test]
+    fn bad_zenoh_options_are_named() {
+        let e = NetOptions {
+            mode: Some("hub".into()),
+            ..Default::default()
+        }
+        .zenoh_config()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("hub") && e.contains("peer, client, router"), "{e}");
+    }
 }

@@ -10,20 +10,18 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_core::bus::{declare_alive, Inbox, Outbox, Rejects};
+use saferl_core::bus::{declare_alive, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
 use saferl_core::config::{Algo, Config};
 use saferl_core::keys::{Keys, Role};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
-use saferl_core::wire::{
-    self, Control, EnvSpec, EpisodeSummary, Metrics, TransitionBatch, Weights,
-};
-use zenoh::{Session, Wait};
+use saferl_core::wire::{Control, EnvSpec, EpisodeSummary, Metrics, TransitionBatch, Weights};
+use zenoh::Session;
 
 use crate::agent::{make_agent, Agent, UpdateStats};
 use crate::eval::{evaluate, EvalResult};
@@ -52,11 +50,6 @@ pub struct LearnerReport {
     pub rejected: u64,
     /// Achieved GFLOP/s of the update work (GEMM FLOPs over update time).
     pub update_gflops: f64,
-}
-
-struct Published {
-    version: u64,
-    bytes: Option<Vec<u8>>,
 }
 
 pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
@@ -88,48 +81,29 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         rejects.clone(),
         |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
     )?;
-    let weights_out: Outbox<Weights> = Outbox::new(session, keys.weights("actor"))?;
+    let weights_out: Board<Weights> = Board::new(session, keys.weights("actor"))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
-    // Late joiners ask for the latest weights instead of waiting for the next publication.
-    let published = Arc::new(Mutex::new(Published {
-        version: 0,
-        bytes: None,
-    }));
-    let p = published.clone();
-    let _weights_queryable = session
-        .declare_queryable(keys.weights("actor"))
-        .callback(move |query| {
-            if let Some(bytes) = p.lock().unwrap().bytes.clone() {
-                let key = query.key_expr().clone();
-                if let Err(e) = query.reply(key, bytes).wait() {
-                    tracing::warn!("weights query reply failed: {e}");
-                }
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow!("declare weights queryable: {e}"))?;
     let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
 
-    let publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<u64> {
+    // Every publication round gives each published network the same, new version.
+    let mut published_version = 0u64;
+    let mut publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<u64> {
         let (net, head) = agent.policy();
-        let mut p = published.lock().unwrap();
-        let w = Weights {
+        published_version += 1;
+        weights_out.publish(&Weights {
             net: "actor".into(),
-            version: p.version + 1,
+            version: published_version,
             spec: net.spec().clone(),
             params: net.params().to_vec(),
             head: Some(head),
             normaliser: None,
             trained_steps: consumed,
             updates,
-        };
-        weights_out.send(&w)?;
-        p.version = w.version;
-        p.bytes = Some(wire::encode(&w));
-        Ok(w.version)
+        })?;
+        Ok(published_version)
     };
     let mut version = publish(agent.as_ref(), 0, 0)?;
 
@@ -266,7 +240,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
 
     // Finish: final weights, checkpoint, deterministic evaluation, stop.
     let consumed_total = total(&consumed);
-    if published.lock().unwrap().version == 0 || !updates.is_multiple_of(cfg.agent.publish_every) {
+    if !updates.is_multiple_of(cfg.agent.publish_every) {
         version = publish(agent.as_ref(), consumed_total, updates)?;
     }
     let ck_dir = opts.run_dir.join("checkpoints").join("final");
