@@ -430,11 +430,16 @@ mod tests {
             |old: &Metrics, new: &Metrics| new.env_steps > old.env_steps,
         )
         .unwrap();
-        assert!(latest.wait_until(Duration::from_secs(5), |m| m.is_some_and(|m| m.env_steps == 2)));
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m
+            .is_some_and(|m| m.env_steps == 2)));
         // Header says schema 1 and kind Transitions: a wrong kind for this key.
-        session.put("saferl/t/weights/x", vec![1u8, 2, 3]).wait().unwrap();
+        session
+            .put("saferl/t/weights/x", vec![1u8, 2, 3])
+            .wait()
+            .unwrap();
         board.publish(&metrics(3)).unwrap();
-        assert!(latest.wait_until(Duration::from_secs(5), |m| m.is_some_and(|m| m.env_steps == 3)));
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m
+            .is_some_and(|m| m.env_steps == 3)));
         assert_eq!(rejects.total(), 1);
         assert_eq!(rejects.by_cause().get("kind"), Some(&1));
     }
@@ -448,6 +453,9 @@ mod tests {
         .zenoh_config()
         .unwrap_err()
         .to_string();
-        assert!(e.contains("hub") && e.contains("peer, client, router"), "{e}");
+        assert!(
+            e.contains("hub") && e.contains("peer, client, router"),
+            "{e}"
+        );
     }
 }

@@ -110,25 +110,29 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let start = Instant::now();
     let mut consumed: BTreeMap<u32, u64> = BTreeMap::new();
     let mut updates: u64 = 0;
-    let mut update_time = Duration::ZERO;
-    let mut last_stats = UpdateStats::default();
-    let mut recent_returns: Vec<f64> = Vec::new();
+    let mut stats = Stats {
+        start,
+        last: UpdateStats::default(),
+        recent_returns: Default::default(),
+        rejects: rejects.clone(),
+        update_time: Duration::ZERO,
+        flops_per_update: agent.flops_per_update(cfg.agent.batch_size),
+    };
     let mut last_metrics = Instant::now();
     let mut next_eval = if cfg.eval.every_steps > 0 {
         cfg.eval.every_steps
     } else {
         u64::MAX
     };
-    let flops = agent.flops_per_update(cfg.agent.batch_size);
     let budget = cfg.run.env_steps;
     let mut last_data = Instant::now();
 
     let total = |c: &BTreeMap<u32, u64>| c.values().sum::<u64>();
     loop {
         while let Some(ep) = episodes.try_recv() {
-            recent_returns.push(ep.msg.ret);
-            if recent_returns.len() > 100 {
-                recent_returns.remove(0);
+            stats.recent_returns.push_back(ep.msg.ret);
+            if stats.recent_returns.len() > 100 {
+                stats.recent_returns.pop_front();
             }
         }
         if opts.stop.load(Ordering::Relaxed) {
@@ -161,7 +165,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         let t0 = Instant::now();
         while updates < due && !buffer.is_empty() {
             buffer.sample(cfg.agent.batch_size, &mut rng, &mut batch);
-            last_stats = agent.update(&batch, &mut rng);
+            stats.last = agent.update(&batch, &mut rng);
             updates += 1;
             if updates.is_multiple_of(cfg.agent.publish_every) {
                 version = publish(agent.as_ref(), now_consumed, updates)?;
@@ -187,7 +191,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
                 break;
             }
         }
-        update_time += t0.elapsed();
+        stats.update_time += t0.elapsed();
         let ack = acks.entry(b.actor).or_insert_with(|| {
             Outbox::new(session, keys.ack(b.actor)).expect("declare ack publisher")
         });
@@ -205,33 +209,10 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
                 cfg.eval.episodes,
                 cfg.run.seed,
             );
-            let mut m = metrics(
-                now_consumed,
-                updates,
-                start,
-                &last_stats,
-                &recent_returns,
-                &rejects,
-                update_time,
-                flops,
-            );
-            m.push("eval_return_mean", r.return_mean());
-            m.push("eval_return_std", r.return_std());
-            m.push("eval_cost_mean", r.cost_mean());
-            metrics_out.send(&m)?;
+            metrics_out.send(&stats.metrics(now_consumed, updates, Some(&r)))?;
         } else if last_metrics.elapsed() > Duration::from_secs(1) {
             last_metrics = Instant::now();
-            let m = metrics(
-                now_consumed,
-                updates,
-                start,
-                &last_stats,
-                &recent_returns,
-                &rejects,
-                update_time,
-                flops,
-            );
-            metrics_out.send(&m)?;
+            metrics_out.send(&stats.metrics(now_consumed, updates, None))?;
         }
         if now_consumed >= budget && updates >= due {
             break;
@@ -260,20 +241,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         cfg.eval.episodes,
         cfg.run.seed,
     );
-    let mut m = metrics(
-        consumed_total,
-        updates,
-        start,
-        &last_stats,
-        &recent_returns,
-        &rejects,
-        update_time,
-        flops,
-    );
-    m.push("eval_return_mean", eval.return_mean());
-    m.push("eval_return_std", eval.return_std());
-    m.push("eval_cost_mean", eval.cost_mean());
-    metrics_out.send(&m)?;
+    metrics_out.send(&stats.metrics(consumed_total, updates, Some(&eval)))?;
     stop_out.send(&Control::Stop {
         reason: "learner finished".into(),
     })?;
@@ -285,12 +253,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         weights_version: version,
         eval,
         checkpoint: ck_dir,
-        rejected: rejects.total(),
-        update_gflops: if update_time.is_zero() {
-            0.0
-        } else {
-            flops * updates as f64 / update_time.as_secs_f64() / 1e9
-        },
+        rejected: stats.rejects.total(),
+        update_gflops: stats.gflops(updates),
     })
 }
 
@@ -299,55 +263,63 @@ fn current_policy(agent: &dyn Agent, version: u64) -> Result<Policy> {
     Policy::new(net.clone(), head, None, version)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn metrics(
-    env_steps: u64,
-    updates: u64,
+/// What the learner reports about itself, gathered as it goes.
+struct Stats {
     start: Instant,
-    s: &UpdateStats,
-    recent: &[f64],
-    rejects: &Rejects,
+    last: UpdateStats,
+    recent_returns: std::collections::VecDeque<f64>,
+    rejects: Arc<Rejects>,
     update_time: Duration,
-    flops: f64,
-) -> Metrics {
-    let wall_s = start.elapsed().as_secs_f64();
-    let mut m = Metrics {
-        role: "learner".into(),
-        id: 0,
-        env_steps,
-        updates,
-        wall_s,
-        values: Vec::new(),
-    };
-    m.push(
-        "updates_per_s",
-        updates as f64 / update_time.as_secs_f64().max(1e-9),
-    );
-    m.push("critic_loss", s.critic_loss as f64);
-    m.push("q_mean", s.q_mean as f64);
-    if let Some(a) = s.actor_loss {
-        m.push("actor_loss", a as f64);
+    flops_per_update: f64,
+}
+
+impl Stats {
+    fn gflops(&self, updates: u64) -> f64 {
+        if self.update_time.is_zero() {
+            0.0
+        } else {
+            self.flops_per_update * updates as f64 / self.update_time.as_secs_f64() / 1e9
+        }
     }
-    if let Some(a) = s.alpha {
-        m.push("alpha", a as f64);
-    }
-    if let Some(e) = s.entropy {
-        m.push("entropy", e as f64);
-    }
-    if !recent.is_empty() {
+
+    fn metrics(&self, env_steps: u64, updates: u64, eval: Option<&EvalResult>) -> Metrics {
+        let mut m = Metrics {
+            role: "learner".into(),
+            id: 0,
+            env_steps,
+            updates,
+            wall_s: self.start.elapsed().as_secs_f64(),
+            values: Vec::new(),
+        };
+        let s = &self.last;
         m.push(
-            "recent_return",
-            recent.iter().sum::<f64>() / recent.len() as f64,
+            "updates_per_s",
+            updates as f64 / self.update_time.as_secs_f64().max(1e-9),
         );
+        m.push("critic_loss", s.critic_loss as f64);
+        m.push("q_mean", s.q_mean as f64);
+        if let Some(a) = s.actor_loss {
+            m.push("actor_loss", a as f64);
+        }
+        if let Some(a) = s.alpha {
+            m.push("alpha", a as f64);
+        }
+        if let Some(e) = s.entropy {
+            m.push("entropy", e as f64);
+        }
+        if !self.recent_returns.is_empty() {
+            let n = self.recent_returns.len() as f64;
+            m.push("recent_return", self.recent_returns.iter().sum::<f64>() / n);
+        }
+        m.push("rejected", self.rejects.total() as f64);
+        m.push("update_gflops", self.gflops(updates));
+        if let Some(r) = eval {
+            m.push("eval_return_mean", r.return_mean());
+            m.push("eval_return_std", r.return_std());
+            m.push("eval_cost_mean", r.cost_mean());
+        }
+        m
     }
-    m.push("rejected", rejects.total() as f64);
-    if !update_time.is_zero() {
-        m.push(
-            "update_gflops",
-            flops * updates as f64 / update_time.as_secs_f64() / 1e9,
-        );
-    }
-    m
 }
 
 /// Write the agent's networks and state as a checkpoint folder.
