@@ -1,0 +1,90 @@
+//! Asking the planner for actions (LOOP mode), with a deadline.
+//!
+//! All copies' queries go out at once so that the planner can batch them
+//! into one ensemble pass; a copy whose reply does not arrive in time (or
+//! is an error, or does not validate) is reported as `None`, and the actor
+//! acts with its own policy there. A planner restart therefore never stalls
+//! a run: it only shows as fallbacks.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use saferl_core::bus::{decode_counted, Rejects};
+use saferl_core::wire::{self, PlanReply, PlanRequest, WireError};
+use zenoh::{Session, Wait};
+
+pub struct PlanClient {
+    session: Session,
+    key: String,
+    timeout: Duration,
+    act_dim: usize,
+    rejects: Arc<Rejects>,
+    /// Queries answered in time with a valid plan.
+    pub answered: u64,
+    /// Queries that fell back to the actor's own policy.
+    pub fallbacks: u64,
+}
+
+impl PlanClient {
+    pub fn new(session: &Session, key: String, timeout: Duration, act_dim: usize, rejects: Arc<Rejects>) -> Self {
+        PlanClient {
+            session: session.clone(),
+            key,
+            timeout,
+            act_dim,
+            rejects,
+            answered: 0,
+            fallbacks: 0,
+        }
+    }
+
+    /// One reply (or `None`) per request, in order.
+    pub fn plan(&mut self, requests: &[PlanRequest], replies: &mut Vec<Option<PlanReply>>) -> Result<()> {
+        replies.clear();
+        let deadline = Instant::now() + self.timeout;
+        let mut pending = Vec::with_capacity(requests.len());
+        for r in requests {
+            let handler = self
+                .session
+                .get(self.key.as_str())
+                .payload(wire::encode(r))
+                .timeout(self.timeout)
+                .wait()
+                .map_err(|e| anyhow!("plan query: {e}"))?;
+            pending.push(handler);
+        }
+        let act_dim = self.act_dim;
+        let check = move |_: &str, r: &PlanReply| {
+            if r.action.len() == act_dim {
+                Ok(())
+            } else {
+                Err(WireError::Dimensions(format!(
+                    "plan has {} action dimensions, the environment {act_dim}",
+                    r.action.len()
+                )))
+            }
+        };
+        for handler in pending {
+            let mut got = None;
+            // The first valid reply wins; an error reply or the end of the
+            // query (no planner) ends the wait at once.
+            while let Ok(Some(reply)) = handler.recv_deadline(deadline) {
+                if let Ok(sample) = reply.result() {
+                    let bytes = sample.payload().to_bytes();
+                    got = decode_counted::<PlanReply>(sample.key_expr().as_str(), &bytes, &self.rejects, &check);
+                }
+                if got.is_some() {
+                    break;
+                }
+            }
+            if got.is_some() {
+                self.answered += 1;
+            } else {
+                self.fallbacks += 1;
+            }
+            replies.push(got);
+        }
+        Ok(())
+    }
+}
