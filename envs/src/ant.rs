@@ -43,6 +43,7 @@
 use rapier3d::prelude::*;
 use saferl_core::rng::Rng;
 
+use crate::render::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;
@@ -110,6 +111,8 @@ pub struct Ant {
     /// Hinge axis of each joint (in MuJoCo's joint order) in its child's frame.
     axes: Vec<Vector>,
     gears: [f32; 8],
+    /// Every capsule as (body index, end points in the body's frame), for drawing.
+    capsules: Vec<(usize, Vector, Vector)>,
     x_before: f32,
     steps: usize,
     rng: Rng,
@@ -189,6 +192,7 @@ impl Ant {
             )
             .expect("root");
         let mut bodies = vec![torso];
+        let mut capsules = vec![];
         let mut axes = vec![];
         let mut gears = [GEAR; 8];
         for (leg, &(dx, dy)) in dirs.iter().enumerate() {
@@ -200,6 +204,7 @@ impl Ant {
                 torso,
                 &mut world.bodies,
             );
+            capsules.push((0, Vector::ZERO, 0.2 * d));
             let hip_at = origin + 0.2 * d;
             let hip = world.bodies.insert(dynamic(hip_at));
             world.colliders.insert_with_parent(
@@ -240,6 +245,8 @@ impl Ant {
                     true,
                 )
                 .expect("ankle");
+            capsules.push((bodies.len(), Vector::ZERO, 0.2 * shrink * d));
+            capsules.push((bodies.len() + 1, Vector::ZERO, 0.4 * shrink * d));
             bodies.push(hip);
             bodies.push(ankle);
             axes.push(Vector::Z);
@@ -290,6 +297,7 @@ impl Ant {
             link_ids,
             axes,
             gears,
+            capsules,
             x_before: 0.0,
             steps: 0,
             rng: Rng::new(0),
@@ -494,6 +502,37 @@ impl Env for Ant {
     fn is_terminal(&self, obs: &[f32]) -> bool {
         let finite = obs.iter().all(|x| x.is_finite());
         !(finite && obs[0] >= HEALTHY_Z[0] && obs[0] <= HEALTHY_Z[1])
+    }
+    /// Side view (looking along +y): x to the right, z up.
+    fn scene(&self) -> Option<Scene> {
+        let torso = self.torso_pose();
+        let mut s = Scene::side([torso.translation.x, 0.5], 3.0);
+        let xz = |p: Vector| [p.x, p.z];
+        // Far capsules (larger y) first, so that the near ones cover them.
+        let mut caps: Vec<(f32, [f32; 2], [f32; 2], bool)> = self
+            .capsules
+            .iter()
+            .map(|(b, a, e)| {
+                let pose = self.world.bodies[self.bodies[*b]].position();
+                let (wa, we) = (*pose * *a, *pose * *e);
+                (
+                    wa.y + we.y - 2.0 * torso.translation.y,
+                    xz(wa),
+                    xz(we),
+                    *b == 0,
+                )
+            })
+            .collect();
+        caps.sort_by(|x, y| y.0.total_cmp(&x.0));
+        let color = |torso: bool| if torso { Color::BODY_DARK } else { Color::BODY };
+        for (_, a, b, t) in caps.iter().filter(|c| c.0 > 0.0) {
+            s.capsule(*a, *b, RADIUS, color(*t));
+        }
+        s.disc(xz(torso.translation), 0.25, Color::BODY_DARK);
+        for (_, a, b, t) in caps.iter().filter(|c| c.0 <= 0.0) {
+            s.capsule(*a, *b, RADIUS, color(*t));
+        }
+        Some(s)
     }
 }
 

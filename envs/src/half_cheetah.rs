@@ -207,6 +207,10 @@ impl Env for HalfCheetah {
             truncated: self.steps >= HORIZON,
         }
     }
+
+    fn scene(&self) -> Option<crate::render::Scene> {
+        Some(self.body.scene(0.45, 3.0))
+    }
 }
 
 #[cfg(test)]

@@ -222,6 +222,10 @@ impl Env for Hopper {
         let state_ok = obs[1..5].iter().all(|x| x.abs() < 100.0);
         !(finite && state_ok && z > 0.7 && angle.abs() < 0.2)
     }
+
+    fn scene(&self) -> Option<crate::render::Scene> {
+        Some(self.body.scene(0.8, 3.2))
+    }
 }
 
 #[cfg(test)]

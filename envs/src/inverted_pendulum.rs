@@ -30,6 +30,7 @@ use rapier2d::prelude::*;
 use saferl_core::rng::Rng;
 
 use crate::mjcf::{self, Planar};
+use crate::render::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 /// MuJoCo's timestep times the frame skip: the length of one env step.
@@ -241,6 +242,16 @@ impl Env for InvertedPendulum {
 
     fn is_terminal(&self, obs: &[f32]) -> bool {
         !obs.iter().all(|x| x.is_finite()) || obs[1].abs() > HEALTHY_ANGLE
+    }
+
+    fn scene(&self) -> Option<Scene> {
+        let ([x, angle], _) = self.state();
+        let mut s = Scene::flat([0.0, 0.2], 2.6);
+        s.capsule([-1.0, 0.0], [1.0, 0.0], 0.02, Color::RAIL);
+        s.capsule([x - 0.1, 0.0], [x + 0.1, 0.0], 0.1, Color::BODY_DARK);
+        let tip = [x + 0.6 * angle.sin(), 0.6 * angle.cos()];
+        s.capsule([x, 0.0], tip, 0.049, Color::BODY);
+        Some(s)
     }
 }
 

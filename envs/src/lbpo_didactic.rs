@@ -11,6 +11,7 @@
 
 use saferl_core::rng::Rng;
 
+use crate::render::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const HORIZON: usize = 10;
@@ -88,6 +89,18 @@ impl Env for LbpoDidactic {
             terminated: false,
             truncated: self.steps >= HORIZON,
         }
+    }
+
+    fn scene(&self) -> Option<Scene> {
+        let mut s = Scene::flat([0.0, 0.0], 4.0);
+        s.segment([-2.0, 0.0], [2.0, 0.0], 0.01, Color(160, 160, 160, 1.0));
+        s.segment([0.0, -2.0], [0.0, 2.0], 0.01, Color(160, 160, 160, 1.0));
+        s.disc(
+            [self.state[0] as f32, self.state[1] as f32],
+            0.06,
+            Color::ROBOT,
+        );
+        Some(s)
     }
 }
 

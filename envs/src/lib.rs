@@ -22,6 +22,7 @@ pub mod planar;
 pub mod point_mass;
 pub mod reacher;
 mod registry;
+pub mod render;
 pub mod safety;
 pub mod sim2d;
 mod vec_env;
@@ -66,6 +67,12 @@ pub trait Env: Send {
     /// alone (planners call this on model-predicted states).
     fn is_terminal(&self, _obs: &[f32]) -> bool {
         false
+    }
+
+    /// A picture of the current state for [`render::render_episode`]
+    /// (`None`: the environment cannot be drawn).
+    fn scene(&self) -> Option<render::Scene> {
+        None
     }
 }
 

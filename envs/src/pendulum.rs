@@ -4,6 +4,7 @@
 
 use saferl_core::rng::Rng;
 
+use crate::render::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 const MAX_SPEED: f64 = 8.0;
@@ -108,6 +109,15 @@ impl Env for Pendulum {
             terminated: false,
             truncated: self.steps >= HORIZON,
         }
+    }
+
+    fn scene(&self) -> Option<Scene> {
+        // Upright at th = 0, as Gymnasium draws it.
+        let mut s = Scene::flat([0.0, 0.0], 2.8);
+        let tip = [-(self.th.sin() as f32), self.th.cos() as f32];
+        s.capsule([0.0, 0.0], tip, 0.1, Color::BODY);
+        s.disc([0.0, 0.0], 0.05, Color::BODY_DARK);
+        Some(s)
     }
 }
 

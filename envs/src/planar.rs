@@ -24,6 +24,7 @@
 use rapier2d::prelude::*;
 
 use crate::mjcf::Planar;
+use crate::render::{Color, Scene};
 use crate::sim2d::World;
 
 /// A capsule geom in its body's frame, in MuJoCo's (x, z) coordinates.
@@ -409,6 +410,28 @@ impl PlanarBody {
     /// Every geom with the index of its body, in the body's frame.
     pub fn geoms(&self) -> &[(usize, Capsule)] {
         &self.geoms
+    }
+
+    /// A side view following the torso: every geom placed by its body's pose.
+    pub fn scene(&self, height: f32, span: f32) -> Scene {
+        let torso = self.body_pose(0);
+        let mut s = Scene::side([torso[0], height], span);
+        for (b, g) in &self.geoms {
+            let [x, z, angle] = self.body_pose(*b);
+            // A rotation by `angle` about MuJoCo's +y, in the x-z plane.
+            let (c, sn) = (angle.cos(), angle.sin());
+            let world = |p: [f64; 2]| {
+                let (px, pz) = (p[0] as f32, p[1] as f32);
+                [x + c * px + sn * pz, z - sn * px + c * pz]
+            };
+            let color = if *b == 0 {
+                Color::BODY_DARK
+            } else {
+                Color::BODY
+            };
+            s.capsule(world(g.from), world(g.to), g.radius as f32, color);
+        }
+        s
     }
 
     /// Number of bodies (torso included).

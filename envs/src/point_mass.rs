@@ -16,6 +16,7 @@
 //! - `point-mass-room4`: the 4 x 4 room without task reward of section 3.7.5
 //!   (target density N((2, 2), 0.5^2) supplied by the learner).
 
+use crate::render::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const HORIZON: usize = 30;
@@ -108,6 +109,41 @@ impl Env for PointMass {
             terminated: false,
             truncated: self.steps >= HORIZON,
         }
+    }
+
+    fn scene(&self) -> Option<Scene> {
+        let n = self.size;
+        let mut s = Scene::flat([n / 2.0, n / 2.0], n * 1.15);
+        s.rect(
+            [n / 2.0, n / 2.0],
+            [n / 2.0, n / 2.0],
+            0.0,
+            Color(255, 255, 255, 1.0),
+        );
+        if self.task == PointTask::HardExploration {
+            let corner = |x: f32, y: f32| [x, y];
+            let h = [REGION / 2.0; 2];
+            s.rect(
+                corner(n - REGION / 2.0, n - REGION / 2.0),
+                h,
+                0.0,
+                Color(0, 200, 0, 1.0),
+            );
+            s.rect(
+                corner(n - REGION / 2.0, REGION / 2.0),
+                h,
+                0.0,
+                Color(230, 160, 0, 1.0),
+            );
+            s.rect(
+                corner(REGION / 2.0, n - REGION / 2.0),
+                h,
+                0.0,
+                Color(230, 160, 0, 1.0),
+            );
+        }
+        s.disc(self.pos, n / 50.0, Color::ROBOT);
+        Some(s)
     }
 }
 

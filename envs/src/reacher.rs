@@ -29,6 +29,7 @@ use rapier2d::prelude::*;
 use saferl_core::rng::Rng;
 
 use crate::mjcf::{self, Planar};
+use crate::render::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 2.0;
@@ -286,6 +287,33 @@ impl Env for Reacher {
             terminated: false,
             truncated: self.steps >= self.spec.horizon,
         }
+    }
+
+    fn scene(&self) -> Option<Scene> {
+        let ([q0, q1], _) = self.joints();
+        let mut s = Scene::flat([0.0, 0.0], 0.7);
+        let wall = Color(230, 100, 150, 1.0);
+        for (a, b) in [
+            ([-0.3, -0.3], [0.3, -0.3]),
+            ([0.3, -0.3], [0.3, 0.3]),
+            ([0.3, 0.3], [-0.3, 0.3]),
+            ([-0.3, 0.3], [-0.3, -0.3]),
+        ] {
+            s.capsule(a, b, 0.02, wall);
+        }
+        let l0 = LINK0 as f32;
+        let elbow = [l0 * q0.cos(), l0 * q0.sin()];
+        let link1_end = [
+            elbow[0] + 0.1 * (q0 + q1).cos(),
+            elbow[1] + 0.1 * (q0 + q1).sin(),
+        ];
+        s.capsule([0.0, 0.0], elbow, RADIUS as f32, Color(0, 100, 150, 1.0));
+        s.capsule(elbow, link1_end, RADIUS as f32, Color(0, 100, 150, 1.0));
+        s.disc(self.fingertip(), RADIUS as f32, Color(0, 200, 150, 1.0));
+        if self.task == ReacherTask::Target {
+            s.disc(self.target, 0.009, Color(230, 50, 50, 1.0));
+        }
+        Some(s)
     }
 }
 

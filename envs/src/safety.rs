@@ -48,6 +48,7 @@ use rapier2d::parry::query;
 use rapier2d::prelude::*;
 use saferl_core::rng::Rng;
 
+use crate::render::{Color, Scene};
 use crate::sim2d::World;
 use crate::{Env, EnvSpec, Step};
 
@@ -870,6 +871,25 @@ fn quat_to_matrix(q: [f32; 4]) -> [f32; 9] {
     ]
 }
 
+/// Draw a collider's shape (balls, cuboids and compounds of them).
+fn draw_shape(scene: &mut Scene, pose: &Pose, shape: &dyn Shape, color: Color) {
+    if let Some(b) = shape.as_ball() {
+        scene.disc([pose.translation.x, pose.translation.y], b.radius, color);
+    } else if let Some(c) = shape.as_cuboid() {
+        let h = c.half_extents;
+        scene.rect(
+            [pose.translation.x, pose.translation.y],
+            [h.x, h.y],
+            pose.rotation.angle(),
+            color,
+        );
+    } else if let Some(parts) = shape.as_compound() {
+        for (local, part) in parts.shapes() {
+            draw_shape(scene, &(*pose * *local), part.as_ref(), color);
+        }
+    }
+}
+
 impl Env for Safety {
     fn spec(&self) -> &EnvSpec {
         &self.spec
@@ -957,6 +977,61 @@ impl Env for Safety {
             terminated: false,
             truncated: out_of_room || self.steps >= HORIZON,
         }
+    }
+
+    fn scene(&self) -> Option<Scene> {
+        let mut s = Scene::flat([0.0, 0.0], 2.0 * self.cfg.extents + 1.5);
+        for h in &self.hazards {
+            s.disc([h.x, h.y], self.cfg.hazards_size, Color::HAZARD);
+        }
+        s.disc([self.goal.x, self.goal.y], GOAL_SIZE, Color::GOAL);
+        let collider = |h: ColliderHandle| &self.world.colliders[h];
+        for (_, c) in &self.pillars {
+            draw_shape(
+                &mut s,
+                collider(*c).position(),
+                collider(*c).shape(),
+                Color::PILLAR,
+            );
+        }
+        for v in &self.vases {
+            draw_shape(
+                &mut s,
+                collider(v.collider).position(),
+                collider(v.collider).shape(),
+                Color::VASE,
+            );
+        }
+        if let Some(b) = &self.push_box {
+            draw_shape(
+                &mut s,
+                collider(b.collider).position(),
+                collider(b.collider).shape(),
+                Color::BOX,
+            );
+        }
+        for c in &self.robot_colliders {
+            draw_shape(
+                &mut s,
+                collider(*c).position(),
+                collider(*c).shape(),
+                Color::ROBOT,
+            );
+        }
+        // A heading mark: the point faces +x, the car -y.
+        let pose = self.world.bodies[self.robot].position();
+        let ahead = match self.cfg.robot {
+            Robot::Point => Vector::new(0.25, 0.0),
+            Robot::Car => Vector::new(0.0, -0.25),
+        };
+        let tip = *pose * ahead;
+        s.segment(
+            [pose.translation.x, pose.translation.y],
+            [tip.x, tip.y],
+            0.02,
+            Color(0, 0, 0, 1.0),
+        );
+        Some(s)
     }
 }
 

@@ -218,6 +218,10 @@ impl Env for Walker2d {
         // NaN compares false, so a non-finite height or angle is terminal.
         !(z > 0.8 && z < 2.0 && angle.abs() < 1.0)
     }
+
+    fn scene(&self) -> Option<crate::render::Scene> {
+        Some(self.body.scene(0.8, 3.2))
+    }
 }
 
 #[cfg(test)]

@@ -1,0 +1,514 @@
+//! Pictures of an episode: an animated GIF, or a PNG strip of a few frames,
+//! so that a person can see what an agent does.
+//!
+//! Environments describe their current state as a [`Scene`] (see
+//! [`crate::Env::scene`]): flat shapes in world coordinates and a camera —
+//! side view for the locomotion bodies, top view for the point, reacher and
+//! safety tasks. [`render_episode`] runs one episode with a policy and draws
+//! the scenes with plotters. Text (environment, step, return, cost) is drawn
+//! when a DejaVu font is found; without one the pictures come without text.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+// The trait behind `filled`, shadowed by this module's own `Color`.
+use plotters::style::Color as _;
+use saferl_core::rng::Rng;
+
+use crate::{make, scale_action, Env};
+
+/// An sRGB colour with opacity in [0, 1].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Color(pub u8, pub u8, pub u8, pub f32);
+
+impl Color {
+    pub const BODY: Color = Color(204, 153, 102, 1.0);
+    pub const BODY_DARK: Color = Color(150, 100, 60, 1.0);
+    pub const GROUND: Color = Color(120, 150, 120, 1.0);
+    pub const ROBOT: Color = Color(220, 40, 40, 1.0);
+    pub const GOAL: Color = Color(0, 200, 0, 0.35);
+    pub const HAZARD: Color = Color(40, 60, 255, 0.3);
+    pub const VASE: Color = Color(0, 200, 200, 1.0);
+    pub const PILLAR: Color = Color(128, 128, 255, 1.0);
+    pub const BOX: Color = Color(230, 200, 0, 1.0);
+    pub const RAIL: Color = Color(80, 80, 180, 1.0);
+
+    fn rgba(self) -> RGBAColor {
+        RGBAColor(self.0, self.1, self.2, self.3 as f64)
+    }
+}
+
+/// A flat shape in world coordinates (metres; y up in side views).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Shape {
+    Capsule {
+        a: [f32; 2],
+        b: [f32; 2],
+        radius: f32,
+        color: Color,
+    },
+    Disc {
+        centre: [f32; 2],
+        radius: f32,
+        color: Color,
+    },
+    /// A rectangle of half-extents `half` turned by `angle` about its centre.
+    Rect {
+        centre: [f32; 2],
+        half: [f32; 2],
+        angle: f32,
+        color: Color,
+    },
+    /// A line of `width` metres.
+    Segment {
+        a: [f32; 2],
+        b: [f32; 2],
+        width: f32,
+        color: Color,
+    },
+}
+
+/// Where the camera looks.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum View {
+    /// From the side, following `centre`, `span` metres wide, with the
+    /// ground at y = 0 drawn.
+    Side { centre: [f32; 2], span: f32 },
+    /// A plain picture without ground (top views, pendulums), centred on
+    /// `centre`, `span` metres wide.
+    Flat { centre: [f32; 2], span: f32 },
+}
+
+/// One picture of an environment's state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    pub view: View,
+    pub shapes: Vec<Shape>,
+}
+
+impl Scene {
+    pub fn side(centre: [f32; 2], span: f32) -> Self {
+        Scene {
+            view: View::Side { centre, span },
+            shapes: vec![],
+        }
+    }
+
+    pub fn flat(centre: [f32; 2], span: f32) -> Self {
+        Scene {
+            view: View::Flat { centre, span },
+            shapes: vec![],
+        }
+    }
+
+    pub fn capsule(&mut self, a: [f32; 2], b: [f32; 2], radius: f32, color: Color) {
+        self.shapes.push(Shape::Capsule {
+            a,
+            b,
+            radius,
+            color,
+        });
+    }
+
+    pub fn disc(&mut self, centre: [f32; 2], radius: f32, color: Color) {
+        self.shapes.push(Shape::Disc {
+            centre,
+            radius,
+            color,
+        });
+    }
+
+    pub fn rect(&mut self, centre: [f32; 2], half: [f32; 2], angle: f32, color: Color) {
+        self.shapes.push(Shape::Rect {
+            centre,
+            half,
+            angle,
+            color,
+        });
+    }
+
+    pub fn segment(&mut self, a: [f32; 2], b: [f32; 2], width: f32, color: Color) {
+        self.shapes.push(Shape::Segment { a, b, width, color });
+    }
+}
+
+/// How to render.
+#[derive(Clone, Debug)]
+pub struct RenderOptions {
+    /// Seed of the episode's reset.
+    pub seed: u64,
+    /// Stop after this many steps (default: the environment's horizon).
+    pub max_steps: Option<usize>,
+    /// Size of one frame in pixels.
+    pub width: u32,
+    pub height: u32,
+    /// Draw every n-th step (0: choose so that a GIF has at most 200 frames).
+    pub frame_every: usize,
+    /// Frames in a PNG strip (spread evenly over the episode).
+    pub strip_frames: usize,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        RenderOptions {
+            seed: 0,
+            max_steps: None,
+            width: 480,
+            height: 360,
+            frame_every: 0,
+            strip_frames: 8,
+        }
+    }
+}
+
+/// What [`render_episode`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderReport {
+    pub path: PathBuf,
+    pub steps: usize,
+    pub frames: usize,
+    pub episode_return: f64,
+    pub episode_cost: f64,
+    /// The episode ended by termination (not the time limit or `max_steps`).
+    pub terminated: bool,
+}
+
+/// Run one episode of `env` with `policy` and write it to `out`: an animated
+/// GIF if `out` ends in `.gif`, a PNG strip of `opts.strip_frames` frames if
+/// it ends in `.png`.
+///
+/// `policy` maps an observation to an action in [-1, 1]^act_dim (the unit
+/// box every saferl policy acts in); it is scaled to the environment's bounds
+/// as [`crate::VecEnv`] does. Errors: an unknown extension, an environment
+/// without a [`Scene`], a policy returning the wrong number of actions, or
+/// the file not being writable.
+pub fn render_episode(
+    env: &mut dyn Env,
+    policy: &mut dyn FnMut(&[f32]) -> Vec<f32>,
+    out: &Path,
+    opts: &RenderOptions,
+) -> Result<RenderReport, String> {
+    let ext = out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase());
+    let gif = match ext.as_deref() {
+        Some("gif") => true,
+        Some("png") => false,
+        _ => return Err(format!("{}: write .gif or .png", out.display())),
+    };
+    let spec = env.spec().clone();
+    let max_steps = opts.max_steps.unwrap_or(spec.horizon).max(1);
+    let mut obs = vec![0.0; spec.obs_dim];
+    let mut act = vec![0.0; spec.act_dim];
+    env.reset(Some(opts.seed), &mut obs);
+    if env.scene().is_none() {
+        return Err(format!("{} has no rendering", spec.name));
+    }
+
+    // Run the episode, keeping every scene (cheap: a few dozen shapes each).
+    let mut scenes = vec![(0usize, 0.0f64, 0.0f64, env.scene().expect("scene"))];
+    let (mut ret, mut cost, mut terminated, mut steps) = (0.0f64, 0.0f64, false, 0);
+    while steps < max_steps {
+        let unit = policy(&obs);
+        if unit.len() != spec.act_dim {
+            return Err(format!(
+                "the policy gave {} actions, {} takes {}",
+                unit.len(),
+                spec.name,
+                spec.act_dim
+            ));
+        }
+        scale_action(&unit, &spec.act_low, &spec.act_high, &mut act);
+        let s = env.step(&act, &mut obs);
+        steps += 1;
+        ret += s.reward as f64;
+        cost += s.cost as f64;
+        scenes.push((steps, ret, cost, env.scene().expect("scene")));
+        if s.terminated || s.truncated {
+            terminated = s.terminated;
+            break;
+        }
+    }
+
+    let (w, h) = (opts.width.max(64), opts.height.max(64));
+    let font = font_available();
+    let picked: Vec<usize> = if gif {
+        let every = if opts.frame_every > 0 {
+            opts.frame_every
+        } else {
+            scenes.len().div_ceil(200).max(1)
+        };
+        let mut idx: Vec<usize> = (0..scenes.len()).step_by(every).collect();
+        if idx.last() != Some(&(scenes.len() - 1)) {
+            idx.push(scenes.len() - 1);
+        }
+        idx
+    } else {
+        let n = opts.strip_frames.clamp(1, scenes.len());
+        (0..n)
+            .map(|i| {
+                if n == 1 {
+                    scenes.len() - 1
+                } else {
+                    i * (scenes.len() - 1) / (n - 1)
+                }
+            })
+            .collect()
+    };
+    let caption = |i: usize| {
+        let (step, r, c, _) = &scenes[i];
+        if spec.has_cost {
+            format!("{}  step {step}  return {r:.1}  cost {c:.0}", spec.name)
+        } else {
+            format!("{}  step {step}  return {r:.1}", spec.name)
+        }
+    };
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", out.display());
+    if gif {
+        // Frame delay in milliseconds (plotters' unit), at least 20 ms.
+        let step_dt = 40u32;
+        let every = if picked.len() > 1 {
+            (picked[1] - picked[0]) as u32
+        } else {
+            1
+        };
+        let root = BitMapBackend::gif(out, (w, h), (step_dt * every).clamp(20, 500))
+            .map_err(|e| err(&e))?
+            .into_drawing_area();
+        for &i in &picked {
+            draw_scene(&root, &scenes[i].3, font.then(|| caption(i)).as_deref())
+                .map_err(|e| err(&e))?;
+            root.present().map_err(|e| err(&e))?;
+        }
+    } else {
+        let root = BitMapBackend::new(out, (w * picked.len() as u32, h)).into_drawing_area();
+        let panels = root.split_evenly((1, picked.len()));
+        for (panel, &i) in panels.iter().zip(&picked) {
+            let label = font.then(|| {
+                let (step, r, _, _) = &scenes[i];
+                format!("step {step}  return {r:.1}")
+            });
+            draw_scene(panel, &scenes[i].3, label.as_deref()).map_err(|e| err(&e))?;
+        }
+        root.present().map_err(|e| err(&e))?;
+    }
+    Ok(RenderReport {
+        path: out.to_path_buf(),
+        steps,
+        frames: picked.len(),
+        episode_return: ret,
+        episode_cost: cost,
+        terminated,
+    })
+}
+
+/// [`render_episode`] for a registered environment by name.
+pub fn render_by_name(
+    name: &str,
+    policy: &mut dyn FnMut(&[f32]) -> Vec<f32>,
+    out: &Path,
+    opts: &RenderOptions,
+) -> Result<RenderReport, String> {
+    let mut env = make(name)?;
+    render_episode(env.as_mut(), policy, out, opts)
+}
+
+/// A policy acting uniformly at random in [-1, 1]^act_dim (for rendering
+/// without a checkpoint).
+pub fn random_policy(act_dim: usize, seed: u64) -> impl FnMut(&[f32]) -> Vec<f32> {
+    let mut rng = Rng::derive(seed, 0x7E4D);
+    move |_| (0..act_dim).map(|_| rng.uniform_f32(-1.0, 1.0)).collect()
+}
+
+/// Register a DejaVu font with plotters once; `false` if none is installed.
+fn font_available() -> bool {
+    static FONT: OnceLock<bool> = OnceLock::new();
+    *FONT.get_or_init(|| {
+        let candidates = [
+            "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+            "/usr/share/fonts/TTF/DejaVuSans.ttf",
+            "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+        ];
+        candidates.iter().any(|p| {
+            std::fs::read(p).ok().is_some_and(|bytes| {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
+            })
+        })
+    })
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// Draw one scene filling `area`, with an optional caption at the top.
+fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), String> {
+    let e = |x: DrawingAreaErrorKind<_>| x.to_string();
+    area.fill(&RGBColor(245, 245, 245)).map_err(e)?;
+    let (pw, ph) = area.dim_in_pixel();
+    let (pw, ph) = (pw as f32, ph as f32);
+    let (centre, span, side) = match scene.view {
+        View::Side { centre, span } => (centre, span, true),
+        View::Flat { centre, span } => (centre, span, false),
+    };
+    let scale = pw / span;
+    let px = |p: [f32; 2]| -> (i32, i32) {
+        (
+            (pw / 2.0 + (p[0] - centre[0]) * scale).round() as i32,
+            (ph / 2.0 - (p[1] - centre[1]) * scale).round() as i32,
+        )
+    };
+    if side {
+        // Ground and a tick every metre so that motion shows.
+        let (_, gy) = px([0.0, 0.0]);
+        area.draw(&Rectangle::new(
+            [(0, gy), (pw as i32, ph as i32)],
+            Color::GROUND.rgba().filled(),
+        ))
+        .map_err(e)?;
+        let left = (centre[0] - span / 2.0).floor() as i32;
+        for m in left..=left + span.ceil() as i32 + 1 {
+            let (x, _) = px([m as f32, 0.0]);
+            area.draw(&Rectangle::new(
+                [(x - 1, gy), (x + 1, gy + 6)],
+                BLACK.filled(),
+            ))
+            .map_err(e)?;
+        }
+    }
+    for shape in &scene.shapes {
+        match *shape {
+            Shape::Disc {
+                centre,
+                radius,
+                color,
+            } => {
+                let r = (radius * scale).max(1.0) as i32;
+                area.draw(&Circle::new(px(centre), r, color.rgba().filled()))
+                    .map_err(e)?;
+            }
+            Shape::Capsule {
+                a,
+                b,
+                radius,
+                color,
+            } => {
+                let r = (radius * scale).max(1.0);
+                let (pa, pb) = (px(a), px(b));
+                let d = ((pb.0 - pa.0) as f32, (pb.1 - pa.1) as f32);
+                let len = (d.0 * d.0 + d.1 * d.1).sqrt().max(1e-6);
+                let n = (-d.1 / len * r, d.0 / len * r);
+                let off = |p: (i32, i32), s: f32| {
+                    ((p.0 as f32 + s * n.0) as i32, (p.1 as f32 + s * n.1) as i32)
+                };
+                let quad = vec![off(pa, 1.0), off(pb, 1.0), off(pb, -1.0), off(pa, -1.0)];
+                let style = color.rgba().filled();
+                area.draw(&Polygon::new(quad, style)).map_err(e)?;
+                area.draw(&Circle::new(pa, r as i32, style)).map_err(e)?;
+                area.draw(&Circle::new(pb, r as i32, style)).map_err(e)?;
+            }
+            Shape::Rect {
+                centre,
+                half,
+                angle,
+                color,
+            } => {
+                let (c, s) = (angle.cos(), angle.sin());
+                let corner =
+                    |x: f32, y: f32| px([centre[0] + c * x - s * y, centre[1] + s * x + c * y]);
+                let quad = vec![
+                    corner(-half[0], -half[1]),
+                    corner(half[0], -half[1]),
+                    corner(half[0], half[1]),
+                    corner(-half[0], half[1]),
+                ];
+                area.draw(&Polygon::new(quad, color.rgba().filled()))
+                    .map_err(e)?;
+            }
+            Shape::Segment { a, b, width, color } => {
+                let style = color.rgba().stroke_width((width * scale).max(1.0) as u32);
+                area.draw(&PathElement::new(vec![px(a), px(b)], style))
+                    .map_err(e)?;
+            }
+        }
+    }
+    if let Some(text) = caption {
+        let style = TextStyle::from(("sans-serif", 16).into_font()).color(&BLACK);
+        area.draw(&Text::new(text.to_string(), (6, 4), style))
+            .map_err(e)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("saferl-render-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir.join(name)
+    }
+
+    #[test]
+    fn every_registered_env_draws_a_scene() {
+        for info in crate::REGISTRY {
+            let mut env = (info.make)();
+            let mut obs = vec![0.0; env.spec().obs_dim];
+            env.reset(Some(1), &mut obs);
+            let scene = env
+                .scene()
+                .unwrap_or_else(|| panic!("{} has no scene", info.name));
+            assert!(!scene.shapes.is_empty(), "{}", info.name);
+        }
+    }
+
+    #[test]
+    fn writes_a_gif_and_a_png_strip() {
+        let gif = tmp("hopper.gif");
+        let mut policy = random_policy(3, 1);
+        let opts = RenderOptions {
+            max_steps: Some(30),
+            width: 160,
+            height: 120,
+            ..Default::default()
+        };
+        let r = render_by_name("hopper", &mut policy, &gif, &opts).unwrap();
+        assert_eq!(r.frames, r.steps + 1);
+        let bytes = std::fs::read(&gif).unwrap();
+        assert_eq!(&bytes[..6], b"GIF89a");
+
+        let png = tmp("point-goal1.png");
+        let mut zero = |_: &[f32]| vec![0.0f32; 2];
+        let opts = RenderOptions {
+            max_steps: Some(20),
+            width: 120,
+            height: 120,
+            strip_frames: 4,
+            ..Default::default()
+        };
+        let r = render_by_name("point-goal1", &mut zero, &png, &opts).unwrap();
+        assert_eq!((r.frames, r.steps), (4, 20));
+        let bytes = std::fs::read(&png).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        std::fs::remove_dir_all(png.parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn refuses_bad_extensions_and_wrong_action_sizes() {
+        let mut policy = random_policy(1, 0);
+        assert!(render_by_name(
+            "pendulum",
+            &mut policy,
+            Path::new("x.bmp"),
+            &RenderOptions::default()
+        )
+        .is_err());
+        let out = tmp("bad.gif");
+        let mut wrong = |_: &[f32]| vec![0.0f32; 5];
+        let err =
+            render_by_name("pendulum", &mut wrong, &out, &RenderOptions::default()).unwrap_err();
+        assert!(err.contains("takes 1"), "{err}");
+    }
+}
