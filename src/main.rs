@@ -162,6 +162,24 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Draw one episode as an animated GIF (.gif) or a picture strip (.png).
+    Render {
+        /// Environment to render.
+        #[arg(long)]
+        env: String,
+        /// Act with this checkpoint's policy (deterministic); default: uniform random actions.
+        #[arg(long)]
+        policy: Option<PathBuf>,
+        /// Output file (.gif or .png).
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the episode's reset.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Stop after this many steps (default: the environment's horizon).
+        #[arg(long)]
+        max_steps: Option<usize>,
+    },
     /// List the registered environments.
     Envs {
         #[arg(long)]
@@ -213,6 +231,13 @@ fn main() {
             seed,
             json,
         } => roles::eval(&checkpoint, env.as_deref(), episodes, seed, json),
+        Command::Render {
+            env,
+            policy,
+            out,
+            seed,
+            max_steps,
+        } => roles::render(&env, policy.as_deref(), &out, seed, max_steps),
         Command::Envs { json } => roles::envs(json),
         Command::Bench {
             what,

@@ -135,26 +135,20 @@ pub fn record(exp: &ExperimentArgs, net: &NetArgs, path: Option<&Path>) -> Resul
     Ok(())
 }
 
-pub fn eval(
-    checkpoint: &Path,
-    env: Option<&str>,
-    episodes: usize,
-    seed: u64,
-    json_out: bool,
-) -> Result<()> {
+/// The deterministic policy of a checkpoint, checked against an environment.
+fn checkpoint_policy(checkpoint: &Path, env: &dyn saferl_envs::Env) -> Result<Policy> {
     let ck = Checkpoint::load(checkpoint)
         .with_context(|| format!("load checkpoint {}", checkpoint.display()))?;
-    let name = env.unwrap_or(&ck.meta.env.name);
-    let mut env = saferl_envs::make(name).map_err(|e| anyhow!(e))?;
     let spec = env.spec();
     let policy_in = ck.policy().spec().input();
     if spec.obs_dim != policy_in {
         return Err(anyhow!(
-            "environment {name} has {} observations; the checkpoint's policy takes {policy_in}",
+            "environment {} has {} observations; the checkpoint's policy takes {policy_in}",
+            spec.name,
             spec.obs_dim
         ));
     }
-    let mut policy = Policy::new(
+    let policy = Policy::new(
         ck.policy().clone(),
         ck.meta.policy_head,
         ck.meta.normaliser.clone(),
@@ -162,11 +156,81 @@ pub fn eval(
     )?;
     if policy.act_dim() != spec.act_dim {
         return Err(anyhow!(
-            "environment {name} has {} action dimensions; the checkpoint's policy has {}",
+            "environment {} has {} action dimensions; the checkpoint's policy has {}",
+            spec.name,
             spec.act_dim,
             policy.act_dim()
         ));
     }
+    Ok(policy)
+}
+
+pub fn render(
+    env: &str,
+    policy: Option<&Path>,
+    out: &Path,
+    seed: u64,
+    max_steps: Option<usize>,
+) -> Result<()> {
+    let mut e = saferl_envs::make(env).map_err(|e| anyhow!(e))?;
+    let opts = saferl_envs::render::RenderOptions {
+        seed,
+        max_steps,
+        ..Default::default()
+    };
+    let act_dim = e.spec().act_dim;
+    let report = match policy {
+        Some(ck) => {
+            let mut p = checkpoint_policy(ck, e.as_ref())?;
+            let mut rng = saferl_core::rng::Rng::new(seed);
+            let mut act = |obs: &[f32]| {
+                let mut a = vec![0.0; act_dim];
+                p.act(obs, false, &mut rng, &mut a);
+                a
+            };
+            saferl_envs::render::render_episode(e.as_mut(), &mut act, out, &opts)
+        }
+        None => {
+            let mut act = saferl_envs::render::random_policy(act_dim, seed);
+            saferl_envs::render::render_episode(e.as_mut(), &mut act, out, &opts)
+        }
+    }
+    .map_err(|e| anyhow!(e))?;
+    println!(
+        "{}: {} steps, {} frames, return {:.1}, cost {:.1}{}",
+        out.display(),
+        report.steps,
+        report.frames,
+        report.episode_return,
+        report.episode_cost,
+        if report.terminated {
+            " (terminated)"
+        } else {
+            ""
+        }
+    );
+    Ok(())
+}
+
+pub fn eval(
+    checkpoint: &Path,
+    env: Option<&str>,
+    episodes: usize,
+    seed: u64,
+    json_out: bool,
+) -> Result<()> {
+    let name = match env {
+        Some(n) => n.to_string(),
+        None => {
+            Checkpoint::load(checkpoint)
+                .with_context(|| format!("load checkpoint {}", checkpoint.display()))?
+                .meta
+                .env
+                .name
+        }
+    };
+    let mut env = saferl_envs::make(&name).map_err(|e| anyhow!(e))?;
+    let mut policy = checkpoint_policy(checkpoint, env.as_ref())?;
     let r = evaluate(env.as_mut(), &mut policy, episodes, seed);
     if json_out {
         println!(

@@ -27,7 +27,13 @@ pub struct PlanClient {
 }
 
 impl PlanClient {
-    pub fn new(session: &Session, key: String, timeout: Duration, act_dim: usize, rejects: Arc<Rejects>) -> Self {
+    pub fn new(
+        session: &Session,
+        key: String,
+        timeout: Duration,
+        act_dim: usize,
+        rejects: Arc<Rejects>,
+    ) -> Self {
         PlanClient {
             session: session.clone(),
             key,
@@ -40,7 +46,11 @@ impl PlanClient {
     }
 
     /// One reply (or `None`) per request, in order.
-    pub fn plan(&mut self, requests: &[PlanRequest], replies: &mut Vec<Option<PlanReply>>) -> Result<()> {
+    pub fn plan(
+        &mut self,
+        requests: &[PlanRequest],
+        replies: &mut Vec<Option<PlanReply>>,
+    ) -> Result<()> {
         replies.clear();
         let deadline = Instant::now() + self.timeout;
         let mut pending = Vec::with_capacity(requests.len());
@@ -72,7 +82,12 @@ impl PlanClient {
             while let Ok(Some(reply)) = handler.recv_deadline(deadline) {
                 if let Ok(sample) = reply.result() {
                     let bytes = sample.payload().to_bytes();
-                    got = decode_counted::<PlanReply>(sample.key_expr().as_str(), &bytes, &self.rejects, &check);
+                    got = decode_counted::<PlanReply>(
+                        sample.key_expr().as_str(),
+                        &bytes,
+                        &self.rejects,
+                        &check,
+                    );
                 }
                 if got.is_some() {
                     break;

@@ -199,14 +199,61 @@ pub struct EnvSpec {
     pub name: String,
     pub obs_dim: usize,
     pub act_dim: usize,
-    /// Observation bounds; may be infinite.
+    /// Observation bounds; may be infinite (written `"inf"`/`"-inf"` in JSON).
+    #[serde(with = "bounds")]
     pub obs_low: Vec<f32>,
+    #[serde(with = "bounds")]
     pub obs_high: Vec<f32>,
     pub act_low: Vec<f32>,
     pub act_high: Vec<f32>,
     /// Episode step limit (truncation).
     pub horizon: usize,
     pub has_cost: bool,
+}
+
+/// Bounds that may be infinite: plain floats in binary formats; in
+/// human-readable ones (JSON has no infinity) infinities become strings.
+mod bounds {
+    use serde::{de, Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    #[serde(untagged)]
+    enum Readable {
+        Number(f32),
+        Text(String),
+    }
+
+    pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
+        if !s.is_human_readable() {
+            return v.serialize(s);
+        }
+        let r: Vec<Readable> = v
+            .iter()
+            .map(|&x| match x {
+                x if x == f32::INFINITY => Readable::Text("inf".into()),
+                x if x == f32::NEG_INFINITY => Readable::Text("-inf".into()),
+                x => Readable::Number(x),
+            })
+            .collect();
+        r.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        if !d.is_human_readable() {
+            return Vec::<f32>::deserialize(d);
+        }
+        Vec::<Readable>::deserialize(d)?
+            .into_iter()
+            .map(|r| match r {
+                Readable::Number(x) => Ok(x),
+                Readable::Text(t) if t == "inf" => Ok(f32::INFINITY),
+                Readable::Text(t) if t == "-inf" => Ok(f32::NEG_INFINITY),
+                Readable::Text(t) => Err(de::Error::custom(format!(
+                    "bound {t:?}: a number, \"inf\" or \"-inf\""
+                ))),
+            })
+            .collect()
+    }
 }
 
 impl EnvSpec {
@@ -695,6 +742,32 @@ mod tests {
             };
             assert_eq!(bytes, again);
         }
+    }
+
+    /// Infinite observation bounds survive both the wire and JSON (checkpoints).
+    #[test]
+    fn infinite_bounds_round_trip_in_binary_and_json() {
+        let spec = EnvSpec {
+            name: "x".into(),
+            obs_dim: 2,
+            act_dim: 1,
+            obs_low: vec![f32::NEG_INFINITY, -1.5],
+            obs_high: vec![f32::INFINITY, 2.0],
+            act_low: vec![-1.0],
+            act_high: vec![1.0],
+            horizon: 10,
+            has_cost: false,
+        };
+        let json = serde_json::to_string(&spec).unwrap();
+        assert!(json.contains("\"-inf\"") && json.contains("-1.5"), "{json}");
+        assert_eq!(serde_json::from_str::<EnvSpec>(&json).unwrap(), spec);
+        let msg = ActorSpec {
+            actor: 0,
+            num_envs: 1,
+            seed: 0,
+            env: spec.clone(),
+        };
+        assert_eq!(decode::<ActorSpec>(&encode(&msg)).unwrap().env, spec);
     }
 
     #[test]
