@@ -180,6 +180,17 @@ where
     Ok(())
 }
 
+/// Axis labels without needless decimals: 100000, 2.5, 0.25.
+fn compact(v: f64) -> String {
+    if v == v.trunc() && v.abs() < 1e15 {
+        format!("{v:.0}")
+    } else if v.abs() >= 10.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.3}").trim_end_matches('0').to_string()
+    }
+}
+
 /// Moving average over a window of `w` points (for noisy episode returns).
 pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
     if w <= 1 {
