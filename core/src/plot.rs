@@ -143,7 +143,9 @@ where
     if text {
         mesh.x_desc(x_label)
             .y_desc(y_label)
-            .label_style(("sans-serif", 16));
+            .label_style(("sans-serif", 16))
+            .x_label_formatter(&|x| compact(*x))
+            .y_label_formatter(&|y| compact(*y));
     } else {
         mesh.x_labels(0).y_labels(0);
     }
