@@ -22,7 +22,10 @@ use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;
-/// Rapier pipeline steps per env step, and solver substeps per pipeline step.
+/// Rapier pipeline steps per env step, and solver substeps per pipeline step:
+/// five substeps of 0.01 s reproduce MuJoCo's Euler steps (a free fall over
+/// one env step matches to 1e-5 m; four substeps are 20 % faster but fall
+/// 4 % further per step and flip the test gait).
 pub const REPS: usize = 1;
 pub const SUBSTEPS: usize = 5;
 const HORIZON: usize = 1000;
