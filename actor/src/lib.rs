@@ -9,8 +9,6 @@
 //!   actor then waits for the learner's acknowledgement and the weights it
 //!   names, otherwise it only stays within `run.max_lag_steps` of the learner.
 
-pub mod plan;
-
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};

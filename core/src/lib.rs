@@ -4,7 +4,8 @@
 //! - [`wire`], [`codec`]: messages in a versioned envelope, one codec;
 //! - [`keys`]: the run's key space; [`bus`]: zenoh sessions, publishers, validated inboxes;
 //! - [`config`]: experiment files; [`record`]: MCAP recording, reading and replay;
-//! - [`checkpoint`]: safetensors checkpoints; [`plot`]: learning curves; [`rng`]: seeded randomness.
+//! - [`checkpoint`]: safetensors checkpoints; [`plot`]: learning curves; [`rng`]: seeded randomness;
+//! - [`policy`]: a policy network that acts; [`planning`]: asking the planner, with fallback.
 
 pub mod bus;
 pub mod checkpoint;
@@ -12,6 +13,7 @@ pub mod codec;
 pub mod config;
 pub mod keys;
 pub mod nn;
+pub mod planning;
 pub mod plot;
 pub mod policy;
 pub mod record;

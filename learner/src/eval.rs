@@ -1,6 +1,6 @@
 //! Deterministic evaluation of a policy: seeded episodes, mean actions.
 
-use saferl_core::policy::Policy;
+use saferl_core::planning::Act;
 use saferl_core::rng::Rng;
 use saferl_envs::{scale_action, Env};
 use serde::Serialize;
@@ -44,23 +44,24 @@ impl EvalResult {
     }
 }
 
-/// Run `episodes` episodes with deterministic actions. Episode k is reset
-/// with a seed derived from (`seed`, k), so an evaluation is reproducible.
-pub fn evaluate(env: &mut dyn Env, policy: &mut Policy, episodes: usize, seed: u64) -> EvalResult {
+/// Run `episodes` episodes with deterministic actions (a policy network, or
+/// the planner with the policy as fallback). Episode k is reset with a seed
+/// derived from (`seed`, k), so an evaluation is reproducible.
+pub fn evaluate(env: &mut dyn Env, policy: &mut dyn Act, episodes: usize, seed: u64) -> EvalResult {
     let spec = env.spec().clone();
     let mut obs = vec![0.0f32; spec.obs_dim];
     let mut unit = vec![0.0f32; spec.act_dim];
     let mut action = vec![0.0f32; spec.act_dim];
-    let mut no_rng = Rng::new(0);
     let mut result = EvalResult::default();
     for k in 0..episodes {
         env.reset(
             Some(Rng::derive(seed ^ EVAL_STREAM, k as u64).next_u64()),
             &mut obs,
         );
+        policy.begin_episode();
         let (mut ret, mut cost, mut len) = (0.0, 0.0, 0);
         loop {
-            policy.act(&obs, false, &mut no_rng, &mut unit);
+            policy.act(&obs, &mut unit);
             scale_action(&unit, &spec.act_low, &spec.act_high, &mut action);
             let s = env.step(&action, &mut obs);
             ret += s.reward as f64;

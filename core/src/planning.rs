@@ -1,4 +1,5 @@
-//! Asking the planner for actions (LOOP mode), with a deadline.
+//! Asking the planner for actions (LOOP mode), with a deadline: actors use
+//! it to act, learners to evaluate the MPC policy.
 //!
 //! All copies' queries go out at once so that the planner can batch them
 //! into one ensemble pass; a copy whose reply does not arrive in time (or
@@ -9,9 +10,11 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::bus::{decode_counted, Rejects};
+use crate::policy::Policy;
+use crate::rng::Rng;
+use crate::wire::{self, PlanReply, PlanRequest, WireError};
 use anyhow::{anyhow, Result};
-use saferl_core::bus::{decode_counted, Rejects};
-use saferl_core::wire::{self, PlanReply, PlanRequest, WireError};
 use zenoh::{Session, Wait};
 
 pub struct PlanClient {
@@ -101,5 +104,73 @@ impl PlanClient {
             replies.push(got);
         }
         Ok(())
+    }
+}
+
+/// Something that maps observations to actions in [-1, 1]: a policy network,
+/// or the planner with the policy as its fallback.
+pub trait Act {
+    /// `obs` holds one observation; `out` receives one action.
+    fn act(&mut self, obs: &[f32], out: &mut [f32]);
+    /// A new episode starts (planners drop their warm start).
+    fn begin_episode(&mut self) {}
+}
+
+impl Act for Policy {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) {
+        let mut no_noise = Rng::new(0);
+        Policy::act(self, obs, false, &mut no_noise, out);
+    }
+}
+
+/// The MPC policy for evaluation: ask the planner (mean of the final
+/// distribution, no exploration), act with the policy where it does not answer.
+pub struct PlannedPolicy {
+    pub client: PlanClient,
+    pub fallback: Policy,
+    /// Identifies this evaluator's queries (warm starts are per actor and episode).
+    pub actor: u32,
+    episode: u64,
+    step: u64,
+    requests: Vec<PlanRequest>,
+    replies: Vec<Option<PlanReply>>,
+}
+
+impl PlannedPolicy {
+    pub fn new(client: PlanClient, fallback: Policy, actor: u32) -> Self {
+        PlannedPolicy {
+            client,
+            fallback,
+            actor,
+            episode: 0,
+            step: 0,
+            requests: Vec::with_capacity(1),
+            replies: Vec::with_capacity(1),
+        }
+    }
+}
+
+impl Act for PlannedPolicy {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) {
+        self.requests.clear();
+        self.requests.push(PlanRequest {
+            actor: self.actor,
+            env_index: 0,
+            episode: self.episode,
+            step: self.step,
+            obs: obs.to_vec(),
+            explore: false,
+        });
+        self.step += 1;
+        let planned = self.client.plan(&self.requests, &mut self.replies).is_ok();
+        match self.replies.first() {
+            Some(Some(r)) if planned => out.copy_from_slice(&r.action),
+            _ => Act::act(&mut self.fallback, obs, out),
+        }
+    }
+
+    fn begin_episode(&mut self) {
+        self.episode += 1;
+        self.step = 0;
     }
 }
