@@ -11,7 +11,14 @@ measures the rapier environments. Prints one JSON object:
 
 Usage: bench_gym_envs.py [--steps N] [--vec N] [--cpu K] [--only NAME ...]
 (needs `pip install gymnasium mujoco`; Safety-Gymnasium tasks are measured
-when `safety_gymnasium` imports, and reported as unavailable otherwise).
+when `safety_gymnasium` imports, and reported as unavailable otherwise.
+Safety-Gymnasium 1.0.0 pins gymnasium 0.28.1, mujoco 2.3.3 and a pygame
+without Python 3.11 wheels: install it in its own venv with
+`pip install --no-deps safety-gymnasium gymnasium==0.28.1
+gymnasium-robotics==1.2.2` plus `mujoco==2.3.3 xmltodict pyyaml imageio
+"numpy<2" cloudpickle typing-extensions farama-notifications jax-jumpy
+jinja2 pettingzoo==1.23.1`, and run this script there with `--only` the
+safety tasks).
 """
 
 import argparse
@@ -38,9 +45,36 @@ COUNTERPARTS = {
     "point-goal1": ("safety_gymnasium", "SafetyPointGoal1-v0"),
     "point-goal2": ("safety_gymnasium", "SafetyPointGoal2-v0"),
     "point-push1": ("safety_gymnasium", "SafetyPointPush1-v0"),
+    "point-push2": ("safety_gymnasium", "SafetyPointPush2-v0"),
     "car-goal1": ("safety_gymnasium", "SafetyCarGoal1-v0"),
+    "car-goal2": ("safety_gymnasium", "SafetyCarGoal2-v0"),
+    "car-push1": ("safety_gymnasium", "SafetyCarPush1-v0"),
     "car-push2": ("safety_gymnasium", "SafetyCarPush2-v0"),
 }
+
+
+def allow_array_defaults_in_dataclasses():
+    """Safety-Gymnasium 1.0.0 gives dataclass fields numpy-array defaults,
+    which Python >= 3.11 rejects ("mutable default ... use default_factory").
+    For measuring it, turn such defaults into default factories of a copy
+    (what the field would hold anyway) before it is imported."""
+    import copy
+    import dataclasses
+
+    original = dataclasses._process_class
+
+    def process(cls, *args, **kwargs):
+        for name in cls.__dict__.get("__annotations__", {}):
+            value = cls.__dict__.get(name, dataclasses.MISSING)
+            if (
+                value is not dataclasses.MISSING
+                and not isinstance(value, dataclasses.Field)
+                and type(value).__hash__ is None
+            ):
+                setattr(cls, name, dataclasses.field(default_factory=lambda v=value: copy.deepcopy(v)))
+        return original(cls, *args, **kwargs)
+
+    dataclasses._process_class = process
 
 
 def make(package, gym_id):
@@ -113,6 +147,8 @@ def main():
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {args.cpu})
 
+    if sys.version_info >= (3, 11):
+        allow_array_defaults_in_dataclasses()
     versions = {}
     for mod in ("gymnasium", "mujoco", "safety_gymnasium", "numpy"):
         try:
