@@ -116,7 +116,31 @@ def bench_single(package, gym_id, steps, seed):
     return {"steps": steps, "wall_s": wall, "steps_per_s": steps / wall, "episodes": episodes}
 
 
+def bench_vec_loop(package, gym_id, steps, seed, n):
+    """What SyncVectorEnv does, for envs whose step returns a cost too
+    (Safety-Gymnasium's 6-tuples do not fit gymnasium's vector API)."""
+    envs = [make(package, gym_id) for _ in range(n)]
+    per_copy = max(1, steps // n)
+    actions = random_actions(envs[0].action_space, per_copy * n, seed).reshape(
+        (per_copy, n) + envs[0].action_space.shape
+    )
+    for i, e in enumerate(envs):
+        e.reset(seed=seed + i)
+    t0 = time.perf_counter()
+    for a in actions:
+        for e, ai in zip(envs, a):
+            out = e.step(ai)
+            if out[-3] or out[-2]:
+                e.reset()
+    wall = time.perf_counter() - t0
+    for e in envs:
+        e.close()
+    return {"n": n, "steps": per_copy * n, "wall_s": wall, "steps_per_s": per_copy * n / wall}
+
+
 def bench_vec(package, gym_id, steps, seed, n):
+    if package == "safety_gymnasium":
+        return bench_vec_loop(package, gym_id, steps, seed, n)
     import gymnasium
 
     venv = gymnasium.vector.SyncVectorEnv([lambda: make(package, gym_id) for _ in range(n)])

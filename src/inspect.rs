@@ -18,6 +18,9 @@ use crate::NetArgs;
 pub struct Curves {
     /// (total env steps when it ended, return) per episode.
     pub episodes: Vec<(f64, f64)>,
+    /// Episode lengths and costs, in the same order.
+    pub lengths: Vec<u64>,
+    pub costs: Vec<f64>,
     /// (env steps, mean evaluation return).
     pub evals: Vec<(f64, f64)>,
     pub undecodable: u64,
@@ -32,6 +35,8 @@ pub fn curves(rec: &Recording) -> Curves {
                 actor_steps.insert(e.actor, e.env_steps);
                 let total: u64 = actor_steps.values().sum();
                 c.episodes.push((total as f64, e.ret));
+                c.lengths.push(e.length);
+                c.costs.push(e.cost);
             }
             Ok(AnyMessage::Metrics(m)) if m.role == "learner" => {
                 if let Some(v) = m.get("eval_return_mean") {
@@ -102,6 +107,8 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
             })).collect::<Vec<_>>(),
             "episodes": returns.len(),
             "episode_returns": returns,
+            "episode_lengths": c.lengths,
+            "episode_costs": c.costs,
             "eval": c.evals.iter().map(|(s, r)| json!({"env_steps": s, "return_mean": r})).collect::<Vec<_>>(),
             "undecodable": c.undecodable,
             "plot": plot_path,
