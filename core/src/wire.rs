@@ -9,6 +9,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::codec;
+use crate::nn::ensemble::EnsembleSpec;
 use crate::nn::MlpSpec;
 
 /// Bumped whenever a message's layout changes.
@@ -28,10 +29,11 @@ pub enum Kind {
     Control = 6,
     PlanRequest = 7,
     PlanReply = 8,
+    Model = 9,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 8] = [
+    pub const ALL: [Kind; 9] = [
         Kind::Spec,
         Kind::Transitions,
         Kind::Episode,
@@ -40,6 +42,7 @@ impl Kind {
         Kind::Control,
         Kind::PlanRequest,
         Kind::PlanReply,
+        Kind::Model,
     ];
     /// The schema name written to MCAP.
     pub fn type_name(self) -> &'static str {
@@ -52,6 +55,7 @@ impl Kind {
             Kind::Control => "saferl.Control",
             Kind::PlanRequest => "saferl.PlanRequest",
             Kind::PlanReply => "saferl.PlanReply",
+            Kind::Model => "saferl.ModelWeights",
         }
     }
 }
@@ -149,6 +153,7 @@ pub enum AnyMessage {
     Control(Control),
     PlanRequest(PlanRequest),
     PlanReply(PlanReply),
+    Model(ModelWeights),
 }
 
 pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
@@ -162,6 +167,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
         Kind::Control => AnyMessage::Control(decode(bytes)?),
         Kind::PlanRequest => AnyMessage::PlanRequest(decode(bytes)?),
         Kind::PlanReply => AnyMessage::PlanReply(decode(bytes)?),
+        Kind::Model => AnyMessage::Model(decode(bytes)?),
     })
 }
 
@@ -475,6 +481,121 @@ impl Message for Weights {
     }
 }
 
+/// One ensemble member's parameters (the `Mlp` flat layout).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MemberWeights {
+    pub spec: MlpSpec,
+    pub params: Vec<f32>,
+}
+
+/// A dynamics ensemble (`weights/dynamics`), see `nn::ensemble`: every
+/// member, the input standardisation, the log-variance bounds and which
+/// members are the elites, with a version that only increases.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelWeights {
+    pub net: String,
+    pub version: u64,
+    pub spec: EnsembleSpec,
+    pub members: Vec<MemberWeights>,
+    /// Per model input ([obs; act]): x' = (x - mean) / std.
+    pub input_mean: Vec<f32>,
+    pub input_std: Vec<f32>,
+    /// Per target ([delta-obs, reward, cost?]).
+    pub max_logvar: Vec<f32>,
+    pub min_logvar: Vec<f32>,
+    /// Member indices the planner uses, best first.
+    pub elites: Vec<u32>,
+    /// Holdout MSE per member at the last fit (NaN before the first).
+    pub holdout_mse: Vec<f32>,
+    /// Env steps the learner had consumed when it produced these weights.
+    pub trained_steps: u64,
+    /// Completed fits.
+    pub fits: u64,
+}
+
+impl Message for ModelWeights {
+    const KIND: Kind = Kind::Model;
+    fn validate(&self) -> Result<(), WireError> {
+        let s = &self.spec;
+        dim("obs_dim", s.obs_dim)?;
+        dim("act_dim", s.act_dim)?;
+        if s.hidden.is_empty() || s.hidden.len() > 62 {
+            return Err(WireError::Dimensions(format!(
+                "{} hidden layers",
+                s.hidden.len()
+            )));
+        }
+        for (i, &h) in s.hidden.iter().enumerate() {
+            dim(&format!("hidden[{i}]"), h)?;
+        }
+        if self.members.is_empty() || self.members.len() > 64 {
+            return Err(WireError::Dimensions(format!(
+                "{} members",
+                self.members.len()
+            )));
+        }
+        let want = s.member_spec();
+        let mut total: usize = 0;
+        for w in want.sizes.windows(2) {
+            total = total
+                .checked_add(w[0] * w[1] + w[1])
+                .filter(|&t| t <= codec::MAX_PAYLOAD / 4)
+                .ok_or_else(|| WireError::Dimensions("member network too large".into()))?;
+        }
+        for (i, m) in self.members.iter().enumerate() {
+            if m.spec != want {
+                return Err(WireError::Dimensions(format!(
+                    "member {i} has sizes {:?}, the ensemble spec needs {:?}",
+                    m.spec.sizes, want.sizes
+                )));
+            }
+            len("member params", m.params.len(), total)?;
+            finite("member params", &m.params)?;
+        }
+        let (din, d) = (s.input_dim(), s.target_dim());
+        len("input_mean", self.input_mean.len(), din)?;
+        len("input_std", self.input_std.len(), din)?;
+        finite("input_mean", &self.input_mean)?;
+        finite("input_std", &self.input_std)?;
+        if self.input_std.iter().any(|&v| v <= 0.0) {
+            return Err(WireError::Dimensions("input_std must be positive".into()));
+        }
+        len("max_logvar", self.max_logvar.len(), d)?;
+        len("min_logvar", self.min_logvar.len(), d)?;
+        finite("max_logvar", &self.max_logvar)?;
+        finite("min_logvar", &self.min_logvar)?;
+        if self
+            .min_logvar
+            .iter()
+            .zip(&self.max_logvar)
+            .any(|(lo, hi)| lo >= hi)
+        {
+            return Err(WireError::Dimensions(
+                "min_logvar must be below max_logvar".into(),
+            ));
+        }
+        if self.elites.is_empty() || self.elites.len() > self.members.len() {
+            return Err(WireError::Dimensions(format!(
+                "{} elites of {} members",
+                self.elites.len(),
+                self.members.len()
+            )));
+        }
+        for (i, &e) in self.elites.iter().enumerate() {
+            if e as usize >= self.members.len() || self.elites[..i].contains(&e) {
+                return Err(WireError::Dimensions(format!(
+                    "elite {e} is out of range or repeated"
+                )));
+            }
+        }
+        len("holdout_mse", self.holdout_mse.len(), self.members.len())?;
+        if self.holdout_mse.iter().any(|v| v.is_infinite()) {
+            return Err(WireError::NonFinite("holdout_mse"));
+        }
+        Ok(())
+    }
+}
+
 /// Scalar metrics from one role instance at one point in training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
@@ -586,6 +707,36 @@ mod tests {
     use crate::nn::Activation;
     use crate::rng::Rng;
 
+    fn sample_model() -> ModelWeights {
+        let spec = EnsembleSpec {
+            obs_dim: 2,
+            act_dim: 1,
+            predict_cost: false,
+            hidden: vec![3],
+            activation: Activation::Silu,
+        };
+        let ms = spec.member_spec();
+        ModelWeights {
+            net: "dynamics".into(),
+            version: 2,
+            members: (0..2)
+                .map(|i| MemberWeights {
+                    params: vec![0.01 * i as f32; ms.num_params()],
+                    spec: ms.clone(),
+                })
+                .collect(),
+            spec,
+            input_mean: vec![0.0; 3],
+            input_std: vec![1.0; 3],
+            max_logvar: vec![0.5; 3],
+            min_logvar: vec![-10.0; 3],
+            elites: vec![1],
+            holdout_mse: vec![0.1, 0.05],
+            trained_steps: 250,
+            fits: 1,
+        }
+    }
+
     pub(crate) fn sample_messages() -> Vec<Vec<u8>> {
         let env = EnvSpec {
             name: "pendulum".into(),
@@ -667,6 +818,7 @@ mod tests {
                 obs: vec![0.0; 3],
                 explore: true,
             }),
+            encode(&sample_model()),
             encode(&PlanReply {
                 action: vec![0.1],
                 predicted_return: 1.0,
@@ -692,6 +844,7 @@ mod tests {
                 AnyMessage::Control(m) => encode(m),
                 AnyMessage::PlanRequest(m) => encode(m),
                 AnyMessage::PlanReply(m) => encode(m),
+                AnyMessage::Model(m) => encode(m),
             };
             assert_eq!(bytes, again);
         }

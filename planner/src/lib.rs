@@ -1,1 +1,24 @@
+//! saferl-planner: LOOP's planner (thesis chapter 2) as a service.
+//!
+//! - [`plan`]: CEM exactly as eq. 2.4, the authors' MPPI weighting as an
+//!   option, CEM-AG (actor-proposed sequences in every population), a
+//!   terminal value gamma^H Q(s_H, pi(s_H)), predicted terminations,
+//!   TS-infinity particles, warm starts, and cost-constrained planning (Safe LOOP);
+//! - [`nets`]: the dynamics, actor and critic behind small traits, packed
+//!   for the feature-major kernel of `saferl_core::nn::ensemble`;
+//! - [`service`]: the zenoh queryable on `saferl/<run>/plan`, batching
+//!   concurrent queries into one ensemble pass and swapping in new weights
+//!   between batches;
+//! - [`bench`]: `saferl bench planner` (ms per action at the thesis's settings).
 
+pub mod bench;
+pub mod config;
+pub mod nets;
+pub mod noise;
+pub mod plan;
+pub mod service;
+
+pub use config::{Optimizer, PlannerConfig, Propagation, TerminalValue};
+pub use nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, Scratch, ValueNet};
+pub use plan::{Nets, Plan, Planner, PlannerStats, Query, TerminalFn};
+pub use service::{run_planner, PlannerOptions, PlannerReport};

@@ -2,6 +2,7 @@
 //! Polyak averaging. See `mlp.rs` for the memory layout.
 
 mod adam;
+pub mod ensemble;
 mod float;
 mod mlp;
 

@@ -1,0 +1,530 @@
+//! Inference-only MLPs with pre-packed weights: the planner's hot path.
+//!
+//! A batch is *feature-major*: feature f of sample j sits at `f * ld + j`,
+//! so one feature of 16 consecutive samples is one AVX-512 vector. A layer
+//! Y = act(W X + b) runs as register tiles of 32 samples (two vectors) by up
+//! to 12 output units: 24 accumulators start at the bias, the whole inner
+//! dimension streams through them (one weight broadcast per unit and step,
+//! from a panel packed once per network), and the activation is applied in
+//! registers before the only store. Nothing is packed per call, nothing is
+//! allocated per call once the scratch has grown to the batch size.
+//!
+//! Columns are computed in whole vectors of 16: a caller's buffers must be
+//! readable up to the next multiple of 16 columns (see [`padded_ld`]); the
+//! values computed there are ignored.
+//!
+//! Without AVX-512 (or off x86-64) the same layout runs through
+//! [`crate::nn::gemm`] and scalar activations: correct, slower.
+
+use super::fastmath;
+use crate::nn::{gemm, Activation, Mlp, Strided};
+
+/// Output units per register tile (12 x 2 vectors = 24 of the 32 zmm registers).
+const UNITS: usize = 12;
+/// Samples per SIMD vector.
+pub const LANES: usize = 16;
+/// Columns a forward pass takes through all layers at once (see `forward`).
+const CHUNK: usize = 512;
+/// Leading dimension of the chunk buffers: 33 lines of 64 bytes (odd, see `padded_ld`).
+const CHUNK_LD: usize = CHUNK + LANES;
+
+/// A leading dimension for `n` columns: a multiple of 16 whose number of
+/// 64-byte lines is odd, so that walking down a column block touches every
+/// L1 set (a power-of-two stride would map it onto two sets and thrash).
+pub fn padded_ld(n: usize) -> usize {
+    let mut v = n.div_ceil(LANES).max(1);
+    if v % 2 == 0 {
+        v += 1;
+    }
+    v * LANES
+}
+
+/// Columns actually computed for `n`: the next multiple of 16.
+pub fn computed_cols(n: usize) -> usize {
+    n.div_ceil(LANES) * LANES
+}
+
+#[derive(Clone, Debug)]
+struct PackedLayer {
+    k: usize,
+    m: usize,
+    act: Activation,
+    /// (first unit, units) of each panel: a balanced split of m into
+    /// ceil(m / 12) panels, so no panel has few accumulators.
+    panels: Vec<(usize, usize)>,
+    /// Panel p: k steps of UNITS weights (unit-minor, zero padded).
+    packed: Vec<f32>,
+    /// The same weights `[m, k]` row-major, for the portable path.
+    rows: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+/// An MLP ready for batched inference in the feature-major layout.
+#[derive(Clone, Debug)]
+pub struct PackedMlp {
+    layers: Vec<PackedLayer>,
+    input: usize,
+    output: usize,
+}
+
+/// Two ping-pong activation buffers; they grow to the largest batch seen.
+#[derive(Clone, Debug, Default)]
+pub struct PackedScratch {
+    /// Two hidden-layer chunks and the output.
+    bufs: [Vec<f32>; 3],
+}
+
+impl PackedScratch {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+impl PackedMlp {
+    /// Pack `mlp`. `affine = (scale, shift)` folds an input standardisation
+    /// x' = x * scale + shift into the first layer (W' = W diag(scale),
+    /// b' = b + W shift). `out_rows` keeps only the first rows of the last
+    /// layer (e.g. the mean half of a Gaussian head).
+    pub fn new(mlp: &Mlp, affine: Option<(&[f32], &[f32])>, out_rows: Option<usize>) -> Self {
+        let spec = mlp.spec();
+        let nl = spec.layers();
+        let mut layers = Vec::with_capacity(nl);
+        for l in 0..nl {
+            let (w, b) = mlp.layer(l);
+            let (k, full_m) = (spec.sizes[l], spec.sizes[l + 1]);
+            let m = if l + 1 == nl {
+                out_rows.unwrap_or(full_m).min(full_m)
+            } else {
+                full_m
+            };
+            let mut rows = w[..m * k].to_vec();
+            let mut bias = b[..m].to_vec();
+            if l == 0 {
+                if let Some((scale, shift)) = affine {
+                    assert_eq!(scale.len(), k, "input scale width");
+                    assert_eq!(shift.len(), k, "input shift width");
+                    for i in 0..m {
+                        let row = &mut rows[i * k..(i + 1) * k];
+                        let mut extra = 0.0f64;
+                        for p in 0..k {
+                            extra += row[p] as f64 * shift[p] as f64;
+                            row[p] *= scale[p];
+                        }
+                        bias[i] += extra as f32;
+                    }
+                }
+            }
+            let np = m.div_ceil(UNITS);
+            let panels: Vec<(usize, usize)> = (0..np)
+                .map(|p| (p * m / np, (p + 1) * m / np - p * m / np))
+                .collect();
+            let mut packed = vec![0.0f32; np * k * UNITS];
+            for (p, &(r0, r)) in panels.iter().enumerate() {
+                for kk in 0..k {
+                    for u in 0..r {
+                        packed[(p * k + kk) * UNITS + u] = rows[(r0 + u) * k + kk];
+                    }
+                }
+            }
+            layers.push(PackedLayer {
+                k,
+                m,
+                act: spec.activation(l),
+                panels,
+                packed,
+                rows,
+                bias,
+            });
+        }
+        PackedMlp {
+            input: spec.input(),
+            output: layers.last().unwrap().m,
+            layers,
+        }
+    }
+
+    pub fn input_dim(&self) -> usize {
+        self.input
+    }
+    pub fn output_dim(&self) -> usize {
+        self.output
+    }
+    /// 2 x multiply-adds of one sample (the GEMM work, no padding counted).
+    pub fn flops_per_sample(&self) -> usize {
+        self.layers.iter().map(|l| 2 * l.k * l.m).sum()
+    }
+
+    /// Forward `n` samples of `x` (`input` rows with leading dimension `ldx`,
+    /// readable up to the next multiple of 16 columns). Returns the output
+    /// (`output` rows) and its leading dimension, in `scratch`.
+    pub fn forward<'s>(
+        &self,
+        x: &[f32],
+        ldx: usize,
+        n: usize,
+        scratch: &'s mut PackedScratch,
+    ) -> (&'s [f32], usize) {
+        let cols = computed_cols(n);
+        assert!(ldx >= cols, "ldx {ldx} below the {cols} computed columns");
+        assert!(x.len() >= (self.input - 1) * ldx + cols, "input too short");
+        let ld = padded_ld(n);
+        let widest = self.layers.iter().map(|l| l.m).max().unwrap();
+        let [b0, b1, out] = &mut scratch.bufs;
+        if out.len() < self.output * ld {
+            out.resize(self.output * ld, 0.0);
+        }
+        if self.layers.len() > 1 {
+            for b in [&mut *b0, &mut *b1] {
+                if b.len() < widest * CHUNK_LD {
+                    b.resize(widest * CHUNK_LD, 0.0);
+                }
+            }
+        }
+        // Column chunks go through every layer before the next chunk starts,
+        // so the hidden activations stay in L2 however large the batch.
+        let last = self.layers.len() - 1;
+        for c0 in (0..cols).step_by(CHUNK) {
+            let cn = CHUNK.min(cols - c0);
+            for (l, layer) in self.layers.iter().enumerate() {
+                // Layer l reads x (l = 0) or the buffer the previous layer
+                // wrote; it writes b0 (l even) or b1 (l odd), or the output
+                // at this chunk's columns when it is the last.
+                let dst_out = l == last;
+                match (l, l % 2 == 0, dst_out) {
+                    (0, _, true) => layer.forward(&x[c0..], ldx, cn, &mut out[c0..], ld),
+                    (0, _, false) => layer.forward(&x[c0..], ldx, cn, b0, CHUNK_LD),
+                    (_, false, true) => layer.forward(b0, CHUNK_LD, cn, &mut out[c0..], ld),
+                    (_, false, false) => layer.forward(b0, CHUNK_LD, cn, b1, CHUNK_LD),
+                    (_, true, true) => layer.forward(b1, CHUNK_LD, cn, &mut out[c0..], ld),
+                    (_, true, false) => layer.forward(b1, CHUNK_LD, cn, b0, CHUNK_LD),
+                }
+            }
+        }
+        (&out[..self.output * ld], ld)
+    }
+}
+
+impl PackedLayer {
+    /// y[:, 0..cols] = act(W x + b); cols is a multiple of 16.
+    fn forward(&self, x: &[f32], ldx: usize, cols: usize, y: &mut [f32], ldy: usize) {
+        debug_assert!(cols.is_multiple_of(LANES));
+        assert!(x.len() >= (self.k - 1) * ldx + cols);
+        assert!(y.len() >= (self.m - 1) * ldy + cols);
+        #[cfg(target_arch = "x86_64")]
+        if avx512::available() {
+            // SAFETY: AVX-512F is present; the asserts above bound every
+            // load (k rows of `cols` columns of x) and store (m rows of y).
+            unsafe { avx512::layer(self, x, ldx, cols, y, ldy) };
+            return;
+        }
+        self.forward_portable(x, ldx, cols, y, ldy);
+    }
+
+    fn forward_portable(&self, x: &[f32], ldx: usize, cols: usize, y: &mut [f32], ldy: usize) {
+        let (k, m) = (self.k, self.m);
+        gemm(
+            1.0,
+            &self.rows,
+            Strided::row_major(m, k),
+            x,
+            Strided {
+                rows: k,
+                cols,
+                rs: ldx,
+                cs: 1,
+            },
+            0.0,
+            y,
+            Strided {
+                rows: m,
+                cols,
+                rs: ldy,
+                cs: 1,
+            },
+        );
+        for i in 0..m {
+            let b = self.bias[i];
+            let row = &mut y[i * ldy..i * ldy + cols];
+            match self.act {
+                Activation::Identity => row.iter_mut().for_each(|v| *v += b),
+                Activation::Relu => row.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
+                Activation::Tanh => row.iter_mut().for_each(|v| *v = fastmath::tanh(*v + b)),
+                Activation::Silu => row.iter_mut().for_each(|v| {
+                    let z = *v + b;
+                    *v = z * fastmath::sigmoid(z)
+                }),
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{fastmath, PackedLayer, LANES, UNITS};
+    use crate::nn::Activation;
+    use std::arch::x86_64::*;
+    use std::sync::atomic::{AtomicU8, Ordering};
+
+    static DETECTED: AtomicU8 = AtomicU8::new(0);
+
+    /// AVX-512F present (detected once). `SAFERL_NO_AVX512=1` forces the
+    /// portable path (to test it, or to compare).
+    pub fn available() -> bool {
+        match DETECTED.load(Ordering::Relaxed) {
+            1 => true,
+            2 => false,
+            _ => {
+                let yes = std::is_x86_feature_detected!("avx512f")
+                    && std::env::var_os("SAFERL_NO_AVX512").is_none();
+                DETECTED.store(if yes { 1 } else { 2 }, Ordering::Relaxed);
+                yes
+            }
+        }
+    }
+
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+
+    /// e^-z (z >= -88 after a clamp: e^88 still has a finite reciprocal),
+    /// the range reduction and polynomial of `fastmath::exp`, 16 lanes.
+    #[inline(always)]
+    unsafe fn exp_neg(z: __m512) -> __m512 {
+        let z = _mm512_max_ps(z, _mm512_set1_ps(-88.0));
+        // -z = n ln2 + r: n = round(-z log2 e), r = -(z + n ln2) (two-part ln2).
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(z, _mm512_set1_ps(-LOG2E)),
+        );
+        let r = _mm512_fmadd_ps(n, _mm512_set1_ps(LN2_HI), z);
+        let r = _mm512_fmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        // e^-r' with r' = -r: the polynomial with alternating signs.
+        let c = fastmath::EXP_POLY;
+        let mut p = _mm512_set1_ps(-c[5]);
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c[4]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(-c[3]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c[2]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(-c[1]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c[0]));
+        _mm512_scalef_ps(p, n)
+    }
+
+    /// 1 / (1 + e^-z): a 14-bit reciprocal estimate and one Newton step.
+    #[inline(always)]
+    unsafe fn sigmoid(z: __m512) -> __m512 {
+        let d = _mm512_add_ps(_mm512_set1_ps(1.0), exp_neg(z));
+        let r = _mm512_rcp14_ps(d);
+        _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)))
+    }
+
+    /// z sigmoid(z), the Newton step folded into the product.
+    #[inline(always)]
+    unsafe fn silu(z: __m512) -> __m512 {
+        let d = _mm512_add_ps(_mm512_set1_ps(1.0), exp_neg(z));
+        let r = _mm512_rcp14_ps(d);
+        _mm512_mul_ps(
+            _mm512_mul_ps(z, r),
+            _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)),
+        )
+    }
+
+    /// One register tile: R units x V vectors of samples, over all k; the
+    /// raw sums (bias included) go to y. A function of its own so that the
+    /// 2R accumulators get the register file to themselves (no spills).
+    #[inline(never)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const R: usize, const V: usize>(
+        k: usize,
+        x: *const f32,
+        ldx: usize,
+        w: *const f32,
+        bias: *const f32,
+        y: *mut f32,
+        ldy: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        for (r, row) in acc.iter_mut().enumerate() {
+            let b = _mm512_set1_ps(*bias.add(r));
+            for a in row.iter_mut() {
+                *a = b;
+            }
+        }
+        let (mut xp, mut wp) = (x, w);
+        for _ in 0..k {
+            let mut xv = [_mm512_setzero_ps(); V];
+            for (v, xv) in xv.iter_mut().enumerate() {
+                *xv = _mm512_loadu_ps(xp.add(v * LANES));
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                let b = _mm512_set1_ps(*wp.add(r));
+                for (a, xv) in row.iter_mut().zip(&xv) {
+                    *a = _mm512_fmadd_ps(*xv, b, *a);
+                }
+            }
+            xp = xp.add(ldx);
+            wp = wp.add(UNITS);
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, a) in row.iter().enumerate() {
+                _mm512_storeu_ps(y.add(r * ldy + v * LANES), *a);
+            }
+        }
+    }
+
+    /// The activation over a just-written tile (still in L1).
+    #[inline(never)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn activate_tile(
+        y: *mut f32,
+        ldy: usize,
+        units: usize,
+        vectors: usize,
+        act: Activation,
+    ) {
+        macro_rules! each {
+            ($f:expr) => {
+                for r in 0..units {
+                    for v in 0..vectors {
+                        let p = y.add(r * ldy + v * LANES);
+                        _mm512_storeu_ps(p, $f(_mm512_loadu_ps(p)));
+                    }
+                }
+            };
+        }
+        match act {
+            Activation::Identity => {}
+            Activation::Relu => each!(|z| _mm512_max_ps(z, _mm512_setzero_ps())),
+            Activation::Silu => each!(|z| silu(z)),
+            Activation::Tanh => each!(|z: __m512| _mm512_fmsub_ps(
+                _mm512_set1_ps(2.0),
+                sigmoid(_mm512_add_ps(z, z)),
+                _mm512_set1_ps(1.0)
+            )),
+        }
+    }
+
+    /// The tile for a runtime unit count, two or one vectors wide.
+    macro_rules! dispatch {
+        ($r:expr, $v:expr, $($args:expr),*) => {
+            match ($r, $v) {
+                (1, 2) => tile::<1, 2>($($args),*), (1, _) => tile::<1, 1>($($args),*),
+                (2, 2) => tile::<2, 2>($($args),*), (2, _) => tile::<2, 1>($($args),*),
+                (3, 2) => tile::<3, 2>($($args),*), (3, _) => tile::<3, 1>($($args),*),
+                (4, 2) => tile::<4, 2>($($args),*), (4, _) => tile::<4, 1>($($args),*),
+                (5, 2) => tile::<5, 2>($($args),*), (5, _) => tile::<5, 1>($($args),*),
+                (6, 2) => tile::<6, 2>($($args),*), (6, _) => tile::<6, 1>($($args),*),
+                (7, 2) => tile::<7, 2>($($args),*), (7, _) => tile::<7, 1>($($args),*),
+                (8, 2) => tile::<8, 2>($($args),*), (8, _) => tile::<8, 1>($($args),*),
+                (9, 2) => tile::<9, 2>($($args),*), (9, _) => tile::<9, 1>($($args),*),
+                (10, 2) => tile::<10, 2>($($args),*), (10, _) => tile::<10, 1>($($args),*),
+                (11, 2) => tile::<11, 2>($($args),*), (11, _) => tile::<11, 1>($($args),*),
+                (12, 2) => tile::<12, 2>($($args),*), (12, _) => tile::<12, 1>($($args),*),
+                _ => unreachable!("panels hold 1 to 12 units"),
+            }
+        };
+    }
+
+    /// The whole layer: column blocks of 32 samples outside (their k x 32
+    /// inputs stay in L1 while every panel's weights stream past), panels inside.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn layer(
+        l: &PackedLayer,
+        x: &[f32],
+        ldx: usize,
+        cols: usize,
+        y: &mut [f32],
+        ldy: usize,
+    ) {
+        let (xp, yp, wp, bp) = (
+            x.as_ptr(),
+            y.as_mut_ptr(),
+            l.packed.as_ptr(),
+            l.bias.as_ptr(),
+        );
+        let mut c = 0;
+        while c < cols {
+            let v = if cols - c >= 2 * LANES { 2 } else { 1 };
+            for (p, &(r0, r)) in l.panels.iter().enumerate() {
+                let y = yp.add(r0 * ldy + c);
+                dispatch!(
+                    r,
+                    v,
+                    l.k,
+                    xp.add(c),
+                    ldx,
+                    wp.add(p * l.k * UNITS),
+                    bp.add(r0),
+                    y,
+                    ldy
+                );
+                activate_tile(y, ldy, r, v, l.act);
+            }
+            c += v * LANES;
+        }
+    }
+}
+
+/// Whether the AVX-512 kernel is in use on this machine.
+pub fn simd_kernel() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    if avx512::available() {
+        return "avx512";
+    }
+    "portable"
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::MlpSpec;
+    use crate::rng::Rng;
+    use nalgebra::DMatrix;
+
+    /// Packed forward (with a folded input affine and a cut output) against
+    /// Mlp::forward on the standardised input.
+    #[test]
+    fn packed_forward_matches_mlp() {
+        let mut rng = Rng::new(4);
+        for (sizes, hidden, out) in [
+            (
+                vec![23, 200, 200, 38],
+                Activation::Silu,
+                Activation::Identity,
+            ),
+            (vec![17, 256, 256, 6], Activation::Relu, Activation::Tanh),
+            (vec![5, 7, 1], Activation::Tanh, Activation::Identity),
+        ] {
+            let spec = MlpSpec::new(sizes.clone(), hidden, out);
+            let mlp: Mlp = Mlp::new(spec, &mut rng);
+            let k = sizes[0];
+            let scale: Vec<f32> = (0..k).map(|_| rng.uniform_f32(0.5, 2.0)).collect();
+            let shift: Vec<f32> = (0..k).map(|_| rng.uniform_f32(-1.0, 1.0)).collect();
+            let keep = (*sizes.last().unwrap()).div_ceil(2);
+            let packed = PackedMlp::new(&mlp, Some((&scale, &shift)), Some(keep));
+            for n in [1usize, 16, 37, 70] {
+                let ld = padded_ld(n);
+                let mut x = vec![0.0f32; k * ld];
+                let mut xs = DMatrix::<f32>::zeros(k, n);
+                for j in 0..n {
+                    for f in 0..k {
+                        let v = rng.uniform_f32(-2.0, 2.0);
+                        x[f * ld + j] = v;
+                        xs[(f, j)] = v * scale[f] + shift[f];
+                    }
+                }
+                let mut tape = mlp.new_tape();
+                let want = mlp.forward(&mut tape, &xs).clone();
+                let mut scratch = PackedScratch::new();
+                let (y, ldy) = packed.forward(&x, ld, n, &mut scratch);
+                for j in 0..n {
+                    for o in 0..keep {
+                        let (a, b) = (y[o * ldy + j], want[(o, j)]);
+                        assert!(
+                            (a - b).abs() < 1e-4 * (1.0 + b.abs()),
+                            "{sizes:?} n {n} unit {o} sample {j}: {a} vs {b}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

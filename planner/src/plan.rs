@@ -1,0 +1,1662 @@
+//! The planner: CEM (thesis eq. 2.4), CEM-AG and cost-constrained CEM over a
+//! probabilistic ensemble with a terminal value, for a batch of queries.
+//!
+//! One call to [`Planner::plan`] answers a batch of queries (one per actor
+//! environment) in these steps:
+//!
+//! 1. Start each query's sampling distribution over H x A action sequences:
+//!    the mean is the previous plan of the same (actor, env, episode) shifted
+//!    by the steps since (warm start) or zero; the variance is reset to
+//!    ((high - low)^2) / 16 = 0.25 in the unit action box, as the authors do.
+//! 2. CEM-AG: roll the actor's own trajectories through the model once
+//!    (pi_phi in the loop, each step on a random elite member); their action
+//!    sequences join every iteration's population.
+//! 3. Each iteration samples `population` sequences (truncated normal within
+//!    2 sigma, variance capped by the distance to the bounds, clipped),
+//!    rolls every sequence's trajectories through the ensemble, scores them
+//!    `sum_t gamma^t r_t + gamma^H Q(s_H, pi(s_H))` (rewards after the first
+//!    predicted termination, and the terminal value, are zeroed), averages
+//!    over its trajectories (its cost is the max over them), and refits the
+//!    distribution: elite CEM (eq. 2.4), or the authors' MPPI weighting; the
+//!    cost constraint picks among safe sequences, or minimises cost when too
+//!    few are safe.
+//! 4. The action is the first of the final mean (or, MPPI in training, of a
+//!    sequence sampled by weight); the plan is kept for the warm start.
+//!
+//! All queries of the batch go through the ensemble together: for each
+//! member, one GEMM chain over every trajectory of every query on it. The
+//! population is split into contiguous shards, one per thread; the calling
+//! thread runs shard 0. After the buffers have grown to a batch size
+//! nothing is allocated per call (a first query from a new (actor, env)
+//! pair inserts one warm-start entry).
+
+use std::collections::HashMap;
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+
+use saferl_core::nn::ensemble::{computed_cols, padded_ld, LANES};
+use saferl_core::rng::Rng;
+
+use crate::config::{Optimizer, PlannerConfig, Propagation, TerminalValue};
+use crate::nets::{ActorNet, Dynamics, Scratch, ValueNet};
+use crate::noise::NormalStream;
+
+/// Actions live in the unit box (policies act in [-1, 1]; envs scale).
+const LOW: f32 = -1.0;
+const HIGH: f32 = 1.0;
+/// Warm-start entries kept at most (least recently used go first).
+const MAX_WARM: usize = 65_536;
+
+/// Termination as a function of a (predicted) observation.
+pub type TerminalFn = Box<dyn FnMut(&[f32]) -> bool + Send>;
+
+/// What a batch is planned with. Cloning copies pointers only.
+#[derive(Clone)]
+pub struct Nets {
+    pub model: Arc<dyn Dynamics>,
+    pub actor: Option<Arc<dyn ActorNet>>,
+    /// Q1, and Q2 for the min of twin critics.
+    pub values: [Option<Arc<dyn ValueNet>>; 2],
+}
+
+/// One planning query.
+#[derive(Clone, Copy, Debug)]
+pub struct Query<'a> {
+    pub actor: u32,
+    pub env_index: u32,
+    pub episode: u64,
+    pub step: u64,
+    pub obs: &'a [f32],
+    /// Training (sample the executed MPPI sequence) rather than evaluation.
+    pub explore: bool,
+}
+
+/// A planned action and its diagnostics.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Plan {
+    /// In [-1, 1]^A.
+    pub action: Vec<f32>,
+    /// Mean predicted return of the final elites (MPPI: weighted mean).
+    pub predicted_return: f32,
+    /// The same for the predicted cost.
+    pub predicted_cost: f32,
+    /// Fraction of the final elites that are actor-proposed sequences.
+    pub actor_elite_fraction: f32,
+    /// L2 distance between the planned action and pi_phi(s_0); 0 without an actor.
+    pub actor_distance: f32,
+    /// Fraction of the final population under the cost threshold (1 when unconstrained).
+    pub safe_fraction: f32,
+}
+
+/// Totals since construction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct PlannerStats {
+    pub batches: u64,
+    pub queries: u64,
+    /// GEMM FLOPs done (the networks' multiply-adds x 2, padding not counted).
+    pub flops: f64,
+}
+
+struct Warm {
+    episode: u64,
+    step: u64,
+    plan: Vec<f32>,
+    used: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Job {
+    Actor,
+    Iterate,
+    Exit,
+}
+
+struct Worker {
+    jobs: SyncSender<Job>,
+    done: Receiver<()>,
+    handle: Option<JoinHandle<()>>,
+}
+
+/// A member's block of columns in a shard.
+#[derive(Clone, Copy, Debug, Default)]
+struct Block {
+    start: usize,
+    /// Valid columns: local sequences x slots on this member.
+    n: usize,
+    /// Slots (trajectories per sequence) on this member.
+    k: usize,
+    /// Where this member's slots start in `slots_by_member`.
+    slot0: usize,
+}
+
+/// One thread's share of the population: contiguous (query, sequence)
+/// indices `lo..hi` of the batch, with every buffer its rollouts need.
+struct Shard {
+    cfg: PlannerConfig,
+    od: usize,
+    ad: usize,
+    terminal: Option<TerminalFn>,
+    nets: Option<Nets>,
+    lo: usize,
+    hi: usize,
+    s0: Vec<f32>,
+    /// Sampling mean and std per (query, t, a), written by the coordinator.
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    /// Member of each trajectory slot this iteration, and the slots ordered by member.
+    slot_member: Vec<usize>,
+    slots_by_member: Vec<usize>,
+    blocks: Vec<Block>,
+    total_cols: usize,
+    /// Action sequences of the local sequences, (i, t, a).
+    actions: Vec<f32>,
+    seq_ret: Vec<f32>,
+    seq_cost: Vec<f32>,
+    ld: usize,
+    xa: Vec<f32>,
+    reward: Vec<f32>,
+    cost: Vec<f32>,
+    ret: Vec<f32>,
+    cst: Vec<f32>,
+    alive: Vec<f32>,
+    vals: [Vec<f32>; 2],
+    eps: Vec<f32>,
+    obs_tmp: Vec<f32>,
+    // CEM-AG rollout buffers.
+    actor_seqs: Vec<(usize, usize, bool)>,
+    ald: usize,
+    axa: Vec<f32>,
+    gxa: Vec<f32>,
+    arew: Vec<f32>,
+    acost: Vec<f32>,
+    aeps: Vec<f32>,
+    amember: Vec<usize>,
+    gcols: Vec<usize>,
+    scratch: Scratch,
+    rng: Rng,
+    noise: NormalStream,
+    normals: Vec<f32>,
+    normal_at: usize,
+    flops: f64,
+}
+
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+impl Shard {
+    fn new(
+        cfg: &PlannerConfig,
+        od: usize,
+        ad: usize,
+        id: usize,
+        terminal: Option<TerminalFn>,
+    ) -> Self {
+        let seed = Rng::derive(cfg.seed, 0x91A7 + id as u64).next_u64();
+        Shard {
+            cfg: cfg.clone(),
+            od,
+            ad,
+            terminal,
+            nets: None,
+            lo: 0,
+            hi: 0,
+            s0: Vec::new(),
+            mean: Vec::new(),
+            std: Vec::new(),
+            slot_member: Vec::new(),
+            slots_by_member: Vec::new(),
+            blocks: Vec::new(),
+            total_cols: 0,
+            actions: Vec::new(),
+            seq_ret: Vec::new(),
+            seq_cost: Vec::new(),
+            ld: 0,
+            xa: Vec::new(),
+            reward: Vec::new(),
+            cost: Vec::new(),
+            ret: Vec::new(),
+            cst: Vec::new(),
+            alive: Vec::new(),
+            vals: [Vec::new(), Vec::new()],
+            eps: Vec::new(),
+            obs_tmp: vec![0.0; od],
+            actor_seqs: Vec::new(),
+            ald: 0,
+            axa: Vec::new(),
+            gxa: Vec::new(),
+            arew: Vec::new(),
+            acost: Vec::new(),
+            aeps: Vec::new(),
+            amember: Vec::new(),
+            gcols: Vec::new(),
+            scratch: Scratch::default(),
+            rng: Rng::new(seed),
+            noise: NormalStream::new(seed ^ 0xA5A5),
+            normals: vec![0.0; 1024],
+            normal_at: 1024,
+            flops: 0.0,
+        }
+    }
+
+    fn n_local(&self) -> usize {
+        self.hi - self.lo
+    }
+
+    /// A standard normal from a buffered fast stream.
+    fn normal(&mut self) -> f32 {
+        if self.normal_at == self.normals.len() {
+            self.noise.fill(&mut self.normals);
+            self.normal_at = 0;
+        }
+        self.normal_at += 1;
+        self.normals[self.normal_at - 1]
+    }
+
+    /// Lay out one block per member from the current slot assignment.
+    fn layout(&mut self) {
+        let members = self.nets.as_ref().unwrap().model.members();
+        let k_total = self.slot_member.len();
+        self.slots_by_member.clear();
+        self.blocks.clear();
+        let mut start = 0;
+        for g in 0..members {
+            let slot0 = self.slots_by_member.len();
+            for k in 0..k_total {
+                if self.slot_member[k] == g {
+                    self.slots_by_member.push(k);
+                }
+            }
+            let k = self.slots_by_member.len() - slot0;
+            let n = self.n_local() * k;
+            self.blocks.push(Block { start, n, k, slot0 });
+            start += computed_cols(n);
+        }
+        self.total_cols = start;
+        self.ld = self.ld.max(padded_ld(start.max(1)));
+        let (ld, din) = (self.ld, self.od + self.ad);
+        grow(&mut self.xa, din * ld);
+        for b in [
+            &mut self.reward,
+            &mut self.cost,
+            &mut self.ret,
+            &mut self.cst,
+            &mut self.alive,
+        ] {
+            grow(b, ld);
+        }
+        for v in self.vals.iter_mut() {
+            grow(v, ld);
+        }
+        let widest = self.blocks.iter().map(|b| b.n).max().unwrap_or(0);
+        let d = self.nets.as_ref().unwrap().model.noise_dim();
+        grow(&mut self.eps, d * widest.max(1));
+    }
+
+    fn run(&mut self, job: Job) {
+        match job {
+            Job::Actor => self.actor_phase(),
+            Job::Iterate => self.iterate(),
+            Job::Exit => {}
+        }
+    }
+
+    /// CEM-AG: the actor's trajectories through the model, once per batch.
+    /// Only their action sequences are kept; each iteration re-scores them.
+    fn actor_phase(&mut self) {
+        let nets = self.nets.clone().unwrap();
+        let Some(actor) = nets.actor.clone() else {
+            return;
+        };
+        let (od, ad, h) = (self.od, self.ad, self.cfg.horizon);
+        let s_per_q = self.cfg.sequences();
+        let pop = self.cfg.population;
+        self.actor_seqs.clear();
+        for i in 0..self.n_local() {
+            let f = self.lo + i;
+            let (q, s) = (f / s_per_q, f % s_per_q);
+            if s >= pop {
+                // The first actor sequence of a query is deterministic; the
+                // others sample the policy when actor_sampling is on.
+                let sample = self.cfg.actor_sampling && s > pop;
+                self.actor_seqs.push((i, q, sample));
+            }
+        }
+        let na = self.actor_seqs.len();
+        if na == 0 {
+            return;
+        }
+        let model = nets.model.clone();
+        let members = model.members();
+        let d = model.noise_dim();
+        let din = od + ad;
+        self.ald = padded_ld(na).max(self.ald);
+        let ald = self.ald;
+        grow(&mut self.axa, din * ald);
+        grow(&mut self.gxa, din * ald);
+        grow(&mut self.arew, ald);
+        grow(&mut self.acost, ald);
+        grow(&mut self.aeps, ad * ald);
+        grow(&mut self.eps, d * ald);
+        self.amember.resize(na, 0);
+        for (c, &(_, q, _)) in self.actor_seqs.iter().enumerate() {
+            for f in 0..od {
+                self.axa[f * ald + c] = self.s0[q * od + f];
+            }
+        }
+        let any_sampled = self.actor_seqs.iter().any(|s| s.2);
+        for t in 0..h {
+            // a_t = pi(s_t): written into the action rows and kept.
+            if any_sampled {
+                for a in 0..ad {
+                    for c in 0..na {
+                        self.aeps[a * na + c] = if self.actor_seqs[c].2 {
+                            self.normal()
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+            let (obs, acts) = self.axa.split_at_mut(od * ald);
+            actor.act(
+                obs,
+                ald,
+                na,
+                any_sampled.then_some(&self.aeps[..ad * na]),
+                acts,
+                ald,
+                &mut self.scratch,
+            );
+            for (c, &(i, _, _)) in self.actor_seqs.iter().enumerate() {
+                for a in 0..ad {
+                    self.actions[(i * h + t) * ad + a] = self.axa[(od + a) * ald + c];
+                }
+            }
+            self.flops += (na * actor.flops_per_sample()) as f64;
+            if t + 1 == h {
+                break;
+            }
+            // s_{t+1} from a random elite member per trajectory (gathered by member).
+            for m in self.amember.iter_mut() {
+                *m = self.rng.below(members as u64) as usize;
+            }
+            for g in 0..members {
+                self.gcols.clear();
+                self.gcols.extend((0..na).filter(|&c| self.amember[c] == g));
+                let ng = self.gcols.len();
+                if ng == 0 {
+                    continue;
+                }
+                for f in 0..din {
+                    for (j, &c) in self.gcols.iter().enumerate() {
+                        self.gxa[f * ald + j] = self.axa[f * ald + c];
+                    }
+                }
+                let eps = if self.cfg.model_noise {
+                    self.noise.fill(&mut self.eps[..d * ng]);
+                    Some(&self.eps[..d * ng])
+                } else {
+                    None
+                };
+                model.step(
+                    g,
+                    &mut self.gxa,
+                    ald,
+                    0,
+                    ng,
+                    eps,
+                    &mut self.arew,
+                    &mut self.acost,
+                    &mut self.scratch,
+                );
+                for f in 0..od {
+                    for (j, &c) in self.gcols.iter().enumerate() {
+                        self.axa[f * ald + c] = self.gxa[f * ald + j];
+                    }
+                }
+                self.flops += (ng * model.flops_per_sample()) as f64;
+            }
+        }
+    }
+
+    /// Sample this shard's population, roll every trajectory out, score it.
+    fn iterate(&mut self) {
+        let nets = self.nets.clone().unwrap();
+        let model = nets.model.clone();
+        let (od, ad, h) = (self.od, self.ad, self.cfg.horizon);
+        let s_per_q = self.cfg.sequences();
+        let pop = self.cfg.population;
+        let actor_ok = nets.actor.is_some();
+        self.layout();
+        let (ld, n_local) = (self.ld, self.n_local());
+
+        // 1. Sample: a = clip(mu + sigma z), z standard normal, truncated at
+        //    2 sigma when asked (sigma already capped by the coordinator).
+        for i in 0..n_local {
+            let f = self.lo + i;
+            let (q, s) = (f / s_per_q, f % s_per_q);
+            if s >= pop && actor_ok {
+                continue; // an actor-proposed sequence, fixed for the batch
+            }
+            for t in 0..h {
+                for a in 0..ad {
+                    let at = (q * h + t) * ad + a;
+                    let z = loop {
+                        let z = self.normal();
+                        if !self.cfg.truncated_sampling || z.abs() <= 2.0 {
+                            break z;
+                        }
+                    };
+                    let v = self.mean[at] + self.std[at] * z;
+                    self.actions[(i * h + t) * ad + a] = v.clamp(LOW, HIGH);
+                }
+            }
+        }
+
+        // 2. Roll out. Column start + i k + j is local sequence i's j-th slot on the block's member.
+        for b in 0..self.blocks.len() {
+            let blk = self.blocks[b];
+            for c in 0..computed_cols(blk.n) {
+                // Padding columns copy a valid column's start (finite values, ignored).
+                let i = if blk.k == 0 {
+                    0
+                } else {
+                    (c / blk.k).min(n_local.saturating_sub(1))
+                };
+                let q = (self.lo + i) / s_per_q;
+                let col = blk.start + c;
+                for f in 0..od {
+                    self.xa[f * ld + col] = self.s0[q * od + f];
+                }
+                self.ret[col] = 0.0;
+                self.cst[col] = 0.0;
+                self.alive[col] = if c < blk.n { 1.0 } else { 0.0 };
+            }
+        }
+        let steps = match self.cfg.terminal_value {
+            TerminalValue::LastAction => h - 1,
+            _ => h,
+        };
+        let gamma = self.cfg.gamma as f32;
+        let mut disc = 1.0f32;
+        for t in 0..steps {
+            self.write_actions(t);
+            for b in 0..self.blocks.len() {
+                let blk = self.blocks[b];
+                if blk.n == 0 {
+                    continue;
+                }
+                let d = model.noise_dim();
+                let eps = if self.cfg.model_noise {
+                    self.noise.fill(&mut self.eps[..d * blk.n]);
+                    Some(&self.eps[..d * blk.n])
+                } else {
+                    None
+                };
+                model.step(
+                    b,
+                    &mut self.xa,
+                    ld,
+                    blk.start,
+                    blk.n,
+                    eps,
+                    &mut self.reward,
+                    &mut self.cost,
+                    &mut self.scratch,
+                );
+                self.flops += (blk.n * model.flops_per_sample()) as f64;
+                let r = blk.start..blk.start + blk.n;
+                // Rewards count until (and including) the step into the first
+                // predicted termination; costs likewise.
+                for c in r.clone() {
+                    self.ret[c] += disc * self.alive[c] * self.reward[c];
+                }
+                if model.has_cost() {
+                    for c in r.clone() {
+                        self.cst[c] += self.alive[c] * self.cost[c];
+                    }
+                }
+                if let Some(term) = self.terminal.as_mut() {
+                    for c in r {
+                        if self.alive[c] == 0.0 {
+                            continue;
+                        }
+                        for f in 0..od {
+                            self.obs_tmp[f] = self.xa[f * ld + c];
+                        }
+                        if term(&self.obs_tmp) {
+                            self.alive[c] = 0.0;
+                        }
+                    }
+                }
+            }
+            disc *= gamma;
+        }
+
+        // 3. Terminal value over every column at once (one network pass).
+        let cols = self.total_cols;
+        let heads = self.cfg.value_heads;
+        let have_values = nets.values[0].is_some() && (heads == 1 || nets.values[1].is_some());
+        let tv = match self.cfg.terminal_value {
+            TerminalValue::Policy if have_values && actor_ok => true,
+            TerminalValue::LastAction if have_values => true,
+            _ => false,
+        };
+        if tv && cols > 0 {
+            match self.cfg.terminal_value {
+                TerminalValue::Policy => {
+                    let actor = nets.actor.as_ref().unwrap();
+                    let (obs, acts) = self.xa.split_at_mut(od * ld);
+                    actor.act(obs, ld, cols, None, acts, ld, &mut self.scratch);
+                    self.flops += self.valid_cols() as f64 * actor.flops_per_sample() as f64;
+                }
+                _ => self.write_actions(h - 1),
+            }
+            for (k, v) in nets.values.iter().take(heads).enumerate() {
+                let v = v.as_ref().unwrap();
+                v.value(&self.xa, ld, cols, &mut self.vals[k], &mut self.scratch);
+                self.flops += self.valid_cols() as f64 * v.flops_per_sample() as f64;
+            }
+            for c in 0..cols {
+                let mut q = self.vals[0][c];
+                if heads == 2 {
+                    q = q.min(self.vals[1][c]);
+                }
+                self.ret[c] += disc * self.alive[c] * q;
+            }
+        }
+
+        // 4. Per sequence: mean return over its trajectories, max cost.
+        let k_total = self.slot_member.len() as f32;
+        for i in 0..n_local {
+            self.seq_ret[i] = 0.0;
+            self.seq_cost[i] = f32::NEG_INFINITY;
+        }
+        for blk in &self.blocks {
+            for i in 0..n_local {
+                for j in 0..blk.k {
+                    let c = blk.start + i * blk.k + j;
+                    self.seq_ret[i] += self.ret[c];
+                    self.seq_cost[i] = self.seq_cost[i].max(self.cst[c]);
+                }
+            }
+        }
+        for i in 0..n_local {
+            self.seq_ret[i] /= k_total;
+        }
+    }
+
+    fn valid_cols(&self) -> usize {
+        self.blocks.iter().map(|b| b.n).sum()
+    }
+
+    /// Step t's actions into the action rows of every valid column.
+    fn write_actions(&mut self, t: usize) {
+        let (od, ad, h, ld) = (self.od, self.ad, self.cfg.horizon, self.ld);
+        for blk in &self.blocks {
+            for i in 0..self.n_local() {
+                let act = &self.actions[(i * h + t) * ad..(i * h + t + 1) * ad];
+                for j in 0..blk.k {
+                    let c = blk.start + i * blk.k + j;
+                    for (a, &v) in act.iter().enumerate() {
+                        self.xa[(od + a) * ld + c] = v;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The planner: configuration, shards (one per thread), per-query
+/// distributions and the warm-start memory.
+pub struct Planner {
+    cfg: PlannerConfig,
+    od: usize,
+    ad: usize,
+    shards: Vec<Arc<Mutex<Shard>>>,
+    workers: Vec<Worker>,
+    ranges: Vec<(usize, usize)>,
+    mean: Vec<f32>,
+    var: Vec<f32>,
+    std: Vec<f32>,
+    actions: Vec<f32>,
+    scores: Vec<f32>,
+    costs: Vec<f32>,
+    order: Vec<u32>,
+    weights: Vec<f64>,
+    slot_member: Vec<usize>,
+    perm: Vec<usize>,
+    pi0: Vec<f32>,
+    s0buf: Vec<f32>,
+    scratch: Scratch,
+    warm: HashMap<(u32, u32), Warm>,
+    uses: u64,
+    rng: Rng,
+    stats: PlannerStats,
+}
+
+impl Planner {
+    /// `terminal` makes one termination function per thread (None: no
+    /// termination, e.g. the benchmark's synthetic task).
+    pub fn new(
+        cfg: PlannerConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        terminal: &dyn Fn() -> Option<TerminalFn>,
+    ) -> Result<Self, String> {
+        cfg.validate()?;
+        let shards: Vec<Arc<Mutex<Shard>>> = (0..cfg.threads)
+            .map(|w| {
+                Arc::new(Mutex::new(Shard::new(
+                    &cfg,
+                    obs_dim,
+                    act_dim,
+                    w,
+                    terminal(),
+                )))
+            })
+            .collect();
+        let workers = shards[1..]
+            .iter()
+            .enumerate()
+            .map(|(w, shard)| {
+                let (jobs, rx) = sync_channel::<Job>(1);
+                let (done_tx, done) = sync_channel::<()>(1);
+                let shard = shard.clone();
+                let handle = std::thread::Builder::new()
+                    .name(format!("planner-{}", w + 1))
+                    .spawn(move || {
+                        while let Ok(job) = rx.recv() {
+                            if job == Job::Exit {
+                                break;
+                            }
+                            shard.lock().unwrap().run(job);
+                            if done_tx.send(()).is_err() {
+                                break;
+                            }
+                        }
+                    })
+                    .expect("spawn a planner thread");
+                Worker {
+                    jobs,
+                    done,
+                    handle: Some(handle),
+                }
+            })
+            .collect();
+        let seed = Rng::derive(cfg.seed, 0x9A77).next_u64();
+        Ok(Planner {
+            od: obs_dim,
+            ad: act_dim,
+            shards,
+            workers,
+            ranges: Vec::new(),
+            mean: Vec::new(),
+            var: Vec::new(),
+            std: Vec::new(),
+            actions: Vec::new(),
+            scores: Vec::new(),
+            costs: Vec::new(),
+            order: Vec::new(),
+            weights: Vec::new(),
+            slot_member: Vec::new(),
+            perm: Vec::new(),
+            pi0: Vec::new(),
+            s0buf: Vec::new(),
+            scratch: Scratch::default(),
+            warm: HashMap::new(),
+            uses: 0,
+            rng: Rng::new(seed),
+            stats: PlannerStats::default(),
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &PlannerConfig {
+        &self.cfg
+    }
+    pub fn stats(&self) -> PlannerStats {
+        self.stats
+    }
+    /// Forget every warm start (e.g. after a model reset).
+    pub fn clear_warm_starts(&mut self) {
+        self.warm.clear();
+    }
+
+    /// The starting mean of a query: the same actor, env and episode's last
+    /// plan shifted by the steps since (its last action repeated), else the
+    /// middle of the action box.
+    fn warm_mean(&self, query: &Query, m: &mut [f32]) {
+        let (h, ad) = (self.cfg.horizon, self.ad);
+        m.fill(0.5 * (LOW + HIGH));
+        if !self.cfg.warm_start {
+            return;
+        }
+        if let Some(w) = self.warm.get(&(query.actor, query.env_index)) {
+            let shift = query.step.wrapping_sub(w.step) as usize;
+            if w.episode == query.episode && (1..h).contains(&shift) {
+                for t in 0..h {
+                    let from = (t + shift).min(h - 1);
+                    m[t * ad..(t + 1) * ad].copy_from_slice(&w.plan[from * ad..(from + 1) * ad]);
+                }
+            }
+        }
+    }
+
+    #[cfg(test)]
+    fn start_mean(&self, query: &Query) -> Vec<f32> {
+        let mut m = vec![0.0; self.cfg.horizon * self.ad];
+        self.warm_mean(query, &mut m);
+        m
+    }
+
+    /// Trajectories per sequence for a model with `members` members.
+    fn slots(&self, members: usize) -> usize {
+        match self.cfg.propagation {
+            Propagation::AllMembers => self.cfg.particles * members,
+            Propagation::TsInf => self.cfg.particles,
+        }
+    }
+
+    fn run_phase(&mut self, job: Job) {
+        for w in &self.workers {
+            w.jobs.send(job).expect("planner thread alive");
+        }
+        self.shards[0].lock().unwrap().run(job);
+        for w in &self.workers {
+            w.done.recv().expect("planner thread alive");
+        }
+    }
+
+    /// Plan one action per query. `out` must hold at least `queries.len()`
+    /// plans; their action vectors are reused.
+    pub fn plan(&mut self, nets: &Nets, queries: &[Query], out: &mut [Plan]) {
+        let (od, ad, h) = (self.od, self.ad, self.cfg.horizon);
+        let nq = queries.len();
+        assert!(nq <= self.cfg.max_batch, "batch of {nq} over max_batch");
+        assert!(out.len() >= nq);
+        assert_eq!(nets.model.obs_dim(), od, "model obs_dim");
+        assert_eq!(nets.model.act_dim(), ad, "model act_dim");
+        if nq == 0 {
+            return;
+        }
+        let s_per_q = self.cfg.sequences();
+        let pop = self.cfg.population;
+        let members = nets.model.members();
+        let k_total = self.slots(members);
+        let hw = h * ad;
+        grow(&mut self.mean, nq * hw);
+        grow(&mut self.var, nq * hw);
+        grow(&mut self.std, nq * hw);
+        grow(&mut self.actions, nq * s_per_q * hw);
+        grow(&mut self.scores, nq * s_per_q);
+        grow(&mut self.costs, nq * s_per_q);
+        self.weights.resize(s_per_q, 0.0);
+
+        // 1. Starting distributions: warm start or zero mean, variance reset.
+        let var0 = (HIGH - LOW) * (HIGH - LOW) / 16.0;
+        for (q, query) in queries.iter().enumerate() {
+            assert_eq!(query.obs.len(), od, "query obs width");
+            let mut m = std::mem::take(&mut self.mean);
+            self.warm_mean(query, &mut m[q * hw..(q + 1) * hw]);
+            self.mean = m;
+            self.var[q * hw..(q + 1) * hw].fill(var0);
+        }
+
+        // pi(s_0) for the actor-distance diagnostic: one pass over the queries.
+        if let Some(actor) = &nets.actor {
+            let ld0 = padded_ld(nq);
+            grow(&mut self.s0buf, od * ld0);
+            grow(&mut self.pi0, ad * ld0);
+            for (q, query) in queries.iter().enumerate() {
+                for f in 0..od {
+                    self.s0buf[f * ld0 + q] = query.obs[f];
+                }
+            }
+            actor.act(
+                &self.s0buf,
+                ld0,
+                nq,
+                None,
+                &mut self.pi0,
+                ld0,
+                &mut self.scratch,
+            );
+        }
+
+        // 2. Shards: contiguous ranges of the nq x S sequences, cut where
+        //    every member block stays a whole number of vectors when possible.
+        let total = nq * s_per_q;
+        let w_count = self.shards.len();
+        let per_member = match self.cfg.propagation {
+            Propagation::AllMembers => self.cfg.particles,
+            Propagation::TsInf => 1,
+        };
+        let align = LANES / gcd(LANES, per_member);
+        self.ranges.clear();
+        let mut lo = 0;
+        for w in 0..w_count {
+            let hi = if w + 1 == w_count {
+                total
+            } else {
+                let target = total * (w + 1) / w_count;
+                ((target + align / 2) / align * align).clamp(lo, total)
+            };
+            self.ranges.push((lo, hi));
+            lo = hi;
+        }
+        for (w, shard) in self.shards.iter().enumerate() {
+            let mut s = shard.lock().unwrap();
+            let (lo, hi) = self.ranges[w];
+            s.nets = Some(nets.clone());
+            s.lo = lo;
+            s.hi = hi;
+            grow(&mut s.s0, nq * od);
+            for (q, query) in queries.iter().enumerate() {
+                s.s0[q * od..(q + 1) * od].copy_from_slice(query.obs);
+            }
+            grow(&mut s.actions, (hi - lo) * hw);
+            grow(&mut s.seq_ret, hi - lo);
+            grow(&mut s.seq_cost, hi - lo);
+            grow(&mut s.mean, nq * hw);
+            grow(&mut s.std, nq * hw);
+            s.flops = 0.0;
+        }
+        let actor_ok = nets.actor.is_some() && self.cfg.actor_trajectories > 0;
+        if actor_ok {
+            self.run_phase(Job::Actor);
+        }
+
+        // 3. Iterations.
+        let safe_rule = self.cfg.cost_threshold.filter(|_| nets.model.has_cost());
+        for it in 0..self.cfg.iterations {
+            // Sampling std: sqrt(var), capped by half the distance to each
+            // bound so that 2 sigma stays inside (truncated sampling).
+            for i in 0..nq * hw {
+                let mut v = self.var[i];
+                if self.cfg.truncated_sampling {
+                    let (lb, ub) = (self.mean[i] - LOW, HIGH - self.mean[i]);
+                    v = v.min((lb / 2.0).powi(2)).min((ub / 2.0).powi(2));
+                }
+                self.std[i] = v.max(0.0).sqrt();
+            }
+            // Member of each trajectory slot (TS-infinity keeps it for the whole rollout).
+            self.slot_member.clear();
+            match self.cfg.propagation {
+                Propagation::AllMembers => {
+                    for g in 0..members {
+                        self.slot_member
+                            .extend(std::iter::repeat_n(g, self.cfg.particles));
+                    }
+                }
+                Propagation::TsInf => {
+                    self.perm.clear();
+                    self.perm.extend(0..members);
+                    for k in 0..k_total {
+                        if k % members == 0 {
+                            // A fresh draw without replacement for every round of members.
+                            for i in (1..members).rev() {
+                                let j = self.rng.below(i as u64 + 1) as usize;
+                                self.perm.swap(i, j);
+                            }
+                        }
+                        self.slot_member.push(self.perm[k % members]);
+                    }
+                }
+            }
+            for shard in &self.shards {
+                let mut s = shard.lock().unwrap();
+                s.mean[..nq * hw].copy_from_slice(&self.mean[..nq * hw]);
+                s.std[..nq * hw].copy_from_slice(&self.std[..nq * hw]);
+                s.slot_member.clear();
+                s.slot_member.extend_from_slice(&self.slot_member);
+            }
+            self.run_phase(Job::Iterate);
+            for (w, shard) in self.shards.iter().enumerate() {
+                let s = shard.lock().unwrap();
+                let (lo, hi) = self.ranges[w];
+                self.scores[lo..hi].copy_from_slice(&s.seq_ret[..hi - lo]);
+                self.costs[lo..hi].copy_from_slice(&s.seq_cost[..hi - lo]);
+                self.actions[lo * hw..hi * hw].copy_from_slice(&s.actions[..(hi - lo) * hw]);
+            }
+            let last = it + 1 == self.cfg.iterations;
+            for (q, query) in queries.iter().enumerate() {
+                let scores = &self.scores[q * s_per_q..(q + 1) * s_per_q];
+                let costs = &self.costs[q * s_per_q..(q + 1) * s_per_q];
+                let acts = &self.actions[q * s_per_q * hw..(q + 1) * s_per_q * hw];
+                let mean = &mut self.mean[q * hw..(q + 1) * hw];
+                let var = &mut self.var[q * hw..(q + 1) * hw];
+                let safe = |s: usize| safe_rule.is_none_or(|c| (costs[s] as f64) < c);
+                let n_safe = (0..s_per_q).filter(|&s| safe(s)).count();
+                let plan = &mut out[q];
+                plan.safe_fraction = n_safe as f32 / s_per_q as f32;
+                match self.cfg.optimizer {
+                    Optimizer::Cem => {
+                        // Elites: the top e by return among the safe sequences,
+                        // or the e cheapest when fewer than min_safe are safe.
+                        let e = self.cfg.elites;
+                        self.order.clear();
+                        let minimise_cost = safe_rule.is_some() && n_safe < self.cfg.min_safe;
+                        if minimise_cost {
+                            self.order.extend(0..s_per_q as u32);
+                            top_k(&mut self.order, e, |s| -costs[s as usize]);
+                            self.order.truncate(e);
+                        } else {
+                            self.order
+                                .extend((0..s_per_q as u32).filter(|&s| safe(s as usize)));
+                            let k = e.min(self.order.len());
+                            top_k(&mut self.order, k, |s| scores[s as usize]);
+                            self.order.truncate(k);
+                        }
+                        let elites = &self.order[..];
+                        let ne = elites.len() as f32;
+                        // eq. 2.4: mu <- alpha mean(E) + (1 - alpha) mu, Sigma likewise.
+                        let alpha = self.cfg.alpha as f32;
+                        for x in 0..hw {
+                            let m = elites
+                                .iter()
+                                .map(|&s| acts[s as usize * hw + x])
+                                .sum::<f32>()
+                                / ne;
+                            let v = elites
+                                .iter()
+                                .map(|&s| (acts[s as usize * hw + x] - m).powi(2))
+                                .sum::<f32>()
+                                / ne;
+                            mean[x] = alpha * m + (1.0 - alpha) * mean[x];
+                            var[x] = alpha * v + (1.0 - alpha) * var[x];
+                        }
+                        if last {
+                            plan.predicted_return =
+                                elites.iter().map(|&s| scores[s as usize]).sum::<f32>() / ne;
+                            plan.predicted_cost =
+                                elites.iter().map(|&s| costs[s as usize]).sum::<f32>() / ne;
+                            plan.actor_elite_fraction = if actor_ok {
+                                elites.iter().filter(|&&s| s as usize >= pop).count() as f32 / ne
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                    Optimizer::Mppi => {
+                        // w = exp(kappa (R - max R)) over the candidates; the
+                        // authors' safe variant scores -cost when too few are safe.
+                        let kappa = self.cfg.kappa;
+                        let minimise_cost = safe_rule.is_some() && n_safe < self.cfg.min_safe;
+                        let value = |s: usize| -> f64 {
+                            if minimise_cost {
+                                -(costs[s] as f64)
+                            } else {
+                                scores[s] as f64
+                            }
+                        };
+                        let best = (0..s_per_q)
+                            .filter(|&s| minimise_cost || safe(s))
+                            .map(value)
+                            .filter(|v| !v.is_nan())
+                            .fold(f64::NEG_INFINITY, f64::max);
+                        let mut total_w = 0.0;
+                        for s in 0..s_per_q {
+                            let ok = minimise_cost || safe(s);
+                            let v = value(s);
+                            let w = if ok && v.is_finite() && best.is_finite() {
+                                (kappa * (v - best)).exp()
+                            } else {
+                                0.0
+                            };
+                            self.weights[s] = w;
+                            total_w += w;
+                        }
+                        if total_w <= 0.0 {
+                            // Every score non-finite: keep the distribution.
+                            self.weights
+                                .iter_mut()
+                                .for_each(|w| *w = 1.0 / s_per_q as f64);
+                            total_w = 1.0;
+                        }
+                        let norm = total_w + 1e-10;
+                        let keep = self.cfg.mppi_keep as f32;
+                        for x in 0..hw {
+                            let m = (0..s_per_q)
+                                .map(|s| self.weights[s] * acts[s * hw + x] as f64)
+                                .sum::<f64>()
+                                / norm;
+                            let v = (0..s_per_q)
+                                .map(|s| self.weights[s] * (acts[s * hw + x] as f64 - m).powi(2))
+                                .sum::<f64>()
+                                / total_w;
+                            mean[x] = m as f32;
+                            var[x] = keep * var[x] + (1.0 - keep) * v as f32;
+                        }
+                        if last {
+                            plan.predicted_return = ((0..s_per_q)
+                                .map(|s| self.weights[s] * scores[s] as f64)
+                                .sum::<f64>()
+                                / total_w)
+                                as f32;
+                            plan.predicted_cost = ((0..s_per_q)
+                                .map(|s| self.weights[s] * costs[s] as f64)
+                                .sum::<f64>()
+                                / total_w) as f32;
+                            // Actor usage: actor sequences among the top e by return.
+                            self.order.clear();
+                            self.order.extend(0..s_per_q as u32);
+                            let e = self.cfg.elites.min(s_per_q);
+                            top_k(&mut self.order, e, |s| scores[s as usize]);
+                            self.order.truncate(e);
+                            plan.actor_elite_fraction = if actor_ok {
+                                self.order.iter().filter(|&&s| s as usize >= pop).count() as f32
+                                    / e as f32
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+                if last {
+                    // 4. The executed sequence: the mean, or in MPPI training a
+                    //    population member drawn by weight.
+                    if self.cfg.optimizer == Optimizer::Mppi && query.explore {
+                        let total_w: f64 = self.weights.iter().sum();
+                        let mut u = self.rng.uniform() * total_w;
+                        let mut pick = s_per_q - 1;
+                        for (s, &w) in self.weights.iter().enumerate() {
+                            if u < w {
+                                pick = s;
+                                break;
+                            }
+                            u -= w;
+                        }
+                        mean.copy_from_slice(&acts[pick * hw..(pick + 1) * hw]);
+                    }
+                    plan.action.clear();
+                    plan.action.extend_from_slice(&mean[..ad]);
+                    plan.actor_distance = match &nets.actor {
+                        Some(_) => {
+                            let ld0 = padded_ld(nq);
+                            (0..ad)
+                                .map(|a| (plan.action[a] - self.pi0[a * ld0 + q]).powi(2))
+                                .sum::<f32>()
+                                .sqrt()
+                        }
+                        None => 0.0,
+                    };
+                }
+            }
+        }
+
+        // Keep each plan for the warm start.
+        if self.cfg.warm_start {
+            for (q, query) in queries.iter().enumerate() {
+                self.uses += 1;
+                let key = (query.actor, query.env_index);
+                if !self.warm.contains_key(&key) && self.warm.len() >= MAX_WARM {
+                    let oldest = self
+                        .warm
+                        .iter()
+                        .min_by_key(|(_, w)| w.used)
+                        .map(|(k, _)| *k);
+                    if let Some(k) = oldest {
+                        self.warm.remove(&k);
+                    }
+                }
+                let w = self.warm.entry(key).or_insert_with(|| Warm {
+                    episode: query.episode,
+                    step: query.step,
+                    plan: vec![0.0; hw],
+                    used: 0,
+                });
+                w.episode = query.episode;
+                w.step = query.step;
+                w.used = self.uses;
+                w.plan.resize(hw, 0.0);
+                w.plan.copy_from_slice(&self.mean[q * hw..(q + 1) * hw]);
+            }
+        }
+        self.stats.batches += 1;
+        self.stats.queries += nq as u64;
+        for shard in &self.shards {
+            self.stats.flops += shard.lock().unwrap().flops;
+        }
+        if nets.actor.is_some() {
+            self.stats.flops += (nq * nets.actor.as_ref().unwrap().flops_per_sample()) as f64;
+        }
+    }
+}
+
+impl Drop for Planner {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            let _ = w.jobs.send(Job::Exit);
+            if let Some(h) = w.handle.take() {
+                let _ = h.join();
+            }
+        }
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// Reorder `idx` so that its first `k` entries are those with the largest
+/// `key` (NaN counts as the smallest), in no particular order.
+fn top_k(idx: &mut [u32], k: usize, key: impl Fn(u32) -> f32) {
+    if k == 0 || k >= idx.len() {
+        return;
+    }
+    let val = |s: u32| {
+        let v = key(s);
+        if v.is_nan() {
+            f32::NEG_INFINITY
+        } else {
+            v
+        }
+    };
+    idx.select_nth_unstable_by(k - 1, |&a, &b| val(b).total_cmp(&val(a)).then(a.cmp(&b)));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type StepFn = dyn Fn(usize, &[f32], &[f32], &mut [f32]) -> (f32, f32) + Send + Sync;
+
+    /// An exact model: member g maps (s, a) to (s', reward, cost).
+    struct Analytic {
+        od: usize,
+        ad: usize,
+        members: usize,
+        cost: bool,
+        f: Box<StepFn>,
+    }
+
+    impl Dynamics for Analytic {
+        fn obs_dim(&self) -> usize {
+            self.od
+        }
+        fn act_dim(&self) -> usize {
+            self.ad
+        }
+        fn members(&self) -> usize {
+            self.members
+        }
+        fn has_cost(&self) -> bool {
+            self.cost
+        }
+        fn noise_dim(&self) -> usize {
+            self.od + 2
+        }
+        fn version(&self) -> u64 {
+            7
+        }
+        fn step(
+            &self,
+            g: usize,
+            xa: &mut [f32],
+            ld: usize,
+            c0: usize,
+            n: usize,
+            _eps: Option<&[f32]>,
+            reward: &mut [f32],
+            cost: &mut [f32],
+            _scratch: &mut Scratch,
+        ) {
+            let (mut s, mut a, mut next) =
+                (vec![0.0; self.od], vec![0.0; self.ad], vec![0.0; self.od]);
+            for c in c0..c0 + n {
+                for f in 0..self.od {
+                    s[f] = xa[f * ld + c];
+                }
+                for f in 0..self.ad {
+                    a[f] = xa[(self.od + f) * ld + c];
+                }
+                let (r, k) = (self.f)(g, &s, &a, &mut next);
+                for f in 0..self.od {
+                    xa[f * ld + c] = next[f];
+                }
+                reward[c] = r;
+                cost[c] = k;
+            }
+        }
+    }
+
+    struct ConstActor(Vec<f32>);
+    impl ActorNet for ConstActor {
+        fn act_dim(&self) -> usize {
+            self.0.len()
+        }
+        fn version(&self) -> u64 {
+            3
+        }
+        fn act(
+            &self,
+            _: &[f32],
+            _: usize,
+            n: usize,
+            _: Option<&[f32]>,
+            out: &mut [f32],
+            ldo: usize,
+            _: &mut Scratch,
+        ) {
+            for (a, &v) in self.0.iter().enumerate() {
+                out[a * ldo..a * ldo + n].fill(v);
+            }
+        }
+    }
+
+    /// Q(s, a) = f(s) (the value of the state reached).
+    struct StateValue(Box<dyn Fn(&[f32]) -> f32 + Send + Sync>, usize);
+    impl ValueNet for StateValue {
+        fn version(&self) -> u64 {
+            5
+        }
+        fn value(&self, xa: &[f32], ld: usize, n: usize, out: &mut [f32], _: &mut Scratch) {
+            let mut s = vec![0.0; self.1];
+            for (c, o) in out.iter_mut().enumerate().take(n) {
+                for (f, v) in s.iter_mut().enumerate() {
+                    *v = xa[f * ld + c];
+                }
+                *o = (self.0)(&s);
+            }
+        }
+    }
+
+    fn nets(model: Analytic) -> Nets {
+        Nets {
+            model: Arc::new(model),
+            actor: None,
+            values: [None, None],
+        }
+    }
+
+    fn query(obs: &[f32]) -> Query<'_> {
+        Query {
+            actor: 0,
+            env_index: 0,
+            episode: 0,
+            step: 0,
+            obs,
+            explore: false,
+        }
+    }
+
+    fn plan_one(cfg: PlannerConfig, nets: &Nets, obs: &[f32]) -> Plan {
+        let (od, ad) = (nets.model.obs_dim(), nets.model.act_dim());
+        let mut p = Planner::new(cfg, od, ad, &|| None).unwrap();
+        let mut out = vec![Plan::default()];
+        p.plan(nets, &[query(obs)], &mut out);
+        out.pop().unwrap()
+    }
+
+    /// r_t = -|a_t - c_t|^2 (the state counts the steps): the optimum is c.
+    fn quadratic(targets: Vec<[f32; 2]>) -> Analytic {
+        Analytic {
+            od: 1,
+            ad: 2,
+            members: 1,
+            cost: false,
+            f: Box::new(move |_, s, a, next| {
+                let t = (s[0] as usize).min(targets.len() - 1);
+                next[0] = s[0] + 1.0;
+                let c = targets[t];
+                (-(a[0] - c[0]).powi(2) - (a[1] - c[1]).powi(2), 0.0)
+            }),
+        }
+    }
+
+    #[test]
+    fn cem_finds_the_optimum_of_a_quadratic() {
+        let targets = vec![[0.3f32, -0.5], [0.7, 0.1], [-0.2, 0.4]];
+        let n = nets(quadratic(targets.clone()));
+        for threads in [1, 2] {
+            let cfg = PlannerConfig {
+                horizon: 3,
+                iterations: 40,
+                actor_trajectories: 0,
+                particles: 1,
+                model_noise: false,
+                terminal_value: TerminalValue::None,
+                threads,
+                seed: 11,
+                ..Default::default()
+            };
+            let plan = plan_one(cfg, &n, &[0.0]);
+            for a in 0..2 {
+                assert!(
+                    (plan.action[a] - targets[0][a]).abs() < 0.02,
+                    "threads {threads}: action {:?} vs {:?}",
+                    plan.action,
+                    targets[0]
+                );
+            }
+            // The final elites score near the optimum (0).
+            assert!(plan.predicted_return > -0.01, "{plan:?}");
+        }
+        // The authors' MPPI weighting finds it too (kappa sharpened for a small scale).
+        let cfg = PlannerConfig {
+            optimizer: Optimizer::Mppi,
+            kappa: 200.0,
+            horizon: 3,
+            iterations: 20,
+            actor_trajectories: 0,
+            particles: 1,
+            model_noise: false,
+            terminal_value: TerminalValue::None,
+            ..Default::default()
+        };
+        let plan = plan_one(cfg, &n, &[0.0]);
+        assert!(
+            (plan.action[0] - 0.3).abs() < 0.05 && (plan.action[1] + 0.5).abs() < 0.05,
+            "{plan:?}"
+        );
+    }
+
+    /// A two-step trap with a perfect model and a known Q: s' = a, r(s, a) =
+    /// a - 10 relu(s - 0.5). Greedily a = 1 pays 1 now and -5 at the next
+    /// step; Q^pi of the policy pi = 0 is Q(s, pi(s)) = -10 relu(s - 0.5).
+    /// Horizon 1 without a terminal value walks in; with it the planner
+    /// stops at the edge, a = 0.5.
+    #[test]
+    fn the_terminal_value_avoids_a_trap_a_short_horizon_falls_into() {
+        let trap = || Analytic {
+            od: 1,
+            ad: 1,
+            members: 1,
+            cost: false,
+            f: Box::new(|_, s, a, next| {
+                next[0] = a[0];
+                (a[0] - 10.0 * (s[0] - 0.5).max(0.0), 0.0)
+            }),
+        };
+        let q = |s: &[f32]| -10.0 * (s[0] - 0.5).max(0.0);
+        let mut with_value = nets(trap());
+        with_value.actor = Some(Arc::new(ConstActor(vec![0.0])));
+        with_value.values[0] = Some(Arc::new(StateValue(Box::new(q), 1)));
+        let base = PlannerConfig {
+            horizon: 1,
+            iterations: 20,
+            actor_trajectories: 0,
+            particles: 1,
+            model_noise: false,
+            seed: 3,
+            ..Default::default()
+        };
+        let myopic = plan_one(
+            PlannerConfig {
+                terminal_value: TerminalValue::None,
+                ..base.clone()
+            },
+            &with_value,
+            &[0.0],
+        );
+        assert!(myopic.action[0] > 0.85, "horizon 1, no value: {myopic:?}");
+        let loop_ = plan_one(base.clone(), &with_value, &[0.0]);
+        assert!(
+            (loop_.action[0] - 0.5).abs() < 0.1,
+            "with the terminal value: {loop_:?}"
+        );
+        // A horizon of 2 sees the trap through the model alone (the Q is consistent).
+        let h2 = plan_one(
+            PlannerConfig {
+                horizon: 2,
+                terminal_value: TerminalValue::None,
+                ..base
+            },
+            &with_value,
+            &[0.0],
+        );
+        assert!((h2.action[0] - 0.5).abs() < 0.15, "horizon 2: {h2:?}");
+    }
+
+    /// Predicted terminations zero later rewards and the terminal value.
+    #[test]
+    fn rewards_and_value_after_a_predicted_termination_are_zeroed() {
+        // s' = s + 1, r = 1 per step, Q = 100; termination once s >= 2.
+        let model = Analytic {
+            od: 1,
+            ad: 1,
+            members: 1,
+            cost: false,
+            f: Box::new(|_, s, _, next| {
+                next[0] = s[0] + 1.0;
+                (1.0, 0.0)
+            }),
+        };
+        let mut n = nets(model);
+        n.actor = Some(Arc::new(ConstActor(vec![0.0])));
+        n.values[0] = Some(Arc::new(StateValue(Box::new(|_| 100.0), 1)));
+        let cfg = PlannerConfig {
+            horizon: 4,
+            iterations: 1,
+            actor_trajectories: 0,
+            particles: 1,
+            gamma: 1.0,
+            model_noise: false,
+            ..Default::default()
+        };
+        let term = || -> Option<TerminalFn> { Some(Box::new(|s: &[f32]| s[0] >= 2.0)) };
+        let mut p = Planner::new(cfg.clone(), 1, 1, &term).unwrap();
+        let mut out = vec![Plan::default()];
+        p.plan(&n, &[query(&[0.0])], &mut out);
+        // Steps into s = 1 and s = 2 (terminal) count; nothing after, no Q.
+        assert!((out[0].predicted_return - 2.0).abs() < 1e-5, "{:?}", out[0]);
+        let mut p = Planner::new(cfg, 1, 1, &|| None).unwrap();
+        p.plan(&n, &[query(&[0.0])], &mut out);
+        assert!(
+            (out[0].predicted_return - 104.0).abs() < 1e-4,
+            "{:?}",
+            out[0]
+        );
+    }
+
+    /// Member g adds g + 1 to the state and pays g + 1: after H steps a
+    /// trajectory's state and return name its member, so any switch shows.
+    #[test]
+    fn ts_infinity_particles_stay_on_their_member() {
+        let members = 3;
+        let h = 4;
+        for propagation in [Propagation::TsInf, Propagation::AllMembers] {
+            let model = Analytic {
+                od: 1,
+                ad: 1,
+                members,
+                cost: false,
+                f: Box::new(|g, s, _, next| {
+                    next[0] = s[0] + (g + 1) as f32;
+                    ((g + 1) as f32, 0.0)
+                }),
+            };
+            let n = nets(model);
+            let cfg = PlannerConfig {
+                horizon: h,
+                iterations: 1,
+                population: 10,
+                elites: 5,
+                actor_trajectories: 0,
+                particles: 2,
+                propagation,
+                gamma: 1.0,
+                terminal_value: TerminalValue::None,
+                ..Default::default()
+            };
+            let mut p = Planner::new(cfg, 1, 1, &|| None).unwrap();
+            let mut out = vec![Plan::default()];
+            let s0 = 0.5f32;
+            p.plan(&n, &[query(&[s0])], &mut out);
+            let shard = p.shards[0].lock().unwrap();
+            let slots = shard.slot_member.len();
+            assert_eq!(
+                slots,
+                if propagation == Propagation::TsInf {
+                    2
+                } else {
+                    2 * members
+                }
+            );
+            if propagation == Propagation::TsInf {
+                // Two particles on two different members.
+                assert_ne!(shard.slot_member[0], shard.slot_member[1]);
+            }
+            let mut seen = vec![0usize; members];
+            for (g, blk) in shard.blocks.iter().enumerate() {
+                for c in blk.start..blk.start + blk.n {
+                    let fin = shard.xa[c]; // obs row 0
+                    assert!(
+                        (fin - (s0 + (h * (g + 1)) as f32)).abs() < 1e-5,
+                        "{propagation:?}: column {c} of member {g} ended at {fin}"
+                    );
+                    assert!((shard.ret[c] - (h * (g + 1)) as f32).abs() < 1e-5);
+                    seen[g] += 1;
+                }
+                // Every slot of this block belongs to member g.
+                for &k in &shard.slots_by_member[blk.slot0..blk.slot0 + blk.k] {
+                    assert_eq!(shard.slot_member[k], g);
+                }
+            }
+            assert_eq!(seen.iter().sum::<usize>(), 10 * slots);
+            // A sequence's return is the mean over its trajectories.
+            let want: f32 = shard
+                .slot_member
+                .iter()
+                .map(|&g| (h * (g + 1)) as f32)
+                .sum::<f32>()
+                / slots as f32;
+            for i in 0..10 {
+                assert!((shard.seq_ret[i] - want).abs() < 1e-4);
+            }
+        }
+    }
+
+    /// Safe LOOP: reward a, cost relu(a) per step. With threshold 0.3 the
+    /// planner keeps to safe sequences (a below 0.3) although reward pulls to 1;
+    /// when no sequence can be safe it minimises cost.
+    #[test]
+    fn the_cost_constraint_picks_safe_sequences() {
+        let model = |offset: f32| Analytic {
+            od: 1,
+            ad: 1,
+            members: 1,
+            cost: true,
+            f: Box::new(move |_, s, a, next| {
+                next[0] = s[0];
+                (a[0], offset + a[0].max(0.0))
+            }),
+        };
+        for optimizer in [Optimizer::Cem, Optimizer::Mppi] {
+            let base = PlannerConfig {
+                optimizer,
+                kappa: 20.0,
+                horizon: 1,
+                iterations: 15,
+                actor_trajectories: 0,
+                particles: 1,
+                model_noise: false,
+                terminal_value: TerminalValue::None,
+                ..Default::default()
+            };
+            let free = plan_one(base.clone(), &nets(model(0.0)), &[0.0]);
+            assert!(
+                free.action[0] > 0.8,
+                "{optimizer:?} unconstrained: {free:?}"
+            );
+            let safe_cfg = PlannerConfig {
+                cost_threshold: Some(0.3),
+                ..base.clone()
+            };
+            let safe = plan_one(safe_cfg.clone(), &nets(model(0.0)), &[0.0]);
+            assert!(
+                safe.action[0] < 0.3 && safe.action[0] > 0.05,
+                "{optimizer:?} constrained: {safe:?}"
+            );
+            assert!(safe.predicted_cost < 0.3);
+            // Every sequence costs at least 1: minimise cost (a <= 0) instead.
+            let hopeless = plan_one(safe_cfg, &nets(model(1.0)), &[0.0]);
+            assert_eq!(hopeless.safe_fraction, 0.0);
+            assert!(
+                hopeless.action[0] < 0.05,
+                "{optimizer:?} minimising cost: {hopeless:?}"
+            );
+        }
+    }
+
+    /// CEM-AG: a good actor's sequences make the elites and pull the plan;
+    /// the diagnostics say so.
+    #[test]
+    fn actor_trajectories_join_the_population() {
+        // r = -(a - 0.9)^2: the actor proposes exactly 0.9.
+        let model = Analytic {
+            od: 1,
+            ad: 1,
+            members: 2,
+            cost: false,
+            f: Box::new(|_, s, a, next| {
+                next[0] = s[0];
+                (-(a[0] - 0.9).powi(2), 0.0)
+            }),
+        };
+        let mut n = nets(model);
+        n.actor = Some(Arc::new(ConstActor(vec![0.9])));
+        let cfg = PlannerConfig {
+            horizon: 2,
+            iterations: 1,
+            population: 40,
+            actor_trajectories: 5,
+            elites: 5,
+            terminal_value: TerminalValue::None,
+            model_noise: false,
+            ..Default::default()
+        };
+        let plan = plan_one(cfg, &n, &[0.0]);
+        // Five perfect actor sequences: they are the five elites.
+        assert!((plan.actor_elite_fraction - 1.0).abs() < 1e-6, "{plan:?}");
+        // With alpha 0.25 the mean moves a quarter of the way to 0.9.
+        assert!((plan.action[0] - 0.225).abs() < 1e-4, "{plan:?}");
+        assert!((plan.actor_distance - 0.675).abs() < 1e-4, "{plan:?}");
+    }
+
+    /// The previous plan, shifted by the steps elapsed, starts the next one
+    /// (same actor, env and episode only).
+    #[test]
+    fn warm_start_shifts_the_previous_plan() {
+        let targets = vec![[0.3f32, -0.5], [0.7, 0.1], [-0.2, 0.4]];
+        let n = nets(quadratic(targets));
+        let cfg = PlannerConfig {
+            horizon: 3,
+            iterations: 40,
+            actor_trajectories: 0,
+            particles: 1,
+            model_noise: false,
+            terminal_value: TerminalValue::None,
+            ..Default::default()
+        };
+        let mut p = Planner::new(cfg, 1, 2, &|| None).unwrap();
+        let mut out = vec![Plan::default()];
+        p.plan(&n, &[query(&[0.0])], &mut out);
+        let plan = p.warm[&(0, 0)].plan.clone();
+        let mut q = query(&[1.0]);
+        q.step = 1;
+        let start = p.start_mean(&q);
+        assert_eq!(&start[..4], &plan[2..6], "shifted by one step");
+        assert_eq!(&start[4..6], &plan[4..6], "last action repeated");
+        q.episode = 1;
+        assert!(
+            p.start_mean(&q).iter().all(|&v| v == 0.0),
+            "a new episode starts from zero"
+        );
+        q.episode = 0;
+        q.step = 5;
+        assert!(
+            p.start_mean(&q).iter().all(|&v| v == 0.0),
+            "too old a plan is not used"
+        );
+    }
+}

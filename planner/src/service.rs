@@ -1,0 +1,499 @@
+//! The planner role: a zenoh queryable on `saferl/<run>/plan`.
+//!
+//! - Queries (`PlanRequest`) are decoded and checked in zenoh's callback
+//!   and queued; the planning thread takes every queued query (up to
+//!   `max_batch`, waiting up to `linger` for more after the first) and
+//!   plans them in one ensemble pass, then replies to each (`PlanReply`).
+//! - Weights arrive on `weights/dynamics` (`ModelWeights`), `weights/actor`
+//!   and `weights/q1` (and `weights/q2` with two value heads). Each
+//!   subscriber decodes, checks dimensions and packs the network in its own
+//!   callback, then swaps a pointer; the planning thread picks the newest
+//!   pointers up between batches, so a weights update never stalls a query.
+//!   At start the planner also asks for the current weights (late join).
+//! - Without a dynamics model yet, a query is answered with no reply at
+//!   all (zenoh finalises it at once), so actors fall back immediately.
+//! - A malformed or wrong-sized request, a full queue, or weights that do
+//!   not fit the environment are counted and dropped, never fatal.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use saferl_core::bus::{any, declare_alive, decode_counted, Latest, Outbox, Rejects};
+use saferl_core::keys::{Keys, Role};
+use saferl_core::nn::ensemble::PackedEnsemble;
+use saferl_core::wire::{
+    self, Control, Message, Metrics, ModelWeights, PlanReply, PlanRequest, Weights, WireError,
+};
+use serde::Serialize;
+use zenoh::query::Query as ZQuery;
+use zenoh::{Session, Wait};
+
+use crate::config::PlannerConfig;
+use crate::nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, ValueNet};
+use crate::plan::{Nets, Plan, Planner, Query, TerminalFn};
+
+pub struct PlannerOptions {
+    pub planner: PlannerConfig,
+    /// The registered environment: its sizes, and `is_terminal` on predicted observations.
+    pub env: String,
+    pub keys: Keys,
+    pub id: u32,
+    pub stop: Arc<AtomicBool>,
+    /// After the first queued query, wait this long for more to batch (zero: plan what is queued).
+    pub linger: Duration,
+    /// Sent once every subscription and the queryable are declared.
+    pub ready: Option<std::sync::mpsc::Sender<()>>,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PlannerReport {
+    pub queries: u64,
+    pub replies: u64,
+    pub batches: u64,
+    pub largest_batch: usize,
+    /// Queries left unanswered because no dynamics model had arrived.
+    pub no_model: u64,
+    /// Queries dropped because the queue was full.
+    pub dropped: u64,
+    /// Payloads (queries or weights) that did not decode or fit.
+    pub rejected: u64,
+    pub model_version: u64,
+    pub policy_version: u64,
+    pub value_version: u64,
+    pub wall_s: f64,
+    /// Time spent planning, seconds.
+    pub plan_s: f64,
+    pub gflops: f64,
+}
+
+/// The newest network of one kind, swapped by pointer.
+struct Slot<T: ?Sized> {
+    cur: Mutex<Option<Arc<T>>>,
+    version: AtomicU64,
+}
+
+impl<T: ?Sized> Slot<T> {
+    fn new() -> Arc<Self> {
+        Arc::new(Slot {
+            cur: Mutex::new(None),
+            version: AtomicU64::new(0),
+        })
+    }
+    /// Store if newer than what is held.
+    fn offer(&self, version: u64, net: Arc<T>) {
+        let mut cur = self.cur.lock().unwrap();
+        if cur.is_none() || version > self.version.load(Ordering::Relaxed) {
+            *cur = Some(net);
+            self.version.store(version, Ordering::Relaxed);
+        }
+    }
+    fn get(&self) -> Option<Arc<T>> {
+        self.cur.lock().unwrap().clone()
+    }
+}
+
+/// Subscribe to `key` and also ask for its current value; `build` turns a
+/// decoded message into a network (or a rejection).
+fn follow<M, T>(
+    session: &Session,
+    key: String,
+    slot: Arc<Slot<T>>,
+    rejects: Arc<Rejects>,
+    build: impl Fn(&M) -> std::result::Result<(u64, Arc<T>), String> + Send + Sync + 'static,
+) -> Result<zenoh::pubsub::Subscriber<()>>
+where
+    M: Message + Send + 'static,
+    T: ?Sized + Send + Sync + 'static,
+{
+    let handle = Arc::new(move |key: &str, bytes: &[u8]| {
+        if let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &any) {
+            match build(&msg) {
+                Ok((version, net)) => slot.offer(version, net),
+                Err(e) => rejects.reject(key, &WireError::Dimensions(e)),
+            }
+        }
+    });
+    let h = handle.clone();
+    let sub = session
+        .declare_subscriber(key.clone())
+        .callback(move |sample| {
+            h(sample.key_expr().as_str(), &sample.payload().to_bytes());
+        })
+        .wait()
+        .map_err(|e| anyhow!("subscribe {key}: {e}"))?;
+    // Late join: whoever holds the current weights may answer a query for them.
+    let s = session.clone();
+    std::thread::spawn(move || {
+        if let Ok(replies) = s.get(key.clone()).timeout(Duration::from_secs(2)).wait() {
+            while let Ok(reply) = replies.recv_timeout(Duration::from_millis(2100)) {
+                let Some(reply) = reply else { break };
+                if let Ok(sample) = reply.result() {
+                    handle(sample.key_expr().as_str(), &sample.payload().to_bytes());
+                }
+            }
+        }
+    });
+    Ok(sub)
+}
+
+fn dims(what: &str, got: (usize, usize), want: (usize, usize)) -> std::result::Result<(), String> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(format!(
+            "{what} has obs_dim {} act_dim {}, the environment {} and {}",
+            got.0, got.1, want.0, want.1
+        ))
+    }
+}
+
+/// Run the planner role until `stop` (or a `control/stop` message).
+pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerReport> {
+    let cfg = opts.planner.clone();
+    cfg.validate().map_err(|e| anyhow!(e))?;
+    let env = saferl_envs::make(&opts.env).map_err(|e| anyhow!(e))?;
+    let spec = env.spec().clone();
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    let keys = &opts.keys;
+    let rejects = Rejects::new();
+    let start = Instant::now();
+
+    let model: Arc<Slot<dyn Dynamics>> = Slot::new();
+    let actor: Arc<Slot<dyn ActorNet>> = Slot::new();
+    let q1: Arc<Slot<dyn ValueNet>> = Slot::new();
+    let q2: Arc<Slot<dyn ValueNet>> = Slot::new();
+    let sampling = cfg.actor_sampling;
+    let mut subs = vec![
+        follow::<ModelWeights, dyn Dynamics>(
+            session,
+            keys.weights("dynamics"),
+            model.clone(),
+            rejects.clone(),
+            move |w| {
+                dims(
+                    "the dynamics model",
+                    (w.spec.obs_dim, w.spec.act_dim),
+                    (od, ad),
+                )?;
+                let m: Arc<dyn Dynamics> = Arc::new(PackedEnsemble::from_weights(w)?);
+                Ok((w.version, m))
+            },
+        )?,
+        follow::<Weights, dyn ActorNet>(
+            session,
+            keys.weights("actor"),
+            actor.clone(),
+            rejects.clone(),
+            move |w| {
+                let p: Arc<dyn ActorNet> = Arc::new(
+                    PackedPolicy::from_weights(w, od, sampling).map_err(|e| e.to_string())?,
+                );
+                if p.act_dim() != ad {
+                    return Err(format!(
+                        "the actor acts in {} dims, the environment in {ad}",
+                        p.act_dim()
+                    ));
+                }
+                Ok((w.version, p))
+            },
+        )?,
+    ];
+    for (k, slot) in [("q1", &q1), ("q2", &q2)].into_iter().take(cfg.value_heads) {
+        subs.push(follow::<Weights, dyn ValueNet>(
+            session,
+            keys.weights(k),
+            slot.clone(),
+            rejects.clone(),
+            move |w| {
+                let v: Arc<dyn ValueNet> =
+                    Arc::new(PackedValue::from_weights(w, od, ad).map_err(|e| e.to_string())?);
+                Ok((w.version, v))
+            },
+        )?);
+    }
+
+    // Queries: decoded and checked in zenoh's callback, queued for the planning thread.
+    let capacity = 4 * cfg.max_batch;
+    let (tx, rx) = sync_channel::<(ZQuery, PlanRequest)>(capacity);
+    let dropped = Arc::new(AtomicU64::new(0));
+    let (r, d) = (rejects.clone(), dropped.clone());
+    let _queryable = session
+        .declare_queryable(keys.plan())
+        .callback(move |query| {
+            let key = query.key_expr().as_str().to_string();
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().into_owned())
+                .unwrap_or_default();
+            let check = move |_: &str, q: &PlanRequest| {
+                if q.obs.len() == od {
+                    Ok(())
+                } else {
+                    Err(WireError::Dimensions(format!(
+                        "plan request with {} observations, the environment has {od}",
+                        q.obs.len()
+                    )))
+                }
+            };
+            if let Some(req) = decode_counted::<PlanRequest>(&key, &bytes, &r, &check) {
+                // A full queue drops the query: the actor falls back to its policy.
+                if let Err(TrySendError::Full(_)) = tx.try_send((query, req)) {
+                    d.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow!("declare the plan queryable: {e}"))?;
+    let stop_msg: Latest<Control> =
+        Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
+    let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Planner, opts.id))?;
+    let _alive = declare_alive(session, keys.alive(Role::Planner, opts.id))?;
+    if let Some(ready) = &opts.ready {
+        let _ = ready.send(());
+    }
+
+    let env_name = opts.env.clone();
+    let terminal = move || -> Option<TerminalFn> {
+        let env = saferl_envs::make(&env_name).ok()?;
+        Some(Box::new(move |obs: &[f32]| env.is_terminal(obs)))
+    };
+    let mut planner = Planner::new(cfg.clone(), od, ad, &terminal).map_err(|e| anyhow!(e))?;
+    let result = serve(
+        &opts,
+        &cfg,
+        &rx,
+        &mut planner,
+        &model,
+        &actor,
+        [&q1, &q2],
+        &metrics_out,
+        &rejects,
+        &dropped,
+        &stop_msg,
+        start,
+    );
+    drop(subs);
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+fn serve(
+    opts: &PlannerOptions,
+    cfg: &PlannerConfig,
+    rx: &Receiver<(ZQuery, PlanRequest)>,
+    planner: &mut Planner,
+    model: &Slot<dyn Dynamics>,
+    actor: &Slot<dyn ActorNet>,
+    values: [&Arc<Slot<dyn ValueNet>>; 2],
+    metrics_out: &Outbox<Metrics>,
+    rejects: &Rejects,
+    dropped: &AtomicU64,
+    stop_msg: &Latest<Control>,
+    start: Instant,
+) -> Result<PlannerReport> {
+    let mut report = PlannerReport::default();
+    let mut batch: Vec<(ZQuery, PlanRequest)> = Vec::with_capacity(cfg.max_batch);
+    let mut plans: Vec<Plan> = vec![Plan::default(); cfg.max_batch];
+    let mut last_metrics = Instant::now();
+    let mut window = Window::default();
+    loop {
+        if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+            break;
+        }
+        let Ok(first) = rx.recv_timeout(Duration::from_millis(50)) else {
+            publish_metrics(
+                &mut last_metrics,
+                &mut window,
+                &report,
+                opts,
+                metrics_out,
+                rejects,
+                dropped,
+                start,
+            )?;
+            continue;
+        };
+        batch.push(first);
+        let deadline = Instant::now() + opts.linger;
+        while batch.len() < cfg.max_batch {
+            let next = if opts.linger.is_zero() {
+                rx.try_recv().ok()
+            } else {
+                let now = Instant::now();
+                if now >= deadline {
+                    rx.try_recv().ok()
+                } else {
+                    rx.recv_timeout(deadline - now).ok()
+                }
+            };
+            match next {
+                Some(q) => batch.push(q),
+                None => break,
+            }
+        }
+        report.queries += batch.len() as u64;
+        // The newest networks, by pointer (packed in the subscribers' callbacks).
+        let Some(m) = model.get() else {
+            report.no_model += batch.len() as u64;
+            batch.clear(); // dropping a query finalises it with no reply
+            continue;
+        };
+        let nets = Nets {
+            model: m,
+            actor: actor.get(),
+            values: [values[0].get(), values[1].get()],
+        };
+        let queries: Vec<Query> = batch
+            .iter()
+            .map(|(_, r)| Query {
+                actor: r.actor,
+                env_index: r.env_index,
+                episode: r.episode,
+                step: r.step,
+                obs: &r.obs,
+                explore: r.explore,
+            })
+            .collect();
+        let t = Instant::now();
+        let flops_before = planner.stats().flops;
+        planner.plan(&nets, &queries, &mut plans);
+        let dt = t.elapsed().as_secs_f64();
+        drop(queries);
+        report.plan_s += dt;
+        report.batches += 1;
+        report.largest_batch = report.largest_batch.max(batch.len());
+        report.model_version = nets.model.version();
+        report.policy_version = nets.actor.as_ref().map_or(0, |a| a.version());
+        report.value_version = nets.values[0].as_ref().map_or(0, |v| v.version());
+        window.add(
+            &plans[..batch.len()],
+            dt,
+            planner.stats().flops - flops_before,
+        );
+        for ((query, _), plan) in batch.drain(..).zip(&plans) {
+            let reply = PlanReply {
+                action: plan.action.clone(),
+                predicted_return: finite_or_zero(plan.predicted_return),
+                actor_elite_fraction: plan.actor_elite_fraction,
+                actor_distance: finite_or_zero(plan.actor_distance),
+                model_version: report.model_version,
+                policy_version: report.policy_version,
+                value_version: report.value_version,
+            };
+            if reply.validate().is_err() {
+                // A diverged model gave a non-finite action: no reply, the actor falls back.
+                tracing::warn!("planner: non-finite plan, not answered");
+                continue;
+            }
+            match query
+                .reply(query.key_expr().clone(), wire::encode(&reply))
+                .wait()
+            {
+                Ok(()) => report.replies += 1,
+                Err(e) => tracing::warn!("plan reply failed: {e}"),
+            }
+        }
+        publish_metrics(
+            &mut last_metrics,
+            &mut window,
+            &report,
+            opts,
+            metrics_out,
+            rejects,
+            dropped,
+            start,
+        )?;
+    }
+    report.dropped = dropped.load(Ordering::Relaxed);
+    report.rejected = rejects.total();
+    report.wall_s = start.elapsed().as_secs_f64();
+    report.gflops = planner.stats().flops / report.plan_s.max(1e-9) / 1e9;
+    Ok(report)
+}
+
+fn finite_or_zero(x: f32) -> f32 {
+    if x.is_finite() {
+        x
+    } else {
+        0.0
+    }
+}
+
+/// Diagnostics averaged over the plans since the last metrics message.
+#[derive(Default)]
+struct Window {
+    plans: u64,
+    batches: u64,
+    plan_s: f64,
+    flops: f64,
+    ret: f64,
+    cost: f64,
+    actor_frac: f64,
+    actor_dist: f64,
+    safe: f64,
+}
+
+impl Window {
+    fn add(&mut self, plans: &[Plan], dt: f64, flops: f64) {
+        self.batches += 1;
+        self.plan_s += dt;
+        self.flops += flops;
+        for p in plans {
+            self.plans += 1;
+            self.ret += p.predicted_return as f64;
+            self.cost += p.predicted_cost as f64;
+            self.actor_frac += p.actor_elite_fraction as f64;
+            self.actor_dist += p.actor_distance as f64;
+            self.safe += p.safe_fraction as f64;
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn publish_metrics(
+    last: &mut Instant,
+    w: &mut Window,
+    report: &PlannerReport,
+    opts: &PlannerOptions,
+    out: &Outbox<Metrics>,
+    rejects: &Rejects,
+    dropped: &AtomicU64,
+    start: Instant,
+) -> Result<()> {
+    if last.elapsed() < Duration::from_secs(1) {
+        return Ok(());
+    }
+    *last = Instant::now();
+    let mut m = Metrics {
+        role: "planner".into(),
+        id: opts.id,
+        env_steps: 0,
+        updates: report.batches,
+        wall_s: start.elapsed().as_secs_f64(),
+        values: Vec::new(),
+    };
+    m.push("queries", report.queries as f64);
+    m.push("replies", report.replies as f64);
+    m.push("no_model", report.no_model as f64);
+    m.push("dropped", dropped.load(Ordering::Relaxed) as f64);
+    m.push("rejected", rejects.total() as f64);
+    m.push("model_version", report.model_version as f64);
+    m.push("policy_version", report.policy_version as f64);
+    m.push("value_version", report.value_version as f64);
+    if w.plans > 0 {
+        let n = w.plans as f64;
+        m.push("batch_mean", n / w.batches as f64);
+        m.push("ms_per_batch", 1e3 * w.plan_s / w.batches as f64);
+        m.push("gflops", w.flops / w.plan_s.max(1e-9) / 1e9);
+        m.push("predicted_return", w.ret / n);
+        m.push("predicted_cost", w.cost / n);
+        m.push("actor_elite_fraction", w.actor_frac / n);
+        m.push("actor_distance", w.actor_dist / n);
+        m.push("safe_fraction", w.safe / n);
+    }
+    *w = Window::default();
+    out.send(&m)
+}
