@@ -6,9 +6,12 @@ fn main() {
         .nth(1)
         .and_then(|s| s.parse().ok())
         .unwrap_or(3.0);
-    if std::env::args().nth(2).as_deref() == Some("profile") {
-        // Only the one-thread planner, for `perf record`.
-        let r = saferl_planner::bench::time_planner(1, seconds);
+    if let Some(t) = std::env::args().nth(2).and_then(|s| {
+        s.strip_prefix("profile")
+            .map(|s| s.parse::<usize>().unwrap_or(1))
+    }) {
+        // Only the planner with t threads, for `perf record`.
+        let r = saferl_planner::bench::time_planner(t, seconds);
         println!("{r:?}");
         return;
     }

@@ -21,17 +21,7 @@ use crate::config::{PlannerConfig, Propagation, TerminalValue};
 use crate::nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, ValueNet};
 use crate::plan::{Nets, Plan, Planner, Query};
 
-/// This thread's CPU time, seconds: unlike wall time it does not count the
-/// time another process holds the core.
-pub fn thread_cpu_s() -> f64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes one timespec.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
-}
+pub use crate::plan::thread_cpu_s;
 
 /// Timing of repeated calls over about `seconds`, in chunks of `chunk` calls.
 #[derive(Clone, Copy, Debug)]
@@ -152,8 +142,19 @@ pub fn thesis_config(threads: usize) -> PlannerConfig {
     }
 }
 
-/// One planner's timing and its GFLOP per action.
-pub fn time_planner(threads: usize, seconds: f64) -> (Rates, f64) {
+/// One planner's timing at `threads` threads.
+#[derive(Clone, Copy, Debug)]
+pub struct PlannerTiming {
+    pub rates: Rates,
+    pub gflop_per_action: f64,
+    /// CPU ms per action of the calling thread (shard 0 plus the serial
+    /// CEM bookkeeping) and of the busiest other thread: with both cores
+    /// free, the wall time per action is about their maximum.
+    pub main_cpu_ms: f64,
+    pub worker_cpu_ms: f64,
+}
+
+pub fn time_planner(threads: usize, seconds: f64) -> PlannerTiming {
     let (od, ad) = (17, 6);
     let nets = thesis_nets(od, ad, 1);
     let mut planner = Planner::new(thesis_config(threads), od, ad, &|| None).expect("valid config");
@@ -162,7 +163,7 @@ pub fn time_planner(threads: usize, seconds: f64) -> (Rates, f64) {
     rng.fill_normal(&mut obs, 1.0);
     let mut plans = vec![Plan::default()];
     let mut step = 0u64;
-    let r = rates(seconds, 2, || {
+    let mut act = |planner: &mut Planner| {
         let q = Query {
             actor: 0,
             env_index: 0,
@@ -173,36 +174,60 @@ pub fn time_planner(threads: usize, seconds: f64) -> (Rates, f64) {
         };
         planner.plan(&nets, &[q], &mut plans);
         step += 1;
-    });
+    };
+    act(&mut planner);
+    let (main0, shards0, n0) = (
+        thread_cpu_s(),
+        planner.shard_cpu_seconds(),
+        planner.stats().queries,
+    );
+    let rates = rates(seconds, 2, || act(&mut planner));
+    let actions = (planner.stats().queries - n0) as f64;
+    let shards = planner.shard_cpu_seconds();
+    let worker = (1..shards.len())
+        .map(|w| shards[w] - shards0[w])
+        .fold(0.0, f64::max);
     let stats = planner.stats();
-    (r, stats.flops / stats.queries as f64 / 1e9)
+    PlannerTiming {
+        rates,
+        gflop_per_action: stats.flops / stats.queries as f64 / 1e9,
+        main_cpu_ms: 1e3 * (thread_cpu_s() - main0) / actions,
+        worker_cpu_ms: 1e3 * worker / actions,
+    }
 }
 
 /// The JSON `saferl bench planner --json` prints.
 pub fn bench_planner(seconds: f64) -> Value {
     let (peak, peak_cpu) = sgemm_gflops(seconds.min(2.0));
-    let (one, gflop) = time_planner(1, seconds);
-    let (two, _) = time_planner(2, seconds);
+    let one = time_planner(1, seconds);
+    let two = time_planner(2, seconds);
+    let gflop = one.gflop_per_action;
     let cfg = thesis_config(1);
     let ms = |rate: f64| 1e3 / rate;
+    let (r1, r2) = (one.rates, two.rates);
     json!({
-        "ms_per_action": ms(one.best),
-        "mean_ms_per_action": ms(one.mean),
-        "cpu_ms_per_action": ms(one.best_cpu),
+        "ms_per_action": ms(r1.best),
+        "mean_ms_per_action": ms(r1.mean),
+        "cpu_ms_per_action": ms(r1.best_cpu),
         "gflop_per_action": gflop,
-        "gflops": gflop * one.best,
-        "cpu_gflops": gflop * one.best_cpu,
+        "gflops": gflop * r1.best,
+        "cpu_gflops": gflop * r1.best_cpu,
         "sgemm_gflops": peak,
         "sgemm_cpu_gflops": peak_cpu,
-        "fraction_of_sgemm": gflop * one.best / peak,
-        "cpu_fraction_of_sgemm": gflop * one.best_cpu / peak_cpu,
+        "fraction_of_sgemm": gflop * r1.best / peak,
+        "cpu_fraction_of_sgemm": gflop * r1.best_cpu / peak_cpu,
         "kernel": simd_kernel(),
         "two_threads": {
-            "ms_per_action": ms(two.best),
-            "mean_ms_per_action": ms(two.mean),
-            "gflops": gflop * two.best,
-            "speedup": two.best / one.best,
-            "mean_speedup": two.mean / one.mean,
+            "ms_per_action": ms(r2.best),
+            "mean_ms_per_action": ms(r2.mean),
+            "gflops": gflop * r2.best,
+            "speedup": r2.best / r1.best,
+            "mean_speedup": r2.mean / r1.mean,
+            // Busy CPU time per action of each thread: a speedup that does
+            // not depend on other processes leaving the second core free.
+            "main_thread_cpu_ms": two.main_cpu_ms,
+            "worker_thread_cpu_ms": two.worker_cpu_ms,
+            "cpu_bound_speedup": one.main_cpu_ms / two.main_cpu_ms.max(two.worker_cpu_ms),
         },
         "settings": {
             "population": cfg.population,

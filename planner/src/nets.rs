@@ -202,7 +202,7 @@ impl PackedPolicy {
         let (act_dim, rows) = match head {
             PolicyHead::Deterministic { .. } => (out, out),
             PolicyHead::SquashedGaussian { .. } => {
-                if out % 2 != 0 {
+                if !out.is_multiple_of(2) {
                     bail!("a squashed-Gaussian actor needs an even output width");
                 }
                 (out / 2, if sampling { out } else { out / 2 })

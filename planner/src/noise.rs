@@ -75,7 +75,7 @@ fn chunk(key: u64, counter: u64, out: &mut [f32; 2 * CHUNK]) {
 impl NormalStream {
     pub fn new(seed: u64) -> Self {
         NormalStream {
-            key: splitmix(seed ^ 0x5EED_0F_A0_15E5),
+            key: splitmix(seed ^ 0x5EED_0FA0_15E5),
             counter: 0,
             spare: [0.0; 2 * CHUNK],
             spare_at: 2 * CHUNK,

@@ -124,10 +124,9 @@ struct Block {
     start: usize,
     /// Valid columns: local sequences x slots on this member.
     n: usize,
-    /// Slots (trajectories per sequence) on this member.
+    /// Slots (trajectories per sequence) on this member; they are the next
+    /// `k` entries of `slots_by_member`.
     k: usize,
-    /// Where this member's slots start in `slots_by_member`.
-    slot0: usize,
 }
 
 /// One thread's share of the population: contiguous (query, sequence)
@@ -179,6 +178,8 @@ struct Shard {
     normals: Vec<f32>,
     normal_at: usize,
     flops: f64,
+    /// CPU time this shard's thread spent in its phases, seconds.
+    cpu_s: f64,
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -239,6 +240,7 @@ impl Shard {
             normals: vec![0.0; 1024],
             normal_at: 1024,
             flops: 0.0,
+            cpu_s: 0.0,
         }
     }
 
@@ -272,7 +274,7 @@ impl Shard {
             }
             let k = self.slots_by_member.len() - slot0;
             let n = self.n_local() * k;
-            self.blocks.push(Block { start, n, k, slot0 });
+            self.blocks.push(Block { start, n, k });
             start += computed_cols(n);
         }
         self.total_cols = start;
@@ -297,11 +299,13 @@ impl Shard {
     }
 
     fn run(&mut self, job: Job) {
+        let t = thread_cpu_s();
         match job {
             Job::Actor => self.actor_phase(),
             Job::Iterate => self.iterate(),
             Job::Exit => {}
         }
+        self.cpu_s += thread_cpu_s() - t;
     }
 
     /// CEM-AG: the actor's trajectories through the model, once per batch.
@@ -462,11 +466,10 @@ impl Shard {
             let blk = self.blocks[b];
             for c in 0..computed_cols(blk.n) {
                 // Padding columns copy a valid column's start (finite values, ignored).
-                let i = if blk.k == 0 {
-                    0
-                } else {
-                    (c / blk.k).min(n_local.saturating_sub(1))
-                };
+                let i = c
+                    .checked_div(blk.k)
+                    .unwrap_or(0)
+                    .min(n_local.saturating_sub(1));
                 let q = (self.lo + i) / s_per_q;
                 let col = blk.start + c;
                 for f in 0..od {
@@ -722,6 +725,15 @@ impl Planner {
     pub fn stats(&self) -> PlannerStats {
         self.stats
     }
+    /// CPU seconds each shard's thread has spent in rollouts so far (shard 0
+    /// runs on the calling thread).
+    pub fn shard_cpu_seconds(&self) -> Vec<f64> {
+        self.shards
+            .iter()
+            .map(|s| s.lock().unwrap().cpu_s)
+            .collect()
+    }
+
     /// Forget every warm start (e.g. after a model reset).
     pub fn clear_warm_starts(&mut self) {
         self.warm.clear();
@@ -1122,8 +1134,8 @@ impl Planner {
         for shard in &self.shards {
             self.stats.flops += shard.lock().unwrap().flops;
         }
-        if nets.actor.is_some() {
-            self.stats.flops += (nq * nets.actor.as_ref().unwrap().flops_per_sample()) as f64;
+        if let Some(actor) = &nets.actor {
+            self.stats.flops += (nq * actor.flops_per_sample()) as f64;
         }
     }
 }
@@ -1137,6 +1149,18 @@ impl Drop for Planner {
             }
         }
     }
+}
+
+/// The calling thread's CPU time, seconds (it does not advance while
+/// another process holds the core, unlike wall time).
+pub fn thread_cpu_s() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into `t`.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }
 
 fn gcd(a: usize, b: usize) -> usize {
@@ -1254,7 +1278,8 @@ mod tests {
     }
 
     /// Q(s, a) = f(s) (the value of the state reached).
-    struct StateValue(Box<dyn Fn(&[f32]) -> f32 + Send + Sync>, usize);
+    type ValueFn = dyn Fn(&[f32]) -> f32 + Send + Sync;
+    struct StateValue(Box<ValueFn>, usize);
     impl ValueNet for StateValue {
         fn version(&self) -> u64 {
             5
@@ -1507,6 +1532,7 @@ mod tests {
                 assert_ne!(shard.slot_member[0], shard.slot_member[1]);
             }
             let mut seen = vec![0usize; members];
+            let mut slot0 = 0;
             for (g, blk) in shard.blocks.iter().enumerate() {
                 for c in blk.start..blk.start + blk.n {
                     let fin = shard.xa[c]; // obs row 0
@@ -1518,9 +1544,10 @@ mod tests {
                     seen[g] += 1;
                 }
                 // Every slot of this block belongs to member g.
-                for &k in &shard.slots_by_member[blk.slot0..blk.slot0 + blk.k] {
+                for &k in &shard.slots_by_member[slot0..slot0 + blk.k] {
                     assert_eq!(shard.slot_member[k], g);
                 }
+                slot0 += blk.k;
             }
             assert_eq!(seen.iter().sum::<usize>(), 10 * slots);
             // A sequence's return is the mean over its trajectories.

@@ -401,8 +401,12 @@ impl Ensemble {
     /// The targets of transition `i`: [next_obs - obs, reward, cost?].
     fn target_column(&self, data: &ModelData, i: usize, col: &mut [f32]) {
         let od = self.spec.obs_dim;
-        for f in 0..od {
-            col[f] = data.next_obs[i * od + f] - data.obs[i * od + f];
+        let (next, obs) = (
+            &data.next_obs[i * od..(i + 1) * od],
+            &data.obs[i * od..(i + 1) * od],
+        );
+        for ((c, n), o) in col[..od].iter_mut().zip(next).zip(obs) {
+            *c = n - o;
         }
         col[od] = data.reward[i];
         if self.spec.predict_cost {
@@ -1015,16 +1019,15 @@ mod tests {
         let mut grad = vec![0.0; net.num_params()];
         net.backward(&mut tape, &d_raw, Some(&mut grad), None);
         let h = 1e-6;
-        for i in 0..net.num_params() {
+        for (i, &g) in grad.iter().enumerate() {
             let mut p = net.clone();
             p.params_mut()[i] += h;
             let up = loss(&p, &max, &min);
             p.params_mut()[i] -= 2.0 * h;
             let fd = (up - loss(&p, &max, &min)) / (2.0 * h);
             assert!(
-                (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
-                "param {i}: fd {fd} vs {}",
-                grad[i]
+                (fd - g).abs() < 1e-6 * (1.0 + fd.abs()),
+                "param {i}: fd {fd} vs {g}"
             );
         }
         for i in 0..d {

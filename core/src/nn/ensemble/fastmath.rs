@@ -18,7 +18,7 @@ const ROUND: f32 = 12_582_912.0;
 /// e^x for x in [-87, 88] (clamped outside).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    let x = x.max(-87.0).min(88.0);
+    let x = x.clamp(-87.0, 88.0);
     // t + ROUND holds round(t) in its low mantissa bits: the integer n comes
     // from a bit subtraction (no float-to-int conversion, which would not
     // vectorise with Rust's saturating `as`).

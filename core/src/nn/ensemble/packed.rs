@@ -33,7 +33,7 @@ const CHUNK_LD: usize = CHUNK + LANES;
 /// L1 set (a power-of-two stride would map it onto two sets and thrash).
 pub fn padded_ld(n: usize) -> usize {
     let mut v = n.div_ceil(LANES).max(1);
-    if v % 2 == 0 {
+    if v.is_multiple_of(2) {
         v += 1;
     }
     v * LANES
