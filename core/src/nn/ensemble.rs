@@ -197,23 +197,230 @@ pub struct FitReport {
     pub stopped_early: bool,
 }
 
-#[inline]
-fn softplus<T: Float>(x: T) -> T {
-    // max(x, 0) + ln(1 + e^-|x|), stable for every x.
-    let ax = x.max(-x);
-    x.max(T::ZERO) + (T::ONE + (-ax).exp()).ln()
+/// The scalar of the training path: f32 with the vectorisable
+/// [`fastmath`] functions (libm's `expf`, called per element, costs more
+/// than the GEMMs of a 200-wide layer), f64 with libm as the reference the
+/// finite-difference tests use.
+pub trait TrainFloat: Float {
+    fn exp_fast(self) -> Self;
+    fn ln_fast(self) -> Self;
 }
 
-#[inline]
-fn sigmoid<T: Float>(x: T) -> T {
-    T::ONE / (T::ONE + (-x).exp())
+impl TrainFloat for f32 {
+    #[inline(always)]
+    fn exp_fast(self) -> Self {
+        fastmath::exp(self)
+    }
+    #[inline(always)]
+    fn ln_fast(self) -> Self {
+        fastmath::ln(self)
+    }
+}
+
+impl TrainFloat for f64 {
+    #[inline(always)]
+    fn exp_fast(self) -> Self {
+        self.exp()
+    }
+    #[inline(always)]
+    fn ln_fast(self) -> Self {
+        self.ln()
+    }
+}
+
+#[inline(always)]
+fn softplus<T: TrainFloat>(x: T) -> T {
+    // max(x, 0) + ln(1 + e^-|x|), stable for every x.
+    let ax = x.max(-x);
+    x.max(T::ZERO) + (T::ONE + (-ax).exp_fast()).ln_fast()
+}
+
+#[inline(always)]
+fn sigmoid<T: TrainFloat>(x: T) -> T {
+    T::ONE / (T::ONE + (-x).exp_fast())
 }
 
 /// The soft-bounded log-variance of a raw output.
 #[inline]
-pub fn bounded_logvar<T: Float>(raw: T, max: T, min: T) -> T {
+pub fn bounded_logvar<T: TrainFloat>(raw: T, max: T, min: T) -> T {
     let lv = max - softplus(max - raw);
     min + softplus(lv - min)
+}
+
+/// Buffers of one member's training pass, column-major (features x batch)
+/// like `Mlp`'s tape.
+#[derive(Clone, Debug, Default)]
+pub struct TrainTape<T> {
+    /// xs[0] is the input, xs[l + 1] layer l's output.
+    xs: Vec<Vec<T>>,
+    /// Pre-activations of the hidden layers.
+    zs: Vec<Vec<T>>,
+    d: [Vec<T>; 2],
+}
+
+fn fit_len<T: Float>(v: &mut Vec<T>, n: usize) {
+    if v.len() != n {
+        v.resize(n, T::ZERO);
+    }
+}
+
+/// act(z) and act'(z) given z and act(z), for the hidden layers.
+#[inline(always)]
+fn act_fwd<T: TrainFloat>(act: Activation, z: T) -> T {
+    match act {
+        Activation::Identity => z,
+        Activation::Relu => z.max(T::ZERO),
+        Activation::Tanh => T::from_f64(2.0) * sigmoid(T::from_f64(2.0) * z) - T::ONE,
+        Activation::Silu => z * sigmoid(z),
+    }
+}
+
+#[inline(always)]
+fn act_grad<T: TrainFloat>(act: Activation, z: T, y: T) -> T {
+    match act {
+        Activation::Identity => T::ONE,
+        Activation::Relu => {
+            if z > T::ZERO {
+                T::ONE
+            } else {
+                T::ZERO
+            }
+        }
+        Activation::Tanh => T::ONE - y * y,
+        Activation::Silu => {
+            let s = sigmoid(z);
+            s * (T::ONE + z * (T::ONE - s))
+        }
+    }
+}
+
+/// z = y + bias (per column), y = act(z): one monomorphic loop per activation.
+#[inline(always)]
+fn bias_act<T: Float>(y: &mut [T], z: &mut [T], bias: &[T], m: usize, f: impl Fn(T) -> T) {
+    for (yc, zc) in y.chunks_exact_mut(m).zip(z.chunks_exact_mut(m)) {
+        for ((yv, zv), &bv) in yc.iter_mut().zip(zc.iter_mut()).zip(bias) {
+            *zv = *yv + bv;
+            *yv = f(*zv);
+        }
+    }
+}
+
+/// d *= f(z, y) elementwise.
+#[inline(always)]
+fn scale_by<T: Float>(d: &mut [T], z: &[T], y: &[T], f: impl Fn(T, T) -> T) {
+    for ((dv, &zv), &yv) in d.iter_mut().zip(z).zip(y) {
+        *dv *= f(zv, yv);
+    }
+}
+
+/// Forward pass of `net` on `b` samples of `x` (input x b, column-major),
+/// keeping what the backward pass needs. Returns the output (out x b).
+pub fn member_forward<'t, T: TrainFloat>(
+    net: &Mlp<T>,
+    x: &[T],
+    b: usize,
+    tape: &'t mut TrainTape<T>,
+) -> &'t [T] {
+    let spec = net.spec();
+    let nl = spec.layers();
+    tape.xs.resize_with(nl + 1, Vec::new);
+    tape.zs.resize_with(nl, Vec::new);
+    fit_len(&mut tape.xs[0], spec.input() * b);
+    tape.xs[0].copy_from_slice(&x[..spec.input() * b]);
+    for l in 0..nl {
+        let (k, m) = (spec.sizes[l], spec.sizes[l + 1]);
+        let (w, bias) = net.layer(l);
+        let (before, after) = tape.xs.split_at_mut(l + 1);
+        let y = &mut after[0];
+        fit_len(y, m * b);
+        super::gemm(
+            T::ONE,
+            w,
+            super::Strided::row_major(m, k),
+            &before[l],
+            super::Strided::col_major(k, b),
+            T::ZERO,
+            y,
+            super::Strided::col_major(m, b),
+        );
+        let act = spec.activation(l);
+        if act == Activation::Identity {
+            for col in y.chunks_exact_mut(m) {
+                for (v, &bv) in col.iter_mut().zip(bias) {
+                    *v += bv;
+                }
+            }
+        } else {
+            let z = &mut tape.zs[l];
+            fit_len(z, m * b);
+            match act {
+                Activation::Relu => bias_act(y, z, bias, m, |z| act_fwd(Activation::Relu, z)),
+                Activation::Tanh => bias_act(y, z, bias, m, |z| act_fwd(Activation::Tanh, z)),
+                _ => bias_act(y, z, bias, m, |z| act_fwd(Activation::Silu, z)),
+            }
+        }
+    }
+    &tape.xs[nl]
+}
+
+/// Backward pass after [`member_forward`]: `dy` (out x b) is dL/doutput;
+/// writes dL/dparams (the flat layout) into `grad`.
+pub fn member_backward<T: TrainFloat>(
+    net: &Mlp<T>,
+    tape: &mut TrainTape<T>,
+    dy: &[T],
+    b: usize,
+    grad: &mut [T],
+) {
+    let spec = net.spec();
+    let nl = spec.layers();
+    let [cur, next] = &mut tape.d;
+    fit_len(cur, spec.output_dim() * b);
+    cur.copy_from_slice(&dy[..spec.output_dim() * b]);
+    for l in (0..nl).rev() {
+        let (k, m) = (spec.sizes[l], spec.sizes[l + 1]);
+        let act = spec.activation(l);
+        // One loop per activation: a match inside the loop would not vectorise.
+        let (z, y) = (&tape.zs[l], &tape.xs[l + 1]);
+        match act {
+            Activation::Identity => {}
+            Activation::Relu => scale_by(cur, z, y, |z, y| act_grad(Activation::Relu, z, y)),
+            Activation::Tanh => scale_by(cur, z, y, |z, y| act_grad(Activation::Tanh, z, y)),
+            Activation::Silu => scale_by(cur, z, y, |z, y| act_grad(Activation::Silu, z, y)),
+        }
+        let (wo, bo) = spec.offsets(l);
+        super::gemm(
+            T::ONE,
+            cur,
+            super::Strided::col_major(m, b),
+            &tape.xs[l],
+            super::Strided::col_major(k, b).t(),
+            T::ZERO,
+            &mut grad[wo..bo],
+            super::Strided::row_major(m, k),
+        );
+        let gb = &mut grad[bo..bo + m];
+        gb.fill(T::ZERO);
+        for col in cur.chunks_exact(m) {
+            for (g, &dv) in gb.iter_mut().zip(col) {
+                *g += dv;
+            }
+        }
+        if l > 0 {
+            fit_len(next, k * b);
+            super::gemm(
+                T::ONE,
+                net.layer(l).0,
+                super::Strided::row_major(m, k).t(),
+                cur,
+                super::Strided::col_major(m, b),
+                T::ZERO,
+                next,
+                super::Strided::col_major(k, b),
+            );
+            std::mem::swap(cur, next);
+        }
+    }
 }
 
 /// Gaussian NLL of one member's raw output on a batch, in the PETS form
@@ -222,7 +429,7 @@ pub fn bounded_logvar<T: Float>(raw: T, max: T, min: T) -> T {
 /// `raw` is the member's output (2D x B, column-major: rows `0..D` mean,
 /// `D..2D` raw log-variance), `y` the targets (D x B). Writes dL/draw into
 /// `d_raw` and *adds* dL/dmax and dL/dmin (D each) into `d_max`, `d_min`.
-pub fn gaussian_nll<T: Float>(
+pub fn gaussian_nll<T: TrainFloat>(
     raw: &[T],
     y: &[T],
     max_lv: &[T],
@@ -248,7 +455,7 @@ pub fn gaussian_nll<T: Float>(
             let lv1 = mx - softplus(u);
             let v = lv1 - mn;
             let lv = mn + softplus(v);
-            let inv = (-lv).exp();
+            let inv = (-lv).exp_fast();
             let e = col[i] - y[j * d + i];
             loss += e * e * inv + lv;
             let dlv = (T::ONE - e * e * inv) * scale;
@@ -478,12 +685,12 @@ impl Ensemble {
         }
 
         let bs = self.cfg.batch_size;
-        let mut x = DMatrix::<f32>::zeros(din, bs);
+        let mut x = vec![0.0f32; din * bs];
         let mut y = vec![0.0f32; d * bs];
-        let mut d_raw = DMatrix::<f32>::zeros(2 * d, bs);
+        let mut d_raw = vec![0.0f32; 2 * d * bs];
         let mut grad = vec![0.0f32; self.members[0].num_params()];
         let mut d_bounds = vec![0.0f32; 2 * d];
-        let mut tape = self.members[0].new_tape();
+        let mut tape = TrainTape::default();
         let mut order: Vec<Vec<u32>> = vec![train.clone(); members];
         let mut best = vec![f64::INFINITY; members];
         let mut since_update = 0usize;
@@ -503,25 +710,23 @@ impl Ensemble {
                 let b = bs.min(train.len() - start);
                 d_bounds.fill(0.0);
                 for m in 0..members {
-                    super::reshape(&mut x, din, b);
                     for (j, &i) in order[m][start..start + b].iter().enumerate() {
-                        self.input_column(data, i as usize, &mut x.as_mut_slice()[j * din..]);
+                        self.input_column(data, i as usize, &mut x[j * din..(j + 1) * din]);
                         self.target_column(data, i as usize, &mut y[j * d..(j + 1) * d]);
                     }
-                    let out = self.members[m].forward(&mut tape, &x);
-                    super::reshape(&mut d_raw, 2 * d, b);
+                    let out = member_forward(&self.members[m], &x, b, &mut tape);
                     let (dmax, dmin) = d_bounds.split_at_mut(d);
                     let loss = gaussian_nll(
-                        out.as_slice(),
+                        out,
                         &y[..d * b],
                         &self.max_logvar,
                         &self.min_logvar,
-                        d_raw.as_mut_slice(),
+                        &mut d_raw[..2 * d * b],
                         dmax,
                         dmin,
                     );
                     nll_sum[m] += loss as f64;
-                    self.members[m].backward(&mut tape, &d_raw, Some(&mut grad), None);
+                    member_backward(&self.members[m], &mut tape, &d_raw, b, &mut grad);
                     self.opt[m].step(self.members[m].params_mut(), &grad);
                 }
                 if self.cfg.learn_logvar_bounds {
@@ -579,18 +784,17 @@ impl Ensemble {
     fn mse(&self, data: &ModelData, rows: &[u32]) -> Vec<f32> {
         let (din, d) = (self.spec.input_dim(), self.spec.target_dim());
         let chunk = 1024;
-        let mut x = DMatrix::<f32>::zeros(din, chunk);
+        let mut x = vec![0.0f32; din * chunk];
         let mut y = vec![0.0f32; d * chunk];
-        let mut tape = self.members[0].new_tape();
+        let mut tape = TrainTape::default();
         let mut out = vec![0.0f64; self.members.len()];
         for part in rows.chunks(chunk) {
-            super::reshape(&mut x, din, part.len());
             for (j, &i) in part.iter().enumerate() {
-                self.input_column(data, i as usize, &mut x.as_mut_slice()[j * din..]);
+                self.input_column(data, i as usize, &mut x[j * din..(j + 1) * din]);
                 self.target_column(data, i as usize, &mut y[j * d..(j + 1) * d]);
             }
             for (m, net) in self.members.iter().enumerate() {
-                let pred = net.forward(&mut tape, &x).as_slice();
+                let pred = member_forward(net, &x, part.len(), &mut tape);
                 for j in 0..part.len() {
                     for i in 0..d {
                         let e = (pred[j * 2 * d + i] - y[j * d + i]) as f64;
@@ -986,63 +1190,60 @@ mod tests {
     /// with respect to the bounds, against central differences in f64.
     #[test]
     fn nll_gradient_matches_finite_differences() {
-        let mut rng = Rng::new(7);
-        let s = spec(3, 2, true, vec![6, 5]);
-        let ms = s.member_spec();
-        let net: Mlp<f64> = Mlp::new(ms.clone(), &mut rng);
-        let (b, d) = (5, s.target_dim());
-        let x = DMatrix::<f64>::from_fn(s.input_dim(), b, |_, _| rng.normal());
-        let y: Vec<f64> = (0..d * b).map(|_| rng.normal()).collect();
-        // Bounds close enough to the raw outputs that both softplus branches matter.
-        let max: Vec<f64> = (0..d).map(|_| 0.3 + 0.2 * rng.normal()).collect();
-        let min: Vec<f64> = (0..d).map(|_| -1.0 + 0.2 * rng.normal()).collect();
-        let loss = |net: &Mlp<f64>, max: &[f64], min: &[f64]| {
-            let mut tape = net.new_tape();
-            let out = net.forward(&mut tape, &x).as_slice().to_vec();
-            let mut dr = vec![0.0; out.len()];
-            let (mut a, mut c) = (vec![0.0; d], vec![0.0; d]);
-            gaussian_nll(&out, &y, max, min, &mut dr, &mut a, &mut c)
-        };
-        let mut tape = net.new_tape();
-        let out = net.forward(&mut tape, &x).clone();
-        let mut d_raw = DMatrix::<f64>::zeros(2 * d, b);
-        let (mut dmax, mut dmin) = (vec![0.0; d], vec![0.0; d]);
-        gaussian_nll(
-            out.as_slice(),
-            &y,
-            &max,
-            &min,
-            d_raw.as_mut_slice(),
-            &mut dmax,
-            &mut dmin,
-        );
-        let mut grad = vec![0.0; net.num_params()];
-        net.backward(&mut tape, &d_raw, Some(&mut grad), None);
-        let h = 1e-6;
-        for (i, &g) in grad.iter().enumerate() {
-            let mut p = net.clone();
-            p.params_mut()[i] += h;
-            let up = loss(&p, &max, &min);
-            p.params_mut()[i] -= 2.0 * h;
-            let fd = (up - loss(&p, &max, &min)) / (2.0 * h);
-            assert!(
-                (fd - g).abs() < 1e-6 * (1.0 + fd.abs()),
-                "param {i}: fd {fd} vs {g}"
-            );
-        }
-        for i in 0..d {
-            for (which, analytic) in [(0, dmax[i]), (1, dmin[i])] {
-                let (mut mx, mut mn) = (max.clone(), min.clone());
-                let v = if which == 0 { &mut mx } else { &mut mn };
-                v[i] += h;
-                let up = loss(&net, &mx, &mn);
-                let v = if which == 0 { &mut mx } else { &mut mn };
-                v[i] -= 2.0 * h;
-                let fd = (up - loss(&net, &mx, &mn)) / (2.0 * h);
+        for act in [Activation::Silu, Activation::Tanh, Activation::Relu] {
+            let mut rng = Rng::new(7);
+            let mut s = spec(3, 2, true, vec![6, 5]);
+            s.activation = act;
+            let ms = s.member_spec();
+            let net: Mlp<f64> = Mlp::new(ms.clone(), &mut rng);
+            let (b, d) = (5, s.target_dim());
+            let x = DMatrix::<f64>::from_fn(s.input_dim(), b, |_, _| rng.normal());
+            let y: Vec<f64> = (0..d * b).map(|_| rng.normal()).collect();
+            // Bounds close enough to the raw outputs that both softplus branches matter.
+            let max: Vec<f64> = (0..d).map(|_| 0.3 + 0.2 * rng.normal()).collect();
+            let min: Vec<f64> = (0..d).map(|_| -1.0 + 0.2 * rng.normal()).collect();
+            let loss = |net: &Mlp<f64>, max: &[f64], min: &[f64]| {
+                // Independent of the training path: Mlp's own forward.
+                let mut tape = net.new_tape();
+                let out = net.forward(&mut tape, &x).as_slice().to_vec();
+                let mut dr = vec![0.0; out.len()];
+                let (mut a, mut c) = (vec![0.0; d], vec![0.0; d]);
+                gaussian_nll(&out, &y, max, min, &mut dr, &mut a, &mut c)
+            };
+            // The training path: member_forward / member_backward.
+            let mut tape = TrainTape::default();
+            let out = member_forward(&net, x.as_slice(), b, &mut tape).to_vec();
+            let mut d_raw = vec![0.0; 2 * d * b];
+            let (mut dmax, mut dmin) = (vec![0.0; d], vec![0.0; d]);
+            gaussian_nll(&out, &y, &max, &min, &mut d_raw, &mut dmax, &mut dmin);
+            let mut grad = vec![0.0; net.num_params()];
+            member_backward(&net, &mut tape, &d_raw, b, &mut grad);
+            let h = 1e-6;
+            for (i, &g) in grad.iter().enumerate() {
+                let mut p = net.clone();
+                p.params_mut()[i] += h;
+                let up = loss(&p, &max, &min);
+                p.params_mut()[i] -= 2.0 * h;
+                let fd = (up - loss(&p, &max, &min)) / (2.0 * h);
                 assert!(
-                    (fd - analytic).abs() < 1e-7 * (1.0 + fd.abs()),
-                    "bound {which}/{i}: fd {fd} vs {analytic}"
+                    (fd - g).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "param {i}: fd {fd} vs {g}"
                 );
+            }
+            for i in 0..d {
+                for (which, analytic) in [(0, dmax[i]), (1, dmin[i])] {
+                    let (mut mx, mut mn) = (max.clone(), min.clone());
+                    let v = if which == 0 { &mut mx } else { &mut mn };
+                    v[i] += h;
+                    let up = loss(&net, &mx, &mn);
+                    let v = if which == 0 { &mut mx } else { &mut mn };
+                    v[i] -= 2.0 * h;
+                    let fd = (up - loss(&net, &mx, &mn)) / (2.0 * h);
+                    assert!(
+                        (fd - analytic).abs() < 1e-7 * (1.0 + fd.abs()),
+                        "bound {which}/{i}: fd {fd} vs {analytic}"
+                    );
+                }
             }
         }
     }
