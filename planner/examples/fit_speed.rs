@@ -5,7 +5,10 @@ use saferl_core::rng::Rng;
 use std::time::Instant;
 
 fn main() {
-    let n: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(10_000);
+    let n: usize = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10_000);
     let (od, ad) = (17, 6);
     let mut rng = Rng::new(0);
     let mut v = |k: usize| (0..k).map(|_| rng.normal_f32()).collect::<Vec<f32>>();
@@ -27,6 +30,12 @@ fn main() {
     let r = ens.fit(&data, &mut rng);
     let s = t.elapsed().as_secs_f64();
     // forward + backward (input gradient skipped on layer 0) ~ 3 x forward.
-    let flop = 3.0 * 7.0 * (r.train_samples as f64) * ens.members()[0].spec().forward_flops_per_sample() as f64;
-    println!("{n} transitions, 1 epoch: {s:.2} s, {:.1} GFLOP/s of training GEMMs", flop / s / 1e9);
+    let flop = 3.0
+        * 7.0
+        * (r.train_samples as f64)
+        * ens.members()[0].spec().forward_flops_per_sample() as f64;
+    println!(
+        "{n} transitions, 1 epoch: {s:.2} s, {:.1} GFLOP/s of training GEMMs",
+        flop / s / 1e9
+    );
 }

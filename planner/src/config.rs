@@ -92,6 +92,7 @@ pub struct PlannerConfig {
     pub warm_start: bool,
     /// Safe LOOP: a sequence is safe when its predicted cost (max over its
     /// trajectories of the summed cost) is below this; unset = unconstrained.
+    /// Applies to models that predict cost (`EnsembleSpec::predict_cost`).
     pub cost_threshold: Option<f64>,
     /// Fewer safe sequences than this: minimise cost instead.
     pub min_safe: usize,

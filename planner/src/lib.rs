@@ -10,6 +10,16 @@
 //!   concurrent queries into one ensemble pass and swapping in new weights
 //!   between batches;
 //! - [`bench`]: `saferl bench planner` (ms per action at the thesis's settings).
+//!
+//! On the wire: requests and replies are `PlanRequest` / `PlanReply` on
+//! `saferl/<run>/plan`; actions are in the unit box [-1, 1]^A like every
+//! policy's (environments scale them). The planner follows
+//! `weights/dynamics` (`ModelWeights`, from `saferl_core::nn::ensemble::Ensemble::to_weights`),
+//! `weights/actor` (the policy, any head) and `weights/q1` (plus
+//! `weights/q2` with `value_heads = 2`): critics are MLPs on [obs; act] -> 1.
+//! Until a model arrives, queries get no reply (so actors fall back at
+//! once); until an actor and Q1 arrive, plans have no terminal value and no
+//! actor guidance.
 
 pub mod bench;
 pub mod config;
