@@ -373,9 +373,10 @@ fn serve(
             dt,
             planner.stats().flops - flops_before,
         );
-        for ((query, _), plan) in batch.drain(..).zip(&plans) {
-            let reply = PlanReply {
-                action: plan.action.clone(),
+        for ((query, _), plan) in batch.drain(..).zip(plans.iter_mut()) {
+            // The action vector travels in the reply and comes back (no copy).
+            let mut reply = PlanReply {
+                action: std::mem::take(&mut plan.action),
                 predicted_return: finite_or_zero(plan.predicted_return),
                 actor_elite_fraction: plan.actor_elite_fraction,
                 actor_distance: finite_or_zero(plan.actor_distance),
@@ -383,15 +384,14 @@ fn serve(
                 policy_version: report.policy_version,
                 value_version: report.value_version,
             };
-            if reply.validate().is_err() {
+            let bytes = reply.validate().is_ok().then(|| wire::encode(&reply));
+            plan.action = std::mem::take(&mut reply.action);
+            let Some(bytes) = bytes else {
                 // A diverged model gave a non-finite action: no reply, the actor falls back.
                 tracing::warn!("planner: non-finite plan, not answered");
                 continue;
-            }
-            match query
-                .reply(query.key_expr().clone(), wire::encode(&reply))
-                .wait()
-            {
+            };
+            match query.reply(query.key_expr().clone(), bytes).wait() {
                 Ok(()) => report.replies += 1,
                 Err(e) => tracing::warn!("plan reply failed: {e}"),
             }
