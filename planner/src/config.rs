@@ -28,7 +28,9 @@ pub enum Propagation {
     /// the authors' code does: particles x elites trajectories per sequence.
     AllMembers,
     /// PETS' TS-infinity: each particle on one member drawn (without
-    /// replacement while members last) at the start of every iteration.
+    /// replacement while members last) at the start of every iteration; the
+    /// draw is shared by every sequence of the batch, so sequences are
+    /// compared on the same members (common random numbers).
     TsInf,
 }
 
