@@ -8,7 +8,11 @@
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+use crate::nn::ensemble::EnsembleConfig;
 use crate::nn::Activation;
+
+pub mod planner;
+pub use planner::PlannerConfig;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{0}")]
@@ -38,6 +42,47 @@ pub struct Config {
     pub record: RecordConfig,
     #[serde(default)]
     pub checkpoint: CheckpointConfig,
+    /// LOOP (thesis chapter 2): a dynamics ensemble trained beside the agent
+    /// and actors that act with the planner's answers. Absent: model-free.
+    #[serde(default, rename = "loop", skip_serializing_if = "Option::is_none")]
+    pub mpc: Option<LoopConfig>,
+    /// The planner's settings (CEM-AG over the ensemble); only with `[loop]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planner: Option<PlannerConfig>,
+    /// The dynamics ensemble and its training; only with `[loop]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dynamics: Option<EnsembleConfig>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    /// Fit the ensemble on the whole buffer every this many consumed env
+    /// steps (the first fit once warm-up data is in).
+    pub model_train_every: u64,
+    /// An actor waits this long for the planner, then acts with its own
+    /// policy and counts a fallback.
+    pub plan_timeout_ms: f64,
+    /// Gaussian noise (std, unit action box) added to planned actions while
+    /// training; CEM's mean action is deterministic, so this is LOOP-TD3's
+    /// exploration. MPPI explores by sampling the executed sequence instead.
+    pub explore_noise: f32,
+    /// `saferl run`: run the planner inside the process (the embedded default).
+    pub embedded_planner: bool,
+    /// Let the planner batch queries that arrive within this many ms.
+    pub linger_ms: f64,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        LoopConfig {
+            model_train_every: 250,
+            plan_timeout_ms: 1000.0,
+            explore_noise: 0.1,
+            embedded_planner: true,
+            linger_ms: 0.0,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -112,6 +157,10 @@ pub struct AgentConfig {
     /// Publish policy weights every this many updates.
     #[serde(default = "default_publish_every")]
     pub publish_every: u64,
+    /// Train the actor. False keeps the initial random actor, so the critics
+    /// learn the Q of a random policy (LOOP's ablation, thesis 2.4.4).
+    #[serde(default = "yes")]
+    pub train_actor: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -241,6 +290,9 @@ pub struct CheckpointConfig {
     pub every_updates: u64,
 }
 
+fn yes() -> bool {
+    true
+}
 fn one_u32() -> u32 {
     1
 }
@@ -337,6 +389,21 @@ impl Config {
     pub fn td3(&self) -> Td3Config {
         self.td3.clone().unwrap_or_default()
     }
+    /// The planner settings, seeded from the run's seed unless given.
+    pub fn planner(&self) -> PlannerConfig {
+        let mut p = self.planner.clone().unwrap_or_default();
+        if self.planner.as_ref().is_none_or(|p| p.seed == 0) {
+            p.seed = self.run.seed;
+        }
+        p
+    }
+    pub fn dynamics(&self) -> EnsembleConfig {
+        self.dynamics.clone().unwrap_or_default()
+    }
+    /// Whether this run plans (LOOP, PETS).
+    pub fn plans(&self) -> bool {
+        self.mpc.is_some()
+    }
 
     /// Range checks that types alone cannot express.
     pub fn validate(&self, env_names: &[&str]) -> Result<(), ConfigError> {
@@ -402,7 +469,29 @@ impl Config {
         positive("actor.wait_timeout_s", self.actor.wait_timeout_s)?;
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;
         positive("record.flush_every_s", self.record.flush_every_s)?;
+        match &self.mpc {
+            None if self.planner.is_some() || self.dynamics.is_some() => {
+                return err("config tables `planner` and `dynamics` need a `[loop]` table");
+            }
+            None => {}
+            Some(l) => {
+                positive("loop.model_train_every", l.model_train_every as f64)?;
+                positive("loop.plan_timeout_ms", l.plan_timeout_ms)?;
+                non_negative("loop.explore_noise", l.explore_noise as f64)?;
+                non_negative("loop.linger_ms", l.linger_ms)?;
+                self.planner().validate().or_else(keyed)?;
+                self.dynamics().validate("dynamics").or_else(keyed)?;
+            }
+        }
         Ok(())
+    }
+}
+
+/// "planner.horizon: must be ..." -> "config key `planner.horizon`: must be ...".
+fn keyed(e: String) -> Result<(), ConfigError> {
+    match e.split_once(':') {
+        Some((key, why)) => err(format!("config key `{key}`:{why}")),
+        None => err(e),
     }
 }
 
@@ -555,5 +644,39 @@ mod tests {
         assert!(e.contains("run.name"), "{e}");
         let e = load(BASE, &["agent.activation=\"gelu\""]).unwrap_err().0;
         assert!(e.contains("agent.activation") && e.contains("silu"), "{e}");
+    }
+
+    #[test]
+    fn loop_tables_parse_and_are_checked() {
+        let c = load(BASE, &[]).unwrap();
+        assert!(!c.plans());
+        let text = format!(
+            "{BASE}\n[loop]\nplan_timeout_ms = 50\n[planner]\nhorizon = 3\noptimizer = \"mppi\"\n[dynamics]\nmembers = 5\nelites = 3\n"
+        );
+        let c = load(&text, &["run.seed=9"]).unwrap();
+        assert!(c.plans());
+        assert_eq!(c.mpc.as_ref().unwrap().plan_timeout_ms, 50.0);
+        assert_eq!(c.mpc.as_ref().unwrap().model_train_every, 250);
+        assert_eq!(c.planner().horizon, 3);
+        assert_eq!(c.planner().population, 100);
+        assert_eq!(c.planner().seed, 9, "the planner follows the run's seed");
+        assert_eq!(c.dynamics().members, 5);
+        assert_eq!(c.dynamics().hidden, vec![200; 4]);
+        assert_eq!(load(&c.to_toml(), &[]).unwrap(), c);
+
+        let e = load(&format!("{BASE}\n[planner]\nhorizon = 3\n"), &[])
+            .unwrap_err()
+            .0;
+        assert!(e.contains("[loop]"), "{e}");
+        let e = load(&text, &["planner.elites=500"]).unwrap_err().0;
+        assert!(e.contains("`planner.elites`"), "{e}");
+        let e = load(&text, &["dynamics.elites=9"]).unwrap_err().0;
+        assert!(e.contains("`dynamics.elites`"), "{e}");
+        let e = load(&text, &["planner.optimizer=\"adam\""]).unwrap_err().0;
+        assert!(e.contains("planner.optimizer") && e.contains("mppi"), "{e}");
+        let e = load(&text, &["loop.plan_timeout_ms=0"]).unwrap_err().0;
+        assert!(e.contains("loop.plan_timeout_ms"), "{e}");
+        let e = load(&text, &["loop.bogus=1"]).unwrap_err().0;
+        assert!(e.contains("bogus"), "{e}");
     }
 }

@@ -22,7 +22,7 @@
 //! actor guidance.
 
 pub mod bench;
-pub mod config;
+pub use saferl_core::config::planner as config;
 pub mod nets;
 pub mod noise;
 pub mod plan;
