@@ -246,6 +246,9 @@ impl<M: Message + Send + 'static> Inbox<M> {
 
 /// The latest message on a key (e.g. weights, acks): a newer one replaces an
 /// older one, and delivery never blocks the publisher.
+/// What a subscriber does with one (key, payload).
+type OnPayload = dyn Fn(&str, &[u8]) + Send + Sync;
+
 pub struct Latest<M> {
     slot: Arc<(Mutex<Option<M>>, Condvar)>,
     _sub: Subscriber<()>,
@@ -264,7 +267,7 @@ impl<M: Message + Send + 'static> Latest<M> {
         newer: impl Fn(&M, &M) -> bool + Send + Sync + 'static,
     ) -> Result<Self> {
         let slot: Arc<(Mutex<Option<M>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
-        let offer: Arc<dyn Fn(&str, &[u8]) + Send + Sync> = {
+        let offer: Arc<OnPayload> = {
             let s = slot.clone();
             Arc::new(move |key: &str, bytes: &[u8]| {
                 if let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &check) {

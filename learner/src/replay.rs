@@ -77,6 +77,19 @@ impl ReplayBuffer {
         }
     }
 
+    /// Every stored transition, for fitting the dynamics ensemble (order is
+    /// irrelevant there, so the ring's storage serves as it is).
+    pub fn model_data(&self) -> saferl_core::nn::ensemble::ModelData<'_> {
+        let (n, od, ad) = (self.len, self.obs_dim, self.act_dim);
+        saferl_core::nn::ensemble::ModelData {
+            obs: &self.obs[..n * od],
+            action: &self.action[..n * ad],
+            next_obs: &self.next_obs[..n * od],
+            reward: &self.reward[..n],
+            cost: &self.cost[..n],
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.len
     }

@@ -18,9 +18,13 @@ use saferl_core::bus::{declare_alive, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
 use saferl_core::config::{Algo, Config};
 use saferl_core::keys::{Keys, Role};
+use saferl_core::nn::ensemble::{Ensemble, FitReport};
+use saferl_core::planning::{PlanClient, PlannedPolicy};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
-use saferl_core::wire::{Control, EnvSpec, EpisodeSummary, Metrics, TransitionBatch, Weights};
+use saferl_core::wire::{
+    Control, EnvSpec, EpisodeSummary, Metrics, ModelWeights, TransitionBatch, Weights,
+};
 use zenoh::Session;
 
 use crate::agent::{make_agent, Agent, UpdateStats};
@@ -50,6 +54,11 @@ pub struct LearnerReport {
     pub rejected: u64,
     /// Achieved GFLOP/s of the update work (GEMM FLOPs over update time).
     pub update_gflops: f64,
+    /// With LOOP: the actor alone (`eval` is then the MPC policy's).
+    pub eval_actor: Option<EvalResult>,
+    pub eval_fallbacks: u64,
+    pub model_version: u64,
+    pub model_fit_s: f64,
 }
 
 pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
@@ -82,12 +91,37 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
     )?;
     let weights_out: Board<Weights> = Board::new(session, keys.weights("actor"))?;
+    // LOOP: the planner's terminal value (twin critics) and dynamics ensemble.
+    let mut model = if cfg.plans() {
+        let mut model_rng = Rng::derive(cfg.run.seed, MODEL_STREAM);
+        let ensemble = Ensemble::new(od, ad, spec.has_cost, cfg.dynamics(), &mut model_rng);
+        Some(ModelTrainer {
+            ensemble,
+            rng: model_rng,
+            out: Board::new(session, keys.weights("dynamics"))?,
+            next_fit: cfg.agent.warmup_steps.max(1),
+            every: cfg.mpc.as_ref().map_or(250, |l| l.model_train_every),
+            version: 0,
+            last: None,
+            fit_time: Duration::ZERO,
+        })
+    } else {
+        None
+    };
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
     let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
 
+    let critics_out: Vec<(&str, Board<Weights>)> = if cfg.plans() {
+        vec![
+            ("q1", Board::new(session, keys.weights("q1"))?),
+            ("q2", Board::new(session, keys.weights("q2"))?),
+        ]
+    } else {
+        Vec::new()
+    };
     // Every publication round gives each published network the same, new version.
     let mut published_version = 0u64;
     let mut publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<u64> {
@@ -103,6 +137,23 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             trained_steps: consumed,
             updates,
         })?;
+        for (name, board) in &critics_out {
+            let nets = agent.nets();
+            let (_, q) = nets
+                .iter()
+                .find(|(n, _)| n == name)
+                .ok_or_else(|| anyhow!("the agent has no critic {name}"))?;
+            board.publish(&Weights {
+                net: name.to_string(),
+                version: published_version,
+                spec: q.spec().clone(),
+                params: q.params().to_vec(),
+                head: None,
+                normaliser: None,
+                trained_steps: consumed,
+                updates,
+            })?;
+        }
         Ok(published_version)
     };
     let mut version = publish(agent.as_ref(), 0, 0)?;
@@ -162,6 +213,18 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         } else {
             0
         };
+        if let Some(m) = model.as_mut() {
+            if now_consumed >= m.next_fit {
+                m.fit(&buffer, now_consumed)?;
+                tracing::info!(
+                    "dynamics v{} fitted on {} transitions: {} epochs, holdout mse {:.4}",
+                    m.version,
+                    buffer.len(),
+                    m.last.as_ref().map_or(0, |r| r.epochs),
+                    m.holdout_mse()
+                );
+            }
+        }
         let t0 = Instant::now();
         while updates < due && !buffer.is_empty() {
             buffer.sample(cfg.agent.batch_size, &mut rng, &mut batch);
@@ -202,17 +265,16 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         })?;
         if now_consumed >= next_eval && now_consumed < budget {
             next_eval += cfg.eval.every_steps;
-            let mut policy = current_policy(agent.as_ref(), version)?;
-            let r = evaluate(
-                eval_env.as_mut(),
-                &mut policy,
-                cfg.eval.episodes,
-                cfg.run.seed,
-            );
-            metrics_out.send(&stats.metrics(now_consumed, updates, Some(&r)))?;
+            let r = evaluate_now(session, &opts, agent.as_ref(), version, eval_env.as_mut())?;
+            let mut m = stats.metrics(now_consumed, updates, Some(&r.main));
+            r.push_metrics(&mut m);
+            model_metrics(model.as_ref(), &mut m);
+            metrics_out.send(&m)?;
         } else if last_metrics.elapsed() > Duration::from_secs(1) {
             last_metrics = Instant::now();
-            metrics_out.send(&stats.metrics(now_consumed, updates, None))?;
+            let mut m = stats.metrics(now_consumed, updates, None);
+            model_metrics(model.as_ref(), &mut m);
+            metrics_out.send(&m)?;
         }
         if now_consumed >= budget && updates >= due {
             break;
@@ -234,14 +296,12 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         updates,
         version,
     )?;
-    let mut policy = current_policy(agent.as_ref(), version)?;
-    let eval = evaluate(
-        eval_env.as_mut(),
-        &mut policy,
-        cfg.eval.episodes,
-        cfg.run.seed,
-    );
-    metrics_out.send(&stats.metrics(consumed_total, updates, Some(&eval)))?;
+    let evals = evaluate_now(session, &opts, agent.as_ref(), version, eval_env.as_mut())?;
+    let mut m = stats.metrics(consumed_total, updates, Some(&evals.main));
+    evals.push_metrics(&mut m);
+    model_metrics(model.as_ref(), &mut m);
+    metrics_out.send(&m)?;
+    let eval = evals.main;
     stop_out.send(&Control::Stop {
         reason: "learner finished".into(),
     })?;
@@ -255,7 +315,118 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         checkpoint: ck_dir,
         rejected: stats.rejects.total(),
         update_gflops: stats.gflops(updates),
+        eval_actor: evals.actor_only,
+        eval_fallbacks: evals.fallbacks,
+        model_version: model.as_ref().map_or(0, |m| m.version),
+        model_fit_s: model.as_ref().map_or(0.0, |m| m.fit_time.as_secs_f64()),
     })
+}
+
+/// Evaluations of the current agent: the acting policy, and with LOOP the
+/// MPC policy (the planner, with the actor where it does not answer).
+struct Evals {
+    /// What the run is judged by: the MPC policy with LOOP, else the actor.
+    main: EvalResult,
+    /// With LOOP: the parameterised actor alone.
+    actor_only: Option<EvalResult>,
+    /// With LOOP: evaluation steps the planner did not answer in time.
+    fallbacks: u64,
+}
+
+impl Evals {
+    fn push_metrics(&self, m: &mut Metrics) {
+        if let Some(a) = &self.actor_only {
+            m.push("eval_actor_return_mean", a.return_mean());
+            m.push("eval_plan_fallbacks", self.fallbacks as f64);
+        }
+    }
+}
+
+/// Evaluation queries carry this actor id (warm starts are per actor).
+pub const EVAL_ACTOR: u32 = u32::MAX - 1;
+
+fn evaluate_now(
+    session: &Session,
+    opts: &LearnerOptions,
+    agent: &dyn Agent,
+    version: u64,
+    env: &mut dyn saferl_envs::Env,
+) -> Result<Evals> {
+    let cfg = &opts.config;
+    let (episodes, seed) = (cfg.eval.episodes, cfg.run.seed);
+    let mut policy = current_policy(agent, version)?;
+    let Some(l) = &cfg.mpc else {
+        let main = evaluate(env, &mut policy, episodes, seed);
+        return Ok(Evals {
+            main,
+            actor_only: None,
+            fallbacks: 0,
+        });
+    };
+    let actor_only = evaluate(env, &mut policy, episodes, seed);
+    let client = PlanClient::new(
+        session,
+        opts.keys.plan(),
+        Duration::from_secs_f64(l.plan_timeout_ms / 1e3),
+        env.spec().act_dim,
+        Rejects::new(),
+    );
+    let mut planned = PlannedPolicy::new(client, policy, EVAL_ACTOR);
+    let main = evaluate(env, &mut planned, episodes, seed);
+    Ok(Evals {
+        main,
+        actor_only: Some(actor_only),
+        fallbacks: planned.client.fallbacks,
+    })
+}
+
+/// The learner's model stream (member initialisation, holdout split, minibatches).
+pub const MODEL_STREAM: u64 = 0xD1A6;
+
+/// LOOP's dynamics ensemble: refit on the whole buffer every
+/// `loop.model_train_every` consumed env steps, published with a new version.
+struct ModelTrainer {
+    ensemble: Ensemble,
+    rng: Rng,
+    out: Board<ModelWeights>,
+    next_fit: u64,
+    every: u64,
+    version: u64,
+    last: Option<FitReport>,
+    fit_time: Duration,
+}
+
+impl ModelTrainer {
+    fn fit(&mut self, buffer: &ReplayBuffer, consumed: u64) -> Result<()> {
+        let t = Instant::now();
+        let report = self.ensemble.fit(&buffer.model_data(), &mut self.rng);
+        self.fit_time += t.elapsed();
+        self.version += 1;
+        self.out
+            .publish(&self.ensemble.to_weights(self.version, consumed))?;
+        self.last = Some(report);
+        while self.next_fit <= consumed {
+            self.next_fit += self.every;
+        }
+        Ok(())
+    }
+
+    /// Mean holdout MSE of the elites.
+    fn holdout_mse(&self) -> f64 {
+        let mse = self.ensemble.holdout_mse();
+        let e = self.ensemble.elites();
+        e.iter().map(|&i| mse[i] as f64).sum::<f64>() / e.len().max(1) as f64
+    }
+}
+
+fn model_metrics(model: Option<&ModelTrainer>, m: &mut Metrics) {
+    if let Some(t) = model {
+        m.push("model_version", t.version as f64);
+        m.push("model_fit_s", t.fit_time.as_secs_f64());
+        if t.last.is_some() {
+            m.push("model_holdout_mse", t.holdout_mse());
+        }
+    }
 }
 
 fn current_policy(agent: &dyn Agent, version: u64) -> Result<Policy> {

@@ -87,6 +87,9 @@ pub struct Sac {
     alpha_adam: Option<Adam>,
     target_entropy: f32,
     gamma: f32,
+    /// False keeps the initial (random) actor: the critics then learn its Q
+    /// (LOOP's "Q of a random policy" ablation, `agent.train_actor`).
+    train_actor: bool,
     tau: f32,
     ls_min: f32,
     ls_max: f32,
@@ -141,6 +144,7 @@ impl Sac {
                 .then(|| Adam::new(1, AdamConfig::lr(sac.alpha_lr))),
             target_entropy: sac.target_entropy.unwrap_or(-(act_dim as f64)) as f32,
             gamma: agent.gamma as f32,
+            train_actor: agent.train_actor,
             tau: agent.tau as f32,
             ls_min: sac.log_std_min,
             ls_max: sac.log_std_max,
@@ -268,8 +272,10 @@ impl Agent for Sac {
             Some(&mut self.actor_grad),
             None,
         );
-        self.actor_adam
-            .step(self.actor.params_mut(), &self.actor_grad);
+        if self.train_actor {
+            self.actor_adam
+                .step(self.actor.params_mut(), &self.actor_grad);
+        }
         // 5. Targets.
         self.critic.update_targets(self.tau);
         UpdateStats {

@@ -27,6 +27,9 @@ pub struct Td3 {
     target_tape: Tape,
     cfg: Td3Config,
     gamma: f32,
+    /// False keeps the initial (random) actor: the critics then learn its Q
+    /// (LOOP's "Q of a random policy" ablation, `agent.train_actor`).
+    train_actor: bool,
     tau: f32,
     updates: u64,
     next_a: DMatrix<f32>,
@@ -67,6 +70,7 @@ impl Td3 {
             critic,
             cfg: cfg.clone(),
             gamma: agent.gamma as f32,
+            train_actor: agent.train_actor,
             tau: agent.tau as f32,
             updates: 0,
             next_a: DMatrix::zeros(0, 0),
@@ -109,7 +113,9 @@ impl Agent for Td3 {
         self.updates += 1;
         // 3. Delayed actor and targets.
         let mut actor_loss = None;
-        if self.updates.is_multiple_of(self.cfg.policy_delay) {
+        if !self.train_actor && self.updates.is_multiple_of(self.cfg.policy_delay) {
+            self.critic.update_targets(self.tau);
+        } else if self.updates.is_multiple_of(self.cfg.policy_delay) {
             self.actor_tape
                 .input_mut(self.actor.spec(), n)
                 .as_mut_slice()
