@@ -17,9 +17,12 @@ use anyhow::{anyhow, bail, Result};
 use saferl_core::bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
 use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
+use saferl_core::planning::PlanClient;
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
-use saferl_core::wire::{ActorSpec, Control, EpisodeSummary, Metrics, TransitionBatch, Weights};
+use saferl_core::wire::{
+    ActorSpec, Control, EpisodeSummary, Metrics, PlanReply, PlanRequest, TransitionBatch, Weights,
+};
 use saferl_envs::VecEnv;
 use zenoh::Session;
 
@@ -43,6 +46,10 @@ pub struct ActorReport {
     pub wall_s: f64,
     pub batches: u64,
     pub rejected: u64,
+    /// LOOP: steps acted with the planner's answer, and steps that fell back
+    /// to the actor's own policy (no planner, or no reply in time).
+    pub planned: u64,
+    pub fallbacks: u64,
 }
 
 /// This actor's share of a total: actor 0 takes the remainder.
@@ -125,6 +132,19 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
 
     // Latest::new already asked for the current weights (late joiners get them at once).
     let mut policy: Option<Policy> = None;
+    let mut planning = cfg.mpc.as_ref().map(|l| Planning {
+        client: PlanClient::new(
+            session,
+            keys.plan(),
+            Duration::from_secs_f64(l.plan_timeout_ms / 1e3),
+            ad,
+            rejects.clone(),
+        ),
+        noise: l.explore_noise,
+        requests: Vec::with_capacity(n),
+        replies: Vec::with_capacity(n),
+        window: PlanWindow::default(),
+    });
 
     let budget = share(cfg.run.env_steps, cfg.run.actors, id);
     let warmup = share(cfg.agent.warmup_steps, cfg.run.actors, id);
@@ -170,6 +190,9 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
                 }
             };
             p.act(&obs_before, true, &mut rng, &mut actions);
+            if let Some(pl) = planning.as_mut() {
+                pl.act(id, &envs, &obs_before, &mut rng, &mut actions)?;
+            }
         }
         envs.step_unit(&actions);
         let (results, next) = (envs.results(), envs.next_obs());
@@ -240,6 +263,9 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             m.push("episodes", episodes as f64);
             m.push("policy_version", version as f64);
             m.push("rejected", rejects.total() as f64);
+            if let Some(pl) = planning.as_mut() {
+                pl.metrics(&mut m);
+            }
             metrics_out.send(&m)?;
         }
     }
@@ -254,7 +280,85 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         wall_s: start.elapsed().as_secs_f64(),
         batches: seq,
         rejected: rejects.total(),
+        planned: planning.as_ref().map_or(0, |p| p.client.answered),
+        fallbacks: planning.as_ref().map_or(0, |p| p.client.fallbacks),
     })
+}
+
+/// LOOP mode: every step asks the planner for each copy's action (one query
+/// per copy, all in flight together so the planner batches them).
+struct Planning {
+    client: PlanClient,
+    noise: f32,
+    requests: Vec<PlanRequest>,
+    replies: Vec<Option<PlanReply>>,
+    window: PlanWindow,
+}
+
+/// Diagnostics since the last metrics message (thesis figures 2.4 and 2.7).
+#[derive(Default)]
+struct PlanWindow {
+    replies: u64,
+    actor_distance: f64,
+    actor_elite_fraction: f64,
+    predicted_return: f64,
+    model_version: u64,
+}
+
+impl Planning {
+    /// `actions` holds the policy's actions on entry; copies the planner
+    /// answers get the planned action (plus exploration noise) instead.
+    fn act(
+        &mut self,
+        actor: u32,
+        envs: &VecEnv,
+        obs: &[f32],
+        rng: &mut Rng,
+        actions: &mut [f32],
+    ) -> Result<()> {
+        let od = envs.spec().obs_dim;
+        let ad = envs.spec().act_dim;
+        self.requests.clear();
+        for i in 0..envs.len() {
+            let (episode, step) = envs.episode_of(i);
+            self.requests.push(PlanRequest {
+                actor,
+                env_index: i as u32,
+                episode,
+                step,
+                obs: obs[i * od..(i + 1) * od].to_vec(),
+                explore: true,
+            });
+        }
+        self.client.plan(&self.requests, &mut self.replies)?;
+        for (i, reply) in self.replies.iter().enumerate() {
+            let Some(r) = reply else { continue };
+            for (a, p) in actions[i * ad..(i + 1) * ad].iter_mut().zip(&r.action) {
+                let noisy = p + self.noise * rng.normal_f32();
+                *a = noisy.clamp(-1.0, 1.0);
+            }
+            let w = &mut self.window;
+            w.replies += 1;
+            w.actor_distance += r.actor_distance as f64;
+            w.actor_elite_fraction += r.actor_elite_fraction as f64;
+            w.predicted_return += r.predicted_return as f64;
+            w.model_version = w.model_version.max(r.model_version);
+        }
+        Ok(())
+    }
+
+    fn metrics(&mut self, m: &mut Metrics) {
+        m.push("planned_steps", self.client.answered as f64);
+        m.push("plan_fallbacks", self.client.fallbacks as f64);
+        let w = std::mem::take(&mut self.window);
+        if w.replies > 0 {
+            let n = w.replies as f64;
+            m.push("plan_actor_distance", w.actor_distance / n);
+            m.push("plan_actor_elite_fraction", w.actor_elite_fraction / n);
+            m.push("plan_predicted_return", w.predicted_return / n);
+            m.push("plan_model_version", w.model_version as f64);
+        }
+    }
 }
 
 /// Block until the learner has consumed enough: all of `steps` in lockstep,

@@ -87,6 +87,10 @@ impl VecEnv {
     pub fn results(&self) -> &[VecStep] {
         &self.results
     }
+    /// The id of copy i's current episode and the steps it has taken so far.
+    pub fn episode_of(&self, i: usize) -> (u64, u64) {
+        (self.episode[i], self.ep_len[i])
+    }
     pub fn env(&self, i: usize) -> &dyn Env {
         self.envs[i].as_ref()
     }
