@@ -52,6 +52,7 @@ pub fn bench(
     let value = match what {
         "nn" => bench_nn(seconds),
         "codec" => bench_codec(seconds),
+        "planner" => saferl_planner::bench::bench_planner(seconds),
         "env" => {
             let name = name.ok_or_else(|| {
                 anyhow!("bench env needs an environment name, e.g. saferl bench env pendulum")
@@ -60,7 +61,7 @@ pub fn bench(
         }
         other => {
             return Err(anyhow!(
-                "bench {other:?}: allowed values are nn, codec, env"
+                "bench {other:?}: allowed values are nn, codec, env, planner"
             ))
         }
     };

@@ -22,6 +22,26 @@ pub fn init_tracing() {
         .try_init();
 }
 
+/// The planner role's options for a LOOP run (`None` for a model-free one).
+pub fn planner_options(
+    config: &Config,
+    keys: &saferl_core::keys::Keys,
+    id: u32,
+    stop: Arc<AtomicBool>,
+    ready: Option<std::sync::mpsc::Sender<()>>,
+) -> Option<saferl_planner::PlannerOptions> {
+    let l = config.mpc.as_ref()?;
+    Some(saferl_planner::PlannerOptions {
+        planner: config.planner(),
+        env: config.env.name.clone(),
+        keys: keys.clone(),
+        id,
+        stop,
+        linger: std::time::Duration::from_secs_f64(l.linger_ms / 1e3),
+        ready,
+    })
+}
+
 /// The config file with every command-line override applied, in this order:
 /// `--set` entries, then `--seed`, `--steps`, `--lockstep`, `--run`.
 pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {

@@ -107,6 +107,9 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     if config.record.enabled {
         procs.push(spawn("recorder", "record", peer(&[]), actor_cpu)?);
     }
+    if config.plans() {
+        procs.push(spawn("planner", "planner", peer(&[]), actor_cpu)?);
+    }
     for id in 0..config.run.actors {
         procs.push(spawn(
             &format!("actor-{id}"),

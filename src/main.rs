@@ -105,6 +105,16 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         id: u32,
     },
+    /// Run the planner process (LOOP), joining a run by its name.
+    Planner {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        #[command(flatten)]
+        net: NetArgs,
+        /// Planner id (0-based).
+        #[arg(long, default_value_t = 0)]
+        id: u32,
+    },
     /// Run the learner process, joining a run by its name.
     Learner {
         #[command(flatten)]
@@ -185,9 +195,9 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Benchmarks: `nn` (sgemm, SAC/TD3 updates), `codec`, `env NAME`.
+    /// Benchmarks: `nn` (sgemm, SAC/TD3 updates), `codec`, `env NAME`, `planner`.
     Bench {
-        /// nn, codec or env.
+        /// nn, codec, env or planner.
         what: String,
         /// Environment name for `env`.
         name: Option<String>,
@@ -214,6 +224,7 @@ fn main() {
         } => run::run(&exp, &net, summary.as_deref(), quiet),
         Command::Launch { exp, port, summary } => launch::launch(&exp, port, summary.as_deref()),
         Command::Actor { exp, net, id } => roles::actor(&exp, &net, id),
+        Command::Planner { exp, net, id } => roles::planner(&exp, &net, id),
         Command::Learner { exp, net, summary } => roles::learner(&exp, &net, summary.as_deref()),
         Command::Record { exp, net, path } => roles::record(&exp, &net, path.as_deref()),
         Command::Replay {

@@ -14,7 +14,8 @@ use serde_json::json;
 use zenoh::Wait;
 
 use crate::common::{
-    load_config, net_options, pin, recording_metadata, run_dir, stop_flag, write_json,
+    load_config, net_options, pin, planner_options, recording_metadata, run_dir, stop_flag,
+    write_json,
 };
 use crate::run::recording_path;
 use crate::{ExperimentArgs, NetArgs};
@@ -48,6 +49,23 @@ pub fn actor(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
     eprintln!(
         "actor {id}: {} env steps, {} episodes in {:.1} s",
         report.env_steps, report.episodes, report.wall_s
+    );
+    session.close().wait().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+pub fn planner(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
+    pin(net.cpu);
+    let config = load_config(exp)?;
+    let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
+    let opts = planner_options(&config, &keys, id, stop_flag(), None).ok_or_else(|| {
+        anyhow!("the config has no [loop] table: a model-free run has nothing to plan")
+    })?;
+    let session = net_options(net).open()?;
+    let r = saferl_planner::run_planner(&session, opts)?;
+    eprintln!(
+        "planner {id}: {} queries, {} replies in {} batches ({} without a model, {} dropped, {} rejected), {:.1} GFLOP/s",
+        r.queries, r.replies, r.batches, r.no_model, r.dropped, r.rejected, r.gflops
     );
     session.close().wait().map_err(|e| anyhow!("{e}"))?;
     Ok(())
@@ -98,6 +116,10 @@ pub fn learner(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>) -> R
         "weights_version": report.weights_version,
         "update_gflops": report.update_gflops,
         "rejected": report.rejected,
+        "eval_actor_return_mean": report.eval_actor.as_ref().map(|e| e.return_mean()),
+        "eval_plan_fallbacks": report.eval_fallbacks,
+        "model_version": report.model_version,
+        "model_fit_s": report.model_fit_s,
     });
     if let Some(p) = summary {
         write_json(p, &value)?;

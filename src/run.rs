@@ -19,7 +19,9 @@ use saferl_learner::{run_learner, LearnerOptions, LearnerReport};
 use serde_json::json;
 use zenoh::{Session, Wait};
 
-use crate::common::{load_config, net_options, recording_metadata, run_dir, stop_flag, write_json};
+use crate::common::{
+    load_config, net_options, planner_options, recording_metadata, run_dir, stop_flag, write_json,
+};
 use crate::{ExperimentArgs, NetArgs};
 
 pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: bool) -> Result<()> {
@@ -58,6 +60,24 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
     };
     let monitor = Monitor::start(&session, &keys, config.run.env_steps, quiet)?;
 
+    // LOOP: the planner answers before the first actor asks.
+    let planner_stop = Arc::new(AtomicBool::new(false));
+    let planner = match config.mpc.as_ref().filter(|l| l.embedded_planner) {
+        Some(_) => {
+            let (ready_tx, ready_rx) = mpsc::channel();
+            let opts = planner_options(&config, &keys, 0, planner_stop.clone(), Some(ready_tx))
+                .expect("a LOOP config");
+            let s = session.clone();
+            let handle = thread::Builder::new()
+                .name("planner".into())
+                .spawn(move || saferl_planner::run_planner(&s, opts))?;
+            if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
+                return Err(anyhow!("the planner did not start: {:?}", handle.join()));
+            }
+            Some(handle)
+        }
+        None => None,
+    };
     let learner = {
         let (s, opts) = (
             session.clone(),
@@ -104,6 +124,14 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
     let learner_report = learner
         .join()
         .map_err(|_| anyhow!("the learner thread panicked"))??;
+    planner_stop.store(true, Ordering::SeqCst);
+    let planner_report = match planner {
+        Some(h) => Some(
+            h.join()
+                .map_err(|_| anyhow!("the planner thread panicked"))??,
+        ),
+        None => None,
+    };
     let recorder_report = match recorder {
         Some(h) => Some(
             h.join()
@@ -117,9 +145,12 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
         &config,
         &dir,
         wall_s,
-        &learner_report,
-        &actor_reports,
-        recorder_report.as_ref(),
+        &Reports {
+            learner: &learner_report,
+            actors: &actor_reports,
+            recorder: recorder_report.as_ref(),
+            planner: planner_report.as_ref(),
+        },
         summary,
     )?;
     session
@@ -140,16 +171,28 @@ pub fn recording_path(config: &Config, dir: &Path) -> Option<PathBuf> {
     })
 }
 
+/// What each role reported at the end of a run.
+pub struct Reports<'a> {
+    pub learner: &'a LearnerReport,
+    pub actors: &'a [ActorReport],
+    pub recorder: Option<&'a RecorderReport>,
+    pub planner: Option<&'a saferl_planner::PlannerReport>,
+}
+
 /// Print the end-of-run lines and write the summary JSON (keys documented in the README).
 pub fn report(
     config: &Config,
     dir: &Path,
     wall_s: f64,
-    learner: &LearnerReport,
-    actors: &[ActorReport],
-    recorder: Option<&RecorderReport>,
+    reports: &Reports,
     summary: Option<&Path>,
 ) -> Result<()> {
+    let Reports {
+        learner,
+        actors,
+        recorder,
+        planner,
+    } = *reports;
     let eval = &learner.eval;
     println!(
         "evaluation: return {:.1} ± {:.1} over {} episodes, cost {:.2}",
@@ -170,6 +213,17 @@ pub fn report(
     if let Some(r) = recorder {
         println!("recording: {} ({} messages)", r.path.display(), r.messages);
     }
+    let planned: u64 = actors.iter().map(|a| a.planned).sum();
+    let fallbacks: u64 = actors.iter().map(|a| a.fallbacks).sum();
+    if let Some(p) = planner {
+        println!(
+            "planner: {} plans in {} batches ({:.2} ms per plan, {:.1} GFLOP/s); actors planned {planned} steps, fell back on {fallbacks}",
+            p.replies,
+            p.batches,
+            1e3 * p.plan_s / p.replies.max(1) as f64,
+            p.gflops
+        );
+    }
     let value = json!({
         "run": config.run.name,
         "run_dir": dir,
@@ -189,8 +243,15 @@ pub fn report(
         "weights_version": learner.weights_version,
         "update_gflops": learner.update_gflops,
         "actor_env_steps": actors.iter().map(|a| a.env_steps).collect::<Vec<_>>(),
+        "eval_actor_return_mean": learner.eval_actor.as_ref().map(|e| e.return_mean()),
+        "eval_plan_fallbacks": learner.eval_fallbacks,
+        "model_version": learner.model_version,
+        "model_fit_s": learner.model_fit_s,
+        "planned_steps": planned,
+        "plan_fallbacks": fallbacks,
+        "planner": planner,
         "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
-            + recorder.map_or(0, |r| r.rejected),
+            + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
     });
     write_json(&dir.join("summary.json"), &value)?;
     if let Some(p) = summary {
