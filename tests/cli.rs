@@ -43,7 +43,31 @@ fn malformed_configs_name_the_key_and_the_allowed_values() {
     std::fs::write(&bad, "[run\nname = 1").unwrap();
     fails_with(&["run", bad.to_str().unwrap()], &["TOML"]);
     fails_with(&["run", "/nonexistent.toml"], &["/nonexistent.toml"]);
-    fails_with(&["bench", "gpu"], &["nn", "codec", "env"]);
+    fails_with(&["bench", "gpu"], &["nn", "codec", "env", "planner"]);
+    fails_with(&["planner", c], &["[loop]"]);
+}
+
+#[test]
+fn every_shipped_config_loads() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let names: Vec<&str> = saferl_envs::REGISTRY.iter().map(|e| e.name).collect();
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let c = saferl_core::config::Config::load(&path, &[], &names)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let stem = path.file_stem().unwrap().to_str().unwrap();
+            assert_eq!(c.run.name, stem, "run.name matches the file name");
+            assert_eq!(
+                c.plans(),
+                stem.starts_with("loop-") || stem.starts_with("pets-"),
+                "{stem}"
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 18, "{n} configs");
 }
 
 #[test]
@@ -191,4 +215,14 @@ fn envs_and_benchmarks_print_json() {
             .unwrap()
             > 1.0
     );
+    let p = json_of(&run_ok(saferl().args([
+        "bench",
+        "planner",
+        "--json",
+        "--seconds",
+        "0.5",
+    ])));
+    assert!(p["ms_per_action"].as_f64().unwrap() > 0.0, "{p}");
+    assert_eq!(p["settings"]["population"], 100);
+    assert_eq!(p["settings"]["horizon"], 5);
 }

@@ -1,0 +1,246 @@
+//! LOOP end to end: actor, planner and learner as separate processes over
+//! zenoh on loopback. Killing the planner mid-run makes the actor fall back
+//! to its own policy and go on; a restarted planner picks up the current
+//! weights (late join) and planning resumes.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use common::*;
+use saferl_core::bus::{any, Latest, NetOptions, Rejects};
+use saferl_core::record::Recording;
+use saferl_core::wire::{AnyMessage, Metrics};
+
+/// A tiny, fast LOOP-TD3 config on pendulum: small networks, a small
+/// ensemble refitted often, a small CEM-AG population.
+fn loop_config(dir: &Path, name: &str, steps: u64) -> PathBuf {
+    let text = format!(
+        r#"
+[run]
+name = "{name}"
+seed = 5
+env_steps = {steps}
+max_lag_steps = 200
+[env]
+name = "pendulum"
+[agent]
+algo = "td3"
+hidden = [32, 32]
+batch_size = 32
+warmup_steps = 200
+publish_every = 20
+[actor]
+batch_steps = 20
+wait_timeout_s = 30
+[loop]
+model_train_every = 200
+plan_timeout_ms = 300
+[planner]
+horizon = 3
+population = 16
+actor_trajectories = 2
+elites = 4
+iterations = 2
+particles = 2
+propagation = "ts_inf"
+[dynamics]
+members = 3
+elites = 2
+hidden = [32, 32]
+weight_decay = [2.5e-5, 5e-5, 1e-4]
+max_epochs = 2
+[eval]
+episodes = 1
+"#
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The actor's newest metrics, watched from the test's own zenoh session.
+struct Watch {
+    latest: Latest<Metrics>,
+}
+
+impl Watch {
+    fn value(&self, name: &str) -> f64 {
+        self.latest
+            .with(|m| m.and_then(|m| m.get(name)))
+            .unwrap_or(0.0)
+    }
+    fn steps(&self) -> u64 {
+        self.latest.with(|m| m.map_or(0, |m| m.env_steps))
+    }
+    /// Wait until `ok` holds for the newest metrics; panic after `timeout`.
+    fn until(&self, what: &str, timeout: Duration, ok: impl Fn(&Watch) -> bool) {
+        let start = Instant::now();
+        while !ok(self) {
+            assert!(
+                start.elapsed() < timeout,
+                "{what}: not within {timeout:?} (actor at {} steps, planned {}, fallbacks {})",
+                self.steps(),
+                self.value("planned_steps"),
+                self.value("plan_fallbacks")
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+fn planner(cfg: &Path, out: &str, rendezvous: &str) -> Proc {
+    Proc::spawn(
+        "planner",
+        saferl().args([
+            "planner",
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--connect",
+            rendezvous,
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ]),
+    )
+}
+
+#[test]
+fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning() {
+    let dir = scratch("loop-processes");
+    let name = "loop-procs";
+    // Far more steps than the test needs: it ends the run with Ctrl-C.
+    let cfg = loop_config(&dir, name, 1_000_000);
+    let rendezvous = "tcp/127.0.0.1:27431";
+    let out = dir.to_str().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        saferl()
+            .args([
+                "learner",
+                cfg.to_str().unwrap(),
+                "--out",
+                out,
+                "--listen",
+                rendezvous,
+            ])
+            .args(["--summary", dir.join("learner.json").to_str().unwrap()]),
+    );
+    let mut recorder = Proc::spawn(
+        "recorder",
+        saferl().args([
+            "record",
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--connect",
+            rendezvous,
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ]),
+    );
+    let mut first_planner = planner(&cfg, out, rendezvous);
+    let mut actor = Proc::spawn(
+        "actor",
+        saferl().args([
+            "actor",
+            cfg.to_str().unwrap(),
+            "--out",
+            out,
+            "--connect",
+            rendezvous,
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ]),
+    );
+
+    let session = NetOptions {
+        connect: vec![rendezvous.into()],
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let watch = Watch {
+        latest: Latest::new(
+            &session,
+            format!("saferl/{name}/metrics/actor/0"),
+            Rejects::new(),
+            any,
+            |old: &Metrics, new: &Metrics| new.wall_s >= old.wall_s,
+        )
+        .unwrap(),
+    };
+    let minute = Duration::from_secs(60);
+    watch.until("the actor plans", 2 * minute, |w| {
+        w.value("planned_steps") >= 100.0
+    });
+
+    // SIGKILL: no goodbye; the actor must notice by itself.
+    first_planner.signal(libc::SIGKILL);
+    let _ = first_planner.child.take().map(|mut c| c.wait());
+    std::thread::sleep(Duration::from_millis(1500));
+    let planned_at_kill = watch.value("planned_steps");
+    let fallbacks_at_kill = watch.value("plan_fallbacks");
+    let steps_at_kill = watch.steps();
+    watch.until("the actor falls back and goes on", minute, |w| {
+        w.value("plan_fallbacks") >= fallbacks_at_kill + 200.0 && w.steps() >= steps_at_kill + 200
+    });
+    assert!(
+        watch.value("planned_steps") <= planned_at_kill + 1.0,
+        "nothing answers while the planner is down"
+    );
+
+    let planned_before_restart = watch.value("planned_steps");
+    eprintln!(
+        "killed at {steps_at_kill} steps ({planned_at_kill} planned, {fallbacks_at_kill} fallbacks); \
+         restart at {} steps ({planned_before_restart} planned, {} fallbacks)",
+        watch.steps(),
+        watch.value("plan_fallbacks")
+    );
+    let mut second_planner = planner(&cfg, out, rendezvous);
+    watch.until("planning resumes after the restart", minute, |w| {
+        w.value("planned_steps") >= planned_before_restart + 100.0
+    });
+
+    eprintln!(
+        "resumed: {} steps, {} planned, {} fallbacks",
+        watch.steps(),
+        watch.value("planned_steps"),
+        watch.value("plan_fallbacks")
+    );
+    // Ctrl-C: the actor stops, the learner checkpoints, evaluates (through
+    // the planner) and tells the planner and the recorder to stop.
+    actor.signal(libc::SIGINT);
+    actor.wait_ok(minute);
+    learner.signal(libc::SIGINT);
+    learner.wait_ok(2 * minute);
+    second_planner.wait_ok(minute);
+    recorder.wait_ok(minute);
+
+    // The recording holds the published dynamics models, in version order.
+    let rec = Recording::read(&dir.join("recording.mcap")).unwrap();
+    let mut models = Vec::new();
+    let mut transitions = 0;
+    for (_, msg) in rec.decoded() {
+        match msg.expect("every recorded message decodes") {
+            AnyMessage::Model(m) => models.push(m.version),
+            AnyMessage::Transitions(b) => transitions += b.len(),
+            _ => {}
+        }
+    }
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("learner.json")).unwrap()).unwrap();
+    let consumed = summary["env_steps"].as_u64().unwrap();
+    assert!(
+        consumed as usize <= transitions,
+        "{consumed} > {transitions}"
+    );
+    assert!(
+        models.len() as u64 >= consumed / 200 - 1,
+        "a model every 200 steps of {consumed}: {models:?}"
+    );
+    assert!(models.windows(2).all(|w| w[0] < w[1]), "{models:?}");
+    assert_eq!(summary["model_version"], *models.last().unwrap());
+}
