@@ -232,7 +232,8 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             exp_out.send(&batch)?;
             batch.clear();
             seq += 1;
-            let acked = wait_for_learner(&ack, cfg, steps, timeout, &opts.stop)
+            let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+            let acked = wait_for_learner(session, &learner_alive, &ack, cfg, steps, timeout, &opts.stop)
                 .map_err(|e| anyhow!("actor {id}: {e}"))?;
             if cfg.run.lockstep && policy.as_ref().map_or(0, |p| p.version) < acked {
                 // Act with exactly the weights the learner acknowledged.
@@ -363,8 +364,12 @@ impl Planning {
 
 /// Block until the learner has consumed enough: all of `steps` in lockstep,
 /// all but `max_lag_steps` otherwise. Returns the weights version the
-/// learner acknowledged with.
+/// learner acknowledged with. Gives up after `timeout` only if the learner's
+/// liveliness token is gone too: a learner that is busy (a long evaluation
+/// of a planning policy, a model fit) is waited for.
 fn wait_for_learner(
+    session: &Session,
+    learner_alive: &str,
     ack: &Latest<Control>,
     cfg: &Config,
     steps: u64,
@@ -380,7 +385,7 @@ fn wait_for_learner(
     if needed == 0 {
         return Ok(0);
     }
-    let deadline = Instant::now() + timeout;
+    let mut deadline = Instant::now() + timeout;
     let mut acked_version = 0;
     loop {
         let ok = ack.wait_until(Duration::from_millis(200), |m| match m {
@@ -401,7 +406,12 @@ fn wait_for_learner(
             return Ok(0);
         }
         if Instant::now() >= deadline {
-            bail!("the learner acknowledged no batch up to step {needed} within {timeout:?}");
+            if wait_for_liveliness(session, learner_alive, Duration::from_secs(2))? {
+                tracing::debug!("the learner is busy; waiting on");
+                deadline = Instant::now() + timeout;
+                continue;
+            }
+            bail!("the learner acknowledged no batch up to step {needed} within {timeout:?} and has left the run");
         }
     }
 }
