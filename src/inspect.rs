@@ -83,6 +83,7 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
             name: "episode return (mean of 10)".into(),
             points: smooth(&c.episodes, 10),
             markers: false,
+            color: None,
         });
     }
     if !c.evals.is_empty() {
@@ -90,6 +91,7 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
             name: "evaluation return".into(),
             points: c.evals.clone(),
             markers: true,
+            color: None,
         });
     }
     line_chart(&plot_path, &title, "env steps", "return", &series)?;
@@ -173,5 +175,89 @@ pub fn replay(file: &Path, net: &NetArgs, speed: Option<f64>, run: Option<String
     let sent = replay_recording(&session, &rec, speed, rename, &stop_flag())?;
     println!("replayed {sent} messages from {}", file.display());
     session.close().wait().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// `saferl compare`: mean evaluation curve per group (and each run's
+/// evaluations as markers), and when each run first reached `solved`.
+pub fn compare(
+    groups: &[String],
+    out: &Path,
+    title: &str,
+    solved: Option<f64>,
+    json_out: bool,
+) -> Result<()> {
+    if groups.is_empty() {
+        return Err(anyhow!(
+            "compare needs at least one LABEL=RECORDING[,RECORDING...]"
+        ));
+    }
+    let mut series = Vec::new();
+    let mut rows = Vec::new();
+    for (gi, g) in groups.iter().enumerate() {
+        let (label, files) = g
+            .split_once('=')
+            .ok_or_else(|| anyhow!("{g:?}: expected LABEL=RECORDING[,RECORDING...]"))?;
+        let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        let mut runs = Vec::new();
+        let mut markers = Vec::new();
+        for f in files.split(',') {
+            let rec = Recording::read(Path::new(f))?;
+            let evals = curves(&rec).evals;
+            for &(x, y) in &evals {
+                by_step.entry(x as u64).or_default().push(y);
+                markers.push((x, y));
+            }
+            let first = solved.and_then(|t| evals.iter().find(|e| e.1 >= t).map(|e| e.0 as u64));
+            runs.push(json!({
+                "recording": f,
+                "evals": evals.iter().map(|(s, r)| json!({"env_steps": s, "return_mean": r})).collect::<Vec<_>>(),
+                "solved_at": first,
+            }));
+        }
+        let mean: Vec<(f64, f64)> = by_step
+            .iter()
+            .map(|(s, v)| (*s as f64, v.iter().sum::<f64>() / v.len() as f64))
+            .collect();
+        series.push(Series {
+            name: format!("{label} (mean of {})", runs.len()),
+            points: mean.clone(),
+            markers: false,
+            color: Some(gi),
+        });
+        series.push(Series {
+            name: format!("{label}, each run"),
+            points: markers,
+            markers: true,
+            color: Some(gi),
+        });
+        rows.push(json!({"label": label, "mean": mean, "runs": runs}));
+    }
+    line_chart(out, title, "env steps", "evaluation return", &series)?;
+    if json_out {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({"plot": out, "groups": rows}))?
+        );
+    } else {
+        for r in &rows {
+            let solved_at: Vec<String> = r["runs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| {
+                    x["solved_at"]
+                        .as_u64()
+                        .map_or("-".into(), |s| s.to_string())
+                })
+                .collect();
+            println!(
+                "{}: solved at {}",
+                r["label"].as_str().unwrap(),
+                solved_at.join(", ")
+            );
+        }
+        println!("picture: {}", out.display());
+    }
     Ok(())
 }

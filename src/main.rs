@@ -159,6 +159,23 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
+    /// Evaluation curves of several runs in one picture, grouped by label
+    /// (`LABEL=REC[,REC...]`: the seeds of one method), with the first env
+    /// step at which each run's evaluation reached `--solved`.
+    Compare {
+        /// `LABEL=RECORDING[,RECORDING...]`, one per method.
+        groups: Vec<String>,
+        /// Picture (.png or .svg).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "evaluation return")]
+        title: String,
+        /// Evaluation return that counts as solved.
+        #[arg(long)]
+        solved: Option<f64>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Evaluate a checkpoint with deterministic actions.
     Eval {
         checkpoint: PathBuf,
@@ -235,6 +252,13 @@ fn main() {
             run,
         } => inspect::replay(&file, &net, if fast { None } else { Some(speed) }, run),
         Command::Inspect { file, json, plot } => inspect::inspect(&file, json, plot.as_deref()),
+        Command::Compare {
+            groups,
+            out,
+            title,
+            solved,
+            json,
+        } => inspect::compare(&groups, &out, &title, solved, json),
         Command::Eval {
             checkpoint,
             env,

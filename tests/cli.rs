@@ -137,6 +137,28 @@ fn run_summary_inspect_and_eval_give_documented_json() {
     assert_eq!(i["episode_returns"].as_array().unwrap().len(), 4);
     assert!(std::fs::metadata(&plot).unwrap().len() > 1000);
 
+    // The final evaluation (a return below 0) and a threshold nobody reached.
+    let cmp = dir.join("compare.png");
+    let c = json_of(&run_ok(saferl().args([
+        "compare",
+        &format!("a={rec},{rec}"),
+        &format!("b={rec}"),
+        "--out",
+        cmp.to_str().unwrap(),
+        "--solved",
+        "0",
+        "--json",
+    ])));
+    let groups = c["groups"].as_array().unwrap();
+    assert_eq!(groups.len(), 2);
+    assert_eq!(groups[0]["runs"].as_array().unwrap().len(), 2);
+    assert!(groups[0]["runs"][0]["solved_at"].is_null(), "{c}");
+    assert_eq!(
+        groups[1]["mean"][0][1].as_f64().unwrap(),
+        s["eval_return_mean"].as_f64().unwrap()
+    );
+    assert!(std::fs::metadata(&cmp).unwrap().len() > 1000);
+
     let ck = s["checkpoint"].as_str().unwrap();
     let e = json_of(&run_ok(saferl().args([
         "eval",

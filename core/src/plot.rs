@@ -14,6 +14,9 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
     /// Draw markers instead of a line (e.g. sparse evaluations).
     pub markers: bool,
+    /// Palette index; default: the series' position (several series of one
+    /// method share a colour).
+    pub color: Option<usize>,
 }
 
 /// Text needs a TrueType font at run time (plotters measures text with it,
@@ -151,7 +154,7 @@ where
     }
     mesh.draw().map_err(e)?;
     for (i, s) in series.iter().enumerate() {
-        let color = COLORS[i % COLORS.len()];
+        let color = COLORS[s.color.unwrap_or(i) % COLORS.len()];
         let drawn = if s.markers {
             chart
                 .draw_series(s.points.iter().map(|&p| Circle::new(p, 4, color.filled())))
@@ -222,6 +225,7 @@ mod tests {
             name: "return".into(),
             points: (0..50).map(|i| (i as f64, (i as f64).sqrt())).collect(),
             markers: false,
+            color: None,
         }];
         for ext in ["png", "svg"] {
             let p = dir.join(format!("c.{ext}"));
