@@ -233,8 +233,16 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             batch.clear();
             seq += 1;
             let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
-            let acked = wait_for_learner(session, &learner_alive, &ack, cfg, steps, timeout, &opts.stop)
-                .map_err(|e| anyhow!("actor {id}: {e}"))?;
+            let acked = wait_for_learner(
+                session,
+                &learner_alive,
+                &ack,
+                cfg,
+                steps,
+                timeout,
+                &opts.stop,
+            )
+            .map_err(|e| anyhow!("actor {id}: {e}"))?;
             if cfg.run.lockstep && policy.as_ref().map_or(0, |p| p.version) < acked {
                 // Act with exactly the weights the learner acknowledged.
                 if !weights.wait_until(timeout, |w| w.is_some_and(|w| w.version >= acked)) {
