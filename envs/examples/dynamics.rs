@@ -1,0 +1,68 @@
+//! The rapier side of `scripts/compare_mujoco_dynamics.py`: steps a planar
+//! MuJoCo body (`hopper`, `walker2d`, `half-cheetah`) from states and
+//! controls read on stdin and prints the states it reaches, so the script can
+//! compare them with MuJoCo's.
+//!
+//! Usage: `dynamics NAME < commands`. One command per line, numbers separated
+//! by spaces:
+//! - `S qpos... qvel...`: restore the freshly built world and set MuJoCo's
+//!   `qpos`/`qvel` (nq values each; nothing is printed);
+//! - `A ctrl...`: one environment step with these motor controls; prints
+//!   `qpos... qvel...` of the state reached, one line, full f32 precision.
+//!
+//! Lines starting with `#` and empty lines are ignored.
+
+use std::io::{BufRead, BufWriter, Write};
+
+use saferl_envs::planar::PlanarBody;
+
+fn main() {
+    let name = std::env::args().nth(1).unwrap_or_else(|| {
+        eprintln!("usage: dynamics hopper|walker2d|half-cheetah < commands");
+        std::process::exit(2);
+    });
+    let model = match name.as_str() {
+        "hopper" => saferl_envs::hopper::model(),
+        "walker2d" => saferl_envs::walker2d::model(),
+        "half-cheetah" => saferl_envs::half_cheetah::model(),
+        other => {
+            eprintln!("unknown planar body {other:?}");
+            std::process::exit(2);
+        }
+    };
+    let mut body = PlanarBody::new(&model);
+    let n = body.nq();
+    let (mut qpos, mut qvel) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let stdin = std::io::stdin();
+    let mut out = BufWriter::new(std::io::stdout().lock());
+    for (lineno, line) in stdin.lock().lines().enumerate() {
+        let line = line.expect("stdin");
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let mut words = line.split_whitespace();
+        let cmd = words.next().expect("command");
+        let nums: Vec<f32> = words
+            .map(|w| {
+                w.parse()
+                    .unwrap_or_else(|_| panic!("line {}: bad number {w:?}", lineno + 1))
+            })
+            .collect();
+        match cmd {
+            "S" => {
+                assert_eq!(nums.len(), 2 * n, "line {}: S takes 2 nq", lineno + 1);
+                body.set_state(&nums[..n], &nums[n..]);
+            }
+            "A" => {
+                assert_eq!(nums.len(), n - 3, "line {}: A takes nu", lineno + 1);
+                body.step(&nums);
+                body.qpos(&mut qpos);
+                body.qvel(&mut qvel);
+                let text: Vec<String> = qpos.iter().chain(&qvel).map(|x| x.to_string()).collect();
+                writeln!(out, "{}", text.join(" ")).expect("stdout");
+            }
+            other => panic!("line {}: unknown command {other:?}", lineno + 1),
+        }
+    }
+}

@@ -1,0 +1,375 @@
+#!/usr/bin/env python3
+"""Dynamics fidelity of saferl's rapier planar bodies against MuJoCo.
+
+Drives Gymnasium's MuJoCo model (Hopper-v5, Walker2d-v5, HalfCheetah-v5,
+no reset noise) and saferl's `dynamics` example (envs/examples/dynamics.rs)
+with the same states and controls and compares the states they reach:
+
+- first: one step from the initial pose at rest, zero and full controls per
+  joint (accelerations before any contact);
+- rollout: open-loop action sequences from the initial pose (zero,
+  constant, sinusoidal hopping patterns, uniform random), per-step errors and
+  the step where the trajectories part;
+- onestep: many states visited by MuJoCo under random and periodic actions
+  (set in both simulators), one random control each, the next states
+  compared per DoF: error RMS relative to MuJoCo's own velocity change,
+  signed bias, split by whether MuJoCo has a floor contact; the same for
+  states lifted 1 m into the air (no contact: mass, inertia, gear, damping,
+  armature and the integrator alone).
+
+Usage:
+  compare_mujoco_dynamics.py [--env hopper] [--bin PATH] [--n 2000]
+      [--seed 0] [--json OUT] [--only first rollout onestep]
+      [--dump-onestep FILE]
+
+PATH defaults to $CARGO_TARGET_DIR/release/examples/dynamics (build it with
+`cargo build --release -p saferl-envs --example dynamics`). `--dump-onestep`
+writes the sampled states, controls and MuJoCo's next states as JSON (what a
+Rust test can pin).
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(var, "1")
+
+import numpy as np  # noqa: E402
+
+GYM_IDS = {
+    "hopper": "Hopper-v5",
+    "walker2d": "Walker2d-v5",
+    "half-cheetah": "HalfCheetah-v5",
+}
+
+
+class Mujoco:
+    """Gymnasium's model and data, stepped the way `do_simulation` does."""
+
+    def __init__(self, name):
+        import gymnasium as gym
+        import mujoco
+
+        self.mujoco = mujoco
+        self.name = name
+        env = gym.make(GYM_IDS[name], reset_noise_scale=0.0).unwrapped
+        env.reset(seed=0)
+        self.model, self.data = env.model, env.data
+        self.frame_skip = env.frame_skip
+        self.init_qpos = env.init_qpos.copy()
+        self.init_qvel = env.init_qvel.copy()
+        self.nq, self.nu = self.model.nq, self.model.nu
+        self.floor = 0  # geom 0 is the floor in these models
+
+    def set_state(self, qpos, qvel):
+        m = self.mujoco
+        m.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        m.mj_forward(self.model, self.data)
+
+    def step(self, ctrl):
+        self.data.ctrl[:] = ctrl
+        self.mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        return self.state()
+
+    def state(self):
+        return np.concatenate([self.data.qpos, self.data.qvel]).copy()
+
+    def contacts(self):
+        """Bodies touching the floor now (contacts with dist < 0)."""
+        out = set()
+        for c in self.data.contact[: self.data.ncon]:
+            if c.dist < 0:
+                other = c.geom2 if c.geom1 == self.floor else c.geom1
+                out.add(int(self.model.geom_bodyid[other]))
+        return out
+
+    def in_contact(self):
+        return self.data.ncon > 0
+
+
+class Rapier:
+    """The `dynamics` example as a subprocess, one batch of commands per call."""
+
+    def __init__(self, name, binary):
+        self.name, self.binary = name, binary
+
+    def run(self, commands):
+        text = "\n".join(commands) + "\n"
+        res = subprocess.run(
+            [self.binary, self.name], input=text, capture_output=True, text=True
+        )
+        if res.returncode != 0:
+            sys.exit(f"{self.binary} failed:\n{res.stderr}")
+        return np.array(
+            [[float(x) for x in line.split()] for line in res.stdout.splitlines()]
+        )
+
+
+def fmt(v):
+    return " ".join(repr(float(x)) for x in v)
+
+
+def patterns(nu, steps, rng, dt):
+    """Open-loop action sequences: name -> (steps, nu) array."""
+    t = np.arange(steps) * dt
+    out = {"zero": np.zeros((steps, nu))}
+    const = np.tile(np.resize([0.5, -0.5, 0.3], nu), (steps, 1))
+    out["constant"] = const
+    # A hopping pattern: thigh and leg in antiphase at 2 Hz, foot following.
+    for hz in (1.0, 2.0, 4.0):
+        phase = 2 * np.pi * hz * t
+        a = np.zeros((steps, nu))
+        for j in range(nu):
+            a[:, j] = np.sin(phase + j * 2 * np.pi / 3) * (0.8 if j % 3 != 2 else 0.5)
+        out[f"sine-{hz:g}Hz"] = a
+    out["random"] = rng.uniform(-1, 1, (steps, nu))
+    return out
+
+
+def first_step(mj, rp):
+    """One step from the initial pose at rest: velocity reached per DoF."""
+    nu = mj.nu
+    ctrls = [("zero", np.zeros(nu))]
+    for j in range(nu):
+        for s in (1.0, -1.0):
+            c = np.zeros(nu)
+            c[j] = s
+            ctrls.append((f"u{j}={s:+g}", c))
+    q0, v0 = mj.init_qpos, mj.init_qvel
+    cmds = []
+    for _, c in ctrls:
+        cmds += [f"S {fmt(q0)} {fmt(v0)}", f"A {fmt(c)}"]
+    r = rp.run(cmds)
+    rows = []
+    for (label, c), rs in zip(ctrls, r):
+        mj.set_state(q0, v0)
+        m = mj.step(c)
+        nq = mj.nq
+        rows.append(
+            {
+                "ctrl": label,
+                "mujoco_qvel": m[nq:].round(5).tolist(),
+                "rapier_qvel": rs[nq:].round(5).tolist(),
+                "max_abs_qvel_err": float(np.abs(rs[nq:] - m[nq:]).max()),
+            }
+        )
+    return rows
+
+
+def rollouts(mj, rp, steps, rng):
+    dt = mj.model.opt.timestep * mj.frame_skip
+    out = {}
+    nq = mj.nq
+    for label, acts in patterns(mj.nu, steps, rng, dt).items():
+        mj.set_state(mj.init_qpos, mj.init_qvel)
+        ms, contact = [], []
+        for a in acts:
+            ms.append(mj.step(a))
+            contact.append(mj.in_contact())
+        ms = np.array(ms)
+        cmds = [f"S {fmt(mj.init_qpos)} {fmt(mj.init_qvel)}"]
+        cmds += [f"A {fmt(a)}" for a in acts]
+        rs = rp.run(cmds)
+        err = np.abs(rs[:, :nq] - ms[:, :nq])
+        # Parted: the first step where a coordinate (x excluded) is 0.05 off.
+        parted = np.nonzero(err[:, 1:].max(axis=1) > 0.05)[0]
+        first_contact = next((i for i, c in enumerate(contact) if c), None)
+        checkpoints = {}
+        for k in (10, 25, 50, 100, 200, 300):
+            if k <= steps:
+                checkpoints[k] = {
+                    "mujoco_qpos": ms[k - 1, :nq].round(3).tolist(),
+                    "rapier_qpos": rs[k - 1, :nq].round(3).tolist(),
+                }
+        out[label] = {
+            "parted_at_step": int(parted[0]) + 1 if len(parted) else None,
+            "mujoco_first_contact_step": None
+            if first_contact is None
+            else first_contact + 1,
+            "max_err_qpos_first_50": err[:50].max(axis=0).round(4).tolist(),
+            "checkpoints": checkpoints,
+        }
+    return out
+
+
+def sample_states(mj, n, rng, max_len=300):
+    """States MuJoCo visits under random and periodic open-loop actions from
+    noisy initial poses, restarting when the body has fallen (torso low or
+    steeply tilted)."""
+    dt = mj.model.opt.timestep * mj.frame_skip
+    states = []
+    episode = 0
+    while len(states) < n:
+        q = mj.init_qpos + rng.uniform(-0.05, 0.05, mj.nq)
+        v = mj.init_qvel + rng.uniform(-0.5, 0.5, mj.nq)
+        mj.set_state(q, v)
+        kind = episode % 3
+        hz = rng.uniform(0.5, 4.0)
+        amp = rng.uniform(0.3, 1.0)
+        phases = rng.uniform(0, 2 * np.pi, mj.nu)
+        for t in range(max_len):
+            if kind == 0:
+                a = rng.uniform(-1, 1, mj.nu)
+            else:
+                a = amp * np.sin(2 * np.pi * hz * t * dt + phases)
+                if kind == 2:
+                    a = a + rng.normal(0, 0.3, mj.nu)
+            s = mj.step(np.clip(a, -1, 1))
+            # Keep roughly one state in four to decorrelate.
+            if rng.random() < 0.25:
+                states.append(s)
+            z, angle = s[1], s[2]
+            if fallen(mj.name, z, angle):
+                break
+        episode += 1
+    return np.array(states[:n])
+
+
+def fallen(name, z, angle):
+    """Lying on the floor (hopper, walker) or on its back (cheetah)."""
+    if name == "half-cheetah":
+        return abs(angle) > 2.5
+    return z < 0.6 or abs(angle) > 1.2
+
+
+def one_step(mj, rp, states, rng, lift=0.0):
+    nq = mj.nq
+    ctrls = rng.uniform(-1, 1, (len(states), mj.nu))
+    before, after_mj, contact = [], [], []
+    cmds = []
+    for s, c in zip(states, ctrls):
+        q, v = s[:nq].copy(), s[nq:].copy()
+        q[1] += lift
+        mj.set_state(q, v)
+        contact.append(mj.in_contact())
+        after_mj.append(mj.step(c))
+        before.append(np.concatenate([q, v]))
+        cmds += [f"S {fmt(q)} {fmt(v)}", f"A {fmt(c)}"]
+    after_rp = rp.run(cmds)
+    before, after_mj = np.array(before), np.array(after_mj)
+    contact = np.array(contact)
+    return before, ctrls, after_mj, after_rp, contact
+
+
+def summarise(before, after_mj, after_rp, mask, nq, names):
+    if mask.sum() == 0:
+        return None
+    dv_mj = after_mj[mask, nq:] - before[mask, nq:]
+    err_v = after_rp[mask, nq:] - after_mj[mask, nq:]
+    err_q = after_rp[mask, :nq] - after_mj[mask, :nq]
+    rms = lambda x: np.sqrt((x**2).mean(axis=0))  # noqa: E731
+    out = {"n": int(mask.sum()), "dof": {}}
+    for i, name in enumerate(names):
+        out["dof"][name] = {
+            "dv_rms_mujoco": round(float(rms(dv_mj)[i]), 4),
+            "qvel_err_rms": round(float(rms(err_v)[i]), 4),
+            "qvel_err_rel": round(float(rms(err_v)[i] / max(rms(dv_mj)[i], 1e-9)), 3),
+            "qvel_err_bias": round(float(err_v[:, i].mean()), 4),
+            "qpos_err_rms": round(float(rms(err_q)[i]), 5),
+        }
+    out["qvel_err_rel_mean"] = round(
+        float(np.mean([d["qvel_err_rel"] for d in out["dof"].values()])), 3
+    )
+    return out
+
+
+def dof_names(mj):
+    m = mj.model
+    return [m.joint(i).name for i in range(m.njnt)]
+
+
+def print_summary(title, s):
+    if s is None:
+        print(f"  {title}: no samples")
+        return
+    print(f"  {title} (n={s['n']}, mean relative qvel error {s['qvel_err_rel_mean']}):")
+    print(f"    {'dof':<18}{'dv rms':>9}{'err rms':>9}{'rel':>7}{'bias':>9}{'qpos err':>10}")
+    for name, d in s["dof"].items():
+        print(
+            f"    {name:<18}{d['dv_rms_mujoco']:>9.4f}{d['qvel_err_rms']:>9.4f}"
+            f"{d['qvel_err_rel']:>7.3f}{d['qvel_err_bias']:>9.4f}{d['qpos_err_rms']:>10.5f}"
+        )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--env", default="hopper", choices=sorted(GYM_IDS))
+    ap.add_argument("--bin", default=None)
+    ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--only", nargs="*", default=["first", "rollout", "onestep"])
+    ap.add_argument("--dump-onestep", default=None)
+    args = ap.parse_args()
+
+    binary = args.bin or os.path.join(
+        os.environ.get("CARGO_TARGET_DIR", "target"), "release", "examples", "dynamics"
+    )
+    mj = Mujoco(args.env)
+    rp = Rapier(args.env, binary)
+    rng = np.random.default_rng(args.seed)
+    names = dof_names(mj)
+    report = {"env": args.env, "gym_id": GYM_IDS[args.env]}
+
+    if "first" in args.only:
+        rows = first_step(mj, rp)
+        report["first_step"] = rows
+        print(f"{args.env}: one step from the initial pose at rest (qvel reached)")
+        for r in rows:
+            print(f"  {r['ctrl']:<8} max |err| {r['max_abs_qvel_err']:.4f}")
+            print(f"    mujoco {r['mujoco_qvel']}")
+            print(f"    rapier {r['rapier_qvel']}")
+
+    if "rollout" in args.only:
+        ro = rollouts(mj, rp, args.steps, rng)
+        report["rollouts"] = ro
+        print(f"{args.env}: open-loop rollouts from the initial pose ({args.steps} steps)")
+        for label, r in ro.items():
+            print(
+                f"  {label:<10} parted (0.05) at step {r['parted_at_step']}, "
+                f"MuJoCo's first contact at step {r['mujoco_first_contact_step']}"
+            )
+            for k, c in r["checkpoints"].items():
+                print(f"    step {k:>3}: mujoco {c['mujoco_qpos'][:3]} rapier {c['rapier_qpos'][:3]}")
+
+    if "onestep" in args.only:
+        states = sample_states(mj, args.n, rng)
+        before, ctrls, a_mj, a_rp, contact = one_step(mj, rp, states, rng)
+        nq = mj.nq
+        report["onestep"] = {
+            "contact": summarise(before, a_mj, a_rp, contact, nq, names),
+            "no_contact": summarise(before, a_mj, a_rp, ~contact, nq, names),
+        }
+        print(f"{args.env}: one step from {len(states)} visited states, random controls")
+        print_summary("floor contact", report["onestep"]["contact"])
+        print_summary("no floor contact", report["onestep"]["no_contact"])
+        lb, _, la_mj, la_rp, lcontact = one_step(mj, rp, states, rng, lift=1.0)
+        report["onestep_lifted"] = summarise(lb, la_mj, la_rp, ~lcontact, nq, names)
+        print_summary("lifted 1 m (in the air)", report["onestep_lifted"])
+        if args.dump_onestep:
+            with open(args.dump_onestep, "w") as f:
+                json.dump(
+                    {
+                        "env": args.env,
+                        "before": before.tolist(),
+                        "ctrl": ctrls.tolist(),
+                        "mujoco_after": a_mj.tolist(),
+                        "rapier_after": a_rp.tolist(),
+                        "contact": contact.tolist(),
+                    },
+                    f,
+                )
+
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
