@@ -13,4 +13,7 @@ for env in pendulum inverted-pendulum; do
   taskset -c 1 "$bin" bench env "$env" --json --seconds 2 > "$out/env-$env.json"
   taskset -c 1 "$bin" bench env "$env" --json --seconds 2 --vec 8 > "$out/env-$env-vec8.json"
 done
+# The planner measures one core and two threads itself: leave both cores free.
+"$bin" bench planner --json --seconds 8 > "$out/planner.json"
+taskset -c 1 "$py" benches/torch_planner.py --seconds 8 > "$out/torch_planner.json"
 echo "wrote $out"
