@@ -120,6 +120,7 @@ pub fn learner(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>) -> R
         "eval_plan_fallbacks": report.eval_fallbacks,
         "model_version": report.model_version,
         "model_fit_s": report.model_fit_s,
+        "imagined_transitions": report.imagined,
     });
     if let Some(p) = summary {
         write_json(p, &value)?;

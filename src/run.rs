@@ -247,6 +247,7 @@ pub fn report(
         "eval_plan_fallbacks": learner.eval_fallbacks,
         "model_version": learner.model_version,
         "model_fit_s": learner.model_fit_s,
+        "imagined_transitions": learner.imagined,
         "planned_steps": planned,
         "plan_fallbacks": fallbacks,
         "planner": planner,

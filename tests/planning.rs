@@ -37,6 +37,7 @@ wait_timeout_s = 30
 [loop]
 model_train_every = 200
 plan_timeout_ms = 300
+augment = true
 [planner]
 horizon = 3
 population = 16
@@ -223,10 +224,10 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
     let rec = Recording::read(&dir.join("recording.mcap")).unwrap();
     let mut models = Vec::new();
     let mut transitions = 0;
-    for (_, msg) in rec.decoded() {
+    for (m, msg) in rec.decoded() {
         match msg.expect("every recorded message decodes") {
             AnyMessage::Model(m) => models.push(m.version),
-            AnyMessage::Transitions(b) => transitions += b.len(),
+            AnyMessage::Transitions(b) if m.topic.contains("/exp/") => transitions += b.len(),
             _ => {}
         }
     }
@@ -243,4 +244,14 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
     );
     assert!(models.windows(2).all(|w| w[0] < w[1]), "{models:?}");
     assert_eq!(summary["model_version"], *models.last().unwrap());
+    // Replay augmentation: both planners sent imagined transitions.
+    let imagined = summary["imagined_transitions"].as_u64().unwrap();
+    assert!(imagined >= 2 * 256, "{imagined}");
+    let recorded_imagined = rec
+        .channel_counts()
+        .iter()
+        .filter(|(k, _)| k.starts_with(&format!("saferl/{name}/imagined/")))
+        .map(|(_, n)| *n)
+        .sum::<u64>();
+    assert!(recorded_imagined >= 2, "{recorded_imagined}");
 }

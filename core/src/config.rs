@@ -71,6 +71,13 @@ pub struct LoopConfig {
     pub embedded_planner: bool,
     /// Let the planner batch queries that arrive within this many ms.
     pub linger_ms: f64,
+    /// Replay-buffer augmentation (thesis 2.5.4): the planner sends model
+    /// transitions it met while planning; the learner keeps the newest
+    /// `augment_capacity` in a second buffer and draws `augment_fraction`
+    /// of every minibatch from it.
+    pub augment: bool,
+    pub augment_capacity: usize,
+    pub augment_fraction: f64,
 }
 
 impl Default for LoopConfig {
@@ -81,6 +88,9 @@ impl Default for LoopConfig {
             explore_noise: 0.1,
             embedded_planner: true,
             linger_ms: 0.0,
+            augment: false,
+            augment_capacity: 12_000,
+            augment_fraction: 0.3,
         }
     }
 }
@@ -395,6 +405,11 @@ impl Config {
         if self.planner.as_ref().is_none_or(|p| p.seed == 0) {
             p.seed = self.run.seed;
         }
+        // About 50 per planned step with 5 iterations: the thesis's 12,000
+        // transitions span the 250 steps between model fits.
+        if self.mpc.as_ref().is_some_and(|l| l.augment) && p.imagined_per_iteration == 0 {
+            p.imagined_per_iteration = 10;
+        }
         p
     }
     pub fn dynamics(&self) -> EnsembleConfig {
@@ -479,6 +494,10 @@ impl Config {
                 positive("loop.plan_timeout_ms", l.plan_timeout_ms)?;
                 non_negative("loop.explore_noise", l.explore_noise as f64)?;
                 non_negative("loop.linger_ms", l.linger_ms)?;
+                positive("loop.augment_capacity", l.augment_capacity as f64)?;
+                in_range("loop.augment_fraction", l.augment_fraction, "[0, 1)", |p| {
+                    (0.0..1.0).contains(&p)
+                })?;
                 self.planner().validate().or_else(keyed)?;
                 self.dynamics().validate("dynamics").or_else(keyed)?;
             }

@@ -84,6 +84,14 @@ impl Keys {
     pub fn all_weights(&self) -> String {
         format!("{}/weights/*", self.prefix)
     }
+    /// Model transitions a planner met while planning (LOOP's replay
+    /// augmentation, thesis 2.5.4).
+    pub fn imagined(&self, planner: u32) -> String {
+        format!("{}/imagined/{planner}", self.prefix)
+    }
+    pub fn all_imagined(&self) -> String {
+        format!("{}/imagined/*", self.prefix)
+    }
     pub fn plan(&self) -> String {
         format!("{}/plan", self.prefix)
     }

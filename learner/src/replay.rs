@@ -147,7 +147,24 @@ impl ReplayBuffer {
 
     /// Sample `n` transitions uniformly with replacement into `out`.
     pub fn sample(&self, n: usize, rng: &mut Rng, out: &mut Batch) {
+        self.sample_mixed(None, n, rng, out);
+    }
+
+    /// As [`Self::sample`], but each transition comes from `other.0` with
+    /// probability `other.1` (while it holds any): LOOP's replay
+    /// augmentation (thesis 2.5.4, 0.3 from the planner's buffer).
+    pub fn sample_mixed(
+        &self,
+        other: Option<(&ReplayBuffer, f64)>,
+        n: usize,
+        rng: &mut Rng,
+        out: &mut Batch,
+    ) {
         assert!(self.len > 0, "sampling an empty buffer");
+        let other = other.filter(|(o, p)| o.len > 0 && *p > 0.0);
+        if let Some((o, _)) = other {
+            assert_eq!((o.obs_dim, o.act_dim), (self.obs_dim, self.act_dim));
+        }
         let (od, ad) = (self.obs_dim, self.act_dim);
         reshape(&mut out.obs, od, n);
         reshape(&mut out.action, ad, n);
@@ -161,13 +178,17 @@ impl ReplayBuffer {
             out.next_obs.as_mut_slice(),
         );
         for b in 0..n {
-            let i = rng.below(self.len as u64) as usize;
-            o[b * od..(b + 1) * od].copy_from_slice(&self.obs[i * od..(i + 1) * od]);
-            a[b * ad..(b + 1) * ad].copy_from_slice(&self.action[i * ad..(i + 1) * ad]);
-            no[b * od..(b + 1) * od].copy_from_slice(&self.next_obs[i * od..(i + 1) * od]);
-            out.reward[b] = self.reward[i];
-            out.cost[b] = self.cost[i];
-            out.terminated[b] = self.terminated[i];
+            let src = match other {
+                Some((o, p)) if rng.uniform() < p => o,
+                _ => self,
+            };
+            let i = rng.below(src.len as u64) as usize;
+            o[b * od..(b + 1) * od].copy_from_slice(&src.obs[i * od..(i + 1) * od]);
+            a[b * ad..(b + 1) * ad].copy_from_slice(&src.action[i * ad..(i + 1) * ad]);
+            no[b * od..(b + 1) * od].copy_from_slice(&src.next_obs[i * od..(i + 1) * od]);
+            out.reward[b] = src.reward[i];
+            out.cost[b] = src.cost[i];
+            out.terminated[b] = src.terminated[i];
         }
     }
 }
@@ -197,5 +218,28 @@ mod tests {
             assert_eq!(b.next_obs[(1, j)], x + 1.0);
             assert_eq!(b.terminated[j], if x == 4.0 { 1.0 } else { 0.0 });
         }
+    }
+
+    #[test]
+    fn mixed_sampling_draws_the_asked_share_from_the_other_buffer() {
+        let mut real = ReplayBuffer::new(1, 1, 100);
+        let mut imagined = ReplayBuffer::new(1, 1, 100);
+        for i in 0..50 {
+            real.push(&[0.0], &[0.0], 1.0, 0.0, &[0.0], false);
+            imagined.push(&[i as f32], &[0.0], -1.0, 0.0, &[0.0], false);
+        }
+        let mut b = Batch::new();
+        let mut rng = Rng::new(3);
+        real.sample_mixed(Some((&imagined, 0.3)), 20_000, &mut rng, &mut b);
+        let share = b.reward.iter().filter(|&&r| r < 0.0).count() as f64 / 20_000.0;
+        // Binomial(20000, 0.3): std 0.0032.
+        assert!((share - 0.3).abs() < 0.015, "{share}");
+        // An empty other buffer, or p = 0: plain sampling, same random stream.
+        let empty = ReplayBuffer::new(1, 1, 10);
+        let (mut r1, mut r2) = (Rng::new(9), Rng::new(9));
+        let (mut b1, mut b2) = (Batch::new(), Batch::new());
+        imagined.sample(64, &mut r1, &mut b1);
+        imagined.sample_mixed(Some((&empty, 0.3)), 64, &mut r2, &mut b2);
+        assert_eq!(b1.obs, b2.obs);
     }
 }

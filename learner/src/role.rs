@@ -59,6 +59,8 @@ pub struct LearnerReport {
     pub eval_fallbacks: u64,
     pub model_version: u64,
     pub model_fit_s: f64,
+    /// Imagined transitions received from planners (replay augmentation).
+    pub imagined: u64,
 }
 
 pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
@@ -90,6 +92,19 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         rejects.clone(),
         |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
     )?;
+    // LOOP's replay augmentation: the planners' imagined transitions.
+    let augment = cfg.mpc.as_ref().filter(|l| l.augment);
+    let imagined: Option<Inbox<TransitionBatch>> = match augment {
+        Some(_) => Some(Inbox::new(
+            session,
+            keys.all_imagined(),
+            64,
+            rejects.clone(),
+            move |_, b: &TransitionBatch| b.check_dims(od, ad),
+        )?),
+        None => None,
+    };
+    let mut imagined_buffer = augment.map(|l| ReplayBuffer::new(od, ad, l.augment_capacity.max(1)));
     let weights_out: Board<Weights> = Board::new(session, keys.weights("actor"))?;
     // LOOP: the planner's terminal value (twin critics) and dynamics ensemble.
     let mut model = if cfg.plans() {
@@ -168,6 +183,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         rejects: rejects.clone(),
         update_time: Duration::ZERO,
         flops_per_update: agent.flops_per_update(cfg.agent.batch_size),
+        imagined: 0,
     };
     let mut last_metrics = Instant::now();
     let mut next_eval = if cfg.eval.every_steps > 0 {
@@ -226,8 +242,18 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             }
         }
         let t0 = Instant::now();
+        if let (Some(inbox), Some(m)) = (&imagined, imagined_buffer.as_mut()) {
+            while let Some(b) = inbox.try_recv() {
+                m.extend(&b.msg);
+                stats.imagined += b.msg.len() as u64;
+            }
+        }
+        let mix = imagined_buffer
+            .as_ref()
+            .zip(augment)
+            .map(|(m, l)| (m, l.augment_fraction));
         while updates < due && !buffer.is_empty() {
-            buffer.sample(cfg.agent.batch_size, &mut rng, &mut batch);
+            buffer.sample_mixed(mix, cfg.agent.batch_size, &mut rng, &mut batch);
             stats.last = agent.update(&batch, &mut rng);
             updates += 1;
             if updates.is_multiple_of(cfg.agent.publish_every) {
@@ -318,6 +344,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         eval_actor: evals.actor_only,
         eval_fallbacks: evals.fallbacks,
         model_version: model.as_ref().map_or(0, |m| m.version),
+        imagined: stats.imagined,
         model_fit_s: model.as_ref().map_or(0.0, |m| m.fit_time.as_secs_f64()),
     })
 }
@@ -442,6 +469,8 @@ struct Stats {
     rejects: Arc<Rejects>,
     update_time: Duration,
     flops_per_update: f64,
+    /// Imagined transitions received (replay augmentation).
+    imagined: u64,
 }
 
 impl Stats {
@@ -484,6 +513,9 @@ impl Stats {
         }
         m.push("rejected", self.rejects.total() as f64);
         m.push("update_gflops", self.gflops(updates));
+        if self.imagined > 0 {
+            m.push("imagined_transitions", self.imagined as f64);
+        }
         if let Some(r) = eval {
             m.push("eval_return_mean", r.return_mean());
             m.push("eval_return_std", r.return_std());

@@ -30,5 +30,5 @@ pub mod service;
 
 pub use config::{Optimizer, PlannerConfig, Propagation, TerminalValue};
 pub use nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, Scratch, ValueNet};
-pub use plan::{Nets, Plan, Planner, PlannerStats, Query, TerminalFn};
+pub use plan::{imagined_row, Nets, Plan, Planner, PlannerStats, Query, TerminalFn};
 pub use service::{run_planner, PlannerOptions, PlannerReport};

@@ -180,6 +180,14 @@ struct Shard {
     flops: f64,
     /// CPU time this shard's thread spent in its phases, seconds.
     cpu_s: f64,
+    /// Section 2.5.4: model transitions met during the rollouts, rows of
+    /// [s, a, r, s', terminated] (see [`Planner::drain_imagined`]).
+    imagined: Vec<f32>,
+    /// This iteration's picks: (model step, block, column), their rows and
+    /// whether the trajectory was still alive there.
+    picks: Vec<(usize, usize, usize)>,
+    pick_rows: Vec<f32>,
+    pick_ok: Vec<bool>,
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -241,6 +249,10 @@ impl Shard {
             normal_at: 1024,
             flops: 0.0,
             cpu_s: 0.0,
+            imagined: Vec::new(),
+            picks: Vec::new(),
+            pick_rows: Vec::new(),
+            pick_ok: Vec::new(),
         }
     }
 
@@ -486,12 +498,22 @@ impl Shard {
         };
         let gamma = self.cfg.gamma as f32;
         let mut disc = 1.0f32;
+        self.pick_imagined(steps);
+        let row = imagined_row(od, self.ad);
         for t in 0..steps {
             self.write_actions(t);
             for b in 0..self.blocks.len() {
                 let blk = self.blocks[b];
                 if blk.n == 0 {
                     continue;
+                }
+                for (k, &(pt, pb, pc)) in self.picks.iter().enumerate() {
+                    if pt == t && pb == b {
+                        self.pick_ok[k] = self.alive[pc] == 1.0;
+                        for f in 0..od + self.ad {
+                            self.pick_rows[k * row + f] = self.xa[f * ld + pc];
+                        }
+                    }
                 }
                 let d = model.noise_dim();
                 let eps = if self.cfg.model_noise {
@@ -536,8 +558,25 @@ impl Shard {
                         }
                     }
                 }
+                for (k, &(pt, pb, pc)) in self.picks.iter().enumerate() {
+                    if pt == t && pb == b && self.pick_ok[k] {
+                        let r = &mut self.pick_rows[k * row..(k + 1) * row];
+                        let base = od + self.ad;
+                        r[base] = self.reward[pc];
+                        for f in 0..od {
+                            r[base + 1 + f] = self.xa[f * ld + pc];
+                        }
+                        r[row - 1] = if self.alive[pc] == 0.0 { 1.0 } else { 0.0 };
+                    }
+                }
             }
             disc *= gamma;
+        }
+        for k in 0..self.picks.len() {
+            if self.pick_ok[k] {
+                self.imagined
+                    .extend_from_slice(&self.pick_rows[k * row..(k + 1) * row]);
+            }
         }
 
         // 3. Terminal value over every column at once (one network pass).
@@ -593,6 +632,31 @@ impl Shard {
         }
     }
 
+    /// Choose `imagined_per_iteration` (model step, column) pairs uniformly
+    /// among this iteration's trajectories (none by default).
+    fn pick_imagined(&mut self, steps: usize) {
+        self.picks.clear();
+        let m = self.cfg.imagined_per_iteration;
+        let total = self.valid_cols();
+        if m == 0 || total == 0 || steps == 0 {
+            return;
+        }
+        for _ in 0..m {
+            let mut r = self.rng.below(total as u64) as usize;
+            let t = self.rng.below(steps as u64) as usize;
+            for (b, blk) in self.blocks.iter().enumerate() {
+                if r < blk.n {
+                    self.picks.push((t, b, blk.start + r));
+                    break;
+                }
+                r -= blk.n;
+            }
+        }
+        grow(&mut self.pick_rows, m * imagined_row(self.od, self.ad));
+        self.pick_ok.clear();
+        self.pick_ok.resize(m, false);
+    }
+
     fn valid_cols(&self) -> usize {
         self.blocks.iter().map(|b| b.n).sum()
     }
@@ -612,6 +676,11 @@ impl Shard {
             }
         }
     }
+}
+
+/// Floats per imagined transition: [s, a, r, s', terminated].
+pub fn imagined_row(obs_dim: usize, act_dim: usize) -> usize {
+    2 * obs_dim + act_dim + 2
 }
 
 /// The planner: configuration, shards (one per thread), per-query
@@ -722,6 +791,10 @@ impl Planner {
     pub fn config(&self) -> &PlannerConfig {
         &self.cfg
     }
+    /// (obs_dim, act_dim).
+    pub fn dims(&self) -> (usize, usize) {
+        (self.od, self.ad)
+    }
     pub fn stats(&self) -> PlannerStats {
         self.stats
     }
@@ -732,6 +805,17 @@ impl Planner {
             .iter()
             .map(|s| s.lock().unwrap().cpu_s)
             .collect()
+    }
+
+    /// Move the model transitions picked during planning (section 2.5.4,
+    /// `imagined_per_iteration` per iteration and thread) onto `out`: rows of
+    /// [s (obs_dim), a (act_dim), r, s' (obs_dim), terminated (0 or 1)].
+    pub fn drain_imagined(&mut self, out: &mut Vec<f32>) {
+        for s in &self.shards {
+            let mut s = s.lock().unwrap();
+            out.extend_from_slice(&s.imagined);
+            s.imagined.clear();
+        }
     }
 
     /// Forget every warm start (e.g. after a model reset).
@@ -1383,6 +1467,42 @@ mod tests {
             (plan.action[0] - 0.3).abs() < 0.05 && (plan.action[1] + 0.5).abs() < 0.05,
             "{plan:?}"
         );
+    }
+
+    #[test]
+    fn imagined_transitions_are_the_models_steps() {
+        let targets = vec![[0.3f32, -0.5], [0.7, 0.1], [-0.2, 0.4]];
+        let n = nets(quadratic(targets.clone()));
+        for threads in [1, 2] {
+            let cfg = PlannerConfig {
+                horizon: 3,
+                iterations: 4,
+                actor_trajectories: 0,
+                particles: 2,
+                terminal_value: TerminalValue::None,
+                imagined_per_iteration: 7,
+                threads,
+                ..Default::default()
+            };
+            let mut p = Planner::new(cfg, 1, 2, &|| None).unwrap();
+            let mut out = vec![Plan::default()];
+            p.plan(&n, &[query(&[0.0])], &mut out);
+            let mut rows = Vec::new();
+            p.drain_imagined(&mut rows);
+            let row = imagined_row(1, 2);
+            assert_eq!(rows.len(), 7 * 4 * threads * row, "threads {threads}");
+            for r in rows.chunks_exact(row) {
+                let (s, a, rew, next, done) = (r[0], [r[1], r[2]], r[3], r[4], r[5]);
+                let c = targets[s as usize];
+                assert_eq!(next, s + 1.0);
+                let want = -(a[0] - c[0]).powi(2) - (a[1] - c[1]).powi(2);
+                assert!((rew - want).abs() < 1e-5, "{rew} vs {want}");
+                assert_eq!(done, 0.0);
+            }
+            rows.clear();
+            p.drain_imagined(&mut rows);
+            assert!(rows.is_empty(), "drained once");
+        }
     }
 
     /// A two-step trap with a perfect model and a known Q: s' = a, r(s, a) =

@@ -25,7 +25,8 @@ use saferl_core::bus::{any, declare_alive, decode_counted, Latest, Outbox, Rejec
 use saferl_core::keys::{Keys, Role};
 use saferl_core::nn::ensemble::PackedEnsemble;
 use saferl_core::wire::{
-    self, Control, Message, Metrics, ModelWeights, PlanReply, PlanRequest, Weights, WireError,
+    self, Control, Message, Metrics, ModelWeights, PlanReply, PlanRequest, TransitionBatch,
+    Weights, WireError,
 };
 use serde::Serialize;
 use zenoh::query::Query as ZQuery;
@@ -33,7 +34,10 @@ use zenoh::{Session, Wait};
 
 use crate::config::PlannerConfig;
 use crate::nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, ValueNet};
-use crate::plan::{Nets, Plan, Planner, Query, TerminalFn};
+use crate::plan::{imagined_row, Nets, Plan, Planner, Query, TerminalFn};
+
+/// Imagined transitions go to the learner in batches of this many.
+const IMAGINED_BATCH: usize = 256;
 
 pub struct PlannerOptions {
     pub planner: PlannerConfig,
@@ -250,6 +254,15 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     let stop_msg: Latest<Control> =
         Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Planner, opts.id))?;
+    let imagined_out = match cfg.imagined_per_iteration {
+        0 => None,
+        _ => Some(Imagined {
+            out: Outbox::new(session, keys.imagined(opts.id))?,
+            rows: Vec::new(),
+            batch: TransitionBatch::new(opts.id, od, ad),
+            seq: 0,
+        }),
+    };
     let _alive = declare_alive(session, keys.alive(Role::Planner, opts.id))?;
     if let Some(ready) = &opts.ready {
         let _ = ready.send(());
@@ -273,6 +286,7 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         &rejects,
         &dropped,
         &stop_msg,
+        imagined_out,
         start,
     );
     drop(subs);
@@ -292,6 +306,7 @@ fn serve(
     rejects: &Rejects,
     dropped: &AtomicU64,
     stop_msg: &Latest<Control>,
+    mut imagined: Option<Imagined>,
     start: Instant,
 ) -> Result<PlannerReport> {
     let mut report = PlannerReport::default();
@@ -396,6 +411,9 @@ fn serve(
                 Err(e) => tracing::warn!("plan reply failed: {e}"),
             }
         }
+        if let Some(im) = imagined.as_mut() {
+            im.send(planner, report.model_version)?;
+        }
         publish_metrics(
             &mut last_metrics,
             &mut window,
@@ -412,6 +430,52 @@ fn serve(
     report.wall_s = start.elapsed().as_secs_f64();
     report.gflops = planner.stats().flops / report.plan_s.max(1e-9) / 1e9;
     Ok(report)
+}
+
+/// LOOP's replay augmentation: the planner's imagined transitions, sent to
+/// the learner in batches (actor id = planner id, episode 0, the model's
+/// version as the policy version).
+struct Imagined {
+    out: Outbox<TransitionBatch>,
+    rows: Vec<f32>,
+    batch: TransitionBatch,
+    seq: u64,
+}
+
+impl Imagined {
+    fn send(&mut self, planner: &mut Planner, model_version: u64) -> Result<()> {
+        planner.drain_imagined(&mut self.rows);
+        let (od, ad) = planner.dims();
+        let row = imagined_row(od, ad);
+        if self.rows.len() < IMAGINED_BATCH * row {
+            return Ok(());
+        }
+        self.batch.clear();
+        for r in self.rows.chunks_exact(row) {
+            let (s, rest) = r.split_at(od);
+            let (a, rest) = rest.split_at(ad);
+            let next = &rest[1..1 + od];
+            self.batch.push(
+                s,
+                a,
+                rest[0],
+                0.0,
+                next,
+                rest[1 + od] == 1.0,
+                false,
+                0,
+                model_version,
+            );
+        }
+        self.rows.clear();
+        self.batch.seq = self.seq;
+        self.seq += 1;
+        // Non-finite model outputs fail validation: dropped here, never sent.
+        if self.batch.validate().is_ok() {
+            self.out.send(&self.batch)?;
+        }
+        Ok(())
+    }
 }
 
 fn finite_or_zero(x: f32) -> f32 {

@@ -102,6 +102,10 @@ pub struct PlannerConfig {
     pub max_batch: usize,
     /// Threads that share the population (1 = the calling thread only).
     pub threads: usize,
+    /// Replay-buffer augmentation (thesis 2.5.4): model transitions picked at
+    /// random from each iteration's rollouts (per thread) and sent to the
+    /// learner; 0: none. `loop.augment` sets it when it is 0.
+    pub imagined_per_iteration: usize,
     pub seed: u64,
 }
 
@@ -130,6 +134,7 @@ impl Default for PlannerConfig {
             min_safe: 10,
             max_batch: 16,
             threads: 1,
+            imagined_per_iteration: 0,
             seed: 0,
         }
     }
@@ -208,6 +213,9 @@ impl PlannerConfig {
         }
         if self.threads == 0 || self.threads > 256 {
             return bad("threads", "must be in 1..=256");
+        }
+        if self.imagined_per_iteration > 100_000 {
+            return bad("imagined_per_iteration", "must be at most 100000");
         }
         Ok(())
     }
