@@ -91,22 +91,6 @@ impl Watch {
     }
 }
 
-fn planner(cfg: &Path, out: &str, rendezvous: &str) -> Proc {
-    Proc::spawn(
-        "planner",
-        saferl().args([
-            "planner",
-            cfg.to_str().unwrap(),
-            "--out",
-            out,
-            "--connect",
-            rendezvous,
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ]),
-    )
-}
-
 #[test]
 fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning() {
     let dir = scratch("loop-processes");
@@ -114,47 +98,17 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
     // Far more steps than the test needs: it ends the run with Ctrl-C.
     let cfg = loop_config(&dir, name, 1_000_000);
     let rendezvous = "tcp/127.0.0.1:27431";
-    let out = dir.to_str().unwrap();
-    let mut learner = Proc::spawn(
+    let summary = dir.join("learner.json");
+    let mut learner = role(
         "learner",
-        saferl()
-            .args([
-                "learner",
-                cfg.to_str().unwrap(),
-                "--out",
-                out,
-                "--listen",
-                rendezvous,
-            ])
-            .args(["--summary", dir.join("learner.json").to_str().unwrap()]),
+        &cfg,
+        &dir,
+        rendezvous,
+        &["--summary", summary.to_str().unwrap()],
     );
-    let mut recorder = Proc::spawn(
-        "recorder",
-        saferl().args([
-            "record",
-            cfg.to_str().unwrap(),
-            "--out",
-            out,
-            "--connect",
-            rendezvous,
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ]),
-    );
-    let mut first_planner = planner(&cfg, out, rendezvous);
-    let mut actor = Proc::spawn(
-        "actor",
-        saferl().args([
-            "actor",
-            cfg.to_str().unwrap(),
-            "--out",
-            out,
-            "--connect",
-            rendezvous,
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ]),
-    );
+    let mut recorder = role("record", &cfg, &dir, rendezvous, &[]);
+    let mut first_planner = role("planner", &cfg, &dir, rendezvous, &[]);
+    let mut actor = role("actor", &cfg, &dir, rendezvous, &[]);
 
     let session = NetOptions {
         connect: vec![rendezvous.into()],
@@ -200,7 +154,7 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
         watch.steps(),
         watch.value("plan_fallbacks")
     );
-    let mut second_planner = planner(&cfg, out, rendezvous);
+    let mut second_planner = role("planner", &cfg, &dir, rendezvous, &[]);
     watch.until("planning resumes after the restart", minute, |w| {
         w.value("planned_steps") >= planned_before_restart + 100.0
     });

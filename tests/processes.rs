@@ -14,48 +14,16 @@ fn actor_learner_and_recorder_as_separate_processes() {
     let dir = scratch("three-processes");
     let cfg = small_config(&dir, "three-procs", "sac", 1500);
     let rendezvous = "tcp/127.0.0.1:27411";
-    let out = dir.to_str().unwrap();
-    let mut learner = Proc::spawn(
+    let summary = dir.join("learner.json");
+    let mut learner = role(
         "learner",
-        saferl()
-            .args([
-                "learner",
-                cfg.to_str().unwrap(),
-                "--out",
-                out,
-                "--listen",
-                rendezvous,
-            ])
-            .args(["--summary", dir.join("learner.json").to_str().unwrap()]),
+        &cfg,
+        &dir,
+        rendezvous,
+        &["--summary", summary.to_str().unwrap()],
     );
-    let mut recorder = Proc::spawn(
-        "recorder",
-        saferl().args([
-            "record",
-            cfg.to_str().unwrap(),
-            "--out",
-            out,
-            "--connect",
-            rendezvous,
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ]),
-    );
-    let mut actor = Proc::spawn(
-        "actor",
-        saferl().args([
-            "actor",
-            cfg.to_str().unwrap(),
-            "--out",
-            out,
-            "--connect",
-            rendezvous,
-            "--listen",
-            "tcp/127.0.0.1:0",
-            "--id",
-            "0",
-        ]),
-    );
+    let mut recorder = role("record", &cfg, &dir, rendezvous, &[]);
+    let mut actor = role("actor", &cfg, &dir, rendezvous, &["--id", "0"]);
     actor.wait_ok(Duration::from_secs(180));
     learner.wait_ok(Duration::from_secs(180));
     recorder.wait_ok(Duration::from_secs(60));

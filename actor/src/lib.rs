@@ -122,6 +122,9 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             );
         }
     }
+    // The learner's first weights may have gone out before this actor could
+    // see it: ask again now that it is known to be there.
+    weights.ask()?;
     let spec_board: Board<ActorSpec> = Board::new(session, keys.spec(id))?;
     spec_board.publish(&ActorSpec {
         actor: id,

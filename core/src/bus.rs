@@ -252,6 +252,9 @@ type OnPayload = dyn Fn(&str, &[u8]) + Send + Sync;
 pub struct Latest<M> {
     slot: Arc<(Mutex<Option<M>>, Condvar)>,
     _sub: Subscriber<()>,
+    session: Session,
+    key_expr: String,
+    offer: Arc<OnPayload>,
 }
 
 impl<M: Message + Send + 'static> Latest<M> {
@@ -287,9 +290,24 @@ impl<M: Message + Send + 'static> Latest<M> {
             })
             .wait()
             .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
-        let on_reply = offer;
-        session
-            .get(key_expr.clone())
+        let latest = Latest {
+            slot,
+            _sub: sub,
+            session: session.clone(),
+            key_expr,
+            offer,
+        };
+        latest.ask()?;
+        Ok(latest)
+    }
+
+    /// Ask for the current message again: after the publisher has been
+    /// seen to join (a query sent before routes to it exist finds nothing,
+    /// and its first publication may have gone by).
+    pub fn ask(&self) -> Result<()> {
+        let on_reply = self.offer.clone();
+        self.session
+            .get(self.key_expr.clone())
             .callback(move |reply| {
                 if let Ok(sample) = reply.result() {
                     on_reply(sample.key_expr().as_str(), &sample.payload().to_bytes());
@@ -297,8 +315,8 @@ impl<M: Message + Send + 'static> Latest<M> {
             })
             .timeout(Duration::from_secs(2))
             .wait()
-            .map_err(|e| anyhow!("query {key_expr}: {e}"))?;
-        Ok(Latest { slot, _sub: sub })
+            .map_err(|e| anyhow!("query {}: {e}", self.key_expr))?;
+        Ok(())
     }
 
     /// Apply `f` to the current message, if any.

@@ -133,6 +133,19 @@ impl Drop for Proc {
     }
 }
 
+/// `saferl ROLE CONFIG --out DIR` joining a run over loopback: the learner
+/// listens at `rendezvous`, every other role connects to it; `extra` args follow.
+pub fn role(role: &str, cfg: &Path, out: &Path, rendezvous: &str, extra: &[&str]) -> Proc {
+    let mut cmd = saferl();
+    cmd.args([role, cfg.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    if role == "learner" {
+        cmd.args(["--listen", rendezvous]);
+    } else {
+        cmd.args(["--connect", rendezvous, "--listen", "tcp/127.0.0.1:0"]);
+    }
+    Proc::spawn(role, cmd.args(extra))
+}
+
 /// Episode returns in recorded order, from a recording.
 pub fn episode_returns(path: &Path) -> Vec<f64> {
     let rec = saferl_core::record::Recording::read(path).unwrap();
