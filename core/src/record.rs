@@ -370,11 +370,14 @@ pub struct RecorderReport {
 }
 
 /// What the recorder checks beyond a message's own validity: actor ids agree
-/// with their keys, and transitions have the dimensions their actor's spec
-/// announced (when it has announced one).
-#[derive(Default)]
+/// with their keys, and an actor's transitions have the dimensions its spec
+/// announced. An actor publishes its spec before its first batch (and the
+/// recorder asks for the specs already out when it starts), so transitions
+/// from an actor without a spec are not the actor's: rejected. A planner's
+/// imagined transitions must fit the run's environment (any actor's spec).
 struct Consistency {
     dims: HashMap<u32, (usize, usize)>,
+    imagined: String,
 }
 
 impl Consistency {
@@ -384,10 +387,26 @@ impl Consistency {
                 Keys::check_actor(key, s.actor)?;
                 self.dims.insert(s.actor, (s.env.obs_dim, s.env.act_dim));
             }
+            AnyMessage::Transitions(b) if key.starts_with(&self.imagined) => {
+                match self.dims.values().next() {
+                    Some(&(od, ad)) => b.check_dims(od, ad)?,
+                    None => {
+                        return Err(wire::WireError::Dimensions(
+                            "imagined transitions before any actor's spec".into(),
+                        ))
+                    }
+                }
+            }
             AnyMessage::Transitions(b) => {
                 Keys::check_actor(key, b.actor)?;
-                if let Some(&(od, ad)) = self.dims.get(&b.actor) {
-                    b.check_dims(od, ad)?;
+                match self.dims.get(&b.actor) {
+                    Some(&(od, ad)) => b.check_dims(od, ad)?,
+                    None => {
+                        return Err(wire::WireError::Dimensions(format!(
+                            "transitions from actor {} before its spec",
+                            b.actor
+                        )))
+                    }
                 }
             }
             AnyMessage::Episode(e) => Keys::check_actor(key, e.actor)?,
@@ -409,6 +428,7 @@ pub fn run_recorder(
     ready: Option<mpsc::Sender<()>>,
 ) -> Result<RecorderReport> {
     let (tx, rx) = mpsc::channel::<(String, Vec<u8>, u64)>();
+    let specs_tx = tx.clone();
     let sub = session
         .declare_subscriber(keys.all())
         .callback(move |sample| {
@@ -420,13 +440,31 @@ pub fn run_recorder(
         })
         .wait()
         .map_err(|e| anyhow!("subscribe {}: {e}", keys.all()))?;
+    // A recorder that joins a running run: the specs already announced.
+    session
+        .get(keys.specs())
+        .callback(move |reply| {
+            if let Ok(sample) = reply.result() {
+                let _ = specs_tx.send((
+                    sample.key_expr().as_str().to_string(),
+                    sample.payload().to_bytes().into_owned(),
+                    now_ns(),
+                ));
+            }
+        })
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .map_err(|e| anyhow!("query {}: {e}", keys.specs()))?;
     let _alive = crate::bus::declare_alive(session, keys.alive(crate::keys::Role::Recorder, 0))?;
     let mut recorder = McapRecorder::create(path, cfg, metadata)?;
     if let Some(r) = ready {
         let _ = r.send(());
     }
     let rejects = Rejects::new();
-    let mut consistency = Consistency::default();
+    let mut consistency = Consistency {
+        dims: HashMap::new(),
+        imagined: keys.all_imagined().trim_end_matches('*').to_string(),
+    };
     let mut messages = 0u64;
     let stop_key = keys.stop();
     let mut stopping_since: Option<Instant> = None;
