@@ -229,11 +229,11 @@ mod tests {
         c.action_gradient(&obs, &act, true, &mut g);
         let minq = |c: &mut TwinCritic, a: &DMatrix<f32>| -> Vec<f32> {
             let mut q = [Vec::new(), Vec::new()];
-            for k in 0..2 {
-                let mut t = c.q[k].new_tape();
+            for (qk, net) in q.iter_mut().zip(c.q.iter_mut()) {
+                let mut t = net.new_tape();
                 let mut x = DMatrix::zeros(5, n);
                 fill_input(&mut x, &obs, a);
-                q[k] = c.q[k].forward(&mut t, &x).as_slice().to_vec();
+                *qk = net.forward(&mut t, &x).as_slice().to_vec();
             }
             q[0].iter().zip(&q[1]).map(|(a, b)| a.min(*b)).collect()
         };

@@ -555,7 +555,7 @@ mod tests {
             let h = 1e-6;
             // Relu's kink: a perturbation may cross it; FD then differs. With
             // Gaussian inputs and h = 1e-6 a crossing has probability ~1e-6.
-            for i in 0..net.num_params() {
+            for (i, &gi) in grad.iter().enumerate() {
                 let mut p = net.clone();
                 p.params_mut()[i] += h;
                 let up = loss(&p, &x, &w_out);
@@ -563,9 +563,8 @@ mod tests {
                 let down = loss(&p, &x, &w_out);
                 let fd = (up - down) / (2.0 * h);
                 assert!(
-                    (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
-                    "{spec:?} param {i}: fd {fd} vs {}",
-                    grad[i]
+                    (fd - gi).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{spec:?} param {i}: fd {fd} vs {gi}"
                 );
             }
             for i in 0..x.len() {
