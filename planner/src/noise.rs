@@ -85,7 +85,9 @@ impl NormalStream {
     /// Fill `out` with independent N(0, 1) samples.
     pub fn fill(&mut self, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if saferl_core::nn::ensemble::simd_kernel() == "avx512" {
+        if saferl_core::nn::ensemble::Kernel::detected()
+            == saferl_core::nn::ensemble::Kernel::Avx512
+        {
             // SAFETY: AVX-512F/DQ are present (detected at start-up).
             unsafe { self.fill_avx512(out) };
             return;

@@ -4,6 +4,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use saferl_core::nn::ensemble::Kernel;
 use saferl_planner::bench::{thesis_config, thesis_nets};
 use saferl_planner::{Plan, Planner, PlannerConfig, Query};
 
@@ -27,16 +28,10 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// The AVX-512 kernel of `core/src/nn/ensemble/packed.rs` is in use.
+/// A SIMD kernel of `core/src/nn/ensemble/packed.rs` (AVX-512 or AVX2) is
+/// in use: the portable one goes through matrixmultiply, which allocates.
 fn packed_kernel() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f") && std::env::var_os("SAFERL_NO_AVX512").is_none()
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    Kernel::detected() != Kernel::Portable
 }
 
 #[test]
@@ -87,9 +82,10 @@ fn planning_allocates_nothing_after_warm_up() {
                 "{threads} thread(s): allocations in 3 plans"
             );
         } else {
-            // Without AVX-512 the layers go through matrixmultiply's sgemm,
-            // which allocates its packing buffer on every call (about 700 per
-            // plan here): the count must stay level from plan to plan.
+            // The portable kernel (no AVX2, or SAFERL_KERNEL=portable) goes
+            // through matrixmultiply's sgemm, which allocates its packing
+            // buffer on every call (about 700 per plan here): the count must
+            // stay level from plan to plan.
             let (lo, hi) = (
                 per_plan.iter().min().unwrap(),
                 per_plan.iter().max().unwrap(),

@@ -30,7 +30,7 @@ use nalgebra::DMatrix;
 pub mod fastmath;
 mod packed;
 
-pub use packed::{computed_cols, padded_ld, simd_kernel, PackedMlp, PackedScratch, LANES};
+pub use packed::{computed_cols, padded_ld, simd_kernel, Kernel, PackedMlp, PackedScratch, LANES};
 
 /// What the ensemble models: dimensions and member architecture.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -1100,7 +1100,7 @@ impl Head<'_> {
         cost: &mut [f32],
     ) {
         #[cfg(target_arch = "x86_64")]
-        if simd_kernel() == "avx512" {
+        if Kernel::detected() == Kernel::Avx512 {
             // SAFETY: the CPU has AVX-512F (checked once at start-up).
             unsafe { self.run_avx512(out, ldo, n, eps, xa, ld, reward, cost) };
             return;

@@ -13,11 +13,17 @@
 //! readable up to the next multiple of 16 columns (see [`padded_ld`]); the
 //! values computed there are ignored.
 //!
-//! Without AVX-512 (or off x86-64) the same layout runs through
-//! [`crate::nn::gemm`] and scalar activations: correct, slower.
+//! With AVX2 and FMA but no AVX-512 (AMD before Zen 4, most laptops) the
+//! same loop runs on 8-lane vectors: tiles of 16 samples (two vectors) by
+//! up to 6 units, 12 accumulators of the 16 ymm registers, reading the same
+//! packed panels; it allocates nothing either. Elsewhere (or with
+//! `SAFERL_KERNEL=portable`) the layout runs through [`crate::nn::gemm`]
+//! and scalar activations: correct, slower, and matrixmultiply allocates its
+//! packing buffers per call.
 
 use super::fastmath;
 use crate::nn::{gemm, Activation, Mlp, Strided};
+use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Output units per register tile (12 x 2 vectors = 24 of the 32 zmm registers).
 const UNITS: usize = 12;
@@ -164,6 +170,18 @@ impl PackedMlp {
         n: usize,
         scratch: &'s mut PackedScratch,
     ) -> (&'s [f32], usize) {
+        self.forward_with(Kernel::detected(), x, ldx, n, scratch)
+    }
+
+    /// [`Self::forward`] on a chosen kernel (which the CPU must support).
+    pub fn forward_with<'s>(
+        &self,
+        kernel: Kernel,
+        x: &[f32],
+        ldx: usize,
+        n: usize,
+        scratch: &'s mut PackedScratch,
+    ) -> (&'s [f32], usize) {
         let cols = computed_cols(n);
         assert!(ldx >= cols, "ldx {ldx} below the {cols} computed columns");
         assert!(x.len() >= (self.input - 1) * ldx + cols, "input too short");
@@ -191,12 +209,18 @@ impl PackedMlp {
                 // at this chunk's columns when it is the last.
                 let dst_out = l == last;
                 match (l, l % 2 == 0, dst_out) {
-                    (0, _, true) => layer.forward(&x[c0..], ldx, cn, &mut out[c0..], ld),
-                    (0, _, false) => layer.forward(&x[c0..], ldx, cn, b0, CHUNK_LD),
-                    (_, false, true) => layer.forward(b0, CHUNK_LD, cn, &mut out[c0..], ld),
-                    (_, false, false) => layer.forward(b0, CHUNK_LD, cn, b1, CHUNK_LD),
-                    (_, true, true) => layer.forward(b1, CHUNK_LD, cn, &mut out[c0..], ld),
-                    (_, true, false) => layer.forward(b1, CHUNK_LD, cn, b0, CHUNK_LD),
+                    (0, _, true) => {
+                        layer.forward_with(kernel, &x[c0..], ldx, cn, &mut out[c0..], ld)
+                    }
+                    (0, _, false) => layer.forward_with(kernel, &x[c0..], ldx, cn, b0, CHUNK_LD),
+                    (_, false, true) => {
+                        layer.forward_with(kernel, b0, CHUNK_LD, cn, &mut out[c0..], ld)
+                    }
+                    (_, false, false) => layer.forward_with(kernel, b0, CHUNK_LD, cn, b1, CHUNK_LD),
+                    (_, true, true) => {
+                        layer.forward_with(kernel, b1, CHUNK_LD, cn, &mut out[c0..], ld)
+                    }
+                    (_, true, false) => layer.forward_with(kernel, b1, CHUNK_LD, cn, b0, CHUNK_LD),
                 }
             }
         }
@@ -206,18 +230,29 @@ impl PackedMlp {
 
 impl PackedLayer {
     /// y[:, 0..cols] = act(W x + b); cols is a multiple of 16.
-    fn forward(&self, x: &[f32], ldx: usize, cols: usize, y: &mut [f32], ldy: usize) {
+    fn forward_with(
+        &self,
+        kernel: Kernel,
+        x: &[f32],
+        ldx: usize,
+        cols: usize,
+        y: &mut [f32],
+        ldy: usize,
+    ) {
         debug_assert!(cols.is_multiple_of(LANES));
         assert!(x.len() >= (self.k - 1) * ldx + cols);
         assert!(y.len() >= (self.m - 1) * ldy + cols);
-        #[cfg(target_arch = "x86_64")]
-        if avx512::available() {
-            // SAFETY: AVX-512F is present; the asserts above bound every
-            // load (k rows of `cols` columns of x) and store (m rows of y).
-            unsafe { avx512::layer(self, x, ldx, cols, y, ldy) };
-            return;
+        assert!(kernel.supported(), "{kernel:?} kernel on a CPU without it");
+        match kernel {
+            // SAFETY (both): the CPU has the instructions (asserted above);
+            // the asserts bound every load (k rows of `cols` columns of x)
+            // and store (m rows of y).
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => unsafe { avx512::layer(self, x, ldx, cols, y, ldy) },
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => unsafe { avx2::layer(self, x, ldx, cols, y, ldy) },
+            _ => self.forward_portable(x, ldx, cols, y, ldy),
         }
-        self.forward_portable(x, ldx, cols, y, ldy);
     }
 
     fn forward_portable(&self, x: &[f32], ldx: usize, cols: usize, y: &mut [f32], ldy: usize) {
@@ -263,24 +298,6 @@ mod avx512 {
     use super::{fastmath, PackedLayer, LANES, UNITS};
     use crate::nn::Activation;
     use std::arch::x86_64::*;
-    use std::sync::atomic::{AtomicU8, Ordering};
-
-    static DETECTED: AtomicU8 = AtomicU8::new(0);
-
-    /// AVX-512F present (detected once). `SAFERL_NO_AVX512=1` forces the
-    /// portable path (to test it, or to compare).
-    pub fn available() -> bool {
-        match DETECTED.load(Ordering::Relaxed) {
-            1 => true,
-            2 => false,
-            _ => {
-                let yes = std::is_x86_feature_detected!("avx512f")
-                    && std::env::var_os("SAFERL_NO_AVX512").is_none();
-                DETECTED.store(if yes { 1 } else { 2 }, Ordering::Relaxed);
-                yes
-            }
-        }
-    }
 
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
@@ -463,13 +480,199 @@ mod avx512 {
     }
 }
 
-/// Whether the AVX-512 kernel is in use on this machine.
-pub fn simd_kernel() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    if avx512::available() {
-        return "avx512";
+/// The AVX2 + FMA kernel: the AVX-512 one's loop at half the width.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{fastmath, PackedLayer, LANES, UNITS};
+    use crate::nn::Activation;
+    use std::arch::x86_64::*;
+
+    /// Units per register tile: 6 x 2 accumulators, two input vectors and
+    /// one broadcast weight fill 15 of the 16 ymm registers.
+    const TILE_UNITS: usize = 6;
+    /// Lanes of a ymm vector; a tile covers LANES = 2 x 8 samples.
+    const YMM: usize = 8;
+
+    /// One register tile: R units x 16 samples, over all k. `w` points at
+    /// the tile's first unit inside a panel (stride UNITS per step).
+    #[inline(never)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const R: usize>(
+        k: usize,
+        x: *const f32,
+        ldx: usize,
+        w: *const f32,
+        bias: *const f32,
+        y: *mut f32,
+        ldy: usize,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for (r, row) in acc.iter_mut().enumerate() {
+            let b = _mm256_broadcast_ss(&*bias.add(r));
+            *row = [b, b];
+        }
+        let (mut xp, mut wp) = (x, w);
+        for _ in 0..k {
+            let x0 = _mm256_loadu_ps(xp);
+            let x1 = _mm256_loadu_ps(xp.add(YMM));
+            for (r, row) in acc.iter_mut().enumerate() {
+                let b = _mm256_broadcast_ss(&*wp.add(r));
+                row[0] = _mm256_fmadd_ps(x0, b, row[0]);
+                row[1] = _mm256_fmadd_ps(x1, b, row[1]);
+            }
+            xp = xp.add(ldx);
+            wp = wp.add(UNITS);
+        }
+        for (r, row) in acc.iter().enumerate() {
+            _mm256_storeu_ps(y.add(r * ldy), row[0]);
+            _mm256_storeu_ps(y.add(r * ldy + YMM), row[1]);
+        }
     }
-    "portable"
+
+    /// The activation over a just-written tile (still in L1); plain loops
+    /// over 16 samples that LLVM vectorises (fastmath is branch-free).
+    #[inline(never)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn activate_tile(y: *mut f32, ldy: usize, units: usize, act: Activation) {
+        for r in 0..units {
+            let row = std::slice::from_raw_parts_mut(y.add(r * ldy), LANES);
+            match act {
+                Activation::Identity => {}
+                Activation::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
+                Activation::Tanh => row.iter_mut().for_each(|v| *v = fastmath::tanh(*v)),
+                Activation::Silu => row.iter_mut().for_each(|v| *v *= fastmath::sigmoid(*v)),
+            }
+        }
+    }
+
+    /// The tile for a runtime unit count.
+    macro_rules! dispatch {
+        ($r:expr, $($args:expr),*) => {
+            match $r {
+                1 => tile::<1>($($args),*),
+                2 => tile::<2>($($args),*),
+                3 => tile::<3>($($args),*),
+                4 => tile::<4>($($args),*),
+                5 => tile::<5>($($args),*),
+                6 => tile::<6>($($args),*),
+                _ => unreachable!("tiles hold 1 to 6 units"),
+            }
+        };
+    }
+
+    /// The whole layer: column blocks of 16 samples outside (their k x 16
+    /// inputs stay in L1), panels inside, each panel as one or two tiles.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn layer(
+        l: &PackedLayer,
+        x: &[f32],
+        ldx: usize,
+        cols: usize,
+        y: &mut [f32],
+        ldy: usize,
+    ) {
+        let (xp, yp, wp, bp) = (
+            x.as_ptr(),
+            y.as_mut_ptr(),
+            l.packed.as_ptr(),
+            l.bias.as_ptr(),
+        );
+        for c in (0..cols).step_by(LANES) {
+            for (p, &(r0, r)) in l.panels.iter().enumerate() {
+                // Split 1-12 units into tiles of at most 6, as even as possible.
+                let first = if r > TILE_UNITS { r.div_ceil(2) } else { r };
+                for (u0, units) in [(0, first), (first, r - first)] {
+                    if units == 0 {
+                        continue;
+                    }
+                    let y = yp.add((r0 + u0) * ldy + c);
+                    dispatch!(
+                        units,
+                        l.k,
+                        xp.add(c),
+                        ldx,
+                        wp.add(p * l.k * UNITS + u0),
+                        bp.add(r0 + u0),
+                        y,
+                        ldy
+                    );
+                    activate_tile(y, ldy, units, l.act);
+                }
+            }
+        }
+    }
+}
+
+/// The instruction set the packed layers (and the planner's elementwise
+/// passes) run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+impl Kernel {
+    pub const ALL: [Kernel; 3] = [Kernel::Avx512, Kernel::Avx2, Kernel::Portable];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx512 => "avx512",
+            Kernel::Avx2 => "avx2",
+            Kernel::Portable => "portable",
+        }
+    }
+
+    /// Whether this CPU can run it.
+    pub fn supported(self) -> bool {
+        match self {
+            Kernel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => {
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The fastest kernel this CPU supports, no faster than `SAFERL_KERNEL`
+    /// (avx512, avx2 or portable) asks for: to test a slower path or to
+    /// compare. Detected once.
+    pub fn detected() -> Kernel {
+        static DETECTED: AtomicU8 = AtomicU8::new(u8::MAX);
+        match DETECTED.load(Ordering::Relaxed) {
+            u8::MAX => {
+                let cap = match std::env::var("SAFERL_KERNEL") {
+                    Ok(v) => Kernel::ALL
+                        .into_iter()
+                        .find(|k| k.name() == v.trim())
+                        .unwrap_or_else(|| {
+                            tracing::warn!(
+                                "SAFERL_KERNEL={v:?} is not one of avx512, avx2, portable; ignored"
+                            );
+                            Kernel::Avx512
+                        }),
+                    Err(_) => Kernel::Avx512,
+                };
+                let k = Kernel::ALL
+                    .into_iter()
+                    .skip_while(|k| *k != cap)
+                    .find(|k| k.supported())
+                    .unwrap_or(Kernel::Portable);
+                DETECTED.store(k as u8, Ordering::Relaxed);
+                k
+            }
+            i => Kernel::ALL[i as usize],
+        }
+    }
+}
+
+/// The name of the kernel in use on this machine (see [`Kernel::detected`]).
+pub fn simd_kernel() -> &'static str {
+    Kernel::detected().name()
 }
 
 #[cfg(test)]
@@ -513,15 +716,17 @@ mod tests {
                 }
                 let mut tape = mlp.new_tape();
                 let want = mlp.forward(&mut tape, &xs).clone();
-                let mut scratch = PackedScratch::new();
-                let (y, ldy) = packed.forward(&x, ld, n, &mut scratch);
-                for j in 0..n {
-                    for o in 0..keep {
-                        let (a, b) = (y[o * ldy + j], want[(o, j)]);
-                        assert!(
-                            (a - b).abs() < 1e-4 * (1.0 + b.abs()),
-                            "{sizes:?} n {n} unit {o} sample {j}: {a} vs {b}"
-                        );
+                for kernel in Kernel::ALL.into_iter().filter(|k| k.supported()) {
+                    let mut scratch = PackedScratch::new();
+                    let (y, ldy) = packed.forward_with(kernel, &x, ld, n, &mut scratch);
+                    for j in 0..n {
+                        for o in 0..keep {
+                            let (a, b) = (y[o * ldy + j], want[(o, j)]);
+                            assert!(
+                                (a - b).abs() < 1e-4 * (1.0 + b.abs()),
+                                "{kernel:?} {sizes:?} n {n} unit {o} sample {j}: {a} vs {b}"
+                            );
+                        }
                     }
                 }
             }
