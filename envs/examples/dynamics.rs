@@ -14,7 +14,7 @@
 
 use std::io::{BufRead, BufWriter, Write};
 
-use saferl_envs::planar::PlanarBody;
+use saferl_envs::planar::{PlanarBody, Softness};
 
 fn main() {
     let name = std::env::args().nth(1).unwrap_or_else(|| {
@@ -30,6 +30,19 @@ fn main() {
             std::process::exit(2);
         }
     };
+    let mut model = model;
+    // Overrides for tuning the compliance against MuJoCo: "hz,zeta".
+    for (var, slot) in [
+        ("SAFERL_CONTACT_SOFTNESS", &mut model.softness.contact),
+        ("SAFERL_LIMIT_SOFTNESS", &mut model.softness.limit),
+    ] {
+        if let Ok(text) = std::env::var(var) {
+            *slot = Some(Softness::parse_pair(&text).unwrap_or_else(|e| {
+                eprintln!("{var}: {e}");
+                std::process::exit(2);
+            }));
+        }
+    }
     let mut body = PlanarBody::new(&model);
     let n = body.nq();
     let (mut qpos, mut qvel) = (vec![0.0f32; n], vec![0.0f32; n]);

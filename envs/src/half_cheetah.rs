@@ -18,7 +18,7 @@
 
 use saferl_core::rng::Rng;
 
-use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody};
+use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;
@@ -110,6 +110,7 @@ pub fn model() -> Model {
         dt: DT,
         reps: REPS,
         substeps: SUBSTEPS,
+        softness: Softness::default(),
     }
 }
 

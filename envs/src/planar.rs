@@ -114,6 +114,35 @@ pub struct Model {
     pub reps: usize,
     /// Solver substeps per pipeline step.
     pub substeps: usize,
+    /// Compliance of the floor contacts and of the joint limits, as rapier's
+    /// spring coefficients (natural frequency in Hz, damping ratio): MuJoCo's
+    /// contacts and limits are soft constraints (`solref`/`solimp`), rapier's
+    /// are nearly rigid by default. `None` keeps rapier's defaults.
+    pub softness: Softness,
+}
+
+/// Spring coefficients (natural frequency Hz, damping ratio) of the two kinds
+/// of constraint MuJoCo makes soft; see [`Model::softness`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Softness {
+    pub contact: Option<[f32; 2]>,
+    pub limit: Option<[f32; 2]>,
+}
+
+impl Softness {
+    /// Parse `"hz,zeta"` (as the `dynamics` example's overrides take it).
+    pub fn parse_pair(text: &str) -> Result<[f32; 2], String> {
+        let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+        match parts.as_slice() {
+            [f, z] => match (f.parse::<f32>(), z.parse::<f32>()) {
+                (Ok(f), Ok(z)) if f > 0.0 && z >= 0.0 => Ok([f, z]),
+                _ => Err(format!(
+                    "{text:?}: want a positive frequency (Hz) and a damping ratio >= 0"
+                )),
+            },
+            _ => Err(format!("{text:?}: want \"hz,zeta\"")),
+        }
+    }
 }
 
 /// Floor and robot collision groups: robot geoms touch the floor only.
@@ -151,6 +180,11 @@ impl PlanarBody {
             model.dt / model.reps as f32,
             model.substeps,
         );
+        if let Some([f, z]) = model.softness.contact {
+            // The robot touches only the fixed floor: the static coefficients apply.
+            world.params.static_contact_softness = SpringCoefficients::new(f, z);
+            world.params.contact_softness = SpringCoefficients::new(f, z);
+        }
         let floor = world.insert(RigidBodyBuilder::fixed());
         world.attach(
             ColliderBuilder::new(SharedShape::halfspace(Vector::Y))
@@ -247,17 +281,17 @@ impl PlanarBody {
                 origins[i + 1][0] + h.pos[0] - parent_origin[0],
                 origins[i + 1][1] + h.pos[1] - parent_origin[1],
             ];
+            let mut hinge = RevoluteJointBuilder::new()
+                .local_anchor1(v(anchor))
+                .local_anchor2(v(h.pos))
+                .limits([a.min(b), a.max(b)]);
+            if let Some([f, z]) = model.softness.limit {
+                // A multibody hinge has no locked DoF: this softens its limits only.
+                hinge = hinge.softness(SpringCoefficients::new(f, z));
+            }
             world
                 .multibody_joints
-                .insert(
-                    bodies[l.parent],
-                    bodies[i + 1],
-                    RevoluteJointBuilder::new()
-                        .local_anchor1(v(anchor))
-                        .local_anchor2(v(h.pos))
-                        .limits([a.min(b), a.max(b)]),
-                    true,
-                )
+                .insert(bodies[l.parent], bodies[i + 1], hinge, true)
                 .expect("hinge");
             signs.push(sign);
             gears.push(h.gear as f32);
@@ -450,5 +484,56 @@ impl PlanarBody {
                 0.5 * m * rb.linvel().length_squared() + 0.5 * i * rb.angvel() * rb.angvel()
             })
             .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The hopper lifted clear of the floor, its leg hinge (range [-150, 0]
+    /// deg) swinging into the upper stop at 5 rad/s: where the hinge is after
+    /// one step and how fast it still moves.
+    fn leg_after_hitting_its_stop(softness: Softness) -> (f32, f32) {
+        let mut model = crate::hopper::model();
+        model.softness = softness;
+        let mut body = PlanarBody::new(&model);
+        let n = body.nq();
+        let mut q = vec![0.0f32; n];
+        q[1] = 2.0;
+        q[4] = -0.01;
+        let mut qd = vec![0.0f32; n];
+        qd[4] = 5.0;
+        body.set_state(&q, &qd);
+        body.step(&[0.0; 3]);
+        body.qpos(&mut q);
+        body.qvel(&mut qd);
+        (q[4], qd[4])
+    }
+
+    #[test]
+    fn limit_softness_lets_a_hinge_overshoot_its_stop() {
+        let (rigid_q, rigid_v) = leg_after_hitting_its_stop(Softness::default());
+        let (soft_q, soft_v) = leg_after_hitting_its_stop(Softness {
+            contact: None,
+            limit: Some([8.0, 1.0]),
+        });
+        // Rigid: stopped at the limit within the step.
+        assert!(
+            rigid_q < 0.005 && rigid_v.abs() < 0.5,
+            "{rigid_q} {rigid_v}"
+        );
+        // Soft: past the stop, still moving into it or being pushed back.
+        assert!(soft_q > rigid_q + 0.005, "{soft_q} vs {rigid_q}");
+        assert!((soft_v - rigid_v).abs() > 0.5, "{soft_v} vs {rigid_v}");
+    }
+
+    #[test]
+    fn softness_pairs_parse_or_say_what_is_wanted() {
+        assert_eq!(Softness::parse_pair(" 8, 2").unwrap(), [8.0, 2.0]);
+        for bad in ["8", "8,2,1", "x,1", "-1,1", "8,-1"] {
+            let e = Softness::parse_pair(bad).unwrap_err();
+            assert!(e.contains("hz") || e.contains("frequency"), "{bad}: {e}");
+        }
     }
 }

@@ -20,7 +20,7 @@
 
 use saferl_core::rng::Rng;
 
-use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody};
+use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.002 * 4.0;
@@ -96,6 +96,7 @@ pub fn model() -> Model {
         dt: DT,
         reps: 1,
         substeps: SUBSTEPS,
+        softness: Softness::default(),
     }
 }
 
