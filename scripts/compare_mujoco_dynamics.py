@@ -95,13 +95,15 @@ class Mujoco:
 class Rapier:
     """The `dynamics` example as a subprocess, one batch of commands per call."""
 
-    def __init__(self, name, binary):
+    def __init__(self, name, binary, env=None):
+        """`env`: extra environment variables (the example's overrides)."""
         self.name, self.binary = name, binary
+        self.env = None if env is None else {**os.environ, **env}
 
     def run(self, commands):
         text = "\n".join(commands) + "\n"
         res = subprocess.run(
-            [self.binary, self.name], input=text, capture_output=True, text=True
+            [self.binary, self.name], input=text, capture_output=True, text=True, env=self.env
         )
         if res.returncode != 0:
             sys.exit(f"{self.binary} failed:\n{res.stderr}")

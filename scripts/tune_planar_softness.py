@@ -22,7 +22,6 @@ gymnasium, like compare_mujoco_dynamics.py.
 import argparse
 import itertools
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -45,41 +44,26 @@ def main():
     ap.add_argument("--bin", default=os.path.join(target, "release/examples/dynamics"))
     args = ap.parse_args()
 
-    rng = np.random.default_rng(args.seed)
     mj = cmp.Mujoco(args.env)
     names, nq = cmp.dof_names(mj), mj.nq
-    states = cmp.sample_states(mj, args.n, rng)
+    states = cmp.sample_states(mj, args.n, np.random.default_rng(args.seed))
     lift = 1.0 if args.what == "limit" else 0.0
-    ctrls = rng.uniform(-1, 1, (len(states), mj.nu))
-    before, after_mj, contact, cmds = [], [], [], []
-    for s, u in zip(states, ctrls):
-        q, v = s[:nq].copy(), s[nq:].copy()
-        q[1] += lift
-        mj.set_state(q, v)
-        contact.append(mj.in_contact())
-        after_mj.append(mj.step(u))
-        before.append(np.concatenate([q, v]))
-        cmds += [f"S {cmp.fmt(q)} {cmp.fmt(v)}", f"A {cmp.fmt(u)}"]
-    before, after_mj, contact = np.array(before), np.array(after_mj), np.array(contact)
-    mask = ~contact if args.what == "limit" else contact
-    text = "\n".join(cmds) + "\n"
 
     def error(extra):
-        env = dict(os.environ)
-        env.update(extra)
-        res = subprocess.run(
-            [args.bin, args.env], input=text, capture_output=True, text=True, env=env
-        )
-        if res.returncode != 0:
-            sys.exit(f"{args.bin} failed:\n{res.stderr}")
-        after_rp = np.array([[float(x) for x in line.split()] for line in res.stdout.splitlines()])
-        return cmp.summarise(before, after_mj, after_rp, mask, nq, names)["qvel_err_rel_mean"]
+        # The same controls for every setting: a fresh generator per call.
+        rp = cmp.Rapier(args.env, args.bin, env=extra)
+        rng = np.random.default_rng(args.seed + 1)
+        before, _, after_mj, after_rp, contact = cmp.one_step(mj, rp, states, rng, lift=lift)
+        mask = ~contact if args.what == "limit" else contact
+        s = cmp.summarise(before, after_mj, after_rp, mask, nq, names)
+        return s["n"], s["qvel_err_rel_mean"]
 
     base = {"SAFERL_LIMIT_SOFTNESS": args.limit} if args.limit else {}
     var = "SAFERL_LIMIT_SOFTNESS" if args.what == "limit" else "SAFERL_CONTACT_SOFTNESS"
-    print(f"{args.env} {args.what}: {int(mask.sum())} states; rapier default: {error(base)}")
+    n, default = error(base)
+    print(f"{args.env} {args.what}: {n} states; rapier default: {default}")
     grid = [
-        (error({**base, var: f"{f},{z}"}), f, z) for f, z in itertools.product(FREQS, ZETAS)
+        (error({**base, var: f"{f},{z}"})[1], f, z) for f, z in itertools.product(FREQS, ZETAS)
     ]
     for err, f, z in sorted(grid):
         print(f"  {f:>5} Hz  zeta {z:<5} mean relative qvel error {err}")
