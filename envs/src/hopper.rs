@@ -15,8 +15,10 @@
 //! healthy bonus on that step) and is truncated at 1000 steps. Reset: qpos
 //! and qvel + U(-5e-3, 5e-3).
 //!
-//! Where it differs from MuJoCo: rapier's contacts and joint limits are stiff
-//! constraints where MuJoCo's are soft; rapier steps symplectic Euler
+//! Where it differs from MuJoCo: rapier's contacts are stiff where MuJoCo's
+//! are soft, and its compliant joint limits ([`LIMIT_SOFTNESS`]) are a
+//! spring that gives more under a steady load than MuJoCo's (the hopper
+//! toppling from rest takes 227 steps instead of 141); rapier steps symplectic Euler
 //! ([`SUBSTEPS`] substeps of 2 ms) where MuJoCo steps RK4 at 2 ms; the
 //! hopper's geoms do not collide with each other (MuJoCo's non-adjacent
 //! self-contacts, e.g. foot against thigh, are absent). [`Env::is_terminal`]
@@ -34,6 +36,16 @@ const CTRL_COST: f32 = 1e-3;
 const HEALTHY_REWARD: f32 = 1.0;
 const RESET_NOISE: f64 = 5e-3;
 const VEL_CLIP: f32 = 10.0;
+/// Compliant joint limits (rapier spring coefficients: 20 Hz, damping ratio
+/// 1) in place of rapier's nearly rigid ones, for MuJoCo's soft limits
+/// (default solref 0.02 1, solimp 0.9 0.95). Measured against MuJoCo
+/// (`scripts/compare_mujoco_dynamics.py`, `tune_planar_softness.py`): in the
+/// air, clear of its limits, the hopper's one-step velocity change agrees to
+/// 0.3 %; with a joint at a limit (65 % of the states random and periodic
+/// actions visit) it was off by 50 % with rigid limits and 21 % with these.
+/// SAC on the rigid hopper stays near 300; on this one it passes 1000 by
+/// 60,000 steps (README).
+const LIMIT_SOFTNESS: [f32; 2] = [20.0, 1.0];
 
 /// The MJCF of `hopper.xml` (Hopper-v5).
 pub fn model() -> Model {
@@ -95,7 +107,10 @@ pub fn model() -> Model {
         dt: DT,
         reps: 1,
         substeps: SUBSTEPS,
-        softness: Softness::default(),
+        softness: Softness {
+            contact: None,
+            limit: Some(LIMIT_SOFTNESS),
+        },
     }
 }
 
@@ -258,8 +273,9 @@ mod tests {
         }
         eprintln!("hopper toppled after {steps} steps: {obs:?}");
         // MuJoCo (Hopper-v5, no noise) terminates at step 141 with the torso
-        // tilted past 0.2 rad.
-        assert!((100..=220).contains(&steps), "{steps}");
+        // tilted past 0.2 rad; here the compliant limits let the folded
+        // joints give under the steady load, which slows the fall (227).
+        assert!((100..=250).contains(&steps), "{steps}");
         assert!(obs[1].abs() >= 0.2 || obs[0] <= 0.7);
         assert!(env.is_terminal(&obs));
     }
