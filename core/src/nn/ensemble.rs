@@ -96,6 +96,9 @@ pub struct EnsembleConfig {
     pub learn_logvar_bounds: bool,
     /// Weight of `sum(max_logvar) - sum(min_logvar)` in the loss when learnt.
     pub logvar_bound_penalty: f32,
+    /// Threads that fit members side by side (0: one per core, at most one
+    /// per member). The fitted ensemble does not depend on it.
+    pub fit_threads: usize,
 }
 
 impl Default for EnsembleConfig {
@@ -117,6 +120,7 @@ impl Default for EnsembleConfig {
             min_logvar: -10.0,
             learn_logvar_bounds: false,
             logvar_bound_penalty: 0.01,
+            fit_threads: 0,
         }
     }
 }
@@ -166,6 +170,9 @@ impl EnsembleConfig {
         }
         if !(self.logvar_bound_penalty.is_finite() && self.logvar_bound_penalty >= 0.0) {
             return bad("logvar_bound_penalty", "must be >= 0");
+        }
+        if self.fit_threads > 256 {
+            return bad("fit_threads", "must be in 0..=256 (0: one per core)");
         }
         Ok(())
     }
@@ -471,6 +478,101 @@ pub fn gaussian_nll<T: TrainFloat>(
     loss * scale
 }
 
+/// Model inputs (standardised) and targets of a data set's transitions.
+#[derive(Clone, Copy)]
+struct Columns<'a> {
+    spec: &'a EnsembleSpec,
+    mean: &'a [f32],
+    std: &'a [f32],
+}
+
+impl Columns<'_> {
+    /// Write the standardised model input of transition `i` into `col`.
+    fn input(&self, data: &ModelData, i: usize, col: &mut [f32]) {
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
+        let (o, a) = (
+            &data.obs[i * od..(i + 1) * od],
+            &data.action[i * ad..(i + 1) * ad],
+        );
+        for (f, v) in o.iter().chain(a).enumerate() {
+            col[f] = (v - self.mean[f]) / self.std[f];
+        }
+    }
+
+    /// The targets of transition `i`: [next_obs - obs, reward, cost?].
+    fn target(&self, data: &ModelData, i: usize, col: &mut [f32]) {
+        let od = self.spec.obs_dim;
+        let (next, obs) = (
+            &data.next_obs[i * od..(i + 1) * od],
+            &data.obs[i * od..(i + 1) * od],
+        );
+        for ((c, n), o) in col[..od].iter_mut().zip(next).zip(obs) {
+            *c = n - o;
+        }
+        col[od] = data.reward[i];
+        if self.spec.predict_cost {
+            col[od + 1] = data.cost[i];
+        }
+    }
+}
+
+/// One fitting thread's buffers.
+struct FitScratch {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    d_raw: Vec<f32>,
+    grad: Vec<f32>,
+    tape: TrainTape<f32>,
+}
+
+impl FitScratch {
+    fn new(din: usize, d: usize, batch: usize, params: usize) -> Self {
+        FitScratch {
+            x: vec![0.0; din * batch],
+            y: vec![0.0; d * batch],
+            d_raw: vec![0.0; 2 * d * batch],
+            grad: vec![0.0; params],
+            tape: TrainTape::default(),
+        }
+    }
+
+    /// One Adam step of one member on the transitions `rows`; adds the
+    /// member's gradient of the log-variance bounds into `bounds`
+    /// ([max; min]) and returns its loss.
+    #[allow(clippy::too_many_arguments)]
+    fn step(
+        &mut self,
+        net: &mut Mlp,
+        opt: &mut Adam,
+        cols: Columns,
+        data: &ModelData,
+        rows: &[u32],
+        (max_lv, min_lv): (&[f32], &[f32]),
+        bounds: &mut [f32],
+    ) -> f32 {
+        let (din, d) = (cols.spec.input_dim(), cols.spec.target_dim());
+        let b = rows.len();
+        for (j, &i) in rows.iter().enumerate() {
+            cols.input(data, i as usize, &mut self.x[j * din..(j + 1) * din]);
+            cols.target(data, i as usize, &mut self.y[j * d..(j + 1) * d]);
+        }
+        let out = member_forward(net, &self.x, b, &mut self.tape);
+        let (dmax, dmin) = bounds.split_at_mut(d);
+        let loss = gaussian_nll(
+            out,
+            &self.y[..d * b],
+            max_lv,
+            min_lv,
+            &mut self.d_raw[..2 * d * b],
+            dmax,
+            dmin,
+        );
+        member_backward(net, &mut self.tape, &self.d_raw, b, &mut self.grad);
+        opt.step(net.params_mut(), &self.grad);
+        loss
+    }
+}
+
 /// The dynamics ensemble with its training state.
 #[derive(Clone, Debug)]
 pub struct Ensemble {
@@ -593,31 +695,11 @@ impl Ensemble {
         self.fits
     }
 
-    /// Write the standardised model input of transition `i` into `col`.
-    fn input_column(&self, data: &ModelData, i: usize, col: &mut [f32]) {
-        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
-        let (o, a) = (
-            &data.obs[i * od..(i + 1) * od],
-            &data.action[i * ad..(i + 1) * ad],
-        );
-        for (f, v) in o.iter().chain(a).enumerate() {
-            col[f] = (v - self.input_mean[f]) / self.input_std[f];
-        }
-    }
-
-    /// The targets of transition `i`: [next_obs - obs, reward, cost?].
-    fn target_column(&self, data: &ModelData, i: usize, col: &mut [f32]) {
-        let od = self.spec.obs_dim;
-        let (next, obs) = (
-            &data.next_obs[i * od..(i + 1) * od],
-            &data.obs[i * od..(i + 1) * od],
-        );
-        for ((c, n), o) in col[..od].iter_mut().zip(next).zip(obs) {
-            *c = n - o;
-        }
-        col[od] = data.reward[i];
-        if self.spec.predict_cost {
-            col[od + 1] = data.cost[i];
+    fn columns(&self) -> Columns<'_> {
+        Columns {
+            spec: &self.spec,
+            mean: &self.input_mean,
+            std: &self.input_std,
         }
     }
 
@@ -685,12 +767,22 @@ impl Ensemble {
         }
 
         let bs = self.cfg.batch_size;
-        let mut x = vec![0.0f32; din * bs];
-        let mut y = vec![0.0f32; d * bs];
-        let mut d_raw = vec![0.0f32; 2 * d * bs];
-        let mut grad = vec![0.0f32; self.members[0].num_params()];
+        let threads = match self.cfg.fit_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            t => t,
+        }
+        .clamp(1, members);
+        // Members in contiguous groups, one thread each (the first on this one).
+        let per_group = members.div_ceil(threads);
+        let params = self.members[0].num_params();
+        let mut scratch: Vec<FitScratch> = (0..members.div_ceil(per_group))
+            .map(|_| FitScratch::new(din, d, bs, params))
+            .collect();
+        // Each member's share of the bounds' gradient, summed in member order
+        // afterwards: the result does not depend on the thread count.
+        let mut member_bounds = vec![0.0f32; members * 2 * d];
+        let mut member_loss = vec![0.0f32; members];
         let mut d_bounds = vec![0.0f32; 2 * d];
-        let mut tape = TrainTape::default();
         let mut order: Vec<Vec<u32>> = vec![train.clone(); members];
         let mut best = vec![f64::INFINITY; members];
         let mut since_update = 0usize;
@@ -708,26 +800,50 @@ impl Ensemble {
             let mut batches = 0usize;
             for start in (0..train.len()).step_by(bs) {
                 let b = bs.min(train.len() - start);
-                d_bounds.fill(0.0);
-                for m in 0..members {
-                    for (j, &i) in order[m][start..start + b].iter().enumerate() {
-                        self.input_column(data, i as usize, &mut x[j * din..(j + 1) * din]);
-                        self.target_column(data, i as usize, &mut y[j * d..(j + 1) * d]);
+                member_bounds.fill(0.0);
+                let cols = Columns {
+                    spec: &self.spec,
+                    mean: &self.input_mean,
+                    std: &self.input_std,
+                };
+                let bounds = (&self.max_logvar[..], &self.min_logvar[..]);
+                let groups = self
+                    .members
+                    .chunks_mut(per_group)
+                    .zip(self.opt.chunks_mut(per_group))
+                    .zip(order.chunks(per_group))
+                    .zip(member_bounds.chunks_mut(per_group * 2 * d))
+                    .zip(member_loss.chunks_mut(per_group))
+                    .zip(scratch.iter_mut());
+                std::thread::scope(|scope| {
+                    let mut here = None;
+                    for (g, (((((nets, opts), orders), grads), losses), sc)) in groups.enumerate() {
+                        let work = move || {
+                            let members = nets.iter_mut().zip(opts.iter_mut()).zip(orders);
+                            let outputs = grads.chunks_mut(2 * d).zip(losses.iter_mut());
+                            for (((net, opt), ord), (grad, loss)) in members.zip(outputs) {
+                                let rows = &ord[start..start + b];
+                                *loss = sc.step(net, opt, cols, data, rows, bounds, grad);
+                            }
+                        };
+                        if g == 0 {
+                            here = Some(work);
+                        } else {
+                            scope.spawn(work);
+                        }
                     }
-                    let out = member_forward(&self.members[m], &x, b, &mut tape);
-                    let (dmax, dmin) = d_bounds.split_at_mut(d);
-                    let loss = gaussian_nll(
-                        out,
-                        &y[..d * b],
-                        &self.max_logvar,
-                        &self.min_logvar,
-                        &mut d_raw[..2 * d * b],
-                        dmax,
-                        dmin,
-                    );
-                    nll_sum[m] += loss as f64;
-                    member_backward(&self.members[m], &mut tape, &d_raw, b, &mut grad);
-                    self.opt[m].step(self.members[m].params_mut(), &grad);
+                    if let Some(mut work) = here {
+                        work();
+                    }
+                });
+                for (sum, &l) in nll_sum.iter_mut().zip(&member_loss) {
+                    *sum += l as f64;
+                }
+                d_bounds.fill(0.0);
+                for grad in member_bounds.chunks(2 * d) {
+                    for (total, g) in d_bounds.iter_mut().zip(grad) {
+                        *total += g;
+                    }
                 }
                 if self.cfg.learn_logvar_bounds {
                     let pen = self.cfg.logvar_bound_penalty;
@@ -788,10 +904,11 @@ impl Ensemble {
         let mut y = vec![0.0f32; d * chunk];
         let mut tape = TrainTape::default();
         let mut out = vec![0.0f64; self.members.len()];
+        let cols = self.columns();
         for part in rows.chunks(chunk) {
             for (j, &i) in part.iter().enumerate() {
-                self.input_column(data, i as usize, &mut x[j * din..(j + 1) * din]);
-                self.target_column(data, i as usize, &mut y[j * d..(j + 1) * d]);
+                cols.input(data, i as usize, &mut x[j * din..(j + 1) * din]);
+                cols.target(data, i as usize, &mut y[j * d..(j + 1) * d]);
             }
             for (m, net) in self.members.iter().enumerate() {
                 let pred = member_forward(net, &x, part.len(), &mut tape);
@@ -1250,6 +1367,55 @@ mod tests {
 
     /// s' = A s + B a + noise, r = c.s + noise: the fitted members recover
     /// the mean map and the per-target noise variance.
+    /// Members fitted side by side give the same ensemble, bit for bit, as
+    /// members fitted one after the other (learnt bounds couple them).
+    #[test]
+    fn fit_threads_do_not_change_the_result() {
+        let (od, ad, n) = (3usize, 2usize, 700usize);
+        let mut rng = Rng::new(11);
+        let mut v = |k: usize| (0..k).map(|_| rng.normal_f32()).collect::<Vec<f32>>();
+        let (obs, act, next, rew, cost) = (v(n * od), v(n * ad), v(n * od), v(n), v(n));
+        let data = ModelData {
+            obs: &obs,
+            action: &act,
+            next_obs: &next,
+            reward: &rew,
+            cost: &cost,
+        };
+        let fit = |threads: usize| {
+            let cfg = EnsembleConfig {
+                members: 5,
+                elites: 3,
+                hidden: vec![16, 16],
+                weight_decay: vec![1e-4; 3],
+                batch_size: 64,
+                max_epochs: 3,
+                learn_logvar_bounds: true,
+                fit_threads: threads,
+                ..Default::default()
+            };
+            let mut rng = Rng::new(5);
+            let mut ens = Ensemble::new(od, ad, true, cfg, &mut rng);
+            let report = ens.fit(&data, &mut rng);
+            (ens, report)
+        };
+        let (one, r1) = fit(1);
+        assert_eq!(r1.epochs, 3);
+        for threads in [2, 3, 5, 8] {
+            let (many, r) = fit(threads);
+            assert_eq!(r.train_nll, r1.train_nll, "{threads} threads");
+            assert_eq!(r.holdout_mse, r1.holdout_mse, "{threads} threads");
+            assert_eq!(
+                many.logvar_bounds(),
+                one.logvar_bounds(),
+                "{threads} threads"
+            );
+            for (a, b) in many.members().iter().zip(one.members()) {
+                assert_eq!(a.params(), b.params(), "{threads} threads");
+            }
+        }
+    }
+
     #[test]
     fn fit_recovers_a_linear_gaussian_system() {
         let mut rng = Rng::new(3);
