@@ -36,15 +36,15 @@ const CTRL_COST: f32 = 1e-3;
 const HEALTHY_REWARD: f32 = 1.0;
 const RESET_NOISE: f64 = 5e-3;
 const VEL_CLIP: f32 = 10.0;
-/// Compliant joint limits (rapier spring coefficients: 20 Hz, damping ratio
-/// 1) in place of rapier's nearly rigid ones, for MuJoCo's soft limits
+/// Compliant joint limits, rapier spring coefficients of 20 Hz and damping
+/// ratio 1, in place of rapier's nearly rigid ones, for MuJoCo's soft limits
 /// (default solref 0.02 1, solimp 0.9 0.95). Measured against MuJoCo
 /// (`scripts/compare_mujoco_dynamics.py`, `tune_planar_softness.py`): in the
 /// air, clear of its limits, the hopper's one-step velocity change agrees to
-/// 0.3 %; with a joint at a limit (65 % of the states random and periodic
-/// actions visit) it was off by 50 % with rigid limits and 21 % with these.
-/// SAC on the rigid hopper stays near 300; on this one it passes 1000 by
-/// 60,000 steps (README).
+/// 0.3 %; with a joint at a limit (65 % of the states that random and
+/// periodic actions visit) it was off by 50 % with rigid limits and is 21 %
+/// off with these. SAC on the rigid hopper stays near 300; on this one it
+/// passes 1000 by 60,000 steps (README).
 const LIMIT_SOFTNESS: [f32; 2] = [20.0, 1.0];
 
 /// The MJCF of `hopper.xml` (Hopper-v5).
