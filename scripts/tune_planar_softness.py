@@ -4,9 +4,10 @@ contacts against MuJoCo (see `Model::softness` in envs/src/planar.rs).
 
 Samples states MuJoCo visits (as `compare_mujoco_dynamics.py` does), steps
 both simulators once from each with a random control, and reports the mean
-relative one-step velocity error for rapier's default and for each
-(natural frequency, damping ratio) on the grid, through the `dynamics`
-example's SAFERL_LIMIT_SOFTNESS / SAFERL_CONTACT_SOFTNESS overrides.
+relative one-step velocity error for the model as built, for rapier's
+defaults ("none") and for each (natural frequency, damping ratio) on the
+grid, through the `dynamics` example's SAFERL_LIMIT_SOFTNESS /
+SAFERL_CONTACT_SOFTNESS overrides.
 
 - `limit`: states lifted 1 m (no contact), so that only the joints differ;
 - `contact`: states with a floor contact at MuJoCo's start.
@@ -60,8 +61,9 @@ def main():
 
     base = {"SAFERL_LIMIT_SOFTNESS": args.limit} if args.limit else {}
     var = "SAFERL_LIMIT_SOFTNESS" if args.what == "limit" else "SAFERL_CONTACT_SOFTNESS"
-    n, default = error(base)
-    print(f"{args.env} {args.what}: {n} states; rapier default: {default}")
+    n, built = error(base)
+    _, rigid = error({**base, var: "none"})
+    print(f"{args.env} {args.what}: {n} states; as built: {built}; rapier's defaults: {rigid}")
     grid = [
         (error({**base, var: f"{f},{z}"})[1], f, z) for f, z in itertools.product(FREQS, ZETAS)
     ]

@@ -31,16 +31,20 @@ fn main() {
         }
     };
     let mut model = model;
-    // Overrides for tuning the compliance against MuJoCo: "hz,zeta".
+    // Overrides for tuning the compliance against MuJoCo: "hz,zeta", or
+    // "none" for rapier's defaults (e.g. the hopper's rigid limits).
     for (var, slot) in [
         ("SAFERL_CONTACT_SOFTNESS", &mut model.softness.contact),
         ("SAFERL_LIMIT_SOFTNESS", &mut model.softness.limit),
     ] {
         if let Ok(text) = std::env::var(var) {
-            *slot = Some(Softness::parse_pair(&text).unwrap_or_else(|e| {
-                eprintln!("{var}: {e}");
-                std::process::exit(2);
-            }));
+            *slot = match text.trim() {
+                "none" => None,
+                pair => Some(Softness::parse_pair(pair).unwrap_or_else(|e| {
+                    eprintln!("{var}: {e} (or \"none\")");
+                    std::process::exit(2);
+                })),
+            };
         }
     }
     let mut body = PlanarBody::new(&model);

@@ -117,12 +117,13 @@ pub struct Model {
     /// Compliance of the floor contacts and of the joint limits, as rapier's
     /// spring coefficients (natural frequency in Hz, damping ratio): MuJoCo's
     /// contacts and limits are soft constraints (`solref`/`solimp`), rapier's
-    /// are nearly rigid by default. `None` keeps rapier's defaults.
+    /// are nearly rigid by default.
     pub softness: Softness,
 }
 
 /// Spring coefficients (natural frequency Hz, damping ratio) of the two kinds
-/// of constraint MuJoCo makes soft; see [`Model::softness`].
+/// of constraint MuJoCo makes soft; see [`Model::softness`]. `None` keeps
+/// rapier's defaults for that kind.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Softness {
     pub contact: Option<[f32; 2]>,
@@ -181,7 +182,9 @@ impl PlanarBody {
             model.substeps,
         );
         if let Some([f, z]) = model.softness.contact {
-            // The robot touches only the fixed floor: the static coefficients apply.
+            // The robot touches only the fixed floor, so rapier applies the
+            // static coefficients; the dynamic ones match them in case a
+            // model ever adds another body.
             world.params.static_contact_softness = SpringCoefficients::new(f, z);
             world.params.contact_softness = SpringCoefficients::new(f, z);
         }

@@ -1365,8 +1365,6 @@ mod tests {
         }
     }
 
-    /// s' = A s + B a + noise, r = c.s + noise: the fitted members recover
-    /// the mean map and the per-target noise variance.
     /// Members fitted side by side give the same ensemble, bit for bit, as
     /// members fitted one after the other (learnt bounds couple them).
     #[test]
@@ -1416,6 +1414,8 @@ mod tests {
         }
     }
 
+    /// s' = A s + B a + noise, r = c.s + noise: the fitted members recover
+    /// the mean map and the per-target noise variance.
     #[test]
     fn fit_recovers_a_linear_gaussian_system() {
         let mut rng = Rng::new(3);

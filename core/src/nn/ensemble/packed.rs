@@ -182,6 +182,8 @@ impl PackedMlp {
         n: usize,
         scratch: &'s mut PackedScratch,
     ) -> (&'s [f32], usize) {
+        // Once per forward: the layers' SIMD paths rely on it.
+        assert!(kernel.supported(), "{kernel:?} kernel on a CPU without it");
         let cols = computed_cols(n);
         assert!(ldx >= cols, "ldx {ldx} below the {cols} computed columns");
         assert!(x.len() >= (self.input - 1) * ldx + cols, "input too short");
@@ -229,7 +231,8 @@ impl PackedMlp {
 }
 
 impl PackedLayer {
-    /// y[:, 0..cols] = act(W x + b); cols is a multiple of 16.
+    /// y[:, 0..cols] = act(W x + b); cols is a multiple of 16; `kernel` is
+    /// one the CPU supports (checked by the caller, `PackedMlp::forward_with`).
     fn forward_with(
         &self,
         kernel: Kernel,
@@ -242,9 +245,8 @@ impl PackedLayer {
         debug_assert!(cols.is_multiple_of(LANES));
         assert!(x.len() >= (self.k - 1) * ldx + cols);
         assert!(y.len() >= (self.m - 1) * ldy + cols);
-        assert!(kernel.supported(), "{kernel:?} kernel on a CPU without it");
         match kernel {
-            // SAFETY (both): the CPU has the instructions (asserted above);
+            // SAFETY (both): the CPU has the instructions (asserted by the caller);
             // the asserts bound every load (k rows of `cols` columns of x)
             // and store (m rows of y).
             #[cfg(target_arch = "x86_64")]
