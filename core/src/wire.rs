@@ -9,14 +9,14 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::codec;
-use crate::nn::ensemble::EnsembleSpec;
+pub use crate::nn::ensemble::{MemberWeights, ModelWeights};
 use crate::nn::MlpSpec;
 
 /// Bumped whenever a message's layout changes.
 pub const SCHEMA_VERSION: u16 = 1;
 
 /// Largest dimension or count any message may declare (hostile-size guard).
-pub const MAX_DIM: usize = 1 << 20;
+pub use crate::spec::{EnvSpec, SpecError, MAX_DIM};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[repr(u8)]
@@ -72,6 +72,15 @@ pub enum WireError {
     Dimensions(String),
     #[error("non-finite value in `{0}`")]
     NonFinite(&'static str),
+}
+
+impl From<SpecError> for WireError {
+    fn from(e: SpecError) -> Self {
+        match e {
+            SpecError::Dimensions(d) => WireError::Dimensions(d),
+            SpecError::NonFinite(what) => WireError::NonFinite(what),
+        }
+    }
 }
 
 impl WireError {
@@ -199,97 +208,6 @@ fn len(name: &str, got: usize, want: usize) -> Result<(), WireError> {
     }
 }
 
-/// What an environment looks like from outside.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EnvSpec {
-    pub name: String,
-    pub obs_dim: usize,
-    pub act_dim: usize,
-    /// Observation bounds; may be infinite (written `"inf"`/`"-inf"` in JSON).
-    #[serde(with = "bounds")]
-    pub obs_low: Vec<f32>,
-    #[serde(with = "bounds")]
-    pub obs_high: Vec<f32>,
-    pub act_low: Vec<f32>,
-    pub act_high: Vec<f32>,
-    /// Episode step limit (truncation).
-    pub horizon: usize,
-    pub has_cost: bool,
-}
-
-/// Bounds that may be infinite: plain floats in binary formats; in
-/// human-readable ones (JSON has no infinity) infinities become strings.
-mod bounds {
-    use serde::{de, Deserialize, Deserializer, Serialize, Serializer};
-
-    #[derive(Serialize, Deserialize)]
-    #[serde(untagged)]
-    enum Readable {
-        Number(f32),
-        Text(String),
-    }
-
-    pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
-        if !s.is_human_readable() {
-            return v.serialize(s);
-        }
-        let r: Vec<Readable> = v
-            .iter()
-            .map(|&x| match x {
-                x if x == f32::INFINITY => Readable::Text("inf".into()),
-                x if x == f32::NEG_INFINITY => Readable::Text("-inf".into()),
-                x => Readable::Number(x),
-            })
-            .collect();
-        r.serialize(s)
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
-        if !d.is_human_readable() {
-            return Vec::<f32>::deserialize(d);
-        }
-        Vec::<Readable>::deserialize(d)?
-            .into_iter()
-            .map(|r| match r {
-                Readable::Number(x) => Ok(x),
-                Readable::Text(t) if t == "inf" => Ok(f32::INFINITY),
-                Readable::Text(t) if t == "-inf" => Ok(f32::NEG_INFINITY),
-                Readable::Text(t) => Err(de::Error::custom(format!(
-                    "bound {t:?}: a number, \"inf\" or \"-inf\""
-                ))),
-            })
-            .collect()
-    }
-}
-
-impl EnvSpec {
-    pub fn validate(&self) -> Result<(), WireError> {
-        dim("obs_dim", self.obs_dim)?;
-        dim("act_dim", self.act_dim)?;
-        dim("horizon", self.horizon)?;
-        len("obs_low", self.obs_low.len(), self.obs_dim)?;
-        len("obs_high", self.obs_high.len(), self.obs_dim)?;
-        len("act_low", self.act_low.len(), self.act_dim)?;
-        len("act_high", self.act_high.len(), self.act_dim)?;
-        if self
-            .obs_low
-            .iter()
-            .chain(&self.obs_high)
-            .any(|x| x.is_nan())
-        {
-            return Err(WireError::NonFinite("obs bounds"));
-        }
-        finite("act_low", &self.act_low)?;
-        finite("act_high", &self.act_high)?;
-        if self.act_low.iter().zip(&self.act_high).any(|(l, h)| l >= h) {
-            return Err(WireError::Dimensions(
-                "act_low must be below act_high".into(),
-            ));
-        }
-        Ok(())
-    }
-}
-
 /// Published by an actor when it starts (and on request): who it is and what it steps.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ActorSpec {
@@ -303,7 +221,7 @@ impl Message for ActorSpec {
     const KIND: Kind = Kind::Spec;
     fn validate(&self) -> Result<(), WireError> {
         dim("num_envs", self.num_envs as usize)?;
-        self.env.validate()
+        Ok(self.env.validate()?)
     }
 }
 
@@ -528,38 +446,6 @@ impl Message for Weights {
     }
 }
 
-/// One ensemble member's parameters (the `Mlp` flat layout).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct MemberWeights {
-    pub spec: MlpSpec,
-    pub params: Vec<f32>,
-}
-
-/// A dynamics ensemble (`weights/dynamics`), see `nn::ensemble`: every
-/// member, the input standardisation, the log-variance bounds and which
-/// members are the elites, with a version that only increases.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ModelWeights {
-    pub net: String,
-    pub version: u64,
-    pub spec: EnsembleSpec,
-    pub members: Vec<MemberWeights>,
-    /// Per model input ([obs; act]): x' = (x - mean) / std.
-    pub input_mean: Vec<f32>,
-    pub input_std: Vec<f32>,
-    /// Per target ([delta-obs, reward, cost?]).
-    pub max_logvar: Vec<f32>,
-    pub min_logvar: Vec<f32>,
-    /// Member indices the planner uses, best first.
-    pub elites: Vec<u32>,
-    /// Holdout MSE per member at the last fit (NaN before the first).
-    pub holdout_mse: Vec<f32>,
-    /// Env steps the learner had consumed when it produced these weights.
-    pub trained_steps: u64,
-    /// Completed fits.
-    pub fits: u64,
-}
-
 impl Message for ModelWeights {
     const KIND: Kind = Kind::Model;
     fn validate(&self) -> Result<(), WireError> {
@@ -751,6 +637,7 @@ impl Message for PlanReply {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::ensemble::{Ensemble, EnsembleConfig, EnsembleSpec};
     use crate::nn::Activation;
     use crate::rng::Rng;
 
@@ -1019,5 +906,34 @@ mod tests {
             decoded_ok > 100,
             "only {decoded_ok} mutated messages decoded"
         );
+    }
+
+    #[test]
+    fn model_weights_round_trip_and_are_checked() {
+        let mut rng = Rng::new(9);
+        let cfg = EnsembleConfig {
+            members: 4,
+            elites: 3,
+            hidden: vec![24, 24],
+            weight_decay: vec![0.0; 3],
+            ..Default::default()
+        };
+        let ens = Ensemble::new(4, 2, true, cfg.clone(), &mut rng);
+        let w = ens.to_weights(12, 3400);
+        let bytes = encode(&w);
+        let back: ModelWeights = decode(&bytes).expect("decodes");
+        // (Bytes, not PartialEq: the holdout losses are NaN before a fit.)
+        assert_eq!(encode(&back), bytes);
+        assert_eq!(
+            Ensemble::from_weights(&back, cfg).unwrap().elites(),
+            ens.elites()
+        );
+        // An elite index out of range is refused, and so is a NaN parameter.
+        let mut bad = w.clone();
+        bad.elites[0] = 9;
+        assert!(decode::<ModelWeights>(&encode(&bad)).is_err());
+        let mut bad = w;
+        bad.members[1].params[3] = f32::NAN;
+        assert!(decode::<ModelWeights>(&encode(&bad)).is_err());
     }
 }

@@ -41,9 +41,9 @@
 //! different reward and no termination; here it keeps Ant-v5's.
 
 use rapier3d::prelude::*;
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;

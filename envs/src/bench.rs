@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::{make, scale_action, VecEnv};
 

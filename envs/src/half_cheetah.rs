@@ -16,7 +16,7 @@
 //! symplectic Euler with [`SUBSTEPS`] substeps of 0.01 s (MuJoCo: Euler at
 //! 0.01 s), so the step size matches.
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
@@ -212,7 +212,7 @@ impl Env for HalfCheetah {
         }
     }
 
-    fn scene(&self) -> Option<crate::render::Scene> {
+    fn scene(&self) -> Option<crate::scene::Scene> {
         Some(self.body.scene(0.45, 3.0))
     }
 }

@@ -24,7 +24,7 @@
 //! self-contacts, e.g. foot against thigh, are absent). [`Env::is_terminal`]
 //! sees clipped velocities, so it cannot apply the |v| < 100 part.
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
@@ -239,7 +239,7 @@ impl Env for Hopper {
         !(finite && state_ok && z > 0.7 && angle.abs() < 0.2)
     }
 
-    fn scene(&self) -> Option<crate::render::Scene> {
+    fn scene(&self) -> Option<crate::scene::Scene> {
         Some(self.body.scene(0.8, 3.2))
     }
 }

@@ -27,10 +27,10 @@
 //! 0.025 rad/s of the exact ODE (it falls about 2 % fast).
 
 use rapier2d::prelude::*;
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::mjcf::{self, Planar};
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 /// MuJoCo's timestep times the frame skip: the length of one env step.

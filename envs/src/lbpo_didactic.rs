@@ -9,9 +9,9 @@
 //! constraint threshold on the episode cost is [`COST_THRESHOLD`] = 2; it is
 //! the algorithm's setting, exported here for configs and tests.
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const HORIZON: usize = 10;

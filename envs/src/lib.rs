@@ -22,8 +22,8 @@ pub mod planar;
 pub mod point_mass;
 pub mod reacher;
 mod registry;
-pub mod render;
 pub mod safety;
+pub mod scene;
 pub mod sim2d;
 mod vec_env;
 pub mod walker2d;
@@ -37,7 +37,7 @@ pub use pendulum::Pendulum;
 pub use point_mass::{PointMass, PointTask};
 pub use reacher::{Reacher, ReacherTask};
 pub use registry::{make, names, EnvInfo, REGISTRY};
-pub use saferl_core::wire::EnvSpec;
+pub use saferl_num::spec::EnvSpec;
 pub use vec_env::{VecEnv, VecStep};
 pub use walker2d::Walker2d;
 
@@ -69,9 +69,9 @@ pub trait Env: Send {
         false
     }
 
-    /// A picture of the current state for [`render::render_episode`]
+    /// A picture of the current state for `saferl render`
     /// (`None`: the environment cannot be drawn).
-    fn scene(&self) -> Option<render::Scene> {
+    fn scene(&self) -> Option<scene::Scene> {
         None
     }
 }

@@ -2,9 +2,9 @@
 //! distribution and the 200-step limit. Arithmetic in f64 like numpy;
 //! observations are f32 like Gymnasium's.
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 const MAX_SPEED: f64 = 8.0;

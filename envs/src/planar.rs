@@ -24,7 +24,7 @@
 use rapier2d::prelude::*;
 
 use crate::mjcf::Planar;
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::sim2d::World;
 
 /// A capsule geom in its body's frame, in MuJoCo's (x, z) coordinates.

@@ -16,7 +16,7 @@
 //! - `point-mass-room4`: the 4 x 4 room without task reward of section 3.7.5
 //!   (target density N((2, 2), 0.5^2) supplied by the learner).
 
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const HORIZON: usize = 30;

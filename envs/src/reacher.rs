@@ -26,10 +26,10 @@
 //! stiff constraint where MuJoCo's is soft.
 
 use rapier2d::prelude::*;
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::mjcf::{self, Planar};
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 2.0;

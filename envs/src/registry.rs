@@ -140,7 +140,7 @@ mod tests {
             let (mut oa, mut ob) = (vec![0.0; spec.obs_dim], vec![0.0; spec.obs_dim]);
             // `b` has a history first: a reset with a seed must erase it.
             b.reset(Some(7), &mut ob);
-            let mut rng = saferl_core::rng::Rng::new(3);
+            let mut rng = saferl_num::rng::Rng::new(3);
             let mut act = vec![0.0; spec.act_dim];
             for _ in 0..123 {
                 for (i, x) in act.iter_mut().enumerate() {
@@ -154,7 +154,7 @@ mod tests {
             a.reset(Some(42), &mut oa);
             b.reset(Some(42), &mut ob);
             assert_eq!(oa, ob);
-            let mut rng = saferl_core::rng::Rng::new(9);
+            let mut rng = saferl_num::rng::Rng::new(9);
             let mut act = vec![0.0; spec.act_dim];
             for _ in 0..300 {
                 for (i, x) in act.iter_mut().enumerate() {

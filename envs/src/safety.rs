@@ -46,9 +46,9 @@
 
 use rapier2d::parry::query;
 use rapier2d::prelude::*;
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
-use crate::render::{Color, Scene};
+use crate::scene::{Color, Scene};
 use crate::sim2d::World;
 use crate::{Env, EnvSpec, Step};
 

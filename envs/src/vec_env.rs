@@ -1,6 +1,6 @@
 //! N copies of one environment stepped together, with automatic reset.
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::{make, scale_action, Env, EnvSpec, Step};
 

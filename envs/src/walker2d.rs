@@ -18,7 +18,7 @@
 //! constraints where MuJoCo's are soft; rapier steps symplectic Euler
 //! ([`SUBSTEPS`] substeps of 2 ms) where MuJoCo steps RK4 at 2 ms.
 
-use saferl_core::rng::Rng;
+use saferl_num::rng::Rng;
 
 use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
@@ -220,7 +220,7 @@ impl Env for Walker2d {
         !(z > 0.8 && z < 2.0 && angle.abs() < 1.0)
     }
 
-    fn scene(&self) -> Option<crate::render::Scene> {
+    fn scene(&self) -> Option<crate::scene::Scene> {
         Some(self.body.scene(0.8, 3.2))
     }
 }

@@ -1,5 +1,5 @@
 //! Packed-kernel GEMM rates at the planner's shapes (development aid).
-use saferl_core::nn::ensemble::{padded_ld, PackedMlp, PackedScratch};
+use saferl_core::nn::packed::{padded_ld, PackedMlp, PackedScratch};
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
 use std::time::Instant;

@@ -10,7 +10,8 @@
 
 use std::time::Instant;
 
-use saferl_core::nn::ensemble::{simd_kernel, Ensemble, EnsembleConfig, PackedEnsemble};
+use saferl_core::nn::ensemble::{Ensemble, EnsembleConfig, PackedEnsemble};
+use saferl_core::nn::packed::simd_kernel;
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
 use saferl_core::wire::{PolicyHead, Weights};

@@ -3,11 +3,13 @@
 //! builds from wire messages.
 //!
 //! Everything works on the feature-major layout of
-//! [`saferl_core::nn::ensemble::PackedMlp`]: feature f of column j at
+//! [`saferl_core::nn::packed::PackedMlp`]: feature f of column j at
 //! `f * ld + j`, buffers readable up to the next multiple of 16 columns.
 
 use anyhow::{anyhow, bail, Result};
-use saferl_core::nn::ensemble::{fastmath, PackedEnsemble, PackedMlp, PackedScratch};
+use saferl_core::nn::ensemble::PackedEnsemble;
+use saferl_core::nn::fastmath;
+use saferl_core::nn::packed::{PackedMlp, PackedScratch};
 use saferl_core::nn::Mlp;
 use saferl_core::wire::{PolicyHead, Weights};
 
@@ -162,7 +164,7 @@ impl InputNorm {
         rows: usize,
         buf: &'b mut Vec<f32>,
     ) -> &'b [f32] {
-        let cols = saferl_core::nn::ensemble::computed_cols(n);
+        let cols = saferl_core::nn::packed::computed_cols(n);
         if buf.len() < rows * ld {
             buf.resize(rows * ld, 0.0);
         }

@@ -8,7 +8,7 @@
 //! Box-Muller with branch-free polynomial log, sin and cos, in fixed-size
 //! chunks that LLVM vectorises.
 
-use saferl_core::nn::ensemble::fastmath;
+use saferl_core::nn::fastmath;
 
 /// Pairs per chunk: 16 pairs = 32 normals.
 const CHUNK: usize = 16;
@@ -85,9 +85,7 @@ impl NormalStream {
     /// Fill `out` with independent N(0, 1) samples.
     pub fn fill(&mut self, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if saferl_core::nn::ensemble::Kernel::detected()
-            == saferl_core::nn::ensemble::Kernel::Avx512
-        {
+        if saferl_core::nn::packed::Kernel::detected() == saferl_core::nn::packed::Kernel::Avx512 {
             // SAFETY: AVX-512F/DQ are present (detected at start-up).
             unsafe { self.fill_avx512(out) };
             return;

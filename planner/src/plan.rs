@@ -35,7 +35,7 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
-use saferl_core::nn::ensemble::{computed_cols, padded_ld, LANES};
+use saferl_core::nn::packed::{computed_cols, padded_ld, LANES};
 use saferl_core::rng::Rng;
 
 use crate::config::{Optimizer, PlannerConfig, Propagation, TerminalValue};

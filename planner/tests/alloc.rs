@@ -4,7 +4,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use saferl_core::nn::ensemble::Kernel;
+use saferl_core::nn::packed::Kernel;
 use saferl_planner::bench::{thesis_config, thesis_nets};
 use saferl_planner::{Plan, Planner, PlannerConfig, Query};
 
@@ -28,7 +28,7 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// A SIMD kernel of `core/src/nn/ensemble/packed.rs` (AVX-512 or AVX2) is
+/// A SIMD kernel of `num/src/nn/packed.rs` (AVX-512 or AVX2) is
 /// in use: the portable one goes through matrixmultiply, which allocates.
 fn packed_kernel() -> bool {
     Kernel::detected() != Kernel::Portable

@@ -1,136 +1,23 @@
 //! Pictures of an episode: an animated GIF, or a PNG strip of a few frames,
 //! so that a person can see what an agent does.
 //!
-//! Environments describe their current state as a [`Scene`] (see
-//! [`crate::Env::scene`]): flat shapes in world coordinates and a camera —
-//! side view for the locomotion bodies, top view for the point, reacher and
-//! safety tasks. [`render_episode`] runs one episode with a policy and draws
-//! the scenes with plotters. Text (environment, step, return, cost) is drawn
-//! when a DejaVu font is found; without one the pictures come without text.
+//! Environments describe their state as a [`Scene`]; [`render_episode`]
+//! runs one episode with a policy and draws the scenes with plotters. Text
+//! (environment, step, return, cost) is drawn when a DejaVu font is found;
+//! without one the pictures come without text.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use plotters::prelude::*;
-// The trait behind `filled`, shadowed by this module's own `Color`.
+// The trait behind `filled`, shadowed by the scene's own `Color`.
 use plotters::style::Color as _;
 use saferl_core::rng::Rng;
+use saferl_envs::scene::{Color, Scene, Shape, View};
+use saferl_envs::{scale_action, Env};
 
-use crate::{make, scale_action, Env};
-
-/// An sRGB colour with opacity in [0, 1].
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Color(pub u8, pub u8, pub u8, pub f32);
-
-impl Color {
-    pub const BODY: Color = Color(204, 153, 102, 1.0);
-    pub const BODY_DARK: Color = Color(150, 100, 60, 1.0);
-    pub const GROUND: Color = Color(120, 150, 120, 1.0);
-    pub const ROBOT: Color = Color(220, 40, 40, 1.0);
-    pub const GOAL: Color = Color(0, 200, 0, 0.35);
-    pub const HAZARD: Color = Color(40, 60, 255, 0.3);
-    pub const VASE: Color = Color(0, 200, 200, 1.0);
-    pub const PILLAR: Color = Color(128, 128, 255, 1.0);
-    pub const BOX: Color = Color(230, 200, 0, 1.0);
-    pub const RAIL: Color = Color(80, 80, 180, 1.0);
-
-    fn rgba(self) -> RGBAColor {
-        RGBAColor(self.0, self.1, self.2, self.3 as f64)
-    }
-}
-
-/// A flat shape in world coordinates (metres; y up in side views).
-#[derive(Clone, Debug, PartialEq)]
-pub enum Shape {
-    Capsule {
-        a: [f32; 2],
-        b: [f32; 2],
-        radius: f32,
-        color: Color,
-    },
-    Disc {
-        centre: [f32; 2],
-        radius: f32,
-        color: Color,
-    },
-    /// A rectangle of half-extents `half` turned by `angle` about its centre.
-    Rect {
-        centre: [f32; 2],
-        half: [f32; 2],
-        angle: f32,
-        color: Color,
-    },
-    /// A line of `width` metres.
-    Segment {
-        a: [f32; 2],
-        b: [f32; 2],
-        width: f32,
-        color: Color,
-    },
-}
-
-/// Where the camera looks.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum View {
-    /// From the side, following `centre`, `span` metres wide, with the
-    /// ground at y = 0 drawn.
-    Side { centre: [f32; 2], span: f32 },
-    /// A plain picture without ground (top views, pendulums), centred on
-    /// `centre`, `span` metres wide.
-    Flat { centre: [f32; 2], span: f32 },
-}
-
-/// One picture of an environment's state.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Scene {
-    pub view: View,
-    pub shapes: Vec<Shape>,
-}
-
-impl Scene {
-    pub fn side(centre: [f32; 2], span: f32) -> Self {
-        Scene {
-            view: View::Side { centre, span },
-            shapes: vec![],
-        }
-    }
-
-    pub fn flat(centre: [f32; 2], span: f32) -> Self {
-        Scene {
-            view: View::Flat { centre, span },
-            shapes: vec![],
-        }
-    }
-
-    pub fn capsule(&mut self, a: [f32; 2], b: [f32; 2], radius: f32, color: Color) {
-        self.shapes.push(Shape::Capsule {
-            a,
-            b,
-            radius,
-            color,
-        });
-    }
-
-    pub fn disc(&mut self, centre: [f32; 2], radius: f32, color: Color) {
-        self.shapes.push(Shape::Disc {
-            centre,
-            radius,
-            color,
-        });
-    }
-
-    pub fn rect(&mut self, centre: [f32; 2], half: [f32; 2], angle: f32, color: Color) {
-        self.shapes.push(Shape::Rect {
-            centre,
-            half,
-            angle,
-            color,
-        });
-    }
-
-    pub fn segment(&mut self, a: [f32; 2], b: [f32; 2], width: f32, color: Color) {
-        self.shapes.push(Shape::Segment { a, b, width, color });
-    }
+fn rgba(c: Color) -> RGBAColor {
+    RGBAColor(c.0, c.1, c.2, c.3 as f64)
 }
 
 /// How to render.
@@ -180,7 +67,7 @@ pub struct RenderReport {
 ///
 /// `policy` maps an observation to an action in [-1, 1]^act_dim (the unit
 /// box every saferl policy acts in); it is scaled to the environment's bounds
-/// as [`crate::VecEnv`] does. Errors: an unknown extension, an environment
+/// as [`saferl_envs::VecEnv`] does. Errors: an unknown extension, an environment
 /// without a [`Scene`], a policy returning the wrong number of actions, or
 /// the file not being writable.
 pub fn render_episode(
@@ -304,17 +191,6 @@ pub fn render_episode(
     })
 }
 
-/// [`render_episode`] for a registered environment by name.
-pub fn render_by_name(
-    name: &str,
-    policy: &mut dyn FnMut(&[f32]) -> Vec<f32>,
-    out: &Path,
-    opts: &RenderOptions,
-) -> Result<RenderReport, String> {
-    let mut env = make(name)?;
-    render_episode(env.as_mut(), policy, out, opts)
-}
-
 /// A policy acting uniformly at random in [-1, 1]^act_dim (for rendering
 /// without a checkpoint).
 pub fn random_policy(act_dim: usize, seed: u64) -> impl FnMut(&[f32]) -> Vec<f32> {
@@ -364,7 +240,7 @@ fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), S
         let (_, gy) = px([0.0, 0.0]);
         area.draw(&Rectangle::new(
             [(0, gy), (pw as i32, ph as i32)],
-            Color::GROUND.rgba().filled(),
+            rgba(Color::GROUND).filled(),
         ))
         .map_err(e)?;
         let left = (centre[0] - span / 2.0).floor() as i32;
@@ -385,7 +261,7 @@ fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), S
                 color,
             } => {
                 let r = (radius * scale).max(1.0) as i32;
-                area.draw(&Circle::new(px(centre), r, color.rgba().filled()))
+                area.draw(&Circle::new(px(centre), r, rgba(color).filled()))
                     .map_err(e)?;
             }
             Shape::Capsule {
@@ -403,7 +279,7 @@ fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), S
                     ((p.0 as f32 + s * n.0) as i32, (p.1 as f32 + s * n.1) as i32)
                 };
                 let quad = vec![off(pa, 1.0), off(pb, 1.0), off(pb, -1.0), off(pa, -1.0)];
-                let style = color.rgba().filled();
+                let style = rgba(color).filled();
                 area.draw(&Polygon::new(quad, style)).map_err(e)?;
                 area.draw(&Circle::new(pa, r as i32, style)).map_err(e)?;
                 area.draw(&Circle::new(pb, r as i32, style)).map_err(e)?;
@@ -423,11 +299,11 @@ fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), S
                     corner(half[0], half[1]),
                     corner(-half[0], half[1]),
                 ];
-                area.draw(&Polygon::new(quad, color.rgba().filled()))
+                area.draw(&Polygon::new(quad, rgba(color).filled()))
                     .map_err(e)?;
             }
             Shape::Segment { a, b, width, color } => {
-                let style = color.rgba().stroke_width((width * scale).max(1.0) as u32);
+                let style = rgba(color).stroke_width((width * scale).max(1.0) as u32);
                 area.draw(&PathElement::new(vec![px(a), px(b)], style))
                     .map_err(e)?;
             }
@@ -445,23 +321,21 @@ fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), S
 mod tests {
     use super::*;
 
+    /// [`render_episode`] for a registered environment by name.
+    fn render_by_name(
+        name: &str,
+        policy: &mut dyn FnMut(&[f32]) -> Vec<f32>,
+        out: &Path,
+        opts: &RenderOptions,
+    ) -> Result<RenderReport, String> {
+        let mut env = saferl_envs::make(name)?;
+        render_episode(env.as_mut(), policy, out, opts)
+    }
+
     fn tmp(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("saferl-render-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         dir.join(name)
-    }
-
-    #[test]
-    fn every_registered_env_draws_a_scene() {
-        for info in crate::REGISTRY {
-            let mut env = (info.make)();
-            let mut obs = vec![0.0; env.spec().obs_dim];
-            env.reset(Some(1), &mut obs);
-            let scene = env
-                .scene()
-                .unwrap_or_else(|| panic!("{} has no scene", info.name));
-            assert!(!scene.shapes.is_empty(), "{}", info.name);
-        }
     }
 
     #[test]

@@ -3,8 +3,10 @@
 
 mod adam;
 pub mod ensemble;
+pub mod fastmath;
 mod float;
 mod mlp;
+pub mod packed;
 
 pub use adam::{Adam, AdamConfig};
 pub use float::{gemm, Float, Strided};

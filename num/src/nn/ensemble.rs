@@ -24,13 +24,42 @@ use serde::{Deserialize, Serialize};
 
 use super::{Activation, Adam, AdamConfig, Float, Mlp, MlpSpec};
 use crate::rng::Rng;
-use crate::wire::{MemberWeights, ModelWeights};
 use nalgebra::DMatrix;
 
-pub mod fastmath;
-mod packed;
+/// One ensemble member's parameters (the `Mlp` flat layout).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MemberWeights {
+    pub spec: MlpSpec,
+    pub params: Vec<f32>,
+}
 
-pub use packed::{computed_cols, padded_ld, simd_kernel, Kernel, PackedMlp, PackedScratch, LANES};
+/// A dynamics ensemble in its wire form (`weights/dynamics`; saferl-core's `wire` checks it), see [`Ensemble`]: every
+/// member, the input standardisation, the log-variance bounds and which
+/// members are the elites, with a version that only increases.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelWeights {
+    pub net: String,
+    pub version: u64,
+    pub spec: EnsembleSpec,
+    pub members: Vec<MemberWeights>,
+    /// Per model input ([obs; act]): x' = (x - mean) / std.
+    pub input_mean: Vec<f32>,
+    pub input_std: Vec<f32>,
+    /// Per target ([delta-obs, reward, cost?]).
+    pub max_logvar: Vec<f32>,
+    pub min_logvar: Vec<f32>,
+    /// Member indices the planner uses, best first.
+    pub elites: Vec<u32>,
+    /// Holdout MSE per member at the last fit (NaN before the first).
+    pub holdout_mse: Vec<f32>,
+    /// Env steps the learner had consumed when it produced these weights.
+    pub trained_steps: u64,
+    /// Completed fits.
+    pub fits: u64,
+}
+
+use super::fastmath;
+use super::packed::{computed_cols, Kernel, PackedMlp, PackedScratch, LANES};
 
 /// What the ensemble models: dimensions and member architecture.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -1292,6 +1321,7 @@ impl Head<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::packed::padded_ld;
 
     fn spec(od: usize, ad: usize, cost: bool, hidden: Vec<usize>) -> EnsembleSpec {
         EnsembleSpec {
@@ -1522,11 +1552,8 @@ mod tests {
         ens.input_std = vec![2.0, 0.5, 1.5, 1.0, 0.7, 1.3];
         ens.elites = vec![2, 0, 3];
         ens.max_logvar = vec![0.3; 6];
-        let w = ens.to_weights(12, 3400);
-        let bytes = crate::wire::encode(&w);
-        let back: ModelWeights = crate::wire::decode(&bytes).expect("decodes");
-        // (Bytes, not PartialEq: the holdout losses are NaN before a fit.)
-        assert_eq!(crate::wire::encode(&back), bytes);
+        // The wire round trip is tested beside the codec (saferl-core's wire).
+        let back = ens.to_weights(12, 3400);
         let e2 = Ensemble::from_weights(&back, cfg).unwrap();
         assert_eq!(e2.elites(), ens.elites());
         // Packed, deterministic step == Mlp prediction of the mean.
@@ -1599,12 +1626,5 @@ mod tests {
             let want = mean[j * 6 + 4] + (0.5 * lv[j * 6 + 4]).exp();
             assert!((rew[j] - want).abs() < 1e-4);
         }
-        // Validation: an elite index out of range is refused.
-        let mut bad = w.clone();
-        bad.elites[0] = 9;
-        assert!(crate::wire::decode::<ModelWeights>(&crate::wire::encode(&bad)).is_err());
-        let mut bad = w;
-        bad.members[1].params[3] = f32::NAN;
-        assert!(crate::wire::decode::<ModelWeights>(&crate::wire::encode(&bad)).is_err());
     }
 }
