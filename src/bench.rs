@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use anyhow::{anyhow, Result};
-use saferl_core::config::{Algo, Config};
+use saferl_core::config::{Config, Registered};
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
 use saferl_core::wire::{self, TransitionBatch, Weights};
@@ -122,18 +122,14 @@ fn agent_config(algo: &str, hidden: &[usize]) -> Config {
     let text = format!(
         "[run]\nname = \"bench\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\nhidden = {hidden:?}\nbatch_size = 256\n"
     );
-    Config::from_toml(&text, &[], &[]).expect("a valid benchmark config")
+    Config::from_toml(&text, &[], Registered::default()).expect("a valid benchmark config")
 }
 
 /// Updates per second of one algorithm at (obs_dim, act_dim), 256x256 networks, batch 256.
-fn bench_update(algo: Algo, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
-    let name = match algo {
-        Algo::Sac => "sac",
-        Algo::Td3 => "td3",
-    };
-    let cfg = agent_config(name, &[256, 256]);
+fn bench_update(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
+    let cfg = agent_config(algo, &[256, 256]);
     let mut rng = Rng::new(0);
-    let mut agent = make_agent(&cfg, obs_dim, act_dim, &mut rng);
+    let mut agent = make_agent(&cfg, obs_dim, act_dim, &mut rng).expect("a registered algorithm");
     let mut buffer = ReplayBuffer::new(obs_dim, act_dim, 10_000);
     let (mut o, mut a, mut no) = (vec![0.0; obs_dim], vec![0.0; act_dim], vec![0.0; obs_dim]);
     for _ in 0..10_000 {
@@ -199,15 +195,19 @@ fn bench_nn(seconds: f64) -> Value {
     let fwd = rate(seconds / 2.0, || {
         net.forward(&mut tape, &x);
     });
-    json!({
+    let mut out = json!({
         "sgemm_gflops": peak,
         "sgemm": sgemm,
         "policy_forward_batch1_us": 1e6 / fwd,
-        "sac": bench_update(Algo::Sac, 3, 1, seconds, peak),
-        "td3": bench_update(Algo::Td3, 3, 1, seconds, peak),
-        "sac_17x6": bench_update(Algo::Sac, 17, 6, seconds, peak),
-        "td3_17x6": bench_update(Algo::Td3, 17, 6, seconds, peak),
-    })
+    });
+    // Every off-policy algorithm's update, at Pendulum's and HalfCheetah's sizes.
+    for a in saferl_learner::ALGORITHMS {
+        if a.schedule == saferl_learner::Schedule::OffPolicy {
+            out[a.name] = bench_update(a.name, 3, 1, seconds, peak);
+            out[format!("{}_17x6", a.name)] = bench_update(a.name, 17, 6, seconds, peak);
+        }
+    }
+    out
 }
 
 fn bench_codec(seconds: f64) -> Value {

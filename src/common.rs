@@ -42,6 +42,16 @@ pub fn planner_options(
     })
 }
 
+/// The registered environments and algorithms, for config checks.
+macro_rules! registered {
+    () => {
+        saferl_core::config::Registered {
+            envs: &saferl_envs::names(),
+            algos: &saferl_learner::agent::tables(),
+        }
+    };
+}
+
 /// The config file with every command-line override applied, in this order:
 /// `--set` entries, then `--seed`, `--steps`, `--lockstep`, `--run`.
 pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
@@ -58,8 +68,7 @@ pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
     if let Some(r) = &exp.run {
         overrides.push(format!("run.name=\"{r}\""));
     }
-    let names = saferl_envs::names();
-    Config::load(&exp.config, &overrides, &names).map_err(|e| anyhow!("{e}"))
+    Config::load(&exp.config, &overrides, registered!()).map_err(|e| anyhow!("{e}"))
 }
 
 /// `<out_dir>/<name>/<UTC time>-s<seed>`, or `--out`.

@@ -4,6 +4,7 @@ mod bench;
 mod common;
 mod inspect;
 mod launch;
+mod render;
 mod roles;
 mod run;
 
@@ -207,6 +208,11 @@ enum Command {
         #[arg(long)]
         max_steps: Option<usize>,
     },
+    /// List the registered algorithms with their config tables and defaults.
+    Algos {
+        #[arg(long)]
+        json: bool,
+    },
     /// List the registered environments.
     Envs {
         #[arg(long)]
@@ -273,6 +279,7 @@ fn main() {
             seed,
             max_steps,
         } => roles::render(&env, policy.as_deref(), &out, seed, max_steps),
+        Command::Algos { json } => roles::algos(json),
         Command::Envs { json } => roles::envs(json),
         Command::Bench {
             what,

@@ -196,7 +196,7 @@ pub fn render(
     max_steps: Option<usize>,
 ) -> Result<()> {
     let mut e = saferl_envs::make(env).map_err(|e| anyhow!(e))?;
-    let opts = saferl_envs::render::RenderOptions {
+    let opts = crate::render::RenderOptions {
         seed,
         max_steps,
         ..Default::default()
@@ -211,11 +211,11 @@ pub fn render(
                 p.act(obs, false, &mut rng, &mut a);
                 a
             };
-            saferl_envs::render::render_episode(e.as_mut(), &mut act, out, &opts)
+            crate::render::render_episode(e.as_mut(), &mut act, out, &opts)
         }
         None => {
-            let mut act = saferl_envs::render::random_policy(act_dim, seed);
-            saferl_envs::render::render_episode(e.as_mut(), &mut act, out, &opts)
+            let mut act = crate::render::random_policy(act_dim, seed);
+            crate::render::render_episode(e.as_mut(), &mut act, out, &opts)
         }
     }
     .map_err(|e| anyhow!(e))?;
@@ -276,6 +276,35 @@ pub fn eval(
             r.return_std(),
             r.cost_mean()
         );
+    }
+    Ok(())
+}
+
+pub fn algos(json_out: bool) -> Result<()> {
+    let algos = saferl_learner::ALGORITHMS;
+    if json_out {
+        let rows: Vec<serde_json::Value> = algos
+            .iter()
+            .map(|a| {
+                json!({
+                    "name": a.name,
+                    "schedule": a.schedule.name(),
+                    "table": a.name,
+                    "defaults": (a.defaults)(),
+                    "summary": a.doc,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    for a in algos {
+        println!("{:<8} {:<11} {}", a.name, a.schedule.name(), a.doc);
+        let table = toml::to_string(&(a.defaults)())?;
+        println!("  [{}]", a.name);
+        for line in table.lines() {
+            println!("  {line}");
+        }
     }
     Ok(())
 }

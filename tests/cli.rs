@@ -55,7 +55,11 @@ fn every_shipped_config_loads() {
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
-            let c = saferl_core::config::Config::load(&path, &[], &names)
+            let registered = saferl_core::config::Registered {
+                envs: &names,
+                algos: &saferl_learner::agent::tables(),
+            };
+            let c = saferl_core::config::Config::load(&path, &[], registered)
                 .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let stem = path.file_stem().unwrap().to_str().unwrap();
             assert_eq!(c.run.name, stem, "run.name matches the file name");

@@ -28,12 +28,11 @@ pub struct Config {
     pub run: RunConfig,
     pub env: EnvConfig,
     pub agent: AgentConfig,
-    /// SAC settings; only with `agent.algo = "sac"`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sac: Option<SacConfig>,
-    /// TD3 settings; only with `agent.algo = "td3"`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub td3: Option<Td3Config>,
+    /// The table of the algorithm `agent.algo` names (`[sac]`, `[td3]`, ...),
+    /// as written: the algorithm owns its keys and their checks (the
+    /// learner's registry). Written back under its name by [`Config::to_toml`].
+    #[serde(skip)]
+    pub algo_table: toml::Table,
     #[serde(default)]
     pub actor: ActorConfig,
     #[serde(default)]
@@ -129,17 +128,11 @@ pub struct EnvConfig {
     pub num_envs: usize,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Algo {
-    Sac,
-    Td3,
-}
-
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentConfig {
-    pub algo: Algo,
+    /// A registered algorithm (`saferl algos` lists them).
+    pub algo: String,
     /// Hidden layer widths of actor and critics.
     #[serde(default = "default_hidden")]
     pub hidden: Vec<usize>,
@@ -171,57 +164,6 @@ pub struct AgentConfig {
     /// learn the Q of a random policy (LOOP's ablation, thesis 2.4.4).
     #[serde(default = "yes")]
     pub train_actor: bool,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SacConfig {
-    /// Initial entropy temperature.
-    pub init_alpha: f64,
-    /// Learn the temperature towards `target_entropy`; else keep `init_alpha`.
-    pub autotune: bool,
-    /// Entropy target; default -|A|.
-    pub target_entropy: Option<f64>,
-    pub alpha_lr: f32,
-    pub log_std_min: f32,
-    pub log_std_max: f32,
-}
-
-impl Default for SacConfig {
-    fn default() -> Self {
-        SacConfig {
-            init_alpha: 1.0,
-            autotune: true,
-            target_entropy: None,
-            alpha_lr: 1e-3,
-            log_std_min: -20.0,
-            log_std_max: 2.0,
-        }
-    }
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Td3Config {
-    /// Target policy smoothing noise (std, in [-1, 1] action units).
-    pub policy_noise: f32,
-    /// Clip of the smoothing noise.
-    pub noise_clip: f32,
-    /// Actor and targets update every this many critic updates.
-    pub policy_delay: u64,
-    /// Gaussian exploration noise std of the actor (in [-1, 1] action units).
-    pub exploration_noise: f32,
-}
-
-impl Default for Td3Config {
-    fn default() -> Self {
-        Td3Config {
-            policy_noise: 0.2,
-            noise_clip: 0.5,
-            policy_delay: 2,
-            exploration_noise: 0.1,
-        }
-    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -355,50 +297,98 @@ fn default_eval_episodes() -> usize {
     10
 }
 
+/// What core cannot see from below: the registered environments and
+/// algorithms (their registries live in `saferl-envs` and
+/// `saferl-learner`). An empty list skips that check.
+#[derive(Clone, Copy, Default)]
+pub struct Registered<'a> {
+    pub envs: &'a [&'a str],
+    pub algos: &'a [AlgoTable],
+}
+
+/// An algorithm's config table as core sees it: the algorithm's name (and
+/// table name) and the check of the table's keys and values.
+#[derive(Clone, Copy)]
+pub struct AlgoTable {
+    pub name: &'static str,
+    pub check: fn(&toml::Table) -> Result<(), ConfigError>,
+}
+
+/// Parse an algorithm's table into its typed settings: unknown keys and
+/// bad values are errors naming `<table>.<key>`.
+pub fn parse_table<T: serde::de::DeserializeOwned>(
+    table_name: &str,
+    table: &toml::Table,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(toml::Value::Table(table.clone())).map_err(|e| {
+        let path = e.path().to_string();
+        let key = if path == "." || path.is_empty() {
+            table_name.to_string()
+        } else {
+            format!("{table_name}.{path}")
+        };
+        ConfigError(format!("config key `{key}`: {}", e.into_inner()))
+    })
+}
+
 impl Config {
     /// Parse TOML text, apply `key=value` overrides, check every value.
-    /// `env_names` are the registered environments (core cannot see the registry).
     pub fn from_toml(
         text: &str,
         overrides: &[String],
-        env_names: &[&str],
+        registered: Registered,
     ) -> Result<Self, ConfigError> {
         let mut table: toml::Table = toml::from_str(text)
             .map_err(|e| ConfigError(format!("config is not valid TOML: {e}")))?;
         for o in overrides {
             apply_override(&mut table, o)?;
         }
+        let algo_table = take_algo_table(&mut table, registered.algos)?;
         let value = toml::Value::Table(table);
-        let config: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+        let mut config: Config = serde_path_to_error::deserialize(value).map_err(|e| {
             let path = e.path().to_string();
             ConfigError(format!("config key `{path}`: {}", e.into_inner()))
         })?;
-        config.validate(env_names)?;
+        config.algo_table = algo_table;
+        config.validate(registered.envs)?;
+        if let Some(a) = registered
+            .algos
+            .iter()
+            .find(|a| a.name == config.agent.algo)
+        {
+            (a.check)(&config.algo_table)?;
+        }
         Ok(config)
     }
 
     pub fn load(
         path: &Path,
         overrides: &[String],
-        env_names: &[&str],
+        registered: Registered,
     ) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| ConfigError(format!("cannot read config {}: {e}", path.display())))?;
-        Self::from_toml(&text, overrides, env_names)
+        Self::from_toml(&text, overrides, registered)
             .map_err(|e| ConfigError(format!("{}: {}", path.display(), e.0)))
     }
 
     /// The config as TOML (for checkpoints and summaries).
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("a config always serialises")
+        let toml::Value::Table(mut table) =
+            toml::Value::try_from(self).expect("a config always serialises")
+        else {
+            unreachable!("a struct serialises to a table")
+        };
+        if !self.algo_table.is_empty() {
+            table.insert(
+                self.agent.algo.clone(),
+                toml::Value::Table(self.algo_table.clone()),
+            );
+        }
+        tidy_floats(&mut table);
+        toml::to_string(&table).expect("a config always serialises")
     }
 
-    pub fn sac(&self) -> SacConfig {
-        self.sac.clone().unwrap_or_default()
-    }
-    pub fn td3(&self) -> Td3Config {
-        self.td3.clone().unwrap_or_default()
-    }
     /// The planner settings, seeded from the run's seed unless given.
     pub fn planner(&self) -> PlannerConfig {
         let mut p = self.planner.clone().unwrap_or_default();
@@ -458,28 +448,6 @@ impl Config {
         }
         positive("agent.updates_per_step", a.updates_per_step)?;
         positive("agent.publish_every", a.publish_every as f64)?;
-        match a.algo {
-            Algo::Sac if self.td3.is_some() => {
-                return err("config table `td3` given but `agent.algo` is \"sac\"; remove one");
-            }
-            Algo::Td3 if self.sac.is_some() => {
-                return err("config table `sac` given but `agent.algo` is \"td3\"; remove one");
-            }
-            _ => {}
-        }
-        let s = self.sac();
-        positive("sac.init_alpha", s.init_alpha)?;
-        positive("sac.alpha_lr", s.alpha_lr as f64)?;
-        if s.log_std_min >= s.log_std_max {
-            return err(
-                "config keys `sac.log_std_min` and `sac.log_std_max`: min must be below max",
-            );
-        }
-        let t = self.td3();
-        non_negative("td3.policy_noise", t.policy_noise as f64)?;
-        non_negative("td3.noise_clip", t.noise_clip as f64)?;
-        positive("td3.policy_delay", t.policy_delay as f64)?;
-        non_negative("td3.exploration_noise", t.exploration_noise as f64)?;
         positive("actor.batch_steps", self.actor.batch_steps as f64)?;
         positive("actor.wait_timeout_s", self.actor.wait_timeout_s)?;
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;
@@ -506,6 +474,82 @@ impl Config {
     }
 }
 
+/// Write floats that are f32 settings as f32 prints them (`0.001`, not
+/// `0.0010000000474974513`); they read back to the same f32.
+pub fn tidy_floats(table: &mut toml::Table) {
+    fn tidy(v: &mut toml::Value) {
+        match v {
+            toml::Value::Float(x) if *x == (*x as f32) as f64 => {
+                *x = (*x as f32).to_string().parse().unwrap_or(*x);
+            }
+            toml::Value::Table(t) => t.iter_mut().for_each(|(_, v)| tidy(v)),
+            toml::Value::Array(a) => a.iter_mut().for_each(tidy),
+            _ => {}
+        }
+    }
+    table.iter_mut().for_each(|(_, v)| tidy(v));
+}
+
+/// The tables every config may have; any other top-level table is an
+/// algorithm's.
+const CORE_TABLES: [&str; 10] = [
+    "run",
+    "env",
+    "agent",
+    "actor",
+    "eval",
+    "record",
+    "checkpoint",
+    "loop",
+    "planner",
+    "dynamics",
+];
+
+/// Take out the table of the algorithm `agent.algo` names; refuse an
+/// unknown algorithm and another registered algorithm's table.
+fn take_algo_table(
+    table: &mut toml::Table,
+    algos: &[AlgoTable],
+) -> Result<toml::Table, ConfigError> {
+    let Some(name) = table
+        .get("agent")
+        .and_then(|a| a.get("algo"))
+        .and_then(|a| a.as_str())
+        .map(str::to_string)
+    else {
+        return Ok(toml::Table::new()); // serde names the missing or mistyped key
+    };
+    if !algos.is_empty() {
+        let allowed: Vec<&str> = algos.iter().map(|a| a.name).collect();
+        if !allowed.contains(&name.as_str()) {
+            return err(format!(
+                "config key `agent.algo`: unknown algorithm {name:?}; allowed: {}",
+                allowed.join(", ")
+            ));
+        }
+        if let Some(other) = allowed
+            .iter()
+            .find(|&&a| a != name && table.contains_key(a))
+        {
+            return err(format!(
+                "config table `{other}` is algorithm {other}'s, but `agent.algo` is {name:?}; remove one"
+            ));
+        }
+    }
+    if CORE_TABLES.contains(&name.as_str()) {
+        return err(format!(
+            "config key `agent.algo`: {name:?} names a config table, not an algorithm"
+        ));
+    }
+    match table.remove(&name) {
+        None => Ok(toml::Table::new()),
+        Some(toml::Value::Table(t)) => Ok(t),
+        Some(_) => err(format!(
+            "config key `{name}`: the settings of algorithm {name} are a table (`[{name}]`)"
+        )),
+    }
+}
+
 /// "planner.horizon: must be ..." -> "config key `planner.horizon`: must be ...".
 fn keyed(e: String) -> Result<(), ConfigError> {
     match e.split_once(':') {
@@ -514,7 +558,7 @@ fn keyed(e: String) -> Result<(), ConfigError> {
     }
 }
 
-fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+pub fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
@@ -522,7 +566,7 @@ fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
-fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+pub fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
     } else {
@@ -530,7 +574,12 @@ fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
-fn in_range(key: &str, v: f64, allowed: &str, ok: impl Fn(f64) -> bool) -> Result<(), ConfigError> {
+pub fn in_range(
+    key: &str,
+    v: f64,
+    allowed: &str,
+    ok: impl Fn(f64) -> bool,
+) -> Result<(), ConfigError> {
     if ok(v) {
         Ok(())
     } else {
@@ -583,9 +632,29 @@ mod tests {
         algo = "sac"
     "#;
 
+    /// Two algorithms as the learner's registry would give them; td3's
+    /// check refuses one key so that the test can see checks run.
+    const ALGOS: [AlgoTable; 2] = [
+        AlgoTable {
+            name: "sac",
+            check: |_| Ok(()),
+        },
+        AlgoTable {
+            name: "td3",
+            check: |t| match t.contains_key("refused") {
+                true => err("config key `td3.refused`: refused"),
+                false => Ok(()),
+            },
+        },
+    ];
+
     fn load(text: &str, overrides: &[&str]) -> Result<Config, ConfigError> {
         let o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
-        Config::from_toml(text, &o, &["pendulum", "inverted-pendulum"])
+        let registered = Registered {
+            envs: &["pendulum", "inverted-pendulum"],
+            algos: &ALGOS,
+        };
+        Config::from_toml(text, &o, registered)
     }
 
     #[test]
@@ -593,8 +662,7 @@ mod tests {
         let c = load(BASE, &[]).unwrap();
         assert_eq!(c.agent.hidden, vec![256, 256]);
         assert_eq!(c.agent.batch_size, 256);
-        assert_eq!(c.sac().log_std_max, 2.0);
-        assert_eq!(c.td3().policy_delay, 2);
+        assert!(c.algo_table.is_empty());
         assert!(c.record.enabled);
         // Round trip through TOML.
         assert_eq!(load(&c.to_toml(), &[]).unwrap(), c);
@@ -610,8 +678,9 @@ mod tests {
         assert_eq!(c.record.flush_every_s, 0.2);
         assert!(c.record.enabled);
         assert_eq!(c.record.chunk_kib, 1024);
-        assert_eq!(c.sac().alpha_lr, 3e-4);
-        assert!(c.sac().autotune);
+        assert_eq!(c.algo_table["alpha_lr"].as_float(), Some(3e-4));
+        // The algorithm's table survives the round trip under its name.
+        assert_eq!(load(&c.to_toml(), &[]).unwrap(), c);
     }
 
     #[test]
@@ -659,6 +728,15 @@ mod tests {
             .unwrap_err()
             .0;
         assert!(e.contains("td3") && e.contains("sac"), "{e}");
+        let td3 = BASE.replace("\"sac\"", "\"td3\"");
+        let e = load(&format!("{td3}\n[td3]\nrefused = 1\n"), &[])
+            .unwrap_err()
+            .0;
+        assert!(e.contains("td3.refused"), "the algorithm's check runs: {e}");
+        let e = load(&BASE.replace("\"sac\"", "\"run\""), &[])
+            .unwrap_err()
+            .0;
+        assert!(e.contains("agent.algo"), "{e}");
         let e = load(BASE, &["run.name=a/b"]).unwrap_err().0;
         assert!(e.contains("run.name"), "{e}");
         let e = load(BASE, &["agent.activation=\"gelu\""]).unwrap_err().0;

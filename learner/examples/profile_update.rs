@@ -1,5 +1,5 @@
 //! Run one algorithm's update in a loop, for profilers: `profile_update sac|td3 [iters]`.
-use saferl_core::config::Config;
+use saferl_core::config::{Config, Registered};
 use saferl_core::rng::Rng;
 use saferl_learner::{make_agent, Batch, ReplayBuffer};
 
@@ -8,10 +8,10 @@ fn main() {
     let algo = args.get(1).map(String::as_str).unwrap_or("sac");
     let iters: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(500);
     let text = format!("[run]\nname = \"p\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\n");
-    let cfg = Config::from_toml(&text, &[], &[]).unwrap();
+    let cfg = Config::from_toml(&text, &[], Registered::default()).unwrap();
     let mut rng = Rng::new(0);
     let (od, ad) = (3, 1);
-    let mut agent = make_agent(&cfg, od, ad, &mut rng);
+    let mut agent = make_agent(&cfg, od, ad, &mut rng).unwrap();
     let mut buf = ReplayBuffer::new(od, ad, 10_000);
     for _ in 0..10_000 {
         let o: Vec<f32> = (0..od).map(|_| rng.normal_f32()).collect();

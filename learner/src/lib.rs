@@ -1,7 +1,8 @@
-//! saferl-learner: replay buffer, off-policy algorithms (TD3, SAC), and the
-//! learner role that trains them on transitions arriving over zenoh.
+//! saferl-learner: replay buffer, the algorithms (TD3, SAC), and the learner
+//! role that trains them on transitions arriving over zenoh.
 //!
-//! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`);
+//! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`)
+//! and has one row in the registry (`agent.rs`, [`ALGORITHMS`]);
 //! `critic.rs` holds the twin critics both share; `role.rs` the schedule.
 
 pub mod agent;
@@ -12,7 +13,7 @@ pub mod role;
 pub mod sac;
 pub mod td3;
 
-pub use agent::{make_agent, Agent, UpdateStats};
+pub use agent::{algorithm, make_agent, Agent, AlgoEntry, Schedule, UpdateStats, ALGORITHMS};
 pub use eval::{evaluate, EvalResult};
 pub use replay::{Batch, ReplayBuffer};
 pub use role::{run_learner, save_checkpoint, LearnerOptions, LearnerReport};

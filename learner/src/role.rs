@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use saferl_core::bus::{declare_alive, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
-use saferl_core::config::{Algo, Config};
+use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::nn::ensemble::{Ensemble, FitReport};
 use saferl_core::planning::{PlanClient, PlannedPolicy};
@@ -70,7 +70,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let spec: EnvSpec = eval_env.spec().clone();
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
-    let mut agent = make_agent(cfg, od, ad, &mut rng);
+    let mut agent = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
     let mut buffer = ReplayBuffer::new(od, ad, cfg.agent.buffer_capacity);
     let mut batch = Batch::new();
 
@@ -129,45 +129,38 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
 
     let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
 
-    let critics_out: Vec<(&str, Board<Weights>)> = if cfg.plans() {
-        vec![
-            ("q1", Board::new(session, keys.weights("q1"))?),
-            ("q2", Board::new(session, keys.weights("q2"))?),
-        ]
+    // LOOP's planner takes the twin critics as its terminal value.
+    let critics_out: Option<[Board<Weights>; 2]> = if cfg.plans() {
+        Some([
+            Board::new(session, keys.weights("q1"))?,
+            Board::new(session, keys.weights("q2"))?,
+        ])
     } else {
-        Vec::new()
+        None
     };
     // Every publication round gives each published network the same, new version.
     let mut published_version = 0u64;
     let mut publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<u64> {
         let (net, head) = agent.policy();
         published_version += 1;
-        weights_out.publish(&Weights {
-            net: "actor".into(),
+        let weights = |name: &str, net: &saferl_core::nn::Mlp, head| Weights {
+            net: name.into(),
             version: published_version,
             spec: net.spec().clone(),
             params: net.params().to_vec(),
-            head: Some(head),
+            head,
             normaliser: None,
             trained_steps: consumed,
             updates,
-        })?;
-        for (name, board) in &critics_out {
-            let nets = agent.nets();
-            let (_, q) = nets
-                .iter()
-                .find(|(n, _)| n == name)
-                .ok_or_else(|| anyhow!("the agent has no critic {name}"))?;
-            board.publish(&Weights {
-                net: name.to_string(),
-                version: published_version,
-                spec: q.spec().clone(),
-                params: q.params().to_vec(),
-                head: None,
-                normaliser: None,
-                trained_steps: consumed,
-                updates,
-            })?;
+        };
+        weights_out.publish(&weights("actor", net, Some(head)))?;
+        if let Some(boards) = &critics_out {
+            let critics = agent
+                .critics()
+                .ok_or_else(|| anyhow!("LOOP needs an algorithm with twin critics"))?;
+            for ((board, q), name) in boards.iter().zip(critics).zip(["q1", "q2"]) {
+                board.publish(&weights(name, q, None))?;
+            }
         }
         Ok(published_version)
     };
@@ -544,10 +537,7 @@ pub fn save_checkpoint(
     let ck = Checkpoint {
         meta: CheckpointMeta {
             saferl_version: env!("CARGO_PKG_VERSION").into(),
-            algo: match cfg.agent.algo {
-                Algo::Sac => "sac".into(),
-                Algo::Td3 => "td3".into(),
-            },
+            algo: cfg.agent.algo.clone(),
             env: env.clone(),
             nets: nets
                 .iter()

@@ -11,14 +11,16 @@
 //! Truncated transitions bootstrap (only `terminated` zeroes the target).
 
 use nalgebra::DMatrix;
-use saferl_core::config::{AgentConfig, SacConfig};
+use saferl_core::config::{AgentConfig, ConfigError};
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Float, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
 use saferl_core::wire::PolicyHead;
+use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, UpdateStats};
+use crate::agent::{Agent, Algorithm, Params, Schedule, UpdateStats};
 use crate::critic::TwinCritic;
 use crate::replay::Batch;
+use saferl_core::config::positive;
 
 /// SB3's epsilon in log(1 - tanh(u)^2 + eps).
 const SQUASH_EPS: f64 = 1e-6;
@@ -73,6 +75,64 @@ pub fn squash_backward<T: Float>(
         } else {
             T::ZERO
         };
+    }
+}
+
+/// The `[sac]` table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    /// Initial entropy temperature.
+    pub init_alpha: f64,
+    /// Learn the temperature towards `target_entropy`; else keep `init_alpha`.
+    pub autotune: bool,
+    /// Entropy target; default -|A|.
+    pub target_entropy: Option<f64>,
+    pub alpha_lr: f32,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            init_alpha: 1.0,
+            autotune: true,
+            target_entropy: None,
+            alpha_lr: 1e-3,
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+impl Params for SacConfig {
+    fn check(&self) -> Result<(), ConfigError> {
+        positive("sac.init_alpha", self.init_alpha)?;
+        positive("sac.alpha_lr", self.alpha_lr as f64)?;
+        if self.log_std_min >= self.log_std_max {
+            return Err(ConfigError(
+                "config keys `sac.log_std_min` and `sac.log_std_max`: min must be below max".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl Algorithm for Sac {
+    const NAME: &'static str = "sac";
+    const DOC: &'static str =
+        "Soft Actor-Critic (Haarnoja et al. 2018): squashed-Gaussian actor, twin critics, learnt temperature";
+    const SCHEDULE: Schedule = Schedule::OffPolicy;
+    type Params = SacConfig;
+    fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        p: &SacConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        Sac::new(obs_dim, act_dim, agent, p, rng)
     }
 }
 
@@ -295,6 +355,10 @@ impl Agent for Sac {
                 log_std_max: self.ls_max,
             },
         )
+    }
+
+    fn critics(&self) -> Option<[&Mlp; 2]> {
+        Some([&self.critic.q[0], &self.critic.q[1]])
     }
 
     fn nets(&self) -> Vec<(String, &Mlp)> {

@@ -8,14 +8,67 @@
 //!    averaging of the actor's and the critics' targets.
 
 use nalgebra::DMatrix;
-use saferl_core::config::{AgentConfig, Td3Config};
+use saferl_core::config::{AgentConfig, ConfigError};
 use saferl_core::nn::{polyak, reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
 use saferl_core::wire::PolicyHead;
+use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, UpdateStats};
+use crate::agent::{Agent, Algorithm, Params, Schedule, UpdateStats};
 use crate::critic::TwinCritic;
 use crate::replay::Batch;
+use saferl_core::config::{non_negative, positive};
+
+/// The `[td3]` table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    /// Target policy smoothing noise (std, in [-1, 1] action units).
+    pub policy_noise: f32,
+    /// Clip of the smoothing noise.
+    pub noise_clip: f32,
+    /// Actor and targets update every this many critic updates.
+    pub policy_delay: u64,
+    /// Gaussian exploration noise std of the actor (in [-1, 1] action units).
+    pub exploration_noise: f32,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Td3Config {
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_delay: 2,
+            exploration_noise: 0.1,
+        }
+    }
+}
+
+impl Params for Td3Config {
+    fn check(&self) -> Result<(), ConfigError> {
+        non_negative("td3.policy_noise", self.policy_noise as f64)?;
+        non_negative("td3.noise_clip", self.noise_clip as f64)?;
+        positive("td3.policy_delay", self.policy_delay as f64)?;
+        non_negative("td3.exploration_noise", self.exploration_noise as f64)
+    }
+}
+
+impl Algorithm for Td3 {
+    const NAME: &'static str = "td3";
+    const DOC: &'static str =
+        "TD3 (Fujimoto et al. 2018): deterministic actor, twin critics, target smoothing, delayed actor updates";
+    const SCHEDULE: Schedule = Schedule::OffPolicy;
+    type Params = Td3Config;
+    fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        p: &Td3Config,
+        rng: &mut Rng,
+    ) -> Self {
+        Td3::new(obs_dim, act_dim, agent, p, rng)
+    }
+}
 
 pub struct Td3 {
     actor: Mlp,
@@ -162,6 +215,10 @@ impl Agent for Td3 {
                 noise_std: self.cfg.exploration_noise,
             },
         )
+    }
+
+    fn critics(&self) -> Option<[&Mlp; 2]> {
+        Some([&self.critic.q[0], &self.critic.q[1]])
     }
 
     fn nets(&self) -> Vec<(String, &Mlp)> {
