@@ -38,7 +38,9 @@ pub fn curves(rec: &Recording) -> Curves {
                 c.lengths.push(e.length);
                 c.costs.push(e.cost);
             }
-            Ok(AnyMessage::Metrics(m)) if m.role == "learner" => {
+            // Evaluations come from the evaluator, or from a learner that
+            // evaluated inline (no evaluator in the run).
+            Ok(AnyMessage::Metrics(m)) if m.role == "learner" || m.role == "evaluator" => {
                 if let Some(v) = m.get("eval_return_mean") {
                     c.evals.push((m.env_steps as f64, v));
                 }

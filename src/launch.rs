@@ -110,6 +110,7 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     if config.plans() {
         procs.push(spawn("planner", "planner", peer(&[]), actor_cpu)?);
     }
+    procs.push(spawn("evaluator", "evaluator", peer(&[]), actor_cpu)?);
     for id in 0..config.run.actors {
         procs.push(spawn(
             &format!("actor-{id}"),

@@ -116,6 +116,17 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         id: u32,
     },
+    /// Run the evaluator process: evaluates the weights the learner asks
+    /// about on its own environment, so that the learner keeps updating.
+    Evaluator {
+        #[command(flatten)]
+        exp: ExperimentArgs,
+        #[command(flatten)]
+        net: NetArgs,
+        /// Evaluator id (0-based).
+        #[arg(long, default_value_t = 0)]
+        id: u32,
+    },
     /// Run the learner process, joining a run by its name.
     Learner {
         #[command(flatten)]
@@ -248,6 +259,7 @@ fn main() {
         Command::Launch { exp, port, summary } => launch::launch(&exp, port, summary.as_deref()),
         Command::Actor { exp, net, id } => roles::actor(&exp, &net, id),
         Command::Planner { exp, net, id } => roles::planner(&exp, &net, id),
+        Command::Evaluator { exp, net, id } => roles::evaluator(&exp, &net, id),
         Command::Learner { exp, net, summary } => roles::learner(&exp, &net, summary.as_deref()),
         Command::Record { exp, net, path } => roles::record(&exp, &net, path.as_deref()),
         Command::Replay {

@@ -1,4 +1,5 @@
-//! One role per process (`saferl actor|learner|record`), plus `eval` and `envs`.
+//! One role per process (`saferl actor|planner|evaluator|learner|record`),
+//! plus `eval`, `algos`, `envs` and `render`.
 
 use std::path::Path;
 use std::time::Instant;
@@ -9,7 +10,7 @@ use saferl_core::checkpoint::Checkpoint;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::policy::Policy;
 use saferl_core::record::run_recorder;
-use saferl_learner::{evaluate, run_learner, LearnerOptions};
+use saferl_learner::{evaluate, run_evaluator, run_learner, EvaluatorOptions, LearnerOptions};
 use serde_json::json;
 use zenoh::Wait;
 
@@ -66,6 +67,29 @@ pub fn planner(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
     eprintln!(
         "planner {id}: {} queries, {} replies in {} batches ({} without a model, {} dropped, {} rejected), {:.1} GFLOP/s",
         r.queries, r.replies, r.batches, r.no_model, r.dropped, r.rejected, r.gflops
+    );
+    session.close().wait().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+pub fn evaluator(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
+    pin(net.cpu);
+    let config = load_config(exp)?;
+    let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
+    let session = net_options(net).open()?;
+    let r = run_evaluator(
+        &session,
+        EvaluatorOptions {
+            config,
+            keys,
+            id,
+            stop: stop_flag(),
+            ready: None,
+        },
+    )?;
+    eprintln!(
+        "evaluator {id}: {} evaluations, {} episodes in {:.1} s ({} rejected)",
+        r.evaluations, r.episodes, r.eval_s, r.rejected
     );
     session.close().wait().map_err(|e| anyhow!("{e}"))?;
     Ok(())

@@ -15,7 +15,7 @@ use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::record::{run_recorder, RecorderReport};
 use saferl_core::wire::{EpisodeSummary, Metrics};
-use saferl_learner::{run_learner, LearnerOptions, LearnerReport};
+use saferl_learner::{run_evaluator, run_learner, EvaluatorOptions, LearnerOptions, LearnerReport};
 use serde_json::json;
 use zenoh::{Session, Wait};
 
@@ -78,6 +78,26 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
         }
         None => None,
     };
+    // The evaluator listens before the learner can ask.
+    let evaluator_stop = Arc::new(AtomicBool::new(false));
+    let evaluator = {
+        let (ready_tx, ready_rx) = mpsc::channel();
+        let opts = EvaluatorOptions {
+            config: config.clone(),
+            keys: keys.clone(),
+            id: 0,
+            stop: evaluator_stop.clone(),
+            ready: Some(ready_tx),
+        };
+        let s = session.clone();
+        let handle = thread::Builder::new()
+            .name("evaluator".into())
+            .spawn(move || run_evaluator(&s, opts))?;
+        if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
+            return Err(anyhow!("the evaluator did not start: {:?}", handle.join()));
+        }
+        handle
+    };
     let learner = {
         let (s, opts) = (
             session.clone(),
@@ -125,6 +145,10 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
         .join()
         .map_err(|_| anyhow!("the learner thread panicked"))??;
     planner_stop.store(true, Ordering::SeqCst);
+    evaluator_stop.store(true, Ordering::SeqCst);
+    evaluator
+        .join()
+        .map_err(|_| anyhow!("the evaluator thread panicked"))??;
     let planner_report = match planner {
         Some(h) => Some(
             h.join()
@@ -327,6 +351,11 @@ impl Monitor {
                             if let Some(v) = m.get("updates_per_s") {
                                 p.updates_per_s = v;
                             }
+                            if let Some(v) = m.get("eval_return_mean") {
+                                p.eval = Some(v);
+                            }
+                        }
+                        "evaluator" => {
                             if let Some(v) = m.get("eval_return_mean") {
                                 p.eval = Some(v);
                             }

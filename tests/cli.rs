@@ -192,6 +192,36 @@ fn run_summary_inspect_and_eval_give_documented_json() {
 }
 
 #[test]
+fn algos_list_the_registry_with_their_tables() {
+    let algos = json_of(&run_ok(saferl().args(["algos", "--json"])));
+    let rows = algos.as_array().unwrap();
+    let find = |name: &str| {
+        rows.iter()
+            .find(|a| a["name"] == name)
+            .unwrap_or_else(|| panic!("{name} is not listed: {algos}"))
+    };
+    let (sac, td3) = (find("sac"), find("td3"));
+    assert_eq!(sac["table"], "sac");
+    assert_eq!(sac["schedule"], "off-policy");
+    assert_eq!(sac["defaults"]["alpha_lr"].as_f64(), Some(0.001));
+    assert_eq!(td3["defaults"]["policy_delay"].as_u64(), Some(2));
+    // Every default table is accepted back as a config's table.
+    let dir = scratch("algos");
+    for a in rows {
+        let name = a["name"].as_str().unwrap();
+        let cfg = small_config(&dir, &format!("algo-{name}"), name, 100);
+        let table = a["defaults"].as_object().unwrap();
+        let mut text = std::fs::read_to_string(&cfg).unwrap();
+        text.push_str(&format!("\n[{name}]\n"));
+        for (k, v) in table {
+            text.push_str(&format!("{k} = {v}\n"));
+        }
+        std::fs::write(&cfg, text).unwrap();
+        run_ok(saferl().args(["run", cfg.to_str().unwrap(), "--quiet", "--steps", "100"]));
+    }
+}
+
+#[test]
 fn envs_and_benchmarks_print_json() {
     let envs = json_of(&run_ok(saferl().args(["envs", "--json"])));
     let names: Vec<&str> = envs

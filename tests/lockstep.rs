@@ -13,10 +13,29 @@ fn run_once(dir: &std::path::Path, cfg: &std::path::Path, tag: &str) -> std::pat
         cfg.to_str().unwrap(),
         "--lockstep",
         "--quiet",
+        // Evaluations on the way, by the evaluator role: training must not
+        // depend on them, and they must be as reproducible as training.
+        "--set",
+        "eval.every_steps=500",
         "--out",
         out.to_str().unwrap(),
     ]));
     out.join("recording.mcap")
+}
+
+/// Every evaluation the evaluator answered: (env steps, weights version, return bits).
+fn evaluations(path: &std::path::Path) -> Vec<(u64, u64, Vec<u64>)> {
+    let rec = Recording::read(path).unwrap();
+    rec.decoded()
+        .filter_map(|(_, m)| match m {
+            Ok(AnyMessage::Evaluation(e)) => Some((
+                e.env_steps,
+                e.weights_version,
+                e.returns.iter().map(|r| r.to_bits()).collect(),
+            )),
+            _ => None,
+        })
+        .collect()
 }
 
 /// The last published policy parameters, as bits.
@@ -54,6 +73,17 @@ fn two_lockstep_runs_are_bit_identical() {
             last_weights(&a),
             last_weights(&b),
             "{algo}: final weights differ"
+        );
+        let (ea, eb) = (evaluations(&a), evaluations(&b));
+        let steps: Vec<u64> = ea.iter().map(|e| e.0).collect();
+        assert_eq!(
+            steps,
+            [500, 1000, 1500, 2000],
+            "{algo}: the evaluator answered every evaluation, the last at the end"
+        );
+        assert_eq!(
+            ea, eb,
+            "{algo}: evaluations differ between seeded lockstep runs"
         );
         // A different seed gives a different run (the comparison can fail).
         let other = dir.join(format!("lockstep-{algo}-other.toml"));

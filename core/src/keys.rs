@@ -15,6 +15,7 @@ pub enum Role {
     Learner,
     Planner,
     Recorder,
+    Evaluator,
 }
 
 impl fmt::Display for Role {
@@ -24,6 +25,7 @@ impl fmt::Display for Role {
             Role::Learner => "learner",
             Role::Planner => "planner",
             Role::Recorder => "recorder",
+            Role::Evaluator => "evaluator",
         })
     }
 }
@@ -100,6 +102,17 @@ impl Keys {
     }
     pub fn ack(&self, actor: u32) -> String {
         format!("{}/control/ack/{actor}", self.prefix)
+    }
+    /// The learner's evaluation requests to the evaluator.
+    pub fn eval_requests(&self) -> String {
+        format!("{}/control/eval", self.prefix)
+    }
+    /// An evaluator's answers.
+    pub fn evaluation(&self, evaluator: u32) -> String {
+        format!("{}/eval/{evaluator}", self.prefix)
+    }
+    pub fn evaluations(&self) -> String {
+        format!("{}/eval/*", self.prefix)
     }
     pub fn stop(&self) -> String {
         format!("{}/control/stop", self.prefix)

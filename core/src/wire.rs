@@ -30,10 +30,12 @@ pub enum Kind {
     PlanRequest = 7,
     PlanReply = 8,
     Model = 9,
+    EvalRequest = 10,
+    Evaluation = 11,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 9] = [
+    pub const ALL: [Kind; 11] = [
         Kind::Spec,
         Kind::Transitions,
         Kind::Episode,
@@ -43,6 +45,8 @@ impl Kind {
         Kind::PlanRequest,
         Kind::PlanReply,
         Kind::Model,
+        Kind::EvalRequest,
+        Kind::Evaluation,
     ];
     /// The schema name written to MCAP.
     pub fn type_name(self) -> &'static str {
@@ -56,6 +60,8 @@ impl Kind {
             Kind::PlanRequest => "saferl.PlanRequest",
             Kind::PlanReply => "saferl.PlanReply",
             Kind::Model => "saferl.ModelWeights",
+            Kind::EvalRequest => "saferl.EvalRequest",
+            Kind::Evaluation => "saferl.Evaluation",
         }
     }
 }
@@ -163,6 +169,8 @@ pub enum AnyMessage {
     PlanRequest(PlanRequest),
     PlanReply(PlanReply),
     Model(ModelWeights),
+    EvalRequest(EvalRequest),
+    Evaluation(Evaluation),
 }
 
 pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
@@ -177,6 +185,8 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
         Kind::PlanRequest => AnyMessage::PlanRequest(decode(bytes)?),
         Kind::PlanReply => AnyMessage::PlanReply(decode(bytes)?),
         Kind::Model => AnyMessage::Model(decode(bytes)?),
+        Kind::EvalRequest => AnyMessage::EvalRequest(decode(bytes)?),
+        Kind::Evaluation => AnyMessage::Evaluation(decode(bytes)?),
     })
 }
 
@@ -585,6 +595,66 @@ impl Message for Control {
     }
 }
 
+/// The learner asks the evaluator (`control/eval`) to evaluate exactly these
+/// weights, at this point of training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRequest {
+    pub env_steps: u64,
+    pub updates: u64,
+    /// The run's last evaluation: the learner waits for its answer.
+    pub last: bool,
+    /// The acting policy (net `actor`) to evaluate.
+    pub weights: Weights,
+}
+
+impl Message for EvalRequest {
+    const KIND: Kind = Kind::EvalRequest;
+    fn validate(&self) -> Result<(), WireError> {
+        if self.weights.head.is_none() {
+            return Err(WireError::Dimensions(
+                "an evaluation needs a policy head".into(),
+            ));
+        }
+        self.weights.validate()
+    }
+}
+
+/// An evaluator's answer (`eval/<evaluator>`): deterministic episodes of the
+/// requested weights, through the planner for LOOP.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub evaluator: u32,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub weights_version: u64,
+    pub last: bool,
+    /// Per episode of the policy the run is judged by (the MPC policy with LOOP).
+    pub returns: Vec<f64>,
+    pub costs: Vec<f64>,
+    pub lengths: Vec<u64>,
+    /// LOOP: the parameterised actor alone; empty for model-free runs.
+    pub actor_returns: Vec<f64>,
+    /// LOOP: evaluation steps the planner did not answer in time.
+    pub plan_fallbacks: u64,
+}
+
+impl Message for Evaluation {
+    const KIND: Kind = Kind::Evaluation;
+    fn validate(&self) -> Result<(), WireError> {
+        let n = self.returns.len();
+        if n > MAX_DIM || self.actor_returns.len() > MAX_DIM {
+            return Err(WireError::Dimensions(format!("{n} episodes")));
+        }
+        len("costs", self.costs.len(), n)?;
+        len("lengths", self.lengths.len(), n)?;
+        let finite64 = |xs: &[f64]| xs.iter().all(|x| x.is_finite());
+        if !finite64(&self.returns) || !finite64(&self.costs) || !finite64(&self.actor_returns) {
+            return Err(WireError::NonFinite("episode returns"));
+        }
+        Ok(())
+    }
+}
+
 /// A planner query from one actor's environment.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PlanRequest {
@@ -731,6 +801,24 @@ mod tests {
                 terminated: false,
             }),
             encode(&weights),
+            encode(&EvalRequest {
+                env_steps: 1000,
+                updates: 500,
+                last: false,
+                weights: weights.clone(),
+            }),
+            encode(&Evaluation {
+                evaluator: 0,
+                env_steps: 1000,
+                updates: 500,
+                weights_version: 3,
+                last: true,
+                returns: vec![-150.0, -120.5],
+                costs: vec![0.0, 1.0],
+                lengths: vec![200, 200],
+                actor_returns: vec![],
+                plan_fallbacks: 0,
+            }),
             encode(&Metrics {
                 role: "learner".into(),
                 id: 0,
@@ -779,9 +867,34 @@ mod tests {
                 AnyMessage::PlanRequest(m) => encode(m),
                 AnyMessage::PlanReply(m) => encode(m),
                 AnyMessage::Model(m) => encode(m),
+                AnyMessage::EvalRequest(m) => encode(m),
+                AnyMessage::Evaluation(m) => encode(m),
             };
             assert_eq!(bytes, again);
         }
+    }
+
+    #[test]
+    fn evaluations_are_checked() {
+        let ok = Evaluation {
+            evaluator: 0,
+            env_steps: 1,
+            updates: 1,
+            weights_version: 1,
+            last: false,
+            returns: vec![1.0, 2.0],
+            costs: vec![0.0, 0.0],
+            lengths: vec![5, 5],
+            actor_returns: vec![],
+            plan_fallbacks: 0,
+        };
+        assert!(ok.validate().is_ok());
+        let mut bad = ok.clone();
+        bad.costs.pop();
+        assert!(decode::<Evaluation>(&encode(&bad)).is_err());
+        let mut bad = ok;
+        bad.returns[1] = f64::NAN;
+        assert!(decode::<Evaluation>(&encode(&bad)).is_err());
     }
 
     /// Infinite observation bounds survive both the wire and JSON (checkpoints).

@@ -8,6 +8,7 @@
 pub mod agent;
 pub mod critic;
 pub mod eval;
+pub mod evaluator;
 pub mod replay;
 pub mod role;
 pub mod sac;
@@ -15,5 +16,6 @@ pub mod td3;
 
 pub use agent::{algorithm, make_agent, Agent, AlgoEntry, Schedule, UpdateStats, ALGORITHMS};
 pub use eval::{evaluate, EvalResult};
+pub use evaluator::{run_evaluator, EvaluatorOptions, EvaluatorReport};
 pub use replay::{Batch, ReplayBuffer};
 pub use role::{run_learner, save_checkpoint, LearnerOptions, LearnerReport};

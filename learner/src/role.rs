@@ -14,21 +14,22 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_core::bus::{declare_alive, Board, Inbox, Outbox, Rejects};
+use saferl_core::bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
 use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::nn::ensemble::{Ensemble, FitReport};
-use saferl_core::planning::{PlanClient, PlannedPolicy};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
 use saferl_core::wire::{
-    Control, EnvSpec, EpisodeSummary, Metrics, ModelWeights, TransitionBatch, Weights,
+    Control, EnvSpec, EpisodeSummary, EvalRequest, Evaluation, Metrics, ModelWeights,
+    TransitionBatch, Weights,
 };
 use zenoh::Session;
 
 use crate::agent::{make_agent, Agent, UpdateStats};
-use crate::eval::{evaluate, EvalResult};
+use crate::eval::EvalResult;
+use crate::evaluator::{evaluate_policy, Evals};
 use crate::replay::{Batch, ReplayBuffer};
 
 /// The learner's random stream (minibatches, policy noise), apart from the actors'.
@@ -140,7 +141,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     };
     // Every publication round gives each published network the same, new version.
     let mut published_version = 0u64;
-    let mut publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<u64> {
+    let mut publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<Weights> {
         let (net, head) = agent.policy();
         published_version += 1;
         let weights = |name: &str, net: &saferl_core::nn::Mlp, head| Weights {
@@ -153,7 +154,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             trained_steps: consumed,
             updates,
         };
-        weights_out.publish(&weights("actor", net, Some(head)))?;
+        let actor = weights("actor", net, Some(head));
+        weights_out.publish(&actor)?;
         if let Some(boards) = &critics_out {
             let critics = agent
                 .critics()
@@ -162,9 +164,15 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
                 board.publish(&weights(name, q, None))?;
             }
         }
-        Ok(published_version)
+        Ok(actor)
     };
-    let mut version = publish(agent.as_ref(), 0, 0)?;
+    let mut published = publish(agent.as_ref(), 0, 0)?;
+    let mut version = published.version;
+    let evaluations = Evaluations {
+        session,
+        opts: &opts,
+        requests: Outbox::new(session, keys.eval_requests())?,
+    };
 
     let start = Instant::now();
     let mut consumed: BTreeMap<u32, u64> = BTreeMap::new();
@@ -250,7 +258,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             stats.last = agent.update(&batch, &mut rng);
             updates += 1;
             if updates.is_multiple_of(cfg.agent.publish_every) {
-                version = publish(agent.as_ref(), now_consumed, updates)?;
+                published = publish(agent.as_ref(), now_consumed, updates)?;
+                version = published.version;
             }
             if cfg.checkpoint.every_updates > 0
                 && updates.is_multiple_of(cfg.checkpoint.every_updates)
@@ -284,14 +293,27 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         })?;
         if now_consumed >= next_eval && now_consumed < budget {
             next_eval += cfg.eval.every_steps;
-            let r = evaluate_now(session, &opts, agent.as_ref(), version, eval_env.as_mut())?;
-            let mut m = stats.metrics(now_consumed, updates, Some(&r.main));
-            r.push_metrics(&mut m);
+            // Evaluate what the agent is now: publish it first if it moved on.
+            if published.updates != updates {
+                published = publish(agent.as_ref(), now_consumed, updates)?;
+                version = published.version;
+            }
+            let r = evaluations.evaluate(
+                &published,
+                now_consumed,
+                updates,
+                false,
+                eval_env.as_mut(),
+            )?;
+            let mut m = stats.metrics(now_consumed, updates);
+            if let Some(r) = r {
+                r.push_metrics(&mut m);
+            }
             model_metrics(model.as_ref(), &mut m);
             metrics_out.send(&m)?;
         } else if last_metrics.elapsed() > Duration::from_secs(1) {
             last_metrics = Instant::now();
-            let mut m = stats.metrics(now_consumed, updates, None);
+            let mut m = stats.metrics(now_consumed, updates);
             model_metrics(model.as_ref(), &mut m);
             metrics_out.send(&m)?;
         }
@@ -302,8 +324,9 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
 
     // Finish: final weights, checkpoint, deterministic evaluation, stop.
     let consumed_total = total(&consumed);
-    if !updates.is_multiple_of(cfg.agent.publish_every) {
-        version = publish(agent.as_ref(), consumed_total, updates)?;
+    if published.updates != updates {
+        published = publish(agent.as_ref(), consumed_total, updates)?;
+        version = published.version;
     }
     let ck_dir = opts.run_dir.join("checkpoints").join("final");
     save_checkpoint(
@@ -315,9 +338,13 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         updates,
         version,
     )?;
-    let evals = evaluate_now(session, &opts, agent.as_ref(), version, eval_env.as_mut())?;
-    let mut m = stats.metrics(consumed_total, updates, Some(&evals.main));
-    evals.push_metrics(&mut m);
+    let evals = evaluations
+        .evaluate(&published, consumed_total, updates, true, eval_env.as_mut())?
+        .expect("the last evaluation is waited for");
+    let mut m = stats.metrics(consumed_total, updates);
+    if evals.evaluator.is_none() {
+        evals.push_metrics(&mut m); // (else the evaluator published them)
+    }
     model_metrics(model.as_ref(), &mut m);
     metrics_out.send(&m)?;
     let eval = evals.main;
@@ -342,62 +369,87 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     })
 }
 
-/// Evaluations of the current agent: the acting policy, and with LOOP the
-/// MPC policy (the planner, with the actor where it does not answer).
-struct Evals {
-    /// What the run is judged by: the MPC policy with LOOP, else the actor.
-    main: EvalResult,
-    /// With LOOP: the parameterised actor alone.
-    actor_only: Option<EvalResult>,
-    /// With LOOP: evaluation steps the planner did not answer in time.
-    fallbacks: u64,
+/// Where evaluations happen: the run's evaluator when one is alive (the
+/// learner keeps updating), else inline with the same function and seeds.
+struct Evaluations<'a> {
+    session: &'a Session,
+    opts: &'a LearnerOptions,
+    requests: Outbox<EvalRequest>,
 }
 
-impl Evals {
-    fn push_metrics(&self, m: &mut Metrics) {
-        if let Some(a) = &self.actor_only {
-            m.push("eval_actor_return_mean", a.return_mean());
-            m.push("eval_plan_fallbacks", self.fallbacks as f64);
+impl Evaluations<'_> {
+    fn evaluator_alive(&self) -> Result<bool> {
+        let key = format!("{}/alive/{}/*", self.opts.keys.prefix(), Role::Evaluator);
+        wait_for_liveliness(self.session, &key, Duration::from_millis(200))
+    }
+
+    /// Evaluate the published weights `w` (the agent's current policy).
+    /// Inline, or by the evaluator: then `None` unless `last`, for which
+    /// the learner waits (an evaluator that leaves is replaced inline).
+    fn evaluate(
+        &self,
+        w: &Weights,
+        env_steps: u64,
+        updates: u64,
+        last: bool,
+        env: &mut dyn saferl_envs::Env,
+    ) -> Result<Option<Evals>> {
+        let cfg = &self.opts.config;
+        let inline = |env: &mut dyn saferl_envs::Env| -> Result<Option<Evals>> {
+            let policy = Policy::from_weights(w)?;
+            Ok(Some(evaluate_policy(
+                self.session,
+                &self.opts.keys,
+                cfg,
+                policy,
+                env,
+            )))
+        };
+        if !self.evaluator_alive()? {
+            return inline(env);
+        }
+        // Listen before asking, so that the answer cannot go by.
+        let answers: Option<Inbox<Evaluation>> = match last {
+            true => Some(Inbox::new(
+                self.session,
+                self.opts.keys.evaluations(),
+                1024,
+                Rejects::new(),
+                any,
+            )?),
+            false => None,
+        };
+        self.requests.send(&EvalRequest {
+            env_steps,
+            updates,
+            last,
+            weights: w.clone(),
+        })?;
+        let Some(answers) = answers else {
+            return Ok(None);
+        };
+        let mut last_seen = Instant::now();
+        loop {
+            if let Some(a) = answers.recv_timeout(Duration::from_millis(200)) {
+                if a.msg.last && a.msg.weights_version == w.version {
+                    return Ok(Some(Evals::from_message(&a.msg, cfg.plans())));
+                }
+                continue;
+            }
+            if self.opts.stop.load(Ordering::Relaxed) {
+                return inline(env);
+            }
+            if last_seen.elapsed() > Duration::from_secs(5) {
+                if !self.evaluator_alive()? {
+                    tracing::warn!(
+                        "the evaluator left before the last evaluation; evaluating here"
+                    );
+                    return inline(env);
+                }
+                last_seen = Instant::now();
+            }
         }
     }
-}
-
-/// Evaluation queries carry this actor id (warm starts are per actor).
-pub const EVAL_ACTOR: u32 = u32::MAX - 1;
-
-fn evaluate_now(
-    session: &Session,
-    opts: &LearnerOptions,
-    agent: &dyn Agent,
-    version: u64,
-    env: &mut dyn saferl_envs::Env,
-) -> Result<Evals> {
-    let cfg = &opts.config;
-    let (episodes, seed) = (cfg.eval.episodes, cfg.run.seed);
-    let mut policy = current_policy(agent, version)?;
-    let Some(l) = &cfg.mpc else {
-        let main = evaluate(env, &mut policy, episodes, seed);
-        return Ok(Evals {
-            main,
-            actor_only: None,
-            fallbacks: 0,
-        });
-    };
-    let actor_only = evaluate(env, &mut policy, episodes, seed);
-    let client = PlanClient::new(
-        session,
-        opts.keys.plan(),
-        Duration::from_secs_f64(l.plan_timeout_ms / 1e3),
-        env.spec().act_dim,
-        Rejects::new(),
-    );
-    let mut planned = PlannedPolicy::new(client, policy, EVAL_ACTOR);
-    let main = evaluate(env, &mut planned, episodes, seed);
-    Ok(Evals {
-        main,
-        actor_only: Some(actor_only),
-        fallbacks: planned.client.fallbacks,
-    })
 }
 
 /// The learner's model stream (member initialisation, holdout split, minibatches).
@@ -449,11 +501,6 @@ fn model_metrics(model: Option<&ModelTrainer>, m: &mut Metrics) {
     }
 }
 
-fn current_policy(agent: &dyn Agent, version: u64) -> Result<Policy> {
-    let (net, head) = agent.policy();
-    Policy::new(net.clone(), head, None, version)
-}
-
 /// What the learner reports about itself, gathered as it goes.
 struct Stats {
     start: Instant,
@@ -475,7 +522,7 @@ impl Stats {
         }
     }
 
-    fn metrics(&self, env_steps: u64, updates: u64, eval: Option<&EvalResult>) -> Metrics {
+    fn metrics(&self, env_steps: u64, updates: u64) -> Metrics {
         let mut m = Metrics {
             role: "learner".into(),
             id: 0,
@@ -508,11 +555,6 @@ impl Stats {
         m.push("update_gflops", self.gflops(updates));
         if self.imagined > 0 {
             m.push("imagined_transitions", self.imagined as f64);
-        }
-        if let Some(r) = eval {
-            m.push("eval_return_mean", r.return_mean());
-            m.push("eval_return_std", r.return_std());
-            m.push("eval_cost_mean", r.cost_mean());
         }
         m
     }
