@@ -16,6 +16,8 @@ learner=$!
 recorder=$!
 "$bin" actor "$config" --out "$out" --connect "$rv" --listen tcp/127.0.0.1:0 --cpu 0 --id 0 &
 actor=$!
-trap 'kill -INT $learner $recorder $actor 2>/dev/null' INT TERM
-wait $actor $learner $recorder
+"$bin" evaluator "$config" --connect "$rv" --listen tcp/127.0.0.1:0 --cpu 0 &
+evaluator=$!
+trap 'kill -INT $learner $recorder $actor $evaluator 2>/dev/null' INT TERM
+wait $actor $learner $recorder $evaluator
 echo "run folder: $out"
