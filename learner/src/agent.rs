@@ -84,6 +84,9 @@ pub trait Algorithm: Agent + Sized + 'static {
     ) -> Self;
 }
 
+/// How a row builds its agent from a config and the environment's sizes.
+type Build = fn(&Config, usize, usize, &mut Rng) -> Result<Box<dyn Agent>, ConfigError>;
+
 /// One row of [`ALGORITHMS`].
 pub struct AlgoEntry {
     pub name: &'static str,
@@ -93,7 +96,7 @@ pub struct AlgoEntry {
     pub defaults: fn() -> toml::Table,
     /// Parse and check a config's table for this algorithm.
     pub check: fn(&toml::Table) -> Result<(), ConfigError>,
-    build: fn(&Config, usize, usize, &mut Rng) -> Result<Box<dyn Agent>, ConfigError>,
+    build: Build,
 }
 
 /// The row of algorithm `A`.
