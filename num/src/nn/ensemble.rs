@@ -902,10 +902,14 @@ impl Ensemble {
             // Early stopping as the authors do it: a member "improves" when its
             // holdout loss drops by more than min_improvement relative to its
             // best in this call.
+            // A NaN loss (a diverged member) counts as +infinity: never an improvement.
             let mut updated = false;
             for (m, &l) in self.holdout_mse.iter().enumerate() {
-                let l = l as f64;
-                if !best[m].is_finite() || (best[m] - l) / best[m] > self.cfg.min_improvement {
+                let l = loss_or_infinity(l) as f64;
+                let improved = l < best[m]
+                    && (best[m].is_infinite()
+                        || (best[m] - l) / best[m] > self.cfg.min_improvement);
+                if improved {
                     best[m] = l;
                     updated = true;
                 }
@@ -1064,10 +1068,23 @@ fn shuffle(v: &mut [u32], rng: &mut Rng) {
     }
 }
 
-/// Indices of the `k` smallest losses, smallest first (NaN last).
+/// A loss with NaN (of either sign: a diverged member) read as +infinity.
+fn loss_or_infinity(l: f32) -> f32 {
+    if l.is_nan() {
+        f32::INFINITY
+    } else {
+        l
+    }
+}
+
+/// Indices of the `k` smallest losses, smallest first (NaN as +infinity).
 fn ranked(losses: &[f32], k: usize) -> Vec<usize> {
     let mut idx: Vec<usize> = (0..losses.len()).collect();
-    idx.sort_by(|&a, &b| losses[a].total_cmp(&losses[b]).then(a.cmp(&b)));
+    idx.sort_by(|&a, &b| {
+        loss_or_infinity(losses[a])
+            .total_cmp(&loss_or_infinity(losses[b]))
+            .then(a.cmp(&b))
+    });
     idx.truncate(k);
     idx
 }
@@ -1534,6 +1551,55 @@ mod tests {
                 "{again:?}"
             );
         }
+    }
+
+    /// A diverged member (NaN parameters, so a NaN holdout MSE) neither keeps
+    /// early stopping from firing nor ranks among the elites. Its parameters
+    /// are a negative NaN, which `total_cmp` alone would sort first.
+    #[test]
+    fn a_diverged_member_is_ranked_last_and_does_not_block_early_stopping() {
+        let (od, ad, n) = (2usize, 1usize, 200usize);
+        let mut rng = Rng::new(21);
+        let mut v = |k: usize| (0..k).map(|_| rng.normal_f32()).collect::<Vec<f32>>();
+        let (obs, act, next, rew) = (v(n * od), v(n * ad), v(n * od), v(n));
+        let data = ModelData {
+            obs: &obs,
+            action: &act,
+            next_obs: &next,
+            reward: &rew,
+            cost: &[],
+        };
+        // A cap far beyond what early stopping needs on pure noise: with the
+        // NaN counted as an improvement every epoch, the fit runs to the cap
+        // (with max_epochs = 0 it would never end).
+        let cap = 300;
+        let cfg = EnsembleConfig {
+            members: 4,
+            elites: 3,
+            hidden: vec![8, 8],
+            weight_decay: vec![0.0; 3],
+            batch_size: 64,
+            max_epochs: cap,
+            patience: 2,
+            fit_threads: 1,
+            ..Default::default()
+        };
+        let mut ens = Ensemble::new(od, ad, false, cfg, &mut rng);
+        ens.members[1].params_mut().fill(-f32::NAN);
+        let report = ens.fit(&data, &mut rng);
+        assert!(report.holdout_mse[1].is_nan(), "{report:?}");
+        assert!(report.stopped_early, "{report:?}");
+        assert!(report.epochs < cap, "{report:?}");
+        assert!(!report.elites.contains(&1), "{report:?}");
+        assert_eq!(ens.elites(), &report.elites[..]);
+    }
+
+    /// NaN of either sign ranks as +infinity: after every number, ties by index.
+    #[test]
+    fn ranked_puts_nan_of_either_sign_last() {
+        let losses = [1.0, -f32::NAN, f32::NAN, 0.5, f32::INFINITY, -2.0];
+        assert_eq!(ranked(&losses, 6), vec![5, 3, 0, 1, 2, 4]);
+        assert_eq!(ranked(&losses, 3), vec![5, 3, 0]);
     }
 
     #[test]
