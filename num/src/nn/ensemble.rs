@@ -380,20 +380,22 @@ pub fn member_forward<'t, T: TrainFloat>(
             super::Strided::col_major(m, b),
         );
         let act = spec.activation(l);
-        if act == Activation::Identity {
-            for col in y.chunks_exact_mut(m) {
-                for (v, &bv) in col.iter_mut().zip(bias) {
-                    *v += bv;
+        let z = &mut tape.zs[l];
+        // The backward pass needs the pre-activations of non-identity layers only.
+        if act != Activation::Identity {
+            fit_len(z, m * b);
+        }
+        match act {
+            Activation::Identity => {
+                for col in y.chunks_exact_mut(m) {
+                    for (v, &bv) in col.iter_mut().zip(bias) {
+                        *v += bv;
+                    }
                 }
             }
-        } else {
-            let z = &mut tape.zs[l];
-            fit_len(z, m * b);
-            match act {
-                Activation::Relu => bias_act(y, z, bias, m, |z| act_fwd(Activation::Relu, z)),
-                Activation::Tanh => bias_act(y, z, bias, m, |z| act_fwd(Activation::Tanh, z)),
-                _ => bias_act(y, z, bias, m, |z| act_fwd(Activation::Silu, z)),
-            }
+            Activation::Relu => bias_act(y, z, bias, m, |z| act_fwd(Activation::Relu, z)),
+            Activation::Tanh => bias_act(y, z, bias, m, |z| act_fwd(Activation::Tanh, z)),
+            Activation::Silu => bias_act(y, z, bias, m, |z| act_fwd(Activation::Silu, z)),
         }
     }
     &tape.xs[nl]

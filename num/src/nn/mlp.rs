@@ -685,4 +685,34 @@ mod tests {
         polyak(&mut t, &[1.0, 1.0], 0.25);
         assert_eq!(t, vec![0.25, 1.0]);
     }
+
+    /// Every match on Activation names each variant: a wildcard arm would
+    /// silently run a new activation as another one. Scans the sources:
+    /// a `_ =>` arm whose match has an `Activation::` arm before it fails.
+    #[test]
+    fn no_wildcard_arm_in_a_match_on_activation() {
+        let sources = [
+            ("mlp.rs", include_str!("mlp.rs")),
+            ("ensemble.rs", include_str!("ensemble.rs")),
+            ("packed.rs", include_str!("packed.rs")),
+        ];
+        for (file, src) in sources {
+            let lines: Vec<&str> = src.lines().collect();
+            for (i, line) in lines.iter().enumerate() {
+                if !line.trim_start().starts_with("_ =>") {
+                    continue;
+                }
+                let arms = lines[..i]
+                    .iter()
+                    .rev()
+                    .take_while(|l| !l.contains("match "))
+                    .map(|l| l.trim_start());
+                assert!(
+                    !arms.into_iter().any(|l| l.starts_with("Activation::")),
+                    "{file}:{}: wildcard arm in a match on Activation",
+                    i + 1
+                );
+            }
+        }
+    }
 }
