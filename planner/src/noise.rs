@@ -86,7 +86,8 @@ impl NormalStream {
     pub fn fill(&mut self, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if saferl_core::nn::packed::Kernel::detected() == saferl_core::nn::packed::Kernel::Avx512 {
-            // SAFETY: AVX-512F/DQ are present (detected at start-up).
+            // SAFETY: the Avx512 kernel is chosen only on a CPU with every
+            // feature fill_avx512 enables (Kernel::required_features).
             unsafe { self.fill_avx512(out) };
             return;
         }
@@ -129,6 +130,14 @@ impl NormalStream {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The AVX-512 fill runs when the Avx512 kernel is chosen: every feature
+    /// it enables must be one that kernel's detection requires.
+    #[test]
+    fn target_features_are_required_by_their_kernel() {
+        let missing = saferl_core::nn::packed::unlisted_target_features(include_str!("noise.rs"));
+        assert!(missing.is_empty(), "noise.rs: {missing:#?}");
+    }
 
     #[test]
     fn moments_and_tails_are_gaussian() {

@@ -1266,7 +1266,8 @@ impl Head<'_> {
     ) {
         #[cfg(target_arch = "x86_64")]
         if Kernel::detected() == Kernel::Avx512 {
-            // SAFETY: the CPU has AVX-512F (checked once at start-up).
+            // SAFETY: the Avx512 kernel is chosen only on a CPU with every
+            // feature run_avx512 enables (Kernel::required_features).
             unsafe { self.run_avx512(out, ldo, n, eps, xa, ld, reward, cost) };
             return;
         }

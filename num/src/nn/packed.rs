@@ -625,16 +625,27 @@ impl Kernel {
         }
     }
 
-    /// Whether this CPU can run it.
+    /// The CPU features this kernel's code may use: every feature that a
+    /// `#[target_feature(enable = ...)]` function run behind a choice of it
+    /// enables (here, in the ensemble's head and in the planner's noise).
+    /// [`Self::supported`] detects exactly these; a test checks the sources.
+    pub fn required_features(self) -> &'static [&'static str] {
+        match self {
+            Kernel::Avx512 => &["avx512f", "avx512dq", "avx512bw", "avx512vl"],
+            Kernel::Avx2 => &["avx2", "fma"],
+            Kernel::Portable => &[],
+        }
+    }
+
+    /// Whether this CPU can run it: it has every required feature.
     pub fn supported(self) -> bool {
         match self {
             Kernel::Portable => true,
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 => std::is_x86_feature_detected!("avx512f"),
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => {
-                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-            }
+            Kernel::Avx512 | Kernel::Avx2 => self
+                .required_features()
+                .iter()
+                .all(|&f| cpu_has(f) == Some(true)),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -672,6 +683,64 @@ impl Kernel {
     }
 }
 
+/// Whether the CPU has `feature`; None for a name this table lacks (which
+/// `Kernel::supported` reads as absent). `is_x86_feature_detected!` takes
+/// only literals, hence one arm per feature.
+#[cfg(target_arch = "x86_64")]
+fn cpu_has(feature: &str) -> Option<bool> {
+    use std::is_x86_feature_detected as has;
+    Some(match feature {
+        "avx512f" => has!("avx512f"),
+        "avx512dq" => has!("avx512dq"),
+        "avx512bw" => has!("avx512bw"),
+        "avx512vl" => has!("avx512vl"),
+        "avx2" => has!("avx2"),
+        "fma" => has!("fma"),
+        _ => return None,
+    })
+}
+
+/// Features named by `#[target_feature(enable = ...)]` in the Rust source
+/// `src` that the kernel the function belongs to does not list in
+/// [`Kernel::required_features`], as messages (empty: all listed). A function
+/// enabling an `avx512*` feature, or named `*avx512*`, belongs to
+/// [`Kernel::Avx512`]; one enabling `avx2` to [`Kernel::Avx2`]; any other is
+/// reported too. For the tests that keep the lists complete.
+#[doc(hidden)]
+pub fn unlisted_target_features(src: &str) -> Vec<String> {
+    const ATTR: &str = "#[target_feature(enable = \"";
+    let lines: Vec<&str> = src.lines().collect();
+    let mut missing = Vec::new();
+    for (i, line) in lines.iter().enumerate() {
+        let Some(rest) = line.trim_start().strip_prefix(ATTR) else {
+            continue;
+        };
+        let features: Vec<&str> = rest.split('"').next().unwrap().split(',').collect();
+        let name = lines[i + 1..]
+            .iter()
+            .find(|l| l.contains("fn "))
+            .map_or("", |l| l.trim());
+        let kernel = if name.contains("avx512") || features.iter().any(|f| f.starts_with("avx512"))
+        {
+            Kernel::Avx512
+        } else if features.contains(&"avx2") {
+            Kernel::Avx2
+        } else {
+            missing.push(format!("line {}: {features:?} belong to no kernel", i + 1));
+            continue;
+        };
+        for f in features {
+            if !kernel.required_features().contains(&f) {
+                missing.push(format!(
+                    "line {}: {f} (in `{name}`) is not a required feature of {kernel:?}",
+                    i + 1
+                ));
+            }
+        }
+    }
+    missing
+}
+
 /// The name of the kernel in use on this machine (see [`Kernel::detected`]).
 pub fn simd_kernel() -> &'static str {
     Kernel::detected().name()
@@ -683,6 +752,31 @@ mod tests {
     use crate::nn::MlpSpec;
     use crate::rng::Rng;
     use nalgebra::DMatrix;
+
+    /// Every feature an AVX-512 or AVX2 function enables is one its kernel's
+    /// `supported` detects (the planner checks its own sources likewise).
+    #[test]
+    fn kernels_require_every_feature_their_code_enables() {
+        for (file, src) in [
+            ("packed.rs", include_str!("packed.rs")),
+            ("ensemble.rs", include_str!("ensemble.rs")),
+        ] {
+            let missing = unlisted_target_features(src);
+            assert!(missing.is_empty(), "{file}: {missing:#?}");
+        }
+        // The scan sees the attributes at all.
+        let probe = "#[target_feature(enable = \"avx2,bmi2\")]\nunsafe fn f() {}";
+        assert_eq!(unlisted_target_features(probe).len(), 1);
+        #[cfg(target_arch = "x86_64")]
+        for k in Kernel::ALL {
+            for f in k.required_features() {
+                assert!(
+                    cpu_has(f).is_some(),
+                    "{k:?} requires {f}, which cpu_has lacks"
+                );
+            }
+        }
+    }
 
     /// Packed forward (with a folded input affine and a cut output) against
     /// Mlp::forward on the standardised input.
