@@ -43,6 +43,36 @@ impl Default for AdamConfig {
     }
 }
 
+/// Bits of a counter per f32 in [`counter_to_f32s`].
+const LIMB_BITS: u32 = 16;
+/// f32 values a u64 counter takes.
+const LIMBS: usize = 4;
+
+/// A counter (a step count) as f32 values for a checkpoint's f32 tensors:
+/// 16-bit limbs, least significant first. Each limb is an integer below
+/// 2^16, which an f32 holds exactly; `n as f32` rounds past 2^24.
+pub fn counter_to_f32s(n: u64) -> Vec<f32> {
+    (0..LIMBS)
+        .map(|i| ((n >> (LIMB_BITS * i as u32)) & 0xFFFF) as f32)
+        .collect()
+}
+
+/// The counter [`counter_to_f32s`] wrote; None unless `v` is 1 to 4 limbs,
+/// each an integer in [0, 2^16).
+pub fn counter_from_f32s(v: &[f32]) -> Option<u64> {
+    if v.is_empty() || v.len() > LIMBS {
+        return None;
+    }
+    let mut n = 0u64;
+    for (i, &limb) in v.iter().enumerate() {
+        if !(0.0..65536.0).contains(&limb) || limb.fract() != 0.0 {
+            return None;
+        }
+        n |= (limb as u64) << (LIMB_BITS * i as u32);
+    }
+    Some(n)
+}
+
 #[derive(Clone, Debug)]
 pub struct Adam {
     pub config: AdamConfig,
@@ -145,6 +175,26 @@ impl Adam {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Counters past f32's 2^24 integers come back exactly; non-limbs are refused.
+    #[test]
+    fn counters_round_trip_through_f32_exactly() {
+        for n in [0, 1, 65_535, 65_536, (1 << 24) + 1, (1 << 40) + 3, u64::MAX] {
+            let limbs = counter_to_f32s(n);
+            assert_eq!(counter_from_f32s(&limbs), Some(n), "{n}: {limbs:?}");
+        }
+        assert_eq!(counter_from_f32s(&[7.0]), Some(7));
+        for bad in [
+            &[][..],
+            &[0.5],
+            &[-1.0],
+            &[65_536.0],
+            &[f32::NAN],
+            &[0.0; 5],
+        ] {
+            assert_eq!(counter_from_f32s(bad), None, "{bad:?}");
+        }
+    }
 
     /// f(x) = sum_i a_i (x_i - c_i)^2 has its minimum at c.
     #[test]

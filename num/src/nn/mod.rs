@@ -8,6 +8,6 @@ mod float;
 mod mlp;
 pub mod packed;
 
-pub use adam::{Adam, AdamConfig};
+pub use adam::{counter_from_f32s, counter_to_f32s, Adam, AdamConfig};
 pub use float::{gemm, Float, Strided};
 pub use mlp::{polyak, reshape, Activation, Mlp, MlpSpec, Tape};
