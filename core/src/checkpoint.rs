@@ -6,6 +6,8 @@
 //! Tensor names are `<net>.<layer>.weight` (`[out, in]`) and
 //! `<net>.<layer>.bias` (`[out]`); extra state (optimiser moments, the SAC
 //! temperature) is stored as `<name>` 1-D tensors so a run can be resumed.
+//! Counters in it (Adam's `*.adam.t`, TD3's `updates`) are `[4]` tensors of
+//! 16-bit limbs (`nn::counter_to_f32s`), exact where one f32 would round.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};

@@ -188,7 +188,10 @@ impl TwinCritic {
             let (t, m, s) = self.adam[k].state();
             v.push((format!("{prefix}q{}.adam.m", k + 1), m.to_vec()));
             v.push((format!("{prefix}q{}.adam.v", k + 1), s.to_vec()));
-            v.push((format!("{prefix}q{}.adam.t", k + 1), vec![t as f32]));
+            v.push((
+                format!("{prefix}q{}.adam.t", k + 1),
+                saferl_core::nn::counter_to_f32s(t),
+            ));
         }
         v
     }
@@ -255,5 +258,19 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Both critics' Adam step counts past 2^24 come back exactly.
+    #[test]
+    fn optimiser_state_keeps_step_counts_past_2_pow_24_exact() {
+        let mut c = TwinCritic::new(2, 1, &[4], Activation::Relu, 1e-3, &mut Rng::new(2));
+        let count = (1u64 << 40) + 3;
+        let zeros = vec![0.0; c.q[0].num_params()];
+        c.adam[0].restore(count, &zeros, &zeros);
+        c.adam[1].restore(count + 1, &zeros, &zeros);
+        let state: std::collections::BTreeMap<_, _> = c.optimiser_state("x.").into_iter().collect();
+        let steps = |name: &str| saferl_core::nn::counter_from_f32s(&state[name]);
+        assert_eq!(steps("x.q1.adam.t"), Some(count));
+        assert_eq!(steps("x.q2.adam.t"), Some(count + 1));
     }
 }

@@ -376,7 +376,7 @@ impl Agent for Sac {
         let (t, m, s) = self.actor_adam.state();
         v.push(("actor.adam.m".into(), m.to_vec()));
         v.push(("actor.adam.v".into(), s.to_vec()));
-        v.push(("actor.adam.t".into(), vec![t as f32]));
+        v.push(("actor.adam.t".into(), saferl_core::nn::counter_to_f32s(t)));
         v.extend(self.critic.optimiser_state(""));
         v
     }
@@ -455,5 +455,18 @@ mod tests {
         let gauss = (-0.5 * eps[0] * eps[0]).exp() / (std * (2.0 * std::f64::consts::PI).sqrt());
         let jac = 1.0 - u.tanh().powi(2);
         assert!((logp - (gauss / jac).ln()).abs() < 1e-5);
+    }
+
+    /// The actor's Adam step count past 2^24 comes back exactly.
+    #[test]
+    fn extra_state_keeps_the_step_count_past_2_pow_24_exact() {
+        let agent: AgentConfig = toml::from_str("algo = \"sac\"\nhidden = [4]").unwrap();
+        let mut sac = Sac::new(2, 1, &agent, &SacConfig::default(), &mut Rng::new(1));
+        let count = (1u64 << 40) + 3;
+        let zeros = vec![0.0; sac.actor.num_params()];
+        sac.actor_adam.restore(count, &zeros, &zeros);
+        let extra: std::collections::BTreeMap<_, _> = sac.extra_state().into_iter().collect();
+        let steps = saferl_core::nn::counter_from_f32s(&extra["actor.adam.t"]);
+        assert_eq!(steps, Some(count));
     }
 }

@@ -237,8 +237,14 @@ impl Agent for Td3 {
         let mut v = vec![
             ("actor.adam.m".to_string(), m.to_vec()),
             ("actor.adam.v".to_string(), s.to_vec()),
-            ("actor.adam.t".to_string(), vec![t as f32]),
-            ("updates".to_string(), vec![self.updates as f32]),
+            (
+                "actor.adam.t".to_string(),
+                saferl_core::nn::counter_to_f32s(t),
+            ),
+            (
+                "updates".to_string(),
+                saferl_core::nn::counter_to_f32s(self.updates),
+            ),
         ];
         v.extend(self.critic.optimiser_state(""));
         v
@@ -252,5 +258,27 @@ impl Agent for Td3 {
         // Every `policy_delay` updates: actor forward + backward, Q1 forward + input gradient.
         let actor = (3.0 * fa + 2.0 * fq) / self.cfg.policy_delay as f64;
         (critic + actor) * batch as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use saferl_core::nn::counter_from_f32s;
+
+    /// Step and update counts past 2^24 (where f32 stops holding every
+    /// integer) come back exactly from the checkpoint's extra state.
+    #[test]
+    fn extra_state_keeps_counters_past_2_pow_24_exact() {
+        let agent: AgentConfig = toml::from_str("algo = \"td3\"\nhidden = [4]").unwrap();
+        let mut td3 = Td3::new(2, 1, &agent, &Td3Config::default(), &mut Rng::new(1));
+        let count = (1u64 << 40) + 3;
+        let zeros = vec![0.0; td3.actor.num_params()];
+        td3.actor_adam.restore(count, &zeros, &zeros);
+        td3.updates = count + 2;
+        let extra: std::collections::BTreeMap<_, _> = td3.extra_state().into_iter().collect();
+        let counter = |name: &str| counter_from_f32s(&extra[name]);
+        assert_eq!(counter("actor.adam.t"), Some(count));
+        assert_eq!(counter("updates"), Some(count + 2));
     }
 }
