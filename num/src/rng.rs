@@ -127,6 +127,83 @@ impl Rng {
 mod tests {
     use super::*;
 
+    /// xoshiro256++ from the state [1, 2, 3, 4]: the values rand_xoshiro's
+    /// test `reference` (rust-random/rngs, rand_xoshiro/src/xoshiro256plusplus.rs)
+    /// took from Vigna's reference xoshiro256plusplus.c.
+    #[test]
+    fn xoshiro256plusplus_matches_the_reference() {
+        let mut r = Rng::from_state([1, 2, 3, 4]);
+        let expected: [u64; 10] = [
+            41943041,
+            58720359,
+            3588806011781223,
+            3591011842654386,
+            9228616714210784205,
+            9973669472204895162,
+            14011001112246962877,
+            12406186145184390807,
+            15849039046786891736,
+            10450023813501588000,
+        ];
+        for e in expected {
+            assert_eq!(r.next_u64(), e);
+        }
+    }
+
+    /// splitmix64 from 1477776061723855037: the first values of rand_xoshiro's
+    /// test `reference` (rand_xoshiro/src/splitmix64.rs), from Vigna's splitmix64.c.
+    #[test]
+    fn splitmix64_matches_the_reference() {
+        let mut state = 1477776061723855037u64;
+        let expected: [u64; 10] = [
+            1985237415132408290,
+            2979275885539914483,
+            13511426838097143398,
+            8488337342461049707,
+            15141737807933549159,
+            17093170987380407015,
+            16389528042912955399,
+            13177319091862933652,
+            10841969400225389492,
+            17094824097954834098,
+        ];
+        for e in expected {
+            assert_eq!(splitmix64(&mut state), e);
+        }
+    }
+
+    /// Our seeding (the state is four splitmix64 outputs of the seed; derive
+    /// mixes in the stream label) pinned, so that a change to it is a
+    /// deliberate one: a seed must keep meaning the same run.
+    #[test]
+    fn seeding_is_pinned() {
+        assert_eq!(
+            Rng::new(0).state(),
+            [
+                0xe220_a839_7b1d_cdaf,
+                0x6e78_9e6a_a1b9_65f4,
+                0x06c4_5d18_8009_454f,
+                0xf88b_b8a8_724c_81ec
+            ]
+        );
+        let mut r = Rng::new(0);
+        for e in [
+            0x5317_5d61_490b_23df,
+            0x61da_6f3d_c380_d507,
+            0x5c0f_df91_ec9a_7bfc,
+        ] {
+            assert_eq!(r.next_u64(), e);
+        }
+        let mut d = Rng::derive(7, 3);
+        for e in [
+            0xf8b5_50f8_2f71_773c,
+            0x5e18_ec2d_e50d_63a2,
+            0x4e45_7dab_80ed_a0c4,
+        ] {
+            assert_eq!(d.next_u64(), e);
+        }
+    }
+
     #[test]
     fn same_seed_same_stream() {
         let mut a = Rng::new(7);
