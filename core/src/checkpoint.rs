@@ -5,7 +5,8 @@
 //! A checkpoint is a folder: `model.safetensors` and `checkpoint.json`.
 //! Tensor names are `<net>.<layer>.weight` (`[out, in]`) and
 //! `<net>.<layer>.bias` (`[out]`); extra state (optimiser moments, the SAC
-//! temperature) is stored as `<name>` 1-D tensors so a run can be resumed.
+//! temperature) is stored as `<name>` 1-D tensors, saved so that a later
+//! resume can restore it; resuming a run is not built yet.
 //! Counters in it (Adam's `*.adam.t`, TD3's `updates`) are `[4]` tensors of
 //! 16-bit limbs (`nn::counter_to_f32s`), exact where one f32 would round.
 

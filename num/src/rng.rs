@@ -110,11 +110,15 @@ impl Rng {
         }
     }
 
-    /// The generator state, for checkpoints and bit-exact resumption.
+    /// The xoshiro256++ state. Checkpoints do not save it yet (resuming a
+    /// run is not built); it leaves out the cached second normal of a pair.
     pub fn state(&self) -> [u64; 4] {
         self.s
     }
 
+    /// A generator at state `s`: the same `next_u64` stream as the one whose
+    /// [`Self::state`] gave `s`, but `normal` starts a fresh pair (the cached
+    /// spare is not part of the state). Used by the known-answer tests.
     pub fn from_state(s: [u64; 4]) -> Self {
         Rng {
             s,
@@ -202,6 +206,19 @@ mod tests {
         ] {
             assert_eq!(d.next_u64(), e);
         }
+    }
+
+    /// from_state continues the u64 stream exactly but not a half-used
+    /// normal pair (what its docs say; no resume relies on more).
+    #[test]
+    fn from_state_continues_the_u64_stream_but_not_a_normal_pair() {
+        let mut a = Rng::new(5);
+        a.normal();
+        let mut b = Rng::from_state(a.state());
+        let spare = a.normal();
+        assert_ne!(b.normal(), spare);
+        let mut c = Rng::from_state(a.state());
+        assert_eq!(c.next_u64(), a.next_u64());
     }
 
     #[test]

@@ -163,6 +163,8 @@ impl Adam {
         (self.t, &self.m, &self.v)
     }
 
+    /// Set the state [`Self::state`] returned (no run restores a
+    /// checkpoint yet: resuming is not built).
     pub fn restore(&mut self, t: u64, m: &[f32], v: &[f32]) {
         assert_eq!(m.len(), self.m.len());
         assert_eq!(v.len(), self.v.len());
