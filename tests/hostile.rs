@@ -18,6 +18,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     // Long enough (several seconds) for the hostile peer to connect and send.
     let cfg = small_config(&dir, "hostile", "sac", 30_000);
     let summary = dir.join("summary.json");
+    let endpoint = free_endpoint();
     let mut run = Proc::spawn(
         "run",
         saferl().args([
@@ -26,7 +27,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
             "--lockstep",
             "--quiet",
             "--listen",
-            "tcp/127.0.0.1:27421",
+            &endpoint,
             "--out",
             dir.join("run").to_str().unwrap(),
             "--summary",
@@ -34,7 +35,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         ]),
     );
     let session = NetOptions {
-        connect: vec!["tcp/127.0.0.1:27421".into()],
+        connect: vec![endpoint.clone()],
         ..Default::default()
     }
     .open()

@@ -97,7 +97,7 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
     let name = "loop-procs";
     // Far more steps than the test needs: it ends the run with Ctrl-C.
     let cfg = loop_config(&dir, name, 1_000_000);
-    let rendezvous = "tcp/127.0.0.1:27431";
+    let rendezvous = &free_endpoint();
     let summary = dir.join("learner.json");
     let mut learner = role(
         "learner",

@@ -1,5 +1,5 @@
 //! Actor, learner and recorder as three OS processes over zenoh on loopback
-//! (fixed ports, multicast off), and `saferl launch` stopping on Ctrl-C.
+//! (ports the OS picks, multicast off), and `saferl launch` stopping on Ctrl-C.
 
 mod common;
 
@@ -13,7 +13,7 @@ use saferl_core::wire::AnyMessage;
 fn actor_learner_and_recorder_as_separate_processes() {
     let dir = scratch("three-processes");
     let cfg = small_config(&dir, "three-procs", "sac", 1500);
-    let rendezvous = "tcp/127.0.0.1:27411";
+    let rendezvous = &free_endpoint();
     let summary = dir.join("learner.json");
     let mut learner = role(
         "learner",
@@ -71,7 +71,7 @@ fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
             "--out",
             dir.to_str().unwrap(),
             "--port",
-            "27412",
+            &free_port().to_string(),
         ]),
     );
     // Wait until training is visibly under way: the recorder has written chunks.
@@ -112,7 +112,7 @@ fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
 fn roles_meet_through_a_router_as_clients() {
     let dir = scratch("router-clients");
     let cfg = small_config(&dir, "router-clients", "td3", 600);
-    let router = "tcp/127.0.0.1:27413";
+    let router = &free_endpoint();
     let client_cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/broker-config/client.json5");
     let out = dir.to_str().unwrap();
     let mut learner = Proc::spawn(
@@ -168,4 +168,61 @@ fn every_broker_config_parses() {
         }
     }
     assert!(n >= 3);
+}
+
+/// No end-to-end test names a fixed TCP port: two test runs on one host (or
+/// tests of one run in parallel) would collide on it. Ports come from
+/// `common::free_port`. Flags a 4- or 5-digit number of at least 1024 within
+/// 40 characters after the word `port` or after `127.0.0.1:`.
+#[test]
+fn no_test_names_a_fixed_port() {
+    let sources = [
+        ("common/mod.rs", include_str!("common/mod.rs")),
+        ("cli.rs", include_str!("cli.rs")),
+        ("hostile.rs", include_str!("hostile.rs")),
+        ("learning.rs", include_str!("learning.rs")),
+        ("lockstep.rs", include_str!("lockstep.rs")),
+        ("planning.rs", include_str!("planning.rs")),
+        ("processes.rs", include_str!("processes.rs")),
+        ("recording.rs", include_str!("recording.rs")),
+        (
+            "planner/tests/service.rs",
+            include_str!("../planner/tests/service.rs"),
+        ),
+        (
+            "planner/tests/alloc.rs",
+            include_str!("../planner/tests/alloc.rs"),
+        ),
+    ];
+    let mut fixed = Vec::new();
+    for (file, src) in sources {
+        let b = src.as_bytes();
+        let is_word = |c: u8| c.is_ascii_alphanumeric() || c == b'_';
+        // Where a port may follow: after `127.0.0.1:`, or after `port(s)` as a word.
+        let mut cues = Vec::new();
+        for (i, _) in src.match_indices("127.0.0.1:") {
+            cues.push(i + "127.0.0.1:".len());
+        }
+        for (i, _) in src.match_indices("port") {
+            let end = i + 4 + usize::from(b.get(i + 4) == Some(&b's'));
+            let before = i > 0 && is_word(b[i - 1]);
+            if !before && !b.get(end).is_some_and(|&c| is_word(c)) {
+                cues.push(end);
+            }
+        }
+        for cue in cues {
+            let window = &src[cue..(cue + 40).min(src.len())];
+            let numbers = window
+                .split(|c: char| !c.is_ascii_digit())
+                .filter(|d| (4..=5).contains(&d.len()));
+            for n in numbers {
+                let n: u32 = n.parse().unwrap();
+                if n >= 1024 {
+                    let line = src[..cue].lines().count();
+                    fixed.push(format!("{file}:{line}: {n}"));
+                }
+            }
+        }
+    }
+    assert!(fixed.is_empty(), "fixed ports: {fixed:#?}");
 }

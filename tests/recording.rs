@@ -30,9 +30,9 @@ fn episode(i: u64) -> Vec<u8> {
 fn a_killed_recorder_leaves_a_readable_recording() {
     let dir = scratch("recorder-crash");
     let cfg = small_config(&dir, "crash", "sac", 100);
-    for (sig, port) in [(libc::SIGKILL, 27431), (libc::SIGINT, 27432)] {
+    for sig in [libc::SIGKILL, libc::SIGINT] {
         let path = dir.join(format!("rec-{sig}.mcap"));
-        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let endpoint = free_endpoint();
         let mut rec = Proc::spawn(
             "recorder",
             saferl().args([
@@ -110,7 +110,7 @@ fn replay_republishes_a_recording_under_a_new_run_name() {
     ]));
     let original = dir.join("orig/recording.mcap");
     let copy = dir.join("copy.mcap");
-    let endpoint = "tcp/127.0.0.1:27441";
+    let endpoint = &free_endpoint();
     // The recorder of the new run stops by itself on the replayed control/stop.
     let mut rec = Proc::spawn(
         "recorder",

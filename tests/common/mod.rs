@@ -7,6 +7,32 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+/// A loopback TCP port the OS reports free, so that tests (and two test runs
+/// on one host) do not collide on fixed ports. The listener is dropped
+/// before the caller's process binds the port, so another program could
+/// take it in between; the OS hands out ephemeral ports in rotation, which
+/// makes that unlikely, and within one test binary no port is given twice.
+pub fn free_port() -> u16 {
+    static GIVEN: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap();
+    loop {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free loopback port")
+            .port();
+        if !given.contains(&port) {
+            given.push(port);
+            return port;
+        }
+    }
+}
+
+/// `tcp/127.0.0.1:<a free port>`: an endpoint for a process to listen on
+/// and others to connect to.
+pub fn free_endpoint() -> String {
+    format!("tcp/127.0.0.1:{}", free_port())
+}
+
 pub fn saferl() -> Command {
     Command::new(env!("CARGO_BIN_EXE_saferl"))
 }
