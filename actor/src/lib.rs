@@ -77,15 +77,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         session,
         keys.weights("actor"),
         rejects.clone(),
-        move |_, w: &Weights| {
-            if w.spec.input() != od {
-                return Err(saferl_core::wire::WireError::Dimensions(format!(
-                    "policy takes {} inputs, environment gives {od}",
-                    w.spec.input()
-                )));
-            }
-            Ok(())
-        },
+        move |_, w: &Weights| w.check_policy(od, ad),
         |old, new| new.version > old.version,
     )?;
     let ack: Latest<Control> = Latest::new(

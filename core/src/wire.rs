@@ -17,6 +17,8 @@ pub const SCHEMA_VERSION: u16 = 1;
 
 /// Largest dimension or count any message may declare (hostile-size guard).
 pub use crate::spec::{EnvSpec, SpecError, MAX_DIM};
+// The dimension checks every message shares (their errors convert to WireError).
+use crate::spec::{dim, finite, len};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[repr(u8)]
@@ -190,34 +192,6 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
     })
 }
 
-fn finite(name: &'static str, xs: &[f32]) -> Result<(), WireError> {
-    if xs.iter().all(|x| x.is_finite()) {
-        Ok(())
-    } else {
-        Err(WireError::NonFinite(name))
-    }
-}
-
-fn dim(name: &str, value: usize) -> Result<usize, WireError> {
-    if value == 0 || value > MAX_DIM {
-        Err(WireError::Dimensions(format!(
-            "{name} = {value}, must be in 1..={MAX_DIM}"
-        )))
-    } else {
-        Ok(value)
-    }
-}
-
-fn len(name: &str, got: usize, want: usize) -> Result<(), WireError> {
-    if got == want {
-        Ok(())
-    } else {
-        Err(WireError::Dimensions(format!(
-            "{name} has {got} values, expected {want}"
-        )))
-    }
-}
-
 /// Published by an actor when it starts (and on request): who it is and what it steps.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ActorSpec {
@@ -342,7 +316,7 @@ impl Message for TransitionBatch {
         finite("next_obs", &self.next_obs)?;
         finite("action", &self.action)?;
         finite("reward", &self.reward)?;
-        finite("cost", &self.cost)
+        Ok(finite("cost", &self.cost)?)
     }
 }
 
@@ -404,6 +378,30 @@ pub struct Weights {
     /// Env steps the learner had consumed when it produced these weights.
     pub trained_steps: u64,
     pub updates: u64,
+}
+
+impl Weights {
+    /// Whether these are a policy for an environment of `obs_dim`
+    /// observations and `act_dim` actions (its head decides the output width).
+    pub fn check_policy(&self, obs_dim: usize, act_dim: usize) -> Result<(), WireError> {
+        let (input, output) = (self.spec.input(), self.spec.output_dim());
+        let want = match self.head {
+            None => {
+                return Err(WireError::Dimensions(format!(
+                    "{:?} is no policy: no head",
+                    self.net
+                )))
+            }
+            Some(PolicyHead::Deterministic { .. }) => act_dim,
+            Some(PolicyHead::SquashedGaussian { .. }) => 2 * act_dim,
+        };
+        if input != obs_dim || output != want {
+            return Err(WireError::Dimensions(format!(
+                "policy maps {input} inputs to {output} outputs; the environment needs {obs_dim} to {want}"
+            )));
+        }
+        Ok(())
+    }
 }
 
 impl Message for Weights {
@@ -671,7 +669,7 @@ impl Message for PlanRequest {
     const KIND: Kind = Kind::PlanRequest;
     fn validate(&self) -> Result<(), WireError> {
         dim("obs", self.obs.len())?;
-        finite("obs", &self.obs)
+        Ok(finite("obs", &self.obs)?)
     }
 }
 
@@ -700,7 +698,8 @@ impl Message for PlanReply {
                 self.actor_elite_fraction,
                 self.actor_distance,
             ],
-        )
+        )?;
+        Ok(())
     }
 }
 

@@ -46,8 +46,7 @@ pub trait Agent: Send {
 }
 
 /// How an algorithm consumes data: the learner's schedule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Schedule {
     /// A replay buffer and an updates-to-data ratio (TD3, SAC, LOOP's agents).
     OffPolicy,

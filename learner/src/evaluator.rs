@@ -153,15 +153,7 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
         keys.eval_requests(),
         1024,
         rejects.clone(),
-        move |_, r: &EvalRequest| {
-            let sizes = &r.weights.spec.sizes;
-            if sizes.first() != Some(&od) || sizes.last().is_none_or(|&o| o != ad && o != 2 * ad) {
-                return Err(saferl_core::wire::WireError::Dimensions(format!(
-                    "policy of sizes {sizes:?} for an environment of {od} observations, {ad} actions"
-                )));
-            }
-            Ok(())
-        },
+        move |_, r: &EvalRequest| r.weights.check_policy(od, ad),
     )?;
     let stop_msg: Latest<Control> =
         Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;

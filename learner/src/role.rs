@@ -166,8 +166,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         }
         Ok(actor)
     };
+    // The last published actor weights: their version is the one acks name.
     let mut published = publish(agent.as_ref(), 0, 0)?;
-    let mut version = published.version;
     let evaluations = Evaluations {
         session,
         opts: &opts,
@@ -259,7 +259,6 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             updates += 1;
             if updates.is_multiple_of(cfg.agent.publish_every) {
                 published = publish(agent.as_ref(), now_consumed, updates)?;
-                version = published.version;
             }
             if cfg.checkpoint.every_updates > 0
                 && updates.is_multiple_of(cfg.checkpoint.every_updates)
@@ -275,7 +274,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
                     &dir,
                     now_consumed,
                     updates,
-                    version,
+                    published.version,
                 )?;
             }
             if opts.stop.load(Ordering::Relaxed) {
@@ -289,14 +288,13 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         ack.send(&Control::Ack {
             actor: b.actor,
             consumed_steps: b.env_steps,
-            weights_version: version,
+            weights_version: published.version,
         })?;
         if now_consumed >= next_eval && now_consumed < budget {
             next_eval += cfg.eval.every_steps;
             // Evaluate what the agent is now: publish it first if it moved on.
             if published.updates != updates {
                 published = publish(agent.as_ref(), now_consumed, updates)?;
-                version = published.version;
             }
             let r = evaluations.evaluate(
                 &published,
@@ -326,7 +324,6 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let consumed_total = total(&consumed);
     if published.updates != updates {
         published = publish(agent.as_ref(), consumed_total, updates)?;
-        version = published.version;
     }
     let ck_dir = opts.run_dir.join("checkpoints").join("final");
     save_checkpoint(
@@ -336,7 +333,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         &ck_dir,
         consumed_total,
         updates,
-        version,
+        published.version,
     )?;
     let evals = evaluations
         .evaluate(&published, consumed_total, updates, true, eval_env.as_mut())?
@@ -356,7 +353,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         env_steps: consumed_total,
         updates,
         wall_s,
-        weights_version: version,
+        weights_version: published.version,
         eval,
         checkpoint: ck_dir,
         rejected: stats.rejects.total(),

@@ -129,49 +129,6 @@ impl Algorithm for Sac {
         obs_dim: usize,
         act_dim: usize,
         agent: &AgentConfig,
-        p: &SacConfig,
-        rng: &mut Rng,
-    ) -> Self {
-        Sac::new(obs_dim, act_dim, agent, p, rng)
-    }
-}
-
-pub struct Sac {
-    actor: Mlp,
-    critic: TwinCritic,
-    actor_adam: Adam,
-    actor_grad: Vec<f32>,
-    actor_tape: Tape,
-    next_tape: Tape,
-    log_alpha: f32,
-    alpha_adam: Option<Adam>,
-    target_entropy: f32,
-    gamma: f32,
-    /// False keeps the initial (random) actor: the critics then learn its Q
-    /// (LOOP's "Q of a random policy" ablation, `agent.train_actor`).
-    train_actor: bool,
-    tau: f32,
-    ls_min: f32,
-    ls_max: f32,
-    act_dim: usize,
-    // Scratch, reused every update.
-    eps: Vec<f32>,
-    next_eps: Vec<f32>,
-    a_pi: DMatrix<f32>,
-    logp_pi: Vec<f32>,
-    next_a: DMatrix<f32>,
-    next_logp: Vec<f32>,
-    q_next: Vec<f32>,
-    y: Vec<f32>,
-    dq_da: DMatrix<f32>,
-    d_out: DMatrix<f32>,
-}
-
-impl Sac {
-    pub fn new(
-        obs_dim: usize,
-        act_dim: usize,
-        agent: &AgentConfig,
         sac: &SacConfig,
         rng: &mut Rng,
     ) -> Self {
@@ -221,7 +178,40 @@ impl Sac {
             d_out: DMatrix::zeros(0, 0),
         }
     }
+}
 
+pub struct Sac {
+    actor: Mlp,
+    critic: TwinCritic,
+    actor_adam: Adam,
+    actor_grad: Vec<f32>,
+    actor_tape: Tape,
+    next_tape: Tape,
+    log_alpha: f32,
+    alpha_adam: Option<Adam>,
+    target_entropy: f32,
+    gamma: f32,
+    /// False keeps the initial (random) actor: the critics then learn its Q
+    /// (LOOP's "Q of a random policy" ablation, `agent.train_actor`).
+    train_actor: bool,
+    tau: f32,
+    ls_min: f32,
+    ls_max: f32,
+    act_dim: usize,
+    // Scratch, reused every update.
+    eps: Vec<f32>,
+    next_eps: Vec<f32>,
+    a_pi: DMatrix<f32>,
+    logp_pi: Vec<f32>,
+    next_a: DMatrix<f32>,
+    next_logp: Vec<f32>,
+    q_next: Vec<f32>,
+    y: Vec<f32>,
+    dq_da: DMatrix<f32>,
+    d_out: DMatrix<f32>,
+}
+
+impl Sac {
     pub fn alpha(&self) -> f32 {
         self.log_alpha.exp()
     }

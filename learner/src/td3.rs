@@ -63,40 +63,6 @@ impl Algorithm for Td3 {
         obs_dim: usize,
         act_dim: usize,
         agent: &AgentConfig,
-        p: &Td3Config,
-        rng: &mut Rng,
-    ) -> Self {
-        Td3::new(obs_dim, act_dim, agent, p, rng)
-    }
-}
-
-pub struct Td3 {
-    actor: Mlp,
-    actor_target: Mlp,
-    critic: TwinCritic,
-    actor_adam: Adam,
-    actor_grad: Vec<f32>,
-    actor_tape: Tape,
-    target_tape: Tape,
-    cfg: Td3Config,
-    gamma: f32,
-    /// False keeps the initial (random) actor: the critics then learn its Q
-    /// (LOOP's "Q of a random policy" ablation, `agent.train_actor`).
-    train_actor: bool,
-    tau: f32,
-    updates: u64,
-    next_a: DMatrix<f32>,
-    q_next: Vec<f32>,
-    y: Vec<f32>,
-    a_pi: DMatrix<f32>,
-    dq_da: DMatrix<f32>,
-}
-
-impl Td3 {
-    pub fn new(
-        obs_dim: usize,
-        act_dim: usize,
-        agent: &AgentConfig,
         cfg: &Td3Config,
         rng: &mut Rng,
     ) -> Self {
@@ -133,6 +99,28 @@ impl Td3 {
             dq_da: DMatrix::zeros(0, 0),
         }
     }
+}
+
+pub struct Td3 {
+    actor: Mlp,
+    actor_target: Mlp,
+    critic: TwinCritic,
+    actor_adam: Adam,
+    actor_grad: Vec<f32>,
+    actor_tape: Tape,
+    target_tape: Tape,
+    cfg: Td3Config,
+    gamma: f32,
+    /// False keeps the initial (random) actor: the critics then learn its Q
+    /// (LOOP's "Q of a random policy" ablation, `agent.train_actor`).
+    train_actor: bool,
+    tau: f32,
+    updates: u64,
+    next_a: DMatrix<f32>,
+    q_next: Vec<f32>,
+    y: Vec<f32>,
+    a_pi: DMatrix<f32>,
+    dq_da: DMatrix<f32>,
 }
 
 impl Agent for Td3 {

@@ -107,7 +107,8 @@ impl EnvSpec {
     }
 }
 
-fn finite(name: &'static str, xs: &[f32]) -> Result<(), SpecError> {
+/// Every value finite.
+pub fn finite(name: &'static str, xs: &[f32]) -> Result<(), SpecError> {
     if xs.iter().all(|x| x.is_finite()) {
         Ok(())
     } else {
@@ -115,7 +116,8 @@ fn finite(name: &'static str, xs: &[f32]) -> Result<(), SpecError> {
     }
 }
 
-fn dim(name: &str, value: usize) -> Result<usize, SpecError> {
+/// A dimension in 1..=MAX_DIM.
+pub fn dim(name: &str, value: usize) -> Result<usize, SpecError> {
     if value == 0 || value > MAX_DIM {
         Err(SpecError::Dimensions(format!(
             "{name} = {value}, must be in 1..={MAX_DIM}"
@@ -125,7 +127,8 @@ fn dim(name: &str, value: usize) -> Result<usize, SpecError> {
     }
 }
 
-fn len(name: &str, got: usize, want: usize) -> Result<(), SpecError> {
+/// A length that must equal another.
+pub fn len(name: &str, got: usize, want: usize) -> Result<(), SpecError> {
     if got == want {
         Ok(())
     } else {
