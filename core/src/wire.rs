@@ -677,7 +677,8 @@ impl Message for PlanRequest {
 pub struct PlanReply {
     pub action: Vec<f32>,
     pub predicted_return: f32,
-    /// Fraction of the final elites that came from the actor's own trajectories.
+    /// Thesis figure 2.7: the fraction of the actor's own sequences that made
+    /// the elites, averaged over the iterations.
     pub actor_elite_fraction: f32,
     /// L2 distance between the planned action and the actor policy's action.
     pub actor_distance: f32,

@@ -67,7 +67,8 @@ pub struct LearnerReport {
 pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
     let cfg = &opts.config;
     let keys = &opts.keys;
-    let mut eval_env = saferl_envs::make(&cfg.env.name).map_err(|e| anyhow!(e))?;
+    let mut eval_env =
+        saferl_envs::make_repeated(&cfg.env.name, cfg.env.action_repeat).map_err(|e| anyhow!(e))?;
     let spec: EnvSpec = eval_env.spec().clone();
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
@@ -282,6 +283,11 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             }
         }
         stats.update_time += t0.elapsed();
+        // LOOP: the planner's actor and critics lag the learner by one batch
+        // of updates at most, whatever `publish_every` says.
+        if cfg.plans() && published.updates != updates {
+            published = publish(agent.as_ref(), now_consumed, updates)?;
+        }
         let ack = acks.entry(b.actor).or_insert_with(|| {
             Outbox::new(session, keys.ack(b.actor)).expect("declare ack publisher")
         });

@@ -58,11 +58,8 @@ fn main() {
         ..Default::default()
     };
     let name = env_name.clone();
-    let terminal = move || -> Option<saferl_planner::TerminalFn> {
-        let e = saferl_envs::make(&name).ok()?;
-        Some(Box::new(move |o: &[f32]| e.is_terminal(o)))
-    };
-    let mut planner = Planner::new(cfg, od, ad, &terminal).unwrap();
+    let known = move || saferl_planner::Known::of_env(&name);
+    let mut planner = Planner::new(cfg, od, ad, &known).unwrap();
     let mut obs = vec![0.0f32; od];
     let mut next = vec![0.0f32; od];
     let mut scaled = vec![0.0f32; ad];

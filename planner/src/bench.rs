@@ -20,7 +20,7 @@ use std::sync::Arc;
 
 use crate::config::{PlannerConfig, Propagation, TerminalValue};
 use crate::nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, ValueNet};
-use crate::plan::{Nets, Plan, Planner, Query};
+use crate::plan::{Known, Nets, Plan, Planner, Query};
 
 pub use crate::plan::thread_cpu_s;
 
@@ -158,7 +158,8 @@ pub struct PlannerTiming {
 pub fn time_planner(threads: usize, seconds: f64) -> PlannerTiming {
     let (od, ad) = (17, 6);
     let nets = thesis_nets(od, ad, 1);
-    let mut planner = Planner::new(thesis_config(threads), od, ad, &|| None).expect("valid config");
+    let mut planner =
+        Planner::new(thesis_config(threads), od, ad, &Known::default).expect("valid config");
     let mut rng = Rng::new(5);
     let mut obs = vec![0.0f32; od];
     rng.fill_normal(&mut obs, 1.0);

@@ -28,7 +28,7 @@ pub mod noise;
 pub mod plan;
 pub mod service;
 
-pub use config::{Optimizer, PlannerConfig, Propagation, TerminalValue};
+pub use config::{CostSource, Optimizer, PlannerConfig, Propagation, TerminalValue};
 pub use nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, Scratch, ValueNet};
-pub use plan::{imagined_row, Nets, Plan, Planner, PlannerStats, Query, TerminalFn};
+pub use plan::{imagined_row, CostFn, Known, Nets, Plan, Planner, PlannerStats, Query, TerminalFn};
 pub use service::{run_planner, PlannerOptions, PlannerReport};

@@ -9,7 +9,7 @@
 //!    by the steps since (warm start) or zero; the variance is reset to
 //!    ((high - low)^2) / 16 = 0.25 in the unit action box, as the authors do.
 //! 2. CEM-AG: roll the actor's own trajectories through the model once
-//!    (pi_phi in the loop, each step on a random elite member); their action
+//!    (pi_phi in the loop, each trajectory on one elite member); their action
 //!    sequences join every iteration's population.
 //! 3. Each iteration samples `population` sequences (truncated normal within
 //!    2 sigma, variance capped by the distance to the bounds, clipped),
@@ -38,7 +38,7 @@ use std::thread::JoinHandle;
 use saferl_core::nn::packed::{computed_cols, padded_ld, LANES};
 use saferl_core::rng::Rng;
 
-use crate::config::{Optimizer, PlannerConfig, Propagation, TerminalValue};
+use crate::config::{CostSource, Optimizer, PlannerConfig, Propagation, TerminalValue};
 use crate::nets::{ActorNet, Dynamics, Scratch, ValueNet};
 use crate::noise::NormalStream;
 
@@ -50,6 +50,37 @@ const MAX_WARM: usize = 65_536;
 
 /// Termination as a function of a (predicted) observation.
 pub type TerminalFn = Box<dyn FnMut(&[f32]) -> bool + Send>;
+/// A constraint cost as a function of a (predicted) observation.
+pub type CostFn = Box<dyn FnMut(&[f32]) -> f32 + Send>;
+
+/// What the environment knows as functions of an observation alone; the
+/// planner calls them on predicted states, one set per thread.
+#[derive(Default)]
+pub struct Known {
+    /// Predicted termination: later rewards and the terminal value are zeroed.
+    pub terminal: Option<TerminalFn>,
+    /// The cost Safe LOOP constrains with `planner.cost = "observed"`.
+    pub cost: Option<CostFn>,
+}
+
+impl Known {
+    /// A registered environment's `is_terminal` and `observed_cost` (the
+    /// latter where the environment has one).
+    pub fn of_env(name: &str) -> Known {
+        let (Ok(for_terminal), Ok(for_cost)) = (saferl_envs::make(name), saferl_envs::make(name))
+        else {
+            return Known::default();
+        };
+        let probe = vec![0.0; for_cost.spec().obs_dim];
+        let cost = for_cost.observed_cost(&probe).is_some().then(|| {
+            Box::new(move |obs: &[f32]| for_cost.observed_cost(obs).unwrap_or(0.0)) as CostFn
+        });
+        Known {
+            terminal: Some(Box::new(move |obs: &[f32]| for_terminal.is_terminal(obs))),
+            cost,
+        }
+    }
+}
 
 /// What a batch is planned with. Cloning copies pointers only.
 #[derive(Clone)]
@@ -81,7 +112,9 @@ pub struct Plan {
     pub predicted_return: f32,
     /// The same for the predicted cost.
     pub predicted_cost: f32,
-    /// Fraction of the final elites that are actor-proposed sequences.
+    /// Thesis figure 2.7: the fraction of the actor-proposed sequences that
+    /// make the elites, averaged over the iterations (MPPI: the top
+    /// `elites` by return).
     pub actor_elite_fraction: f32,
     /// L2 distance between the planned action and pi_phi(s_0); 0 without an actor.
     pub actor_distance: f32,
@@ -118,15 +151,12 @@ struct Worker {
     handle: Option<JoinHandle<()>>,
 }
 
-/// A member's block of columns in a shard.
+/// A member's block of columns in a shard: `n` valid columns from `start`,
+/// padded to whole vectors.
 #[derive(Clone, Copy, Debug, Default)]
 struct Block {
     start: usize,
-    /// Valid columns: local sequences x slots on this member.
     n: usize,
-    /// Slots (trajectories per sequence) on this member; they are the next
-    /// `k` entries of `slots_by_member`.
-    k: usize,
 }
 
 /// One thread's share of the population: contiguous (query, sequence)
@@ -135,7 +165,7 @@ struct Shard {
     cfg: PlannerConfig,
     od: usize,
     ad: usize,
-    terminal: Option<TerminalFn>,
+    known: Known,
     nets: Option<Nets>,
     lo: usize,
     hi: usize,
@@ -143,9 +173,18 @@ struct Shard {
     /// Sampling mean and std per (query, t, a), written by the coordinator.
     mean: Vec<f32>,
     std: Vec<f32>,
-    /// Member of each trajectory slot this iteration, and the slots ordered by member.
+    /// Training queries of the batch (only their rollouts feed the augmentation).
+    explore: Vec<bool>,
+    /// Trajectories per sequence this batch.
+    slots: usize,
+    /// This iteration's member of each trajectory: slot j of local sequence
+    /// i is on `slot_member[i * slots + j]` for the whole horizon.
     slot_member: Vec<usize>,
-    slots_by_member: Vec<usize>,
+    perm: Vec<usize>,
+    /// The local sequence of every computed column (padding columns repeat
+    /// a valid one); columns are grouped by member into `blocks`.
+    col_seq: Vec<usize>,
+    fill: Vec<usize>,
     blocks: Vec<Block>,
     total_cols: usize,
     /// Action sequences of the local sequences, (i, t, a).
@@ -186,6 +225,7 @@ struct Shard {
     /// This iteration's picks: (model step, block, column), their rows and
     /// whether the trajectory was still alive there.
     picks: Vec<(usize, usize, usize)>,
+    eligible: Vec<(usize, usize)>,
     pick_rows: Vec<f32>,
     pick_ok: Vec<bool>,
 }
@@ -197,27 +237,25 @@ fn grow(v: &mut Vec<f32>, n: usize) {
 }
 
 impl Shard {
-    fn new(
-        cfg: &PlannerConfig,
-        od: usize,
-        ad: usize,
-        id: usize,
-        terminal: Option<TerminalFn>,
-    ) -> Self {
+    fn new(cfg: &PlannerConfig, od: usize, ad: usize, id: usize, known: Known) -> Self {
         let seed = Rng::derive(cfg.seed, 0x91A7 + id as u64).next_u64();
         Shard {
             cfg: cfg.clone(),
             od,
             ad,
-            terminal,
+            known,
             nets: None,
             lo: 0,
             hi: 0,
             s0: Vec::new(),
             mean: Vec::new(),
             std: Vec::new(),
+            explore: Vec::new(),
+            slots: 0,
             slot_member: Vec::new(),
-            slots_by_member: Vec::new(),
+            perm: Vec::new(),
+            col_seq: Vec::new(),
+            fill: Vec::new(),
             blocks: Vec::new(),
             total_cols: 0,
             actions: Vec::new(),
@@ -251,6 +289,7 @@ impl Shard {
             cpu_s: 0.0,
             imagined: Vec::new(),
             picks: Vec::new(),
+            eligible: Vec::new(),
             pick_rows: Vec::new(),
             pick_ok: Vec::new(),
         }
@@ -270,27 +309,71 @@ impl Shard {
         self.normals[self.normal_at - 1]
     }
 
-    /// Lay out one block per member from the current slot assignment.
+    /// Draw this iteration's member of every trajectory and lay out one
+    /// block of columns per member. All members: the `particles` of a
+    /// sequence on every member. TS-infinity (PETS): each sequence's particles
+    /// on members drawn for that sequence, without replacement while members
+    /// last.
     fn layout(&mut self) {
         let members = self.nets.as_ref().unwrap().model.members();
-        let k_total = self.slot_member.len();
-        self.slots_by_member.clear();
+        let (n_local, k) = (self.n_local(), self.slots);
+        self.slot_member.clear();
+        match self.cfg.propagation {
+            Propagation::AllMembers => {
+                for _ in 0..n_local {
+                    for g in 0..members {
+                        self.slot_member
+                            .extend(std::iter::repeat_n(g, self.cfg.particles));
+                    }
+                }
+            }
+            Propagation::TsInf => {
+                self.perm.clear();
+                self.perm.extend(0..members);
+                for _ in 0..n_local {
+                    for j in 0..k {
+                        if j % members == 0 {
+                            for i in (1..members).rev() {
+                                let r = self.rng.below(i as u64 + 1) as usize;
+                                self.perm.swap(i, r);
+                            }
+                        }
+                        self.slot_member.push(self.perm[j % members]);
+                    }
+                }
+            }
+        }
+        // Counting sort of the trajectories by member.
+        self.fill.clear();
+        self.fill.resize(members, 0);
+        for &g in &self.slot_member {
+            self.fill[g] += 1;
+        }
         self.blocks.clear();
         let mut start = 0;
         for g in 0..members {
-            let slot0 = self.slots_by_member.len();
-            for k in 0..k_total {
-                if self.slot_member[k] == g {
-                    self.slots_by_member.push(k);
-                }
-            }
-            let k = self.slots_by_member.len() - slot0;
-            let n = self.n_local() * k;
-            self.blocks.push(Block { start, n, k });
+            let n = self.fill[g];
+            self.blocks.push(Block { start, n });
+            self.fill[g] = start;
             start += computed_cols(n);
         }
         self.total_cols = start;
-        self.ld = self.ld.max(padded_ld(start.max(1)));
+        // Buffers take the largest layout any draw can give (every block
+        // padded by a vector) at once, so that no later draw allocates.
+        let most = n_local * k + members * LANES;
+        self.col_seq.reserve(most);
+        self.col_seq.clear();
+        self.col_seq.resize(start, 0);
+        for (t, &g) in self.slot_member.iter().enumerate() {
+            self.col_seq[self.fill[g]] = t / k;
+            self.fill[g] += 1;
+        }
+        for blk in &self.blocks {
+            for c in blk.n..computed_cols(blk.n) {
+                self.col_seq[blk.start + c] = self.col_seq[blk.start];
+            }
+        }
+        self.ld = self.ld.max(padded_ld(most.max(1)));
         let (ld, din) = (self.ld, self.od + self.ad);
         grow(&mut self.xa, din * ld);
         for b in [
@@ -305,9 +388,8 @@ impl Shard {
         for v in self.vals.iter_mut() {
             grow(v, ld);
         }
-        let widest = self.blocks.iter().map(|b| b.n).max().unwrap_or(0);
         let d = self.nets.as_ref().unwrap().model.noise_dim();
-        grow(&mut self.eps, d * widest.max(1));
+        grow(&mut self.eps, d * (n_local * k).max(1));
     }
 
     fn run(&mut self, job: Job) {
@@ -320,7 +402,8 @@ impl Shard {
         self.cpu_s += thread_cpu_s() - t;
     }
 
-    /// CEM-AG: the actor's trajectories through the model, once per batch.
+    /// CEM-AG: the actor's trajectories through the model, once per batch
+    /// (pi_phi in the loop on one member per trajectory).
     /// Only their action sequences are kept; each iteration re-scores them.
     fn actor_phase(&mut self) {
         let nets = self.nets.clone().unwrap();
@@ -364,6 +447,16 @@ impl Shard {
             }
         }
         let any_sampled = self.actor_seqs.iter().any(|s| s.2);
+        // Each actor trajectory stays on one member for the whole horizon, as
+        // the sampled ones do: with all members the actor proposes on each
+        // member in turn, with TS-infinity on a member drawn per trajectory.
+        for c in 0..na {
+            let nth = (self.lo + self.actor_seqs[c].0) % s_per_q - pop;
+            self.amember[c] = match self.cfg.propagation {
+                Propagation::AllMembers => nth % members,
+                Propagation::TsInf => self.rng.below(members as u64) as usize,
+            };
+        }
         for t in 0..h {
             // a_t = pi(s_t): written into the action rows and kept.
             if any_sampled {
@@ -396,10 +489,7 @@ impl Shard {
             if t + 1 == h {
                 break;
             }
-            // s_{t+1} from a random elite member per trajectory (gathered by member).
-            for m in self.amember.iter_mut() {
-                *m = self.rng.below(members as u64) as usize;
-            }
+            // s_{t+1} on each trajectory's member (gathered by member).
             for g in 0..members {
                 self.gcols.clear();
                 self.gcols.extend((0..na).filter(|&c| self.amember[c] == g));
@@ -473,17 +563,13 @@ impl Shard {
             }
         }
 
-        // 2. Roll out. Column start + i k + j is local sequence i's j-th slot on the block's member.
+        // 2. Roll out, every column from its sequence's query state (padding
+        //    columns copy a valid one: finite values, ignored).
         for b in 0..self.blocks.len() {
             let blk = self.blocks[b];
             for c in 0..computed_cols(blk.n) {
-                // Padding columns copy a valid column's start (finite values, ignored).
-                let i = c
-                    .checked_div(blk.k)
-                    .unwrap_or(0)
-                    .min(n_local.saturating_sub(1));
-                let q = (self.lo + i) / s_per_q;
                 let col = blk.start + c;
+                let q = (self.lo + self.col_seq[col]) / s_per_q;
                 for f in 0..od {
                     self.xa[f * ld + col] = self.s0[q * od + f];
                 }
@@ -496,7 +582,7 @@ impl Shard {
             TerminalValue::LastAction => h - 1,
             _ => h,
         };
-        let gamma = self.cfg.gamma as f32;
+        let gamma = self.cfg.discount() as f32;
         let mut disc = 1.0f32;
         self.pick_imagined(steps);
         let row = imagined_row(od, self.ad);
@@ -540,12 +626,19 @@ impl Shard {
                 for c in r.clone() {
                     self.ret[c] += disc * self.alive[c] * self.reward[c];
                 }
-                if model.has_cost() {
+                let observed_cost = match self.cfg.cost {
+                    CostSource::Observed => self.known.cost.as_mut(),
+                    CostSource::Learned => None,
+                };
+                if observed_cost.is_none() && model.has_cost() {
                     for c in r.clone() {
                         self.cst[c] += self.alive[c] * self.cost[c];
                     }
                 }
-                if let Some(term) = self.terminal.as_mut() {
+                // The known functions of the predicted observation.
+                let mut terminal = self.known.terminal.as_mut();
+                if terminal.is_some() || observed_cost.is_some() {
+                    let mut observed_cost = observed_cost;
                     for c in r {
                         if self.alive[c] == 0.0 {
                             continue;
@@ -553,7 +646,10 @@ impl Shard {
                         for f in 0..od {
                             self.obs_tmp[f] = self.xa[f * ld + c];
                         }
-                        if term(&self.obs_tmp) {
+                        if let Some(cost) = observed_cost.as_mut() {
+                            self.cst[c] += cost(&self.obs_tmp);
+                        }
+                        if terminal.as_mut().is_some_and(|term| term(&self.obs_tmp)) {
                             self.alive[c] = 0.0;
                         }
                     }
@@ -613,44 +709,47 @@ impl Shard {
         }
 
         // 4. Per sequence: mean return over its trajectories, max cost.
-        let k_total = self.slot_member.len() as f32;
         for i in 0..n_local {
             self.seq_ret[i] = 0.0;
             self.seq_cost[i] = f32::NEG_INFINITY;
         }
         for blk in &self.blocks {
-            for i in 0..n_local {
-                for j in 0..blk.k {
-                    let c = blk.start + i * blk.k + j;
-                    self.seq_ret[i] += self.ret[c];
-                    self.seq_cost[i] = self.seq_cost[i].max(self.cst[c]);
-                }
+            for c in blk.start..blk.start + blk.n {
+                let i = self.col_seq[c];
+                self.seq_ret[i] += self.ret[c];
+                self.seq_cost[i] = self.seq_cost[i].max(self.cst[c]);
             }
         }
         for i in 0..n_local {
-            self.seq_ret[i] /= k_total;
+            self.seq_ret[i] /= self.slots as f32;
         }
     }
 
     /// Choose `imagined_per_iteration` (model step, column) pairs uniformly
-    /// among this iteration's trajectories (none by default).
+    /// among this iteration's trajectories of training queries (none by
+    /// default; section 2.5.4 augments with training-time search only).
     fn pick_imagined(&mut self, steps: usize) {
         self.picks.clear();
         let m = self.cfg.imagined_per_iteration;
-        let total = self.valid_cols();
-        if m == 0 || total == 0 || steps == 0 {
+        if m == 0 || steps == 0 {
+            return;
+        }
+        self.eligible.clear();
+        let s_per_q = self.cfg.sequences();
+        for (b, blk) in self.blocks.iter().enumerate() {
+            for c in blk.start..blk.start + blk.n {
+                if self.explore[(self.lo + self.col_seq[c]) / s_per_q] {
+                    self.eligible.push((b, c));
+                }
+            }
+        }
+        if self.eligible.is_empty() {
             return;
         }
         for _ in 0..m {
-            let mut r = self.rng.below(total as u64) as usize;
+            let (b, c) = self.eligible[self.rng.below(self.eligible.len() as u64) as usize];
             let t = self.rng.below(steps as u64) as usize;
-            for (b, blk) in self.blocks.iter().enumerate() {
-                if r < blk.n {
-                    self.picks.push((t, b, blk.start + r));
-                    break;
-                }
-                r -= blk.n;
-            }
+            self.picks.push((t, b, c));
         }
         grow(&mut self.pick_rows, m * imagined_row(self.od, self.ad));
         self.pick_ok.clear();
@@ -665,13 +764,11 @@ impl Shard {
     fn write_actions(&mut self, t: usize) {
         let (od, ad, h, ld) = (self.od, self.ad, self.cfg.horizon, self.ld);
         for blk in &self.blocks {
-            for i in 0..self.n_local() {
+            for c in blk.start..blk.start + blk.n {
+                let i = self.col_seq[c];
                 let act = &self.actions[(i * h + t) * ad..(i * h + t + 1) * ad];
-                for j in 0..blk.k {
-                    let c = blk.start + i * blk.k + j;
-                    for (a, &v) in act.iter().enumerate() {
-                        self.xa[(od + a) * ld + c] = v;
-                    }
+                for (a, &v) in act.iter().enumerate() {
+                    self.xa[(od + a) * ld + c] = v;
                 }
             }
         }
@@ -700,37 +797,43 @@ pub struct Planner {
     costs: Vec<f32>,
     order: Vec<u32>,
     weights: Vec<f64>,
-    slot_member: Vec<usize>,
-    perm: Vec<usize>,
     pi0: Vec<f32>,
+    /// Actor-proposed elites per query, summed over the iterations.
+    actor_elites: Vec<usize>,
     s0buf: Vec<f32>,
     scratch: Scratch,
     warm: HashMap<(u32, u32), Warm>,
     uses: u64,
     rng: Rng,
     stats: PlannerStats,
+    /// The environment gives Safe LOOP's cost (`planner.cost = "observed"`).
+    observed_cost: bool,
 }
 
 impl Planner {
-    /// `terminal` makes one termination function per thread (None: no
-    /// termination, e.g. the benchmark's synthetic task).
+    /// `known` makes the environment's functions of an observation, once per
+    /// thread ([`Known::of_env`]; `Known::default`: none, e.g. the
+    /// benchmark's synthetic task).
     pub fn new(
         cfg: PlannerConfig,
         obs_dim: usize,
         act_dim: usize,
-        terminal: &dyn Fn() -> Option<TerminalFn>,
+        known: &dyn Fn() -> Known,
     ) -> Result<Self, String> {
         cfg.validate()?;
-        let shards: Vec<Arc<Mutex<Shard>>> = (0..cfg.threads)
-            .map(|w| {
-                Arc::new(Mutex::new(Shard::new(
-                    &cfg,
-                    obs_dim,
-                    act_dim,
-                    w,
-                    terminal(),
-                )))
-            })
+        let shards: Vec<Known> = (0..cfg.threads).map(|_| known()).collect();
+        let observed_cost = shards[0].cost.is_some();
+        if cfg.cost_threshold.is_some() && cfg.cost == CostSource::Observed && !observed_cost {
+            return Err(
+                "planner.cost = \"observed\": this environment has no cost known \
+                 from the observation; allowed: \"learned\" (the dynamics model's cost)"
+                    .into(),
+            );
+        }
+        let shards: Vec<Arc<Mutex<Shard>>> = shards
+            .into_iter()
+            .enumerate()
+            .map(|(w, k)| Arc::new(Mutex::new(Shard::new(&cfg, obs_dim, act_dim, w, k))))
             .collect();
         let workers = shards[1..]
             .iter()
@@ -775,15 +878,15 @@ impl Planner {
             costs: Vec::new(),
             order: Vec::new(),
             weights: Vec::new(),
-            slot_member: Vec::new(),
-            perm: Vec::new(),
             pi0: Vec::new(),
+            actor_elites: Vec::new(),
             s0buf: Vec::new(),
             scratch: Scratch::default(),
             warm: HashMap::new(),
             uses: 0,
             rng: Rng::new(seed),
             stats: PlannerStats::default(),
+            observed_cost: observed_cost && cfg.cost == CostSource::Observed,
             cfg,
         })
     }
@@ -960,6 +1063,9 @@ impl Planner {
             grow(&mut s.seq_cost, hi - lo);
             grow(&mut s.mean, nq * hw);
             grow(&mut s.std, nq * hw);
+            s.slots = k_total;
+            s.explore.clear();
+            s.explore.extend(queries.iter().map(|q| q.explore));
             s.flops = 0.0;
         }
         let actor_ok = nets.actor.is_some() && self.cfg.actor_trajectories > 0;
@@ -968,7 +1074,11 @@ impl Planner {
         }
 
         // 3. Iterations.
-        let safe_rule = self.cfg.cost_threshold.filter(|_| nets.model.has_cost());
+        let mut actor_elites = std::mem::take(&mut self.actor_elites);
+        actor_elites.clear();
+        actor_elites.resize(nq, 0);
+        let costed = self.observed_cost || nets.model.has_cost();
+        let safe_rule = self.cfg.cost_threshold.filter(|_| costed);
         for it in 0..self.cfg.iterations {
             // Sampling std: sqrt(var), capped by half the distance to each
             // bound so that 2 sigma stays inside (truncated sampling).
@@ -980,36 +1090,10 @@ impl Planner {
                 }
                 self.std[i] = v.max(0.0).sqrt();
             }
-            // Member of each trajectory slot (TS-infinity keeps it for the whole rollout).
-            self.slot_member.clear();
-            match self.cfg.propagation {
-                Propagation::AllMembers => {
-                    for g in 0..members {
-                        self.slot_member
-                            .extend(std::iter::repeat_n(g, self.cfg.particles));
-                    }
-                }
-                Propagation::TsInf => {
-                    self.perm.clear();
-                    self.perm.extend(0..members);
-                    for k in 0..k_total {
-                        if k % members == 0 {
-                            // A fresh draw without replacement for every round of members.
-                            for i in (1..members).rev() {
-                                let j = self.rng.below(i as u64 + 1) as usize;
-                                self.perm.swap(i, j);
-                            }
-                        }
-                        self.slot_member.push(self.perm[k % members]);
-                    }
-                }
-            }
             for shard in &self.shards {
                 let mut s = shard.lock().unwrap();
                 s.mean[..nq * hw].copy_from_slice(&self.mean[..nq * hw]);
                 s.std[..nq * hw].copy_from_slice(&self.std[..nq * hw]);
-                s.slot_member.clear();
-                s.slot_member.extend_from_slice(&self.slot_member);
             }
             self.run_phase(Job::Iterate);
             for (w, shard) in self.shards.iter().enumerate() {
@@ -1071,12 +1155,8 @@ impl Planner {
                                 elites.iter().map(|&s| scores[s as usize]).sum::<f32>() / ne;
                             plan.predicted_cost =
                                 elites.iter().map(|&s| costs[s as usize]).sum::<f32>() / ne;
-                            plan.actor_elite_fraction = if actor_ok {
-                                elites.iter().filter(|&&s| s as usize >= pop).count() as f32 / ne
-                            } else {
-                                0.0
-                            };
                         }
+                        actor_elites[q] += elites.iter().filter(|&&s| s as usize >= pop).count();
                     }
                     Optimizer::Mppi => {
                         // w = exp(kappa (R - max R)) over the candidates; the
@@ -1138,19 +1218,15 @@ impl Planner {
                                 .map(|s| self.weights[s] * costs[s] as f64)
                                 .sum::<f64>()
                                 / total_w) as f32;
-                            // Actor usage: actor sequences among the top e by return.
-                            self.order.clear();
-                            self.order.extend(0..s_per_q as u32);
-                            let e = self.cfg.elites.min(s_per_q);
-                            top_k(&mut self.order, e, |s| scores[s as usize]);
-                            self.order.truncate(e);
-                            plan.actor_elite_fraction = if actor_ok {
-                                self.order.iter().filter(|&&s| s as usize >= pop).count() as f32
-                                    / e as f32
-                            } else {
-                                0.0
-                            };
                         }
+                        // Actor usage: actor sequences among the top e by return.
+                        self.order.clear();
+                        self.order.extend(0..s_per_q as u32);
+                        let e = self.cfg.elites.min(s_per_q);
+                        top_k(&mut self.order, e, |s| scores[s as usize]);
+                        self.order.truncate(e);
+                        actor_elites[q] +=
+                            self.order.iter().filter(|&&s| s as usize >= pop).count();
                     }
                 }
                 if last {
@@ -1171,6 +1247,14 @@ impl Planner {
                     }
                     plan.action.clear();
                     plan.action.extend_from_slice(&mean[..ad]);
+                    // Figure 2.7: the fraction of actor-proposed sequences that
+                    // make the elites, averaged over the iterations.
+                    plan.actor_elite_fraction = if actor_ok {
+                        actor_elites[q] as f32
+                            / (self.cfg.actor_trajectories * self.cfg.iterations) as f32
+                    } else {
+                        0.0
+                    };
                     plan.actor_distance = match &nets.actor {
                         Some(_) => {
                             let ld0 = padded_ld(nq);
@@ -1184,6 +1268,8 @@ impl Planner {
                 }
             }
         }
+
+        self.actor_elites = actor_elites;
 
         // Keep each plan for the warm start.
         if self.cfg.warm_start {
@@ -1400,7 +1486,7 @@ mod tests {
 
     fn plan_one(cfg: PlannerConfig, nets: &Nets, obs: &[f32]) -> Plan {
         let (od, ad) = (nets.model.obs_dim(), nets.model.act_dim());
-        let mut p = Planner::new(cfg, od, ad, &|| None).unwrap();
+        let mut p = Planner::new(cfg, od, ad, &Known::default).unwrap();
         let mut out = vec![Plan::default()];
         p.plan(nets, &[query(obs)], &mut out);
         out.pop().unwrap()
@@ -1484,9 +1570,13 @@ mod tests {
                 threads,
                 ..Default::default()
             };
-            let mut p = Planner::new(cfg, 1, 2, &|| None).unwrap();
-            let mut out = vec![Plan::default()];
-            p.plan(&n, &[query(&[0.0])], &mut out);
+            let mut p = Planner::new(cfg, 1, 2, &Known::default).unwrap();
+            let mut out = vec![Plan::default(), Plan::default()];
+            let train = Query {
+                explore: true,
+                ..query(&[0.0])
+            };
+            p.plan(&n, &[train], &mut out);
             let mut rows = Vec::new();
             p.drain_imagined(&mut rows);
             let row = imagined_row(1, 2);
@@ -1502,6 +1592,23 @@ mod tests {
             rows.clear();
             p.drain_imagined(&mut rows);
             assert!(rows.is_empty(), "drained once");
+
+            // Evaluation queries (explore = false, here from s = 10) feed
+            // nothing, alone or batched with a training query.
+            let eval = Query {
+                env_index: 1,
+                ..query(&[10.0])
+            };
+            p.plan(&n, &[eval], &mut out);
+            p.drain_imagined(&mut rows);
+            assert!(rows.is_empty(), "an evaluation query fed the augmentation");
+            p.plan(&n, &[eval, train], &mut out);
+            p.drain_imagined(&mut rows);
+            assert!(!rows.is_empty());
+            assert!(
+                rows.chunks_exact(row).all(|r| r[0] < 10.0),
+                "a transition from the evaluation query"
+            );
         }
     }
 
@@ -1584,17 +1691,20 @@ mod tests {
             iterations: 1,
             actor_trajectories: 0,
             particles: 1,
-            gamma: 1.0,
+            gamma: Some(1.0),
             model_noise: false,
             ..Default::default()
         };
-        let term = || -> Option<TerminalFn> { Some(Box::new(|s: &[f32]| s[0] >= 2.0)) };
+        let term = || Known {
+            terminal: Some(Box::new(|s: &[f32]| s[0] >= 2.0)),
+            cost: None,
+        };
         let mut p = Planner::new(cfg.clone(), 1, 1, &term).unwrap();
         let mut out = vec![Plan::default()];
         p.plan(&n, &[query(&[0.0])], &mut out);
         // Steps into s = 1 and s = 2 (terminal) count; nothing after, no Q.
         assert!((out[0].predicted_return - 2.0).abs() < 1e-5, "{:?}", out[0]);
-        let mut p = Planner::new(cfg, 1, 1, &|| None).unwrap();
+        let mut p = Planner::new(cfg, 1, 1, &Known::default).unwrap();
         p.plan(&n, &[query(&[0.0])], &mut out);
         assert!(
             (out[0].predicted_return - 104.0).abs() < 1e-4,
@@ -1629,30 +1739,24 @@ mod tests {
                 actor_trajectories: 0,
                 particles: 2,
                 propagation,
-                gamma: 1.0,
+                gamma: Some(1.0),
                 terminal_value: TerminalValue::None,
                 ..Default::default()
             };
-            let mut p = Planner::new(cfg, 1, 1, &|| None).unwrap();
+            let mut p = Planner::new(cfg, 1, 1, &Known::default).unwrap();
             let mut out = vec![Plan::default()];
             let s0 = 0.5f32;
             p.plan(&n, &[query(&[s0])], &mut out);
             let shard = p.shards[0].lock().unwrap();
-            let slots = shard.slot_member.len();
-            assert_eq!(
-                slots,
-                if propagation == Propagation::TsInf {
-                    2
-                } else {
-                    2 * members
-                }
-            );
-            if propagation == Propagation::TsInf {
-                // Two particles on two different members.
-                assert_ne!(shard.slot_member[0], shard.slot_member[1]);
-            }
-            let mut seen = vec![0usize; members];
-            let mut slot0 = 0;
+            let slots = shard.slots;
+            let want_slots = match propagation {
+                Propagation::TsInf => 2,
+                Propagation::AllMembers => 2 * members,
+            };
+            assert_eq!(slots, want_slots);
+            assert_eq!(shard.slot_member.len(), 10 * slots);
+            // Every column's end state and return name the member of its block.
+            let mut on_member = vec![vec![0usize; members]; 10];
             for (g, blk) in shard.blocks.iter().enumerate() {
                 for c in blk.start..blk.start + blk.n {
                     let fin = shard.xa[c]; // obs row 0
@@ -1661,24 +1765,27 @@ mod tests {
                         "{propagation:?}: column {c} of member {g} ended at {fin}"
                     );
                     assert!((shard.ret[c] - (h * (g + 1)) as f32).abs() < 1e-5);
-                    seen[g] += 1;
+                    on_member[shard.col_seq[c]][g] += 1;
                 }
-                // Every slot of this block belongs to member g.
-                for &k in &shard.slots_by_member[slot0..slot0 + blk.k] {
-                    assert_eq!(shard.slot_member[k], g);
-                }
-                slot0 += blk.k;
             }
-            assert_eq!(seen.iter().sum::<usize>(), 10 * slots);
-            // A sequence's return is the mean over its trajectories.
-            let want: f32 = shard
-                .slot_member
-                .iter()
-                .map(|&g| (h * (g + 1)) as f32)
-                .sum::<f32>()
-                / slots as f32;
-            for i in 0..10 {
+            let mut pairs = std::collections::BTreeSet::new();
+            for (i, counts) in on_member.iter().enumerate() {
+                // The columns of sequence i are its drawn slots, member for member.
+                let drawn = &shard.slot_member[i * slots..(i + 1) * slots];
+                for (g, &n) in counts.iter().enumerate() {
+                    assert_eq!(n, drawn.iter().filter(|&&m| m == g).count());
+                }
+                if propagation == Propagation::TsInf {
+                    // Two particles on two different members, drawn per sequence.
+                    assert_ne!(drawn[0], drawn[1]);
+                    pairs.insert((drawn[0].min(drawn[1]), drawn[0].max(drawn[1])));
+                }
+                // A sequence's return is the mean over its trajectories.
+                let want = drawn.iter().map(|&g| (h * (g + 1)) as f32).sum::<f32>() / slots as f32;
                 assert!((shard.seq_ret[i] - want).abs() < 1e-4);
+            }
+            if propagation == Propagation::TsInf {
+                assert!(pairs.len() > 1, "every sequence drew the same members");
             }
         }
     }
@@ -1688,18 +1795,42 @@ mod tests {
     /// when no sequence can be safe it minimises cost.
     #[test]
     fn the_cost_constraint_picks_safe_sequences() {
-        let model = |offset: f32| Analytic {
-            od: 1,
+        // The learned cost is the model's output; the observed one the same
+        // function of the next state s' = (offset, a), as the environment
+        // would know it.
+        let model = |offset: f32, cost: bool| Analytic {
+            od: 2,
             ad: 1,
             members: 1,
-            cost: true,
-            f: Box::new(move |_, s, a, next| {
-                next[0] = s[0];
+            cost,
+            f: Box::new(move |_, _, a, next| {
+                next[0] = offset;
+                next[1] = a[0];
                 (a[0], offset + a[0].max(0.0))
             }),
         };
-        for optimizer in [Optimizer::Cem, Optimizer::Mppi] {
+        let observed = || Known {
+            terminal: None,
+            cost: Some(Box::new(|s: &[f32]| s[0] + s[1].max(0.0))),
+        };
+        let plan_with = |cfg: PlannerConfig, offset: f32| {
+            let source = cfg.cost;
+            let n = nets(model(offset, source == CostSource::Learned));
+            let mut p = match source {
+                CostSource::Learned => Planner::new(cfg, 2, 1, &Known::default).unwrap(),
+                CostSource::Observed => Planner::new(cfg, 2, 1, &observed).unwrap(),
+            };
+            let mut out = vec![Plan::default()];
+            p.plan(&n, &[query(&[0.0, 0.0])], &mut out);
+            out.pop().unwrap()
+        };
+        let sources = [CostSource::Learned, CostSource::Observed];
+        for (optimizer, cost) in [Optimizer::Cem, Optimizer::Mppi]
+            .into_iter()
+            .flat_map(|o| sources.map(|c| (o, c)))
+        {
             let base = PlannerConfig {
+                cost,
                 optimizer,
                 kappa: 20.0,
                 horizon: 1,
@@ -1710,29 +1841,36 @@ mod tests {
                 terminal_value: TerminalValue::None,
                 ..Default::default()
             };
-            let free = plan_one(base.clone(), &nets(model(0.0)), &[0.0]);
+            let free = plan_with(base.clone(), 0.0);
             assert!(
                 free.action[0] > 0.8,
-                "{optimizer:?} unconstrained: {free:?}"
+                "{optimizer:?} {cost:?} unconstrained: {free:?}"
             );
             let safe_cfg = PlannerConfig {
                 cost_threshold: Some(0.3),
                 ..base.clone()
             };
-            let safe = plan_one(safe_cfg.clone(), &nets(model(0.0)), &[0.0]);
+            let safe = plan_with(safe_cfg.clone(), 0.0);
             assert!(
                 safe.action[0] < 0.3 && safe.action[0] > 0.05,
-                "{optimizer:?} constrained: {safe:?}"
+                "{optimizer:?} {cost:?} constrained: {safe:?}"
             );
             assert!(safe.predicted_cost < 0.3);
             // Every sequence costs at least 1: minimise cost (a <= 0) instead.
-            let hopeless = plan_one(safe_cfg, &nets(model(1.0)), &[0.0]);
+            let hopeless = plan_with(safe_cfg, 1.0);
             assert_eq!(hopeless.safe_fraction, 0.0);
             assert!(
                 hopeless.action[0] < 0.05,
-                "{optimizer:?} minimising cost: {hopeless:?}"
+                "{optimizer:?} {cost:?} minimising cost: {hopeless:?}"
             );
         }
+        // An observed cost the environment does not have is a clear error.
+        let cfg = PlannerConfig {
+            cost_threshold: Some(0.3),
+            ..Default::default()
+        };
+        let e = Planner::new(cfg, 1, 1, &Known::default).err().unwrap();
+        assert!(e.contains("planner.cost") && e.contains("learned"), "{e}");
     }
 
     /// CEM-AG: a good actor's sequences make the elites and pull the plan;
@@ -1768,6 +1906,23 @@ mod tests {
         // With alpha 0.25 the mean moves a quarter of the way to 0.9.
         assert!((plan.action[0] - 0.225).abs() < 1e-4, "{plan:?}");
         assert!((plan.actor_distance - 0.675).abs() < 1e-4, "{plan:?}");
+
+        // Figure 2.7 counts the actor's sequences that make the elites, not
+        // the elites that are the actor's: with 20 elites and three
+        // iterations the five perfect sequences are elites every time (1.0,
+        // where the share of the elites would be 0.25).
+        let cfg = PlannerConfig {
+            horizon: 2,
+            iterations: 3,
+            population: 40,
+            actor_trajectories: 5,
+            elites: 20,
+            terminal_value: TerminalValue::None,
+            model_noise: false,
+            ..Default::default()
+        };
+        let plan = plan_one(cfg, &n, &[0.0]);
+        assert!((plan.actor_elite_fraction - 1.0).abs() < 1e-6, "{plan:?}");
     }
 
     /// The previous plan, shifted by the steps elapsed, starts the next one
@@ -1785,7 +1940,7 @@ mod tests {
             terminal_value: TerminalValue::None,
             ..Default::default()
         };
-        let mut p = Planner::new(cfg, 1, 2, &|| None).unwrap();
+        let mut p = Planner::new(cfg, 1, 2, &Known::default).unwrap();
         let mut out = vec![Plan::default()];
         p.plan(&n, &[query(&[0.0])], &mut out);
         let plan = p.warm[&(0, 0)].plan.clone();

@@ -34,7 +34,7 @@ use zenoh::{Session, Wait};
 
 use crate::config::PlannerConfig;
 use crate::nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, ValueNet};
-use crate::plan::{imagined_row, Nets, Plan, Planner, Query, TerminalFn};
+use crate::plan::{imagined_row, Known, Nets, Plan, Planner, Query};
 
 /// Imagined transitions go to the learner in batches of this many.
 const IMAGINED_BATCH: usize = 256;
@@ -71,6 +71,10 @@ pub struct PlannerReport {
     /// Time spent planning, seconds.
     pub plan_s: f64,
     pub gflops: f64,
+    /// Over every plan: the fraction of sequences under the cost threshold
+    /// (1 when unconstrained), and the elites' predicted cost.
+    pub safe_fraction_mean: f64,
+    pub predicted_cost_mean: f64,
 }
 
 /// The newest network of one kind, swapped by pointer.
@@ -269,11 +273,8 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     }
 
     let env_name = opts.env.clone();
-    let terminal = move || -> Option<TerminalFn> {
-        let env = saferl_envs::make(&env_name).ok()?;
-        Some(Box::new(move |obs: &[f32]| env.is_terminal(obs)))
-    };
-    let mut planner = Planner::new(cfg.clone(), od, ad, &terminal).map_err(|e| anyhow!(e))?;
+    let known = move || Known::of_env(&env_name);
+    let mut planner = Planner::new(cfg.clone(), od, ad, &known).map_err(|e| anyhow!(e))?;
     let result = serve(
         &opts,
         &cfg,
@@ -314,6 +315,7 @@ fn serve(
     let mut plans: Vec<Plan> = vec![Plan::default(); cfg.max_batch];
     let mut last_metrics = Instant::now();
     let mut window = Window::default();
+    let (mut safe_sum, mut cost_sum) = (0.0, 0.0);
     loop {
         if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
             break;
@@ -388,6 +390,10 @@ fn serve(
             dt,
             planner.stats().flops - flops_before,
         );
+        for p in &plans[..batch.len()] {
+            safe_sum += p.safe_fraction as f64;
+            cost_sum += p.predicted_cost as f64;
+        }
         for ((query, _), plan) in batch.drain(..).zip(plans.iter_mut()) {
             // The action vector travels in the reply and comes back (no copy).
             let mut reply = PlanReply {
@@ -429,6 +435,9 @@ fn serve(
     report.rejected = rejects.total();
     report.wall_s = start.elapsed().as_secs_f64();
     report.gflops = planner.stats().flops / report.plan_s.max(1e-9) / 1e9;
+    let planned = planner.stats().queries.max(1) as f64;
+    report.safe_fraction_mean = safe_sum / planned;
+    report.predicted_cost_mean = cost_sum / planned;
     Ok(report)
 }
 

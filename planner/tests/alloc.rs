@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use saferl_core::nn::packed::Kernel;
 use saferl_planner::bench::{thesis_config, thesis_nets};
-use saferl_planner::{Plan, Planner, PlannerConfig, Query};
+use saferl_planner::{Known, Plan, Planner, PlannerConfig, Query};
 
 struct Counting;
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
@@ -46,7 +46,7 @@ fn planning_allocates_nothing_after_warm_up() {
             max_batch: 4,
             ..thesis_config(threads)
         };
-        let mut planner = Planner::new(cfg, od, ad, &|| None).unwrap();
+        let mut planner = Planner::new(cfg, od, ad, &Known::default).unwrap();
         let obs: Vec<Vec<f32>> = (0..3).map(|i| vec![0.1 * i as f32; od]).collect();
         let mut plans = vec![Plan::default(); 3];
         let mut step = 0;

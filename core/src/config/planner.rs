@@ -27,11 +27,21 @@ pub enum Propagation {
     /// Each of the `particles` of a sequence through every elite member, as
     /// the authors' code does: particles x elites trajectories per sequence.
     AllMembers,
-    /// PETS' TS-infinity: each particle on one member drawn (without
-    /// replacement while members last) at the start of every iteration; the
-    /// draw is shared by every sequence of the batch, so sequences are
-    /// compared on the same members (common random numbers).
+    /// PETS' TS-infinity: each particle of each sequence on one member,
+    /// drawn for that sequence (without replacement while members last) at
+    /// the start of every iteration.
     TsInf,
+}
+
+/// Where Safe LOOP's cost comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CostSource {
+    /// A known function of the predicted observation, where the environment
+    /// has one (`Env::observed_cost`), as the authors' Safe LOOP does.
+    Observed,
+    /// The dynamics model's cost output (trained on the environment's costs).
+    Learned,
 }
 
 /// What closes the horizon.
@@ -46,6 +56,10 @@ pub enum TerminalValue {
     /// No terminal value: fixed-horizon planning, PETS-style (ablation).
     None,
 }
+
+/// The planner's discount when neither `planner.gamma` nor a run's
+/// `agent.gamma` gives one (the agent's default).
+pub const DEFAULT_GAMMA: f64 = 0.99;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -79,8 +93,9 @@ pub struct PlannerConfig {
     pub terminal_value: TerminalValue,
     /// 1: Q1 (the authors); 2: min(Q1, Q2) of the twin critics.
     pub value_heads: usize,
-    /// Discount of model rewards and the terminal value.
-    pub gamma: f64,
+    /// Discount of model rewards and the terminal value; unset: the agent's
+    /// `agent.gamma` in a run, [`DEFAULT_GAMMA`] outside one.
+    pub gamma: Option<f64>,
     /// MPPI temperature.
     pub kappa: f64,
     /// MPPI: share of the old variance in the update.
@@ -93,9 +108,13 @@ pub struct PlannerConfig {
     /// steps elapsed (last action repeated) instead of starting from zero.
     pub warm_start: bool,
     /// Safe LOOP: a sequence is safe when its predicted cost (max over its
-    /// trajectories of the summed cost) is below this; unset = unconstrained.
-    /// Applies to models that predict cost (`EnsembleSpec::predict_cost`).
+    /// trajectories of the summed cost, per `cost`) is below this; unset =
+    /// unconstrained.
     pub cost_threshold: Option<f64>,
+    /// Where the constrained cost comes from: `observed` (the environment's
+    /// function of the predicted observation; an error where it has none) or
+    /// `learned` (the model's cost output).
+    pub cost: CostSource,
     /// Fewer safe sequences than this: minimise cost instead.
     pub min_safe: usize,
     /// Queries planned together in one ensemble pass at most.
@@ -125,12 +144,13 @@ impl Default for PlannerConfig {
             model_noise: true,
             terminal_value: TerminalValue::Policy,
             value_heads: 1,
-            gamma: 0.99,
+            gamma: None,
             kappa: 1.0,
             mppi_keep: 0.1,
             truncated_sampling: true,
             warm_start: true,
             cost_threshold: None,
+            cost: CostSource::Observed,
             min_safe: 10,
             max_batch: 16,
             threads: 1,
@@ -148,9 +168,14 @@ impl PlannerConfig {
             optimizer: Optimizer::Mppi,
             horizon: 3,
             terminal_value: TerminalValue::LastAction,
-            gamma: 1.0,
+            gamma: Some(1.0),
             ..Default::default()
         }
+    }
+
+    /// The discount in use.
+    pub fn discount(&self) -> f64 {
+        self.gamma.unwrap_or(DEFAULT_GAMMA)
     }
 
     /// Sequences per query per iteration.
@@ -194,7 +219,7 @@ impl PlannerConfig {
                 "the last_action terminal value needs a horizon of at least 2",
             );
         }
-        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+        if !(self.discount() > 0.0 && self.discount() <= 1.0) {
             return bad("gamma", "must be in (0, 1]");
         }
         if !(self.kappa.is_finite() && self.kappa > 0.0) {

@@ -1,8 +1,9 @@
 //! Probabilistic dynamics ensemble: PETS (Chua et al. 2018) as LOOP uses it
 //! (thesis 2.3.2, the authors' `models/model_PETS.py`).
 //!
-//! - N members (default 7), each an MLP `[obs + act] -> 4 x 200 SiLU ->
-//!   2 * D`, predicting a diagonal Gaussian over the D targets
+//! - N members (default 5 as in thesis Table 2.1, all used; the authors'
+//!   code trains 7 and uses the best 5), each an MLP
+//!   `[obs + act] -> 4 x 200 SiLU -> 2 * D`, predicting a diagonal Gaussian over the D targets
 //!   `[next_obs - obs, reward, cost?]`: rows `0..D` are the mean, rows
 //!   `D..2D` a raw log-variance soft-bounded into `[min_logvar, max_logvar]`
 //!   (`lv = max - softplus(max - raw)`, then `lv = min + softplus(lv - min)`),
@@ -133,7 +134,7 @@ pub struct EnsembleConfig {
 impl Default for EnsembleConfig {
     fn default() -> Self {
         EnsembleConfig {
-            members: 7,
+            members: 5,
             elites: 5,
             hidden: vec![200; 4],
             activation: Activation::Silu,
