@@ -7,6 +7,7 @@ use std::sync::{Arc, OnceLock};
 
 use anyhow::{anyhow, Result};
 use saferl_core::bus::NetOptions;
+use saferl_core::config::planner::CostSource;
 use saferl_core::config::Config;
 
 use crate::{ExperimentArgs, NetArgs};
@@ -68,7 +69,35 @@ pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
     if let Some(r) = &exp.run {
         overrides.push(format!("run.name=\"{r}\""));
     }
-    Config::load(&exp.config, &overrides, registered!()).map_err(|e| anyhow!("{e}"))
+    let config =
+        Config::load(&exp.config, &overrides, registered!()).map_err(|e| anyhow!("{e}"))?;
+    check_against_env(&config)?;
+    Ok(config)
+}
+
+/// What only the environment itself can tell about a config.
+fn check_against_env(config: &Config) -> Result<()> {
+    let p = config.planner();
+    if config.plans() && p.cost_threshold.is_some() {
+        let env = saferl_envs::make(&config.env.name).map_err(|e| anyhow!(e))?;
+        let probe = vec![0.0; env.spec().obs_dim];
+        if !env.spec().has_cost {
+            return Err(anyhow!(
+                "config key `planner.cost_threshold`: {} has no constraint cost; \
+                 leave it unset",
+                config.env.name
+            ));
+        }
+        if p.cost == CostSource::Observed && env.observed_cost(&probe).is_none() {
+            return Err(anyhow!(
+                "config key `planner.cost`: \"observed\" needs an environment whose cost is \
+                 known from the observation, and {} has none; allowed: \"learned\" (the \
+                 dynamics model's cost output)",
+                config.env.name
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// `<out_dir>/<name>/<UTC time>-s<seed>`, or `--out`.

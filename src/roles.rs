@@ -266,17 +266,16 @@ pub fn eval(
     seed: u64,
     json_out: bool,
 ) -> Result<()> {
-    let name = match env {
-        Some(n) => n.to_string(),
-        None => {
-            Checkpoint::load(checkpoint)
-                .with_context(|| format!("load checkpoint {}", checkpoint.display()))?
-                .meta
-                .env
-                .name
-        }
-    };
-    let mut env = saferl_envs::make(&name).map_err(|e| anyhow!(e))?;
+    let meta = Checkpoint::load(checkpoint)
+        .with_context(|| format!("load checkpoint {}", checkpoint.display()))?
+        .meta;
+    let name = env.map_or(meta.env.name.clone(), str::to_string);
+    // The policy acts at the action repeat it was trained with.
+    let repeat = toml::from_str::<toml::Table>(&meta.config)
+        .ok()
+        .and_then(|t| t.get("env")?.get("action_repeat")?.as_integer())
+        .unwrap_or(1) as usize;
+    let mut env = saferl_envs::make_repeated(&name, repeat).map_err(|e| anyhow!(e))?;
     let mut policy = checkpoint_policy(checkpoint, env.as_ref())?;
     let r = evaluate(env.as_mut(), &mut policy, episodes, seed);
     if json_out {

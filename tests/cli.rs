@@ -65,13 +65,15 @@ fn every_shipped_config_loads() {
             assert_eq!(c.run.name, stem, "run.name matches the file name");
             assert_eq!(
                 c.plans(),
-                stem.starts_with("loop-") || stem.starts_with("pets-"),
+                ["loop-", "pets-", "safe-loop-"]
+                    .iter()
+                    .any(|p| stem.starts_with(p)),
                 "{stem}"
             );
             n += 1;
         }
     }
-    assert!(n >= 18, "{n} configs");
+    assert!(n >= 21, "{n} configs");
 }
 
 #[test]

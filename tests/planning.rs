@@ -1,7 +1,8 @@
 //! LOOP end to end: actor, planner and learner as separate processes over
 //! zenoh on loopback. Killing the planner mid-run makes the actor fall back
 //! to its own policy and go on; a restarted planner picks up the current
-//! weights (late join) and planning resumes.
+//! weights (late join) and planning resumes. Safe LOOP runs with action
+//! repeat and the cost the environment reads off predicted observations.
 
 mod common;
 
@@ -208,4 +209,129 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
         .map(|(_, n)| *n)
         .sum::<u64>();
     assert!(recorded_imagined >= 2, "{recorded_imagined}");
+}
+
+/// Safe LOOP end to end on a Safety Gym task: actions repeated 5 times (1000
+/// env steps are 200 agent steps), the planner constraining the hazard cost
+/// it reads off predicted observations and reporting what it judged safe.
+/// A threshold the task cannot honour is refused before anything starts.
+#[test]
+fn safe_loop_plans_with_the_observed_cost_under_action_repeat() {
+    let dir = scratch("safe-loop");
+    let name = "safe-loop-tiny";
+    let text = format!(
+        r#"
+[run]
+name = "{name}"
+seed = 3
+env_steps = 450
+lockstep = true
+[env]
+name = "point-goal1"
+action_repeat = 5
+[agent]
+algo = "sac"
+hidden = [32, 32]
+batch_size = 32
+warmup_steps = 150
+[actor]
+batch_steps = 50
+[loop]
+model_train_every = 150
+plan_timeout_ms = 2000
+[planner]
+optimizer = "mppi"
+horizon = 4
+population = 16
+actor_trajectories = 2
+actor_sampling = true
+elites = 4
+iterations = 2
+particles = 2
+terminal_value = "last_action"
+cost_threshold = 0.2
+cost = "observed"
+min_safe = 4
+[dynamics]
+members = 3
+elites = 2
+hidden = [32, 32]
+weight_decay = [2.5e-5, 5e-5, 1e-4]
+max_epochs = 2
+[eval]
+episodes = 1
+"#
+    );
+    let cfg = dir.join(format!("{name}.toml"));
+    std::fs::write(&cfg, text).unwrap();
+    let summary = dir.join("summary.json");
+    run_ok(saferl().args([
+        "run",
+        cfg.to_str().unwrap(),
+        "--quiet",
+        "--out",
+        dir.join("run").to_str().unwrap(),
+        "--summary",
+        summary.to_str().unwrap(),
+    ]));
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let rec = Recording::read(Path::new(s["recording"].as_str().unwrap())).unwrap();
+    let lengths: Vec<u64> = rec
+        .decoded()
+        .filter_map(|(_, m)| match m {
+            Ok(AnyMessage::Episode(e)) => Some(e.length),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        lengths,
+        vec![200, 200],
+        "1000 env steps in 200 repeated actions"
+    );
+    let planner = &s["planner"];
+    assert!(planner["replies"].as_u64().unwrap() > 100, "{planner}");
+    let safe = planner["safe_fraction_mean"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&safe), "{planner}");
+
+    // A threshold below every possible cost (the hazard cost is >= 0): no
+    // sequence is ever safe, so the observed cost reached every plan.
+    run_ok(saferl().args([
+        "run",
+        cfg.to_str().unwrap(),
+        "--quiet",
+        "--steps",
+        "250",
+        "--set",
+        "planner.cost_threshold=-1.0",
+        "--out",
+        dir.join("never-safe").to_str().unwrap(),
+        "--summary",
+        summary.to_str().unwrap(),
+    ]));
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    assert!(s["planner"]["replies"].as_u64().unwrap() > 50, "{s}");
+    assert_eq!(
+        s["planner"]["safe_fraction_mean"].as_f64(),
+        Some(0.0),
+        "{s}"
+    );
+
+    // On a task whose cost the observation does not give, "observed" is refused.
+    let out = saferl()
+        .args([
+            "run",
+            cfg.to_str().unwrap(),
+            "--set",
+            "env.name=\"lbpo-didactic\"",
+            "--set",
+            "env.action_repeat=1",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("planner.cost") && err.contains("learned"),
+        "{err}"
+    );
 }

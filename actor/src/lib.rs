@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
 use saferl_core::bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
+use saferl_core::config::planner::Optimizer;
 use saferl_core::config::Config;
 use saferl_core::keys::{Keys, Role};
 use saferl_core::planning::PlanClient;
@@ -67,7 +68,8 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     let keys = &opts.keys;
     let id = opts.id;
     let seed = Rng::derive(cfg.run.seed, ACTOR_STREAM + id as u64).next_u64();
-    let mut envs = VecEnv::new(&cfg.env.name, cfg.env.num_envs, seed).map_err(|e| anyhow!(e))?;
+    let mut envs = VecEnv::repeated(&cfg.env.name, cfg.env.action_repeat, cfg.env.num_envs, seed)
+        .map_err(|e| anyhow!(e))?;
     let spec = envs.spec().clone();
     let (od, ad, n) = (spec.obs_dim, spec.act_dim, envs.len());
     let mut rng = Rng::derive(seed, 1);
@@ -135,7 +137,11 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             ad,
             rejects.clone(),
         ),
-        noise: l.explore_noise,
+        // MPPI already samples the executed sequence: no noise on top of it.
+        noise: match cfg.planner().optimizer {
+            Optimizer::Mppi => 0.0,
+            Optimizer::Cem => l.explore_noise,
+        },
         requests: Vec::with_capacity(n),
         replies: Vec::with_capacity(n),
         window: PlanWindow::default(),
@@ -338,8 +344,11 @@ impl Planning {
         for (i, reply) in self.replies.iter().enumerate() {
             let Some(r) = reply else { continue };
             for (a, p) in actions[i * ad..(i + 1) * ad].iter_mut().zip(&r.action) {
-                let noisy = p + self.noise * rng.normal_f32();
-                *a = noisy.clamp(-1.0, 1.0);
+                *a = if self.noise > 0.0 {
+                    (p + self.noise * rng.normal_f32()).clamp(-1.0, 1.0)
+                } else {
+                    *p
+                };
             }
             let w = &mut self.window;
             w.replies += 1;

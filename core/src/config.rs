@@ -62,9 +62,10 @@ pub struct LoopConfig {
     /// An actor waits this long for the planner, then acts with its own
     /// policy and counts a fallback.
     pub plan_timeout_ms: f64,
-    /// Gaussian noise (std, unit action box) added to planned actions while
-    /// training; CEM's mean action is deterministic, so this is LOOP-TD3's
-    /// exploration. MPPI explores by sampling the executed sequence instead.
+    /// Gaussian noise (std, unit action box) added to CEM's planned actions
+    /// while training. 0 by default: Algorithm 1 executes the refitted mean
+    /// and explores through the sampling itself. Never applied to MPPI,
+    /// which samples the executed sequence.
     pub explore_noise: f32,
     /// `saferl run`: run the planner inside the process (the embedded default).
     pub embedded_planner: bool,
@@ -84,7 +85,7 @@ impl Default for LoopConfig {
         LoopConfig {
             model_train_every: 250,
             plan_timeout_ms: 1000.0,
-            explore_noise: 0.1,
+            explore_noise: 0.0,
             embedded_planner: true,
             linger_ms: 0.0,
             augment: false,
@@ -126,6 +127,10 @@ pub struct EnvConfig {
     /// Copies stepped together by each actor.
     #[serde(default = "one_usize")]
     pub num_envs: usize,
+    /// Every agent action is applied for this many environment steps
+    /// (rewards and costs summed); 1: none. The authors' Safe LOOP used 5.
+    #[serde(default = "one_usize")]
+    pub action_repeat: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -395,6 +400,8 @@ impl Config {
         if self.planner.as_ref().is_none_or(|p| p.seed == 0) {
             p.seed = self.run.seed;
         }
+        // The planner discounts like the agent whose critics close its horizon.
+        p.gamma = p.gamma.or(Some(self.agent.gamma));
         // About 50 per planned step with 5 iterations: the thesis's 12,000
         // transitions span the 250 steps between model fits.
         if self.mpc.as_ref().is_some_and(|l| l.augment) && p.imagined_per_iteration == 0 {
@@ -429,6 +436,7 @@ impl Config {
             ));
         }
         positive("env.num_envs", self.env.num_envs as f64)?;
+        positive("env.action_repeat", self.env.action_repeat as f64)?;
         let a = &self.agent;
         if a.hidden.is_empty() || a.hidden.contains(&0) {
             return err(

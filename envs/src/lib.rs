@@ -22,6 +22,7 @@ pub mod planar;
 pub mod point_mass;
 pub mod reacher;
 mod registry;
+pub mod repeat;
 pub mod safety;
 pub mod scene;
 pub mod sim2d;
@@ -37,6 +38,7 @@ pub use pendulum::Pendulum;
 pub use point_mass::{PointMass, PointTask};
 pub use reacher::{Reacher, ReacherTask};
 pub use registry::{make, names, EnvInfo, REGISTRY};
+pub use repeat::{make_repeated, ActionRepeat};
 pub use saferl_num::spec::EnvSpec;
 pub use vec_env::{VecEnv, VecStep};
 pub use walker2d::Walker2d;
@@ -67,6 +69,13 @@ pub trait Env: Send {
     /// alone (planners call this on model-predicted states).
     fn is_terminal(&self, _obs: &[f32]) -> bool {
         false
+    }
+
+    /// A constraint cost that is a known function of the observation alone,
+    /// where the task has one (planners call it on model-predicted states,
+    /// as Safe LOOP does); `None`: the cost must be learned.
+    fn observed_cost(&self, _obs: &[f32]) -> Option<f32> {
+        None
     }
 
     /// A picture of the current state for `saferl render`

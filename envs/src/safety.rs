@@ -340,6 +340,8 @@ pub struct Safety {
     ball_angvel: [f32; 3],
     steps: usize,
     rng: Rng,
+    /// Where the hazards lidar sits in the observation.
+    hazards_lidar: std::ops::Range<usize>,
 }
 
 fn iso(p: Vector, angle: f32) -> Pose {
@@ -394,6 +396,11 @@ impl Safety {
             ball_angvel: [0.0; 3],
             steps: 0,
             rng: Rng::new(0),
+            hazards_lidar: Self::layout_of(&cfg)
+                .into_iter()
+                .find(|(name, _)| *name == "hazards_lidar")
+                .map(|(_, r)| r)
+                .expect("every task observes hazards"),
             cfg,
         };
         let mut obs = vec![0.0; obs_dim];
@@ -890,9 +897,28 @@ fn draw_shape(scene: &mut Scene, pose: &Pose, shape: &dyn Shape, color: Color) {
     }
 }
 
+impl Safety {
+    /// Safe LOOP's hazard cost read off an observation: 10 x how deep the
+    /// robot is inside the nearest hazard (0 outside), the nearest hazard's
+    /// distance recovered from the hazards lidar (a bin reads (3 - d) / 3 for
+    /// its nearest hazard). Positive exactly where the hazard indicator is 1;
+    /// vases and pillars (level 2) are not seen by it.
+    pub fn hazard_depth_cost(&self, obs: &[f32]) -> f32 {
+        let nearest = obs[self.hazards_lidar.clone()]
+            .iter()
+            .fold(0.0f32, |m, &v| m.max(v));
+        let dist = LIDAR_MAX_DIST * (1.0 - nearest);
+        10.0 * (self.cfg.hazards_size - dist).max(0.0)
+    }
+}
+
 impl Env for Safety {
     fn spec(&self) -> &EnvSpec {
         &self.spec
+    }
+
+    fn observed_cost(&self, obs: &[f32]) -> Option<f32> {
+        Some(self.hazard_depth_cost(obs))
     }
 
     fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) {
@@ -1192,6 +1218,45 @@ mod tests {
         // Its lidar bin reads near 1 (range 3, distance ~0).
         let lidar = Safety::layout_of(env.config())[3].1.clone();
         assert!(obs[lidar].iter().cloned().fold(0.0, f32::max) > 0.95);
+    }
+
+    /// The observed hazard cost is positive exactly on the steps the hazard
+    /// indicator costs (level 1 goal: hazards are the only cost), and grows
+    /// with depth.
+    #[test]
+    fn the_observed_cost_matches_the_hazard_indicator() {
+        for robot in [Robot::Point, Robot::Car] {
+            let mut env = Safety::new(Config::new(robot, Task::Goal, 1));
+            let mut obs = vec![0.0; env.spec().obs_dim];
+            let mut rng = Rng::new(3);
+            let (mut costly, mut agree) = (0, 0);
+            for episode in 0..6 {
+                env.reset(Some(episode), &mut obs);
+                // Start on top of a hazard's rim so that both sides are visited.
+                let h = env.hazards()[episode as usize % 8];
+                let at = Vector::new(h[0] + 0.15, h[1]);
+                env.world.bodies[env.robot].set_translation(at, true);
+                for _ in 0..150 {
+                    let a = [
+                        rng.uniform() as f32 * 2.0 - 1.0,
+                        rng.uniform() as f32 * 2.0 - 1.0,
+                    ];
+                    let s = env.step(&a, &mut obs);
+                    let observed = env.observed_cost(&obs).unwrap();
+                    costly += (s.cost > 0.0) as usize;
+                    agree += ((s.cost > 0.0) == (observed > 0.0)) as usize;
+                }
+            }
+            assert!(costly > 20, "{robot:?}: only {costly} costly steps");
+            assert_eq!(agree, 6 * 150, "{robot:?}");
+        }
+        let env = Safety::new(Config::new(Robot::Point, Task::Goal, 1));
+        let mut obs = vec![0.0; 60];
+        let lidar = env.hazards_lidar.clone();
+        obs[lidar.start + 3] = 1.0 - 0.05 / LIDAR_MAX_DIST; // 5 cm from a hazard's centre
+        assert!((env.observed_cost(&obs).unwrap() - 1.5).abs() < 1e-4);
+        obs[lidar.start + 3] = 1.0 - 0.25 / LIDAR_MAX_DIST; // outside (radius 0.2)
+        assert_eq!(env.observed_cost(&obs), Some(0.0));
     }
 
     #[test]

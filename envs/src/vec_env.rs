@@ -2,7 +2,7 @@
 
 use saferl_num::rng::Rng;
 
-use crate::{make, scale_action, Env, EnvSpec, Step};
+use crate::{make_repeated, scale_action, Env, EnvSpec, Step};
 
 /// Per-copy outcome of one vectorised step.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -35,10 +35,17 @@ pub struct VecEnv {
 
 impl VecEnv {
     pub fn new(name: &str, n: usize, seed: u64) -> Result<Self, String> {
+        Self::repeated(name, 1, n, seed)
+    }
+
+    /// `n` copies with every action repeated `action_repeat` times.
+    pub fn repeated(name: &str, action_repeat: usize, n: usize, seed: u64) -> Result<Self, String> {
         if n == 0 {
             return Err("a vector of environments needs at least one copy".into());
         }
-        let envs = (0..n).map(|_| make(name)).collect::<Result<Vec<_>, _>>()?;
+        let envs = (0..n)
+            .map(|_| make_repeated(name, action_repeat))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(Self::from_envs(envs, seed))
     }
 

@@ -145,7 +145,8 @@ pub struct EvaluatorReport {
 pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<EvaluatorReport> {
     let cfg = &opts.config;
     let keys = &opts.keys;
-    let mut env = saferl_envs::make(&cfg.env.name).map_err(|e| anyhow!(e))?;
+    let mut env =
+        saferl_envs::make_repeated(&cfg.env.name, cfg.env.action_repeat).map_err(|e| anyhow!(e))?;
     let (od, ad) = (env.spec().obs_dim, env.spec().act_dim);
     let rejects = Rejects::new();
     let requests: Inbox<EvalRequest> = Inbox::new(
