@@ -163,13 +163,15 @@ struct Block {
 /// indices `lo..hi` of the batch, with every buffer its rollouts need.
 struct Shard {
     cfg: PlannerConfig,
-    od: usize,
-    ad: usize,
+    obs_dim: usize,
+    act_dim: usize,
     known: Known,
     nets: Option<Nets>,
+    /// This shard's (query, sequence) indices of the batch: `lo..hi`.
     lo: usize,
     hi: usize,
-    s0: Vec<f32>,
+    /// Every query's observation, (query, feature).
+    start_obs: Vec<f32>,
     /// Sampling mean and std per (query, t, a), written by the coordinator.
     mean: Vec<f32>,
     std: Vec<f32>,
@@ -180,37 +182,47 @@ struct Shard {
     /// This iteration's member of each trajectory: slot j of local sequence
     /// i is on `slot_member[i * slots + j]` for the whole horizon.
     slot_member: Vec<usize>,
-    perm: Vec<usize>,
+    member_perm: Vec<usize>,
     /// The local sequence of every computed column (padding columns repeat
     /// a valid one); columns are grouped by member into `blocks`.
     col_seq: Vec<usize>,
-    fill: Vec<usize>,
+    member_fill: Vec<usize>,
     blocks: Vec<Block>,
     total_cols: usize,
     /// Action sequences of the local sequences, (i, t, a).
     actions: Vec<f32>,
-    seq_ret: Vec<f32>,
+    /// Per local sequence: the mean return over its trajectories, the max cost.
+    seq_return: Vec<f32>,
     seq_cost: Vec<f32>,
-    ld: usize,
-    xa: Vec<f32>,
-    reward: Vec<f32>,
-    cost: Vec<f32>,
-    ret: Vec<f32>,
-    cst: Vec<f32>,
+    /// The rollout matrix, feature-major: rows [state; action], one column
+    /// per trajectory, `cols_ld` apart.
+    cols_ld: usize,
+    state_action: Vec<f32>,
+    /// Per column: the model's reward and cost of the current step, the
+    /// discounted return and summed cost so far, 1 until a predicted
+    /// termination, and the critics' values of the last state.
+    step_reward: Vec<f32>,
+    step_cost: Vec<f32>,
+    traj_return: Vec<f32>,
+    traj_cost: Vec<f32>,
     alive: Vec<f32>,
-    vals: [Vec<f32>; 2],
-    eps: Vec<f32>,
-    obs_tmp: Vec<f32>,
-    // CEM-AG rollout buffers.
+    q_values: [Vec<f32>; 2],
+    /// Standard normals for the model's sampled next states.
+    model_eps: Vec<f32>,
+    /// One column's observation, for the environment's known functions.
+    one_obs: Vec<f32>,
+    /// CEM-AG: (local sequence, query, sampled?) of each actor trajectory;
+    /// their rollout matrix (`actor_ld` apart), its columns gathered by
+    /// member, rewards and costs, policy noise, and each one's member.
     actor_seqs: Vec<(usize, usize, bool)>,
-    ald: usize,
-    axa: Vec<f32>,
-    gxa: Vec<f32>,
-    arew: Vec<f32>,
-    acost: Vec<f32>,
-    aeps: Vec<f32>,
-    amember: Vec<usize>,
-    gcols: Vec<usize>,
+    actor_ld: usize,
+    actor_state_action: Vec<f32>,
+    member_state_action: Vec<f32>,
+    actor_reward: Vec<f32>,
+    actor_cost: Vec<f32>,
+    actor_eps: Vec<f32>,
+    actor_member: Vec<usize>,
+    member_cols: Vec<usize>,
     scratch: Scratch,
     rng: Rng,
     noise: NormalStream,
@@ -222,8 +234,9 @@ struct Shard {
     /// Section 2.5.4: model transitions met during the rollouts, rows of
     /// [s, a, r, s', terminated] (see [`Planner::drain_imagined`]).
     imagined: Vec<f32>,
-    /// This iteration's picks: (model step, block, column), their rows and
-    /// whether the trajectory was still alive there.
+    /// This iteration's picks: (model step, block, column), the columns
+    /// they are drawn from, their rows and whether the trajectory was still
+    /// alive there.
     picks: Vec<(usize, usize, usize)>,
     eligible: Vec<(usize, usize)>,
     pick_rows: Vec<f32>,
@@ -241,45 +254,45 @@ impl Shard {
         let seed = Rng::derive(cfg.seed, 0x91A7 + id as u64).next_u64();
         Shard {
             cfg: cfg.clone(),
-            od,
-            ad,
+            obs_dim: od,
+            act_dim: ad,
             known,
             nets: None,
             lo: 0,
             hi: 0,
-            s0: Vec::new(),
+            start_obs: Vec::new(),
             mean: Vec::new(),
             std: Vec::new(),
             explore: Vec::new(),
             slots: 0,
             slot_member: Vec::new(),
-            perm: Vec::new(),
+            member_perm: Vec::new(),
             col_seq: Vec::new(),
-            fill: Vec::new(),
+            member_fill: Vec::new(),
             blocks: Vec::new(),
             total_cols: 0,
             actions: Vec::new(),
-            seq_ret: Vec::new(),
+            seq_return: Vec::new(),
             seq_cost: Vec::new(),
-            ld: 0,
-            xa: Vec::new(),
-            reward: Vec::new(),
-            cost: Vec::new(),
-            ret: Vec::new(),
-            cst: Vec::new(),
+            cols_ld: 0,
+            state_action: Vec::new(),
+            step_reward: Vec::new(),
+            step_cost: Vec::new(),
+            traj_return: Vec::new(),
+            traj_cost: Vec::new(),
             alive: Vec::new(),
-            vals: [Vec::new(), Vec::new()],
-            eps: Vec::new(),
-            obs_tmp: vec![0.0; od],
+            q_values: [Vec::new(), Vec::new()],
+            model_eps: Vec::new(),
+            one_obs: vec![0.0; od],
             actor_seqs: Vec::new(),
-            ald: 0,
-            axa: Vec::new(),
-            gxa: Vec::new(),
-            arew: Vec::new(),
-            acost: Vec::new(),
-            aeps: Vec::new(),
-            amember: Vec::new(),
-            gcols: Vec::new(),
+            actor_ld: 0,
+            actor_state_action: Vec::new(),
+            member_state_action: Vec::new(),
+            actor_reward: Vec::new(),
+            actor_cost: Vec::new(),
+            actor_eps: Vec::new(),
+            actor_member: Vec::new(),
+            member_cols: Vec::new(),
             scratch: Scratch::default(),
             rng: Rng::new(seed),
             noise: NormalStream::new(seed ^ 0xA5A5),
@@ -328,33 +341,33 @@ impl Shard {
                 }
             }
             Propagation::TsInf => {
-                self.perm.clear();
-                self.perm.extend(0..members);
+                self.member_perm.clear();
+                self.member_perm.extend(0..members);
                 for _ in 0..n_local {
                     for j in 0..k {
                         if j % members == 0 {
                             for i in (1..members).rev() {
                                 let r = self.rng.below(i as u64 + 1) as usize;
-                                self.perm.swap(i, r);
+                                self.member_perm.swap(i, r);
                             }
                         }
-                        self.slot_member.push(self.perm[j % members]);
+                        self.slot_member.push(self.member_perm[j % members]);
                     }
                 }
             }
         }
         // Counting sort of the trajectories by member.
-        self.fill.clear();
-        self.fill.resize(members, 0);
+        self.member_fill.clear();
+        self.member_fill.resize(members, 0);
         for &g in &self.slot_member {
-            self.fill[g] += 1;
+            self.member_fill[g] += 1;
         }
         self.blocks.clear();
         let mut start = 0;
         for g in 0..members {
-            let n = self.fill[g];
+            let n = self.member_fill[g];
             self.blocks.push(Block { start, n });
-            self.fill[g] = start;
+            self.member_fill[g] = start;
             start += computed_cols(n);
         }
         self.total_cols = start;
@@ -365,31 +378,31 @@ impl Shard {
         self.col_seq.clear();
         self.col_seq.resize(start, 0);
         for (t, &g) in self.slot_member.iter().enumerate() {
-            self.col_seq[self.fill[g]] = t / k;
-            self.fill[g] += 1;
+            self.col_seq[self.member_fill[g]] = t / k;
+            self.member_fill[g] += 1;
         }
         for blk in &self.blocks {
             for c in blk.n..computed_cols(blk.n) {
                 self.col_seq[blk.start + c] = self.col_seq[blk.start];
             }
         }
-        self.ld = self.ld.max(padded_ld(most.max(1)));
-        let (ld, din) = (self.ld, self.od + self.ad);
-        grow(&mut self.xa, din * ld);
+        self.cols_ld = self.cols_ld.max(padded_ld(most.max(1)));
+        let (ld, din) = (self.cols_ld, self.obs_dim + self.act_dim);
+        grow(&mut self.state_action, din * ld);
         for b in [
-            &mut self.reward,
-            &mut self.cost,
-            &mut self.ret,
-            &mut self.cst,
+            &mut self.step_reward,
+            &mut self.step_cost,
+            &mut self.traj_return,
+            &mut self.traj_cost,
             &mut self.alive,
         ] {
             grow(b, ld);
         }
-        for v in self.vals.iter_mut() {
+        for v in self.q_values.iter_mut() {
             grow(v, ld);
         }
         let d = self.nets.as_ref().unwrap().model.noise_dim();
-        grow(&mut self.eps, d * (n_local * k).max(1));
+        grow(&mut self.model_eps, d * (n_local * k).max(1));
     }
 
     fn run(&mut self, job: Job) {
@@ -410,7 +423,7 @@ impl Shard {
         let Some(actor) = nets.actor.clone() else {
             return;
         };
-        let (od, ad, h) = (self.od, self.ad, self.cfg.horizon);
+        let (od, ad, h) = (self.obs_dim, self.act_dim, self.cfg.horizon);
         let s_per_q = self.cfg.sequences();
         let pop = self.cfg.population;
         self.actor_seqs.clear();
@@ -432,18 +445,18 @@ impl Shard {
         let members = model.members();
         let d = model.noise_dim();
         let din = od + ad;
-        self.ald = padded_ld(na).max(self.ald);
-        let ald = self.ald;
-        grow(&mut self.axa, din * ald);
-        grow(&mut self.gxa, din * ald);
-        grow(&mut self.arew, ald);
-        grow(&mut self.acost, ald);
-        grow(&mut self.aeps, ad * ald);
-        grow(&mut self.eps, d * ald);
-        self.amember.resize(na, 0);
+        self.actor_ld = padded_ld(na).max(self.actor_ld);
+        let ald = self.actor_ld;
+        grow(&mut self.actor_state_action, din * ald);
+        grow(&mut self.member_state_action, din * ald);
+        grow(&mut self.actor_reward, ald);
+        grow(&mut self.actor_cost, ald);
+        grow(&mut self.actor_eps, ad * ald);
+        grow(&mut self.model_eps, d * ald);
+        self.actor_member.resize(na, 0);
         for (c, &(_, q, _)) in self.actor_seqs.iter().enumerate() {
             for f in 0..od {
-                self.axa[f * ald + c] = self.s0[q * od + f];
+                self.actor_state_action[f * ald + c] = self.start_obs[q * od + f];
             }
         }
         let any_sampled = self.actor_seqs.iter().any(|s| s.2);
@@ -452,7 +465,7 @@ impl Shard {
         // member in turn, with TS-infinity on a member drawn per trajectory.
         for c in 0..na {
             let nth = (self.lo + self.actor_seqs[c].0) % s_per_q - pop;
-            self.amember[c] = match self.cfg.propagation {
+            self.actor_member[c] = match self.cfg.propagation {
                 Propagation::AllMembers => nth % members,
                 Propagation::TsInf => self.rng.below(members as u64) as usize,
             };
@@ -462,7 +475,7 @@ impl Shard {
             if any_sampled {
                 for a in 0..ad {
                     for c in 0..na {
-                        self.aeps[a * na + c] = if self.actor_seqs[c].2 {
+                        self.actor_eps[a * na + c] = if self.actor_seqs[c].2 {
                             self.normal()
                         } else {
                             0.0
@@ -470,19 +483,20 @@ impl Shard {
                     }
                 }
             }
-            let (obs, acts) = self.axa.split_at_mut(od * ald);
+            let (obs, acts) = self.actor_state_action.split_at_mut(od * ald);
             actor.act(
                 obs,
                 ald,
                 na,
-                any_sampled.then_some(&self.aeps[..ad * na]),
+                any_sampled.then_some(&self.actor_eps[..ad * na]),
                 acts,
                 ald,
                 &mut self.scratch,
             );
             for (c, &(i, _, _)) in self.actor_seqs.iter().enumerate() {
                 for a in 0..ad {
-                    self.actions[(i * h + t) * ad + a] = self.axa[(od + a) * ald + c];
+                    self.actions[(i * h + t) * ad + a] =
+                        self.actor_state_action[(od + a) * ald + c];
                 }
             }
             self.flops += (na * actor.flops_per_sample()) as f64;
@@ -491,37 +505,40 @@ impl Shard {
             }
             // s_{t+1} on each trajectory's member (gathered by member).
             for g in 0..members {
-                self.gcols.clear();
-                self.gcols.extend((0..na).filter(|&c| self.amember[c] == g));
-                let ng = self.gcols.len();
+                self.member_cols.clear();
+                self.member_cols
+                    .extend((0..na).filter(|&c| self.actor_member[c] == g));
+                let ng = self.member_cols.len();
                 if ng == 0 {
                     continue;
                 }
                 for f in 0..din {
-                    for (j, &c) in self.gcols.iter().enumerate() {
-                        self.gxa[f * ald + j] = self.axa[f * ald + c];
+                    for (j, &c) in self.member_cols.iter().enumerate() {
+                        self.member_state_action[f * ald + j] =
+                            self.actor_state_action[f * ald + c];
                     }
                 }
                 let eps = if self.cfg.model_noise {
-                    self.noise.fill(&mut self.eps[..d * ng]);
-                    Some(&self.eps[..d * ng])
+                    self.noise.fill(&mut self.model_eps[..d * ng]);
+                    Some(&self.model_eps[..d * ng])
                 } else {
                     None
                 };
                 model.step(
                     g,
-                    &mut self.gxa,
+                    &mut self.member_state_action,
                     ald,
                     0,
                     ng,
                     eps,
-                    &mut self.arew,
-                    &mut self.acost,
+                    &mut self.actor_reward,
+                    &mut self.actor_cost,
                     &mut self.scratch,
                 );
                 for f in 0..od {
-                    for (j, &c) in self.gcols.iter().enumerate() {
-                        self.axa[f * ald + c] = self.gxa[f * ald + j];
+                    for (j, &c) in self.member_cols.iter().enumerate() {
+                        self.actor_state_action[f * ald + c] =
+                            self.member_state_action[f * ald + j];
                     }
                 }
                 self.flops += (ng * model.flops_per_sample()) as f64;
@@ -533,12 +550,12 @@ impl Shard {
     fn iterate(&mut self) {
         let nets = self.nets.clone().unwrap();
         let model = nets.model.clone();
-        let (od, ad, h) = (self.od, self.ad, self.cfg.horizon);
+        let (od, ad, h) = (self.obs_dim, self.act_dim, self.cfg.horizon);
         let s_per_q = self.cfg.sequences();
         let pop = self.cfg.population;
         let actor_ok = nets.actor.is_some();
         self.layout();
-        let (ld, n_local) = (self.ld, self.n_local());
+        let (ld, n_local) = (self.cols_ld, self.n_local());
 
         // 1. Sample: a = clip(mu + sigma z), z standard normal, truncated at
         //    2 sigma when asked (sigma already capped by the coordinator).
@@ -571,10 +588,10 @@ impl Shard {
                 let col = blk.start + c;
                 let q = (self.lo + self.col_seq[col]) / s_per_q;
                 for f in 0..od {
-                    self.xa[f * ld + col] = self.s0[q * od + f];
+                    self.state_action[f * ld + col] = self.start_obs[q * od + f];
                 }
-                self.ret[col] = 0.0;
-                self.cst[col] = 0.0;
+                self.traj_return[col] = 0.0;
+                self.traj_cost[col] = 0.0;
                 self.alive[col] = if c < blk.n { 1.0 } else { 0.0 };
             }
         }
@@ -585,7 +602,7 @@ impl Shard {
         let gamma = self.cfg.discount() as f32;
         let mut disc = 1.0f32;
         self.pick_imagined(steps);
-        let row = imagined_row(od, self.ad);
+        let row = imagined_row(od, self.act_dim);
         for t in 0..steps {
             self.write_actions(t);
             for b in 0..self.blocks.len() {
@@ -596,27 +613,27 @@ impl Shard {
                 for (k, &(pt, pb, pc)) in self.picks.iter().enumerate() {
                     if pt == t && pb == b {
                         self.pick_ok[k] = self.alive[pc] == 1.0;
-                        for f in 0..od + self.ad {
-                            self.pick_rows[k * row + f] = self.xa[f * ld + pc];
+                        for f in 0..od + self.act_dim {
+                            self.pick_rows[k * row + f] = self.state_action[f * ld + pc];
                         }
                     }
                 }
                 let d = model.noise_dim();
                 let eps = if self.cfg.model_noise {
-                    self.noise.fill(&mut self.eps[..d * blk.n]);
-                    Some(&self.eps[..d * blk.n])
+                    self.noise.fill(&mut self.model_eps[..d * blk.n]);
+                    Some(&self.model_eps[..d * blk.n])
                 } else {
                     None
                 };
                 model.step(
                     b,
-                    &mut self.xa,
+                    &mut self.state_action,
                     ld,
                     blk.start,
                     blk.n,
                     eps,
-                    &mut self.reward,
-                    &mut self.cost,
+                    &mut self.step_reward,
+                    &mut self.step_cost,
                     &mut self.scratch,
                 );
                 self.flops += (blk.n * model.flops_per_sample()) as f64;
@@ -624,7 +641,7 @@ impl Shard {
                 // Rewards count until (and including) the step into the first
                 // predicted termination; costs likewise.
                 for c in r.clone() {
-                    self.ret[c] += disc * self.alive[c] * self.reward[c];
+                    self.traj_return[c] += disc * self.alive[c] * self.step_reward[c];
                 }
                 let observed_cost = match self.cfg.cost {
                     CostSource::Observed => self.known.cost.as_mut(),
@@ -632,7 +649,7 @@ impl Shard {
                 };
                 if observed_cost.is_none() && model.has_cost() {
                     for c in r.clone() {
-                        self.cst[c] += self.alive[c] * self.cost[c];
+                        self.traj_cost[c] += self.alive[c] * self.step_cost[c];
                     }
                 }
                 // The known functions of the predicted observation.
@@ -644,12 +661,12 @@ impl Shard {
                             continue;
                         }
                         for f in 0..od {
-                            self.obs_tmp[f] = self.xa[f * ld + c];
+                            self.one_obs[f] = self.state_action[f * ld + c];
                         }
                         if let Some(cost) = observed_cost.as_mut() {
-                            self.cst[c] += cost(&self.obs_tmp);
+                            self.traj_cost[c] += cost(&self.one_obs);
                         }
-                        if terminal.as_mut().is_some_and(|term| term(&self.obs_tmp)) {
+                        if terminal.as_mut().is_some_and(|term| term(&self.one_obs)) {
                             self.alive[c] = 0.0;
                         }
                     }
@@ -657,10 +674,10 @@ impl Shard {
                 for (k, &(pt, pb, pc)) in self.picks.iter().enumerate() {
                     if pt == t && pb == b && self.pick_ok[k] {
                         let r = &mut self.pick_rows[k * row..(k + 1) * row];
-                        let base = od + self.ad;
-                        r[base] = self.reward[pc];
+                        let base = od + self.act_dim;
+                        r[base] = self.step_reward[pc];
                         for f in 0..od {
-                            r[base + 1 + f] = self.xa[f * ld + pc];
+                            r[base + 1 + f] = self.state_action[f * ld + pc];
                         }
                         r[row - 1] = if self.alive[pc] == 0.0 { 1.0 } else { 0.0 };
                     }
@@ -688,7 +705,7 @@ impl Shard {
             match self.cfg.terminal_value {
                 TerminalValue::Policy => {
                     let actor = nets.actor.as_ref().unwrap();
-                    let (obs, acts) = self.xa.split_at_mut(od * ld);
+                    let (obs, acts) = self.state_action.split_at_mut(od * ld);
                     actor.act(obs, ld, cols, None, acts, ld, &mut self.scratch);
                     self.flops += self.valid_cols() as f64 * actor.flops_per_sample() as f64;
                 }
@@ -696,32 +713,38 @@ impl Shard {
             }
             for (k, v) in nets.values.iter().take(heads).enumerate() {
                 let v = v.as_ref().unwrap();
-                v.value(&self.xa, ld, cols, &mut self.vals[k], &mut self.scratch);
+                v.value(
+                    &self.state_action,
+                    ld,
+                    cols,
+                    &mut self.q_values[k],
+                    &mut self.scratch,
+                );
                 self.flops += self.valid_cols() as f64 * v.flops_per_sample() as f64;
             }
             for c in 0..cols {
-                let mut q = self.vals[0][c];
+                let mut q = self.q_values[0][c];
                 if heads == 2 {
-                    q = q.min(self.vals[1][c]);
+                    q = q.min(self.q_values[1][c]);
                 }
-                self.ret[c] += disc * self.alive[c] * q;
+                self.traj_return[c] += disc * self.alive[c] * q;
             }
         }
 
         // 4. Per sequence: mean return over its trajectories, max cost.
         for i in 0..n_local {
-            self.seq_ret[i] = 0.0;
+            self.seq_return[i] = 0.0;
             self.seq_cost[i] = f32::NEG_INFINITY;
         }
         for blk in &self.blocks {
             for c in blk.start..blk.start + blk.n {
                 let i = self.col_seq[c];
-                self.seq_ret[i] += self.ret[c];
-                self.seq_cost[i] = self.seq_cost[i].max(self.cst[c]);
+                self.seq_return[i] += self.traj_return[c];
+                self.seq_cost[i] = self.seq_cost[i].max(self.traj_cost[c]);
             }
         }
         for i in 0..n_local {
-            self.seq_ret[i] /= self.slots as f32;
+            self.seq_return[i] /= self.slots as f32;
         }
     }
 
@@ -751,7 +774,10 @@ impl Shard {
             let t = self.rng.below(steps as u64) as usize;
             self.picks.push((t, b, c));
         }
-        grow(&mut self.pick_rows, m * imagined_row(self.od, self.ad));
+        grow(
+            &mut self.pick_rows,
+            m * imagined_row(self.obs_dim, self.act_dim),
+        );
         self.pick_ok.clear();
         self.pick_ok.resize(m, false);
     }
@@ -762,13 +788,13 @@ impl Shard {
 
     /// Step t's actions into the action rows of every valid column.
     fn write_actions(&mut self, t: usize) {
-        let (od, ad, h, ld) = (self.od, self.ad, self.cfg.horizon, self.ld);
+        let (od, ad, h, ld) = (self.obs_dim, self.act_dim, self.cfg.horizon, self.cols_ld);
         for blk in &self.blocks {
             for c in blk.start..blk.start + blk.n {
                 let i = self.col_seq[c];
                 let act = &self.actions[(i * h + t) * ad..(i * h + t + 1) * ad];
                 for (a, &v) in act.iter().enumerate() {
-                    self.xa[(od + a) * ld + c] = v;
+                    self.state_action[(od + a) * ld + c] = v;
                 }
             }
         }
@@ -786,8 +812,7 @@ pub struct Planner {
     cfg: PlannerConfig,
     od: usize,
     ad: usize,
-    shards: Vec<Arc<Mutex<Shard>>>,
-    workers: Vec<Worker>,
+    pool: Pool,
     ranges: Vec<(usize, usize)>,
     mean: Vec<f32>,
     var: Vec<f32>,
@@ -802,8 +827,7 @@ pub struct Planner {
     actor_elites: Vec<usize>,
     s0buf: Vec<f32>,
     scratch: Scratch,
-    warm: HashMap<(u32, u32), Warm>,
-    uses: u64,
+    warm: WarmStarts,
     rng: Rng,
     stats: PlannerStats,
     /// The environment gives Safe LOOP's cost (`planner.cost = "observed"`).
@@ -835,40 +859,11 @@ impl Planner {
             .enumerate()
             .map(|(w, k)| Arc::new(Mutex::new(Shard::new(&cfg, obs_dim, act_dim, w, k))))
             .collect();
-        let workers = shards[1..]
-            .iter()
-            .enumerate()
-            .map(|(w, shard)| {
-                let (jobs, rx) = sync_channel::<Job>(1);
-                let (done_tx, done) = sync_channel::<()>(1);
-                let shard = shard.clone();
-                let handle = std::thread::Builder::new()
-                    .name(format!("planner-{}", w + 1))
-                    .spawn(move || {
-                        while let Ok(job) = rx.recv() {
-                            if job == Job::Exit {
-                                break;
-                            }
-                            shard.lock().unwrap().run(job);
-                            if done_tx.send(()).is_err() {
-                                break;
-                            }
-                        }
-                    })
-                    .expect("spawn a planner thread");
-                Worker {
-                    jobs,
-                    done,
-                    handle: Some(handle),
-                }
-            })
-            .collect();
         let seed = Rng::derive(cfg.seed, 0x9A77).next_u64();
         Ok(Planner {
             od: obs_dim,
             ad: act_dim,
-            shards,
-            workers,
+            pool: Pool::new(shards),
             ranges: Vec::new(),
             mean: Vec::new(),
             var: Vec::new(),
@@ -882,8 +877,7 @@ impl Planner {
             actor_elites: Vec::new(),
             s0buf: Vec::new(),
             scratch: Scratch::default(),
-            warm: HashMap::new(),
-            uses: 0,
+            warm: WarmStarts::default(),
             rng: Rng::new(seed),
             stats: PlannerStats::default(),
             observed_cost: observed_cost && cfg.cost == CostSource::Observed,
@@ -904,7 +898,8 @@ impl Planner {
     /// CPU seconds each shard's thread has spent in rollouts so far (shard 0
     /// runs on the calling thread).
     pub fn shard_cpu_seconds(&self) -> Vec<f64> {
-        self.shards
+        self.pool
+            .shards
             .iter()
             .map(|s| s.lock().unwrap().cpu_s)
             .collect()
@@ -914,7 +909,7 @@ impl Planner {
     /// `imagined_per_iteration` per iteration and thread) onto `out`: rows of
     /// [s (obs_dim), a (act_dim), r, s' (obs_dim), terminated (0 or 1)].
     pub fn drain_imagined(&mut self, out: &mut Vec<f32>) {
-        for s in &self.shards {
+        for s in &self.pool.shards {
             let mut s = s.lock().unwrap();
             out.extend_from_slice(&s.imagined);
             s.imagined.clear();
@@ -923,26 +918,14 @@ impl Planner {
 
     /// Forget every warm start (e.g. after a model reset).
     pub fn clear_warm_starts(&mut self) {
-        self.warm.clear();
+        self.warm.entries.clear();
     }
 
-    /// The starting mean of a query: the same actor, env and episode's last
-    /// plan shifted by the steps since (its last action repeated), else the
-    /// middle of the action box.
+    /// The starting mean of a query (the middle of the box without warm starts).
     fn warm_mean(&self, query: &Query, m: &mut [f32]) {
-        let (h, ad) = (self.cfg.horizon, self.ad);
         m.fill(0.5 * (LOW + HIGH));
-        if !self.cfg.warm_start {
-            return;
-        }
-        if let Some(w) = self.warm.get(&(query.actor, query.env_index)) {
-            let shift = query.step.wrapping_sub(w.step) as usize;
-            if w.episode == query.episode && (1..h).contains(&shift) {
-                for t in 0..h {
-                    let from = (t + shift).min(h - 1);
-                    m[t * ad..(t + 1) * ad].copy_from_slice(&w.plan[from * ad..(from + 1) * ad]);
-                }
-            }
+        if self.cfg.warm_start {
+            self.warm.start(query, self.ad, m);
         }
     }
 
@@ -962,13 +945,7 @@ impl Planner {
     }
 
     fn run_phase(&mut self, job: Job) {
-        for w in &self.workers {
-            w.jobs.send(job).expect("planner thread alive");
-        }
-        self.shards[0].lock().unwrap().run(job);
-        for w in &self.workers {
-            w.done.recv().expect("planner thread alive");
-        }
+        self.pool.run(job);
     }
 
     /// Plan one action per query. `out` must hold at least `queries.len()`
@@ -984,7 +961,6 @@ impl Planner {
             return;
         }
         let s_per_q = self.cfg.sequences();
-        let pop = self.cfg.population;
         let members = nets.model.members();
         let k_total = self.slots(members);
         let hw = h * ad;
@@ -1030,7 +1006,7 @@ impl Planner {
         // 2. Shards: contiguous ranges of the nq x S sequences, cut where
         //    every member block stays a whole number of vectors when possible.
         let total = nq * s_per_q;
-        let w_count = self.shards.len();
+        let w_count = self.pool.shards.len();
         let per_member = match self.cfg.propagation {
             Propagation::AllMembers => self.cfg.particles,
             Propagation::TsInf => 1,
@@ -1048,18 +1024,18 @@ impl Planner {
             self.ranges.push((lo, hi));
             lo = hi;
         }
-        for (w, shard) in self.shards.iter().enumerate() {
+        for (w, shard) in self.pool.shards.iter().enumerate() {
             let mut s = shard.lock().unwrap();
             let (lo, hi) = self.ranges[w];
             s.nets = Some(nets.clone());
             s.lo = lo;
             s.hi = hi;
-            grow(&mut s.s0, nq * od);
+            grow(&mut s.start_obs, nq * od);
             for (q, query) in queries.iter().enumerate() {
-                s.s0[q * od..(q + 1) * od].copy_from_slice(query.obs);
+                s.start_obs[q * od..(q + 1) * od].copy_from_slice(query.obs);
             }
             grow(&mut s.actions, (hi - lo) * hw);
-            grow(&mut s.seq_ret, hi - lo);
+            grow(&mut s.seq_return, hi - lo);
             grow(&mut s.seq_cost, hi - lo);
             grow(&mut s.mean, nq * hw);
             grow(&mut s.std, nq * hw);
@@ -1090,16 +1066,16 @@ impl Planner {
                 }
                 self.std[i] = v.max(0.0).sqrt();
             }
-            for shard in &self.shards {
+            for shard in &self.pool.shards {
                 let mut s = shard.lock().unwrap();
                 s.mean[..nq * hw].copy_from_slice(&self.mean[..nq * hw]);
                 s.std[..nq * hw].copy_from_slice(&self.std[..nq * hw]);
             }
             self.run_phase(Job::Iterate);
-            for (w, shard) in self.shards.iter().enumerate() {
+            for (w, shard) in self.pool.shards.iter().enumerate() {
                 let s = shard.lock().unwrap();
                 let (lo, hi) = self.ranges[w];
-                self.scores[lo..hi].copy_from_slice(&s.seq_ret[..hi - lo]);
+                self.scores[lo..hi].copy_from_slice(&s.seq_return[..hi - lo]);
                 self.costs[lo..hi].copy_from_slice(&s.seq_cost[..hi - lo]);
                 self.actions[lo * hw..hi * hw].copy_from_slice(&s.actions[..(hi - lo) * hw]);
             }
@@ -1110,139 +1086,43 @@ impl Planner {
                 let acts = &self.actions[q * s_per_q * hw..(q + 1) * s_per_q * hw];
                 let mean = &mut self.mean[q * hw..(q + 1) * hw];
                 let var = &mut self.var[q * hw..(q + 1) * hw];
-                let safe = |s: usize| safe_rule.is_none_or(|c| (costs[s] as f64) < c);
-                let n_safe = (0..s_per_q).filter(|&s| safe(s)).count();
+                let candidates = Candidates {
+                    actions: acts,
+                    scores,
+                    costs,
+                    hw,
+                };
+                let refit = match self.cfg.optimizer {
+                    Optimizer::Cem => refit_cem(
+                        &self.cfg,
+                        &candidates,
+                        safe_rule,
+                        &mut self.order,
+                        mean,
+                        var,
+                    ),
+                    Optimizer::Mppi => refit_mppi(
+                        &self.cfg,
+                        &candidates,
+                        safe_rule,
+                        &mut self.order,
+                        &mut self.weights,
+                        mean,
+                        var,
+                    ),
+                };
+                actor_elites[q] += refit.actor_elites;
                 let plan = &mut out[q];
-                plan.safe_fraction = n_safe as f32 / s_per_q as f32;
-                match self.cfg.optimizer {
-                    Optimizer::Cem => {
-                        // Elites: the top e by return among the safe sequences,
-                        // or the e cheapest when fewer than min_safe are safe.
-                        let e = self.cfg.elites;
-                        self.order.clear();
-                        let minimise_cost = safe_rule.is_some() && n_safe < self.cfg.min_safe;
-                        if minimise_cost {
-                            self.order.extend(0..s_per_q as u32);
-                            top_k(&mut self.order, e, |s| -costs[s as usize]);
-                            self.order.truncate(e);
-                        } else {
-                            self.order
-                                .extend((0..s_per_q as u32).filter(|&s| safe(s as usize)));
-                            let k = e.min(self.order.len());
-                            top_k(&mut self.order, k, |s| scores[s as usize]);
-                            self.order.truncate(k);
-                        }
-                        let elites = &self.order[..];
-                        let ne = elites.len() as f32;
-                        // eq. 2.4: mu <- alpha mean(E) + (1 - alpha) mu, Sigma likewise.
-                        let alpha = self.cfg.alpha as f32;
-                        for x in 0..hw {
-                            let m = elites
-                                .iter()
-                                .map(|&s| acts[s as usize * hw + x])
-                                .sum::<f32>()
-                                / ne;
-                            let v = elites
-                                .iter()
-                                .map(|&s| (acts[s as usize * hw + x] - m).powi(2))
-                                .sum::<f32>()
-                                / ne;
-                            mean[x] = alpha * m + (1.0 - alpha) * mean[x];
-                            var[x] = alpha * v + (1.0 - alpha) * var[x];
-                        }
-                        if last {
-                            plan.predicted_return =
-                                elites.iter().map(|&s| scores[s as usize]).sum::<f32>() / ne;
-                            plan.predicted_cost =
-                                elites.iter().map(|&s| costs[s as usize]).sum::<f32>() / ne;
-                        }
-                        actor_elites[q] += elites.iter().filter(|&&s| s as usize >= pop).count();
-                    }
-                    Optimizer::Mppi => {
-                        // w = exp(kappa (R - max R)) over the candidates; the
-                        // authors' safe variant scores -cost when too few are safe.
-                        let kappa = self.cfg.kappa;
-                        let minimise_cost = safe_rule.is_some() && n_safe < self.cfg.min_safe;
-                        let value = |s: usize| -> f64 {
-                            if minimise_cost {
-                                -(costs[s] as f64)
-                            } else {
-                                scores[s] as f64
-                            }
-                        };
-                        let best = (0..s_per_q)
-                            .filter(|&s| minimise_cost || safe(s))
-                            .map(value)
-                            .filter(|v| !v.is_nan())
-                            .fold(f64::NEG_INFINITY, f64::max);
-                        let mut total_w = 0.0;
-                        for s in 0..s_per_q {
-                            let ok = minimise_cost || safe(s);
-                            let v = value(s);
-                            let w = if ok && v.is_finite() && best.is_finite() {
-                                (kappa * (v - best)).exp()
-                            } else {
-                                0.0
-                            };
-                            self.weights[s] = w;
-                            total_w += w;
-                        }
-                        if total_w <= 0.0 {
-                            // Every score non-finite: keep the distribution.
-                            self.weights
-                                .iter_mut()
-                                .for_each(|w| *w = 1.0 / s_per_q as f64);
-                            total_w = 1.0;
-                        }
-                        let norm = total_w + 1e-10;
-                        let keep = self.cfg.mppi_keep as f32;
-                        for x in 0..hw {
-                            let m = (0..s_per_q)
-                                .map(|s| self.weights[s] * acts[s * hw + x] as f64)
-                                .sum::<f64>()
-                                / norm;
-                            let v = (0..s_per_q)
-                                .map(|s| self.weights[s] * (acts[s * hw + x] as f64 - m).powi(2))
-                                .sum::<f64>()
-                                / total_w;
-                            mean[x] = m as f32;
-                            var[x] = keep * var[x] + (1.0 - keep) * v as f32;
-                        }
-                        if last {
-                            plan.predicted_return = ((0..s_per_q)
-                                .map(|s| self.weights[s] * scores[s] as f64)
-                                .sum::<f64>()
-                                / total_w)
-                                as f32;
-                            plan.predicted_cost = ((0..s_per_q)
-                                .map(|s| self.weights[s] * costs[s] as f64)
-                                .sum::<f64>()
-                                / total_w) as f32;
-                        }
-                        // Actor usage: actor sequences among the top e by return.
-                        self.order.clear();
-                        self.order.extend(0..s_per_q as u32);
-                        let e = self.cfg.elites.min(s_per_q);
-                        top_k(&mut self.order, e, |s| scores[s as usize]);
-                        self.order.truncate(e);
-                        actor_elites[q] +=
-                            self.order.iter().filter(|&&s| s as usize >= pop).count();
-                    }
+                plan.safe_fraction = refit.safe_fraction;
+                if last {
+                    plan.predicted_return = refit.predicted_return;
+                    plan.predicted_cost = refit.predicted_cost;
                 }
                 if last {
                     // 4. The executed sequence: the mean, or in MPPI training a
                     //    population member drawn by weight.
                     if self.cfg.optimizer == Optimizer::Mppi && query.explore {
-                        let total_w: f64 = self.weights.iter().sum();
-                        let mut u = self.rng.uniform() * total_w;
-                        let mut pick = s_per_q - 1;
-                        for (s, &w) in self.weights.iter().enumerate() {
-                            if u < w {
-                                pick = s;
-                                break;
-                            }
-                            u -= w;
-                        }
+                        let pick = pick_by_weight(&self.weights, self.rng.uniform());
                         mean.copy_from_slice(&acts[pick * hw..(pick + 1) * hw]);
                     }
                     plan.action.clear();
@@ -1274,34 +1154,12 @@ impl Planner {
         // Keep each plan for the warm start.
         if self.cfg.warm_start {
             for (q, query) in queries.iter().enumerate() {
-                self.uses += 1;
-                let key = (query.actor, query.env_index);
-                if !self.warm.contains_key(&key) && self.warm.len() >= MAX_WARM {
-                    let oldest = self
-                        .warm
-                        .iter()
-                        .min_by_key(|(_, w)| w.used)
-                        .map(|(k, _)| *k);
-                    if let Some(k) = oldest {
-                        self.warm.remove(&k);
-                    }
-                }
-                let w = self.warm.entry(key).or_insert_with(|| Warm {
-                    episode: query.episode,
-                    step: query.step,
-                    plan: vec![0.0; hw],
-                    used: 0,
-                });
-                w.episode = query.episode;
-                w.step = query.step;
-                w.used = self.uses;
-                w.plan.resize(hw, 0.0);
-                w.plan.copy_from_slice(&self.mean[q * hw..(q + 1) * hw]);
+                self.warm.keep(query, &self.mean[q * hw..(q + 1) * hw]);
             }
         }
         self.stats.batches += 1;
         self.stats.queries += nq as u64;
-        for shard in &self.shards {
+        for shard in &self.pool.shards {
             self.stats.flops += shard.lock().unwrap().flops;
         }
         if let Some(actor) = &nets.actor {
@@ -1310,7 +1168,59 @@ impl Planner {
     }
 }
 
-impl Drop for Planner {
+/// The shards and the threads that run them: shard 0 on the calling
+/// thread, shard w on worker w.
+struct Pool {
+    shards: Vec<Arc<Mutex<Shard>>>,
+    workers: Vec<Worker>,
+}
+
+impl Pool {
+    fn new(shards: Vec<Arc<Mutex<Shard>>>) -> Pool {
+        let workers = shards[1..]
+            .iter()
+            .enumerate()
+            .map(|(w, shard)| {
+                let (jobs, rx) = sync_channel::<Job>(1);
+                let (done_tx, done) = sync_channel::<()>(1);
+                let shard = shard.clone();
+                let handle = std::thread::Builder::new()
+                    .name(format!("planner-{}", w + 1))
+                    .spawn(move || {
+                        while let Ok(job) = rx.recv() {
+                            if job == Job::Exit {
+                                break;
+                            }
+                            shard.lock().unwrap().run(job);
+                            if done_tx.send(()).is_err() {
+                                break;
+                            }
+                        }
+                    })
+                    .expect("spawn a planner thread");
+                Worker {
+                    jobs,
+                    done,
+                    handle: Some(handle),
+                }
+            })
+            .collect();
+        Pool { shards, workers }
+    }
+
+    /// Run one phase on every shard and wait for all of them.
+    fn run(&self, job: Job) {
+        for w in &self.workers {
+            w.jobs.send(job).expect("planner thread alive");
+        }
+        self.shards[0].lock().unwrap().run(job);
+        for w in &self.workers {
+            w.done.recv().expect("planner thread alive");
+        }
+    }
+}
+
+impl Drop for Pool {
     fn drop(&mut self) {
         for w in &mut self.workers {
             let _ = w.jobs.send(Job::Exit);
@@ -1319,6 +1229,223 @@ impl Drop for Planner {
             }
         }
     }
+}
+
+/// The last plan of every (actor, env) pair, to start its next query from.
+#[derive(Default)]
+struct WarmStarts {
+    entries: HashMap<(u32, u32), Warm>,
+    uses: u64,
+}
+
+impl WarmStarts {
+    /// Shift the same actor, env and episode's last plan by the steps since
+    /// (its last action repeated) into `m`; leave `m` where there is none.
+    fn start(&self, query: &Query, ad: usize, m: &mut [f32]) {
+        let h = m.len() / ad;
+        if let Some(w) = self.entries.get(&(query.actor, query.env_index)) {
+            let shift = query.step.wrapping_sub(w.step) as usize;
+            if w.episode == query.episode && (1..h).contains(&shift) {
+                for t in 0..h {
+                    let from = (t + shift).min(h - 1);
+                    m[t * ad..(t + 1) * ad].copy_from_slice(&w.plan[from * ad..(from + 1) * ad]);
+                }
+            }
+        }
+    }
+
+    /// Keep `plan` as the query's pair's latest (least recently used pairs
+    /// go first beyond `MAX_WARM`).
+    fn keep(&mut self, query: &Query, plan: &[f32]) {
+        self.uses += 1;
+        let key = (query.actor, query.env_index);
+        if !self.entries.contains_key(&key) && self.entries.len() >= MAX_WARM {
+            let oldest = self
+                .entries
+                .iter()
+                .min_by_key(|(_, w)| w.used)
+                .map(|(k, _)| *k);
+            if let Some(k) = oldest {
+                self.entries.remove(&k);
+            }
+        }
+        let w = self.entries.entry(key).or_insert_with(|| Warm {
+            episode: query.episode,
+            step: query.step,
+            plan: Vec::with_capacity(plan.len()),
+            used: 0,
+        });
+        w.episode = query.episode;
+        w.step = query.step;
+        w.used = self.uses;
+        w.plan.clear();
+        w.plan.extend_from_slice(plan);
+    }
+}
+
+/// One query's candidates after an iteration: sequence s has the actions
+/// `actions[s * hw..(s + 1) * hw]`, the mean return `scores[s]` over its
+/// trajectories and the cost `costs[s]` (the max over them). Sequences from
+/// `population` on are the actor's.
+struct Candidates<'a> {
+    actions: &'a [f32],
+    scores: &'a [f32],
+    costs: &'a [f32],
+    hw: usize,
+}
+
+/// What one refit of a query's distribution reports.
+struct Refit {
+    /// Of the elites (MPPI: weighted).
+    predicted_return: f32,
+    predicted_cost: f32,
+    /// Actor sequences among the elites (MPPI: the top `elites` by return).
+    actor_elites: usize,
+    /// Sequences under the cost threshold (1 when unconstrained).
+    safe_fraction: f32,
+}
+
+impl Candidates<'_> {
+    fn len(&self) -> usize {
+        self.scores.len()
+    }
+    /// Safe LOOP's rule: a sequence is safe under the threshold; with fewer
+    /// than `min_safe` safe ones the refit minimises cost instead.
+    fn safety(&self, threshold: Option<f64>, min_safe: usize) -> (usize, bool) {
+        let n_safe = (0..self.len()).filter(|&s| self.safe(s, threshold)).count();
+        (n_safe, threshold.is_some() && n_safe < min_safe)
+    }
+    fn safe(&self, s: usize, threshold: Option<f64>) -> bool {
+        threshold.is_none_or(|c| (self.costs[s] as f64) < c)
+    }
+    fn actor_count(&self, set: &[u32], population: usize) -> usize {
+        set.iter().filter(|&&s| s as usize >= population).count()
+    }
+}
+
+/// Thesis eq. 2.4: the elites are the top `elites` by return among the safe
+/// sequences (or the cheapest when too few are safe); mu <- alpha
+/// mean(elites) + (1 - alpha) mu, the variance likewise.
+fn refit_cem(
+    cfg: &PlannerConfig,
+    c: &Candidates,
+    threshold: Option<f64>,
+    order: &mut Vec<u32>,
+    mean: &mut [f32],
+    var: &mut [f32],
+) -> Refit {
+    let (n_safe, minimise_cost) = c.safety(threshold, cfg.min_safe);
+    let e = cfg.elites;
+    order.clear();
+    if minimise_cost {
+        order.extend(0..c.len() as u32);
+        top_k(order, e, |s| -c.costs[s as usize]);
+        order.truncate(e);
+    } else {
+        order.extend((0..c.len() as u32).filter(|&s| c.safe(s as usize, threshold)));
+        let k = e.min(order.len());
+        top_k(order, k, |s| c.scores[s as usize]);
+        order.truncate(k);
+    }
+    let ne = order.len() as f32;
+    let alpha = cfg.alpha as f32;
+    for x in 0..c.hw {
+        let at = |s: u32| c.actions[s as usize * c.hw + x];
+        let m = order.iter().map(|&s| at(s)).sum::<f32>() / ne;
+        let v = order.iter().map(|&s| (at(s) - m).powi(2)).sum::<f32>() / ne;
+        mean[x] = alpha * m + (1.0 - alpha) * mean[x];
+        var[x] = alpha * v + (1.0 - alpha) * var[x];
+    }
+    Refit {
+        predicted_return: order.iter().map(|&s| c.scores[s as usize]).sum::<f32>() / ne,
+        predicted_cost: order.iter().map(|&s| c.costs[s as usize]).sum::<f32>() / ne,
+        actor_elites: c.actor_count(order, cfg.population),
+        safe_fraction: n_safe as f32 / c.len() as f32,
+    }
+}
+
+/// The authors' MPPI: weights w = exp(kappa (R - max R)) over the safe
+/// sequences (scoring -cost over all when too few are safe); mu is the
+/// weighted mean, the variance `mppi_keep` old + the rest weighted. Leaves
+/// the weights in `weights` (the executed sequence is drawn from them).
+fn refit_mppi(
+    cfg: &PlannerConfig,
+    c: &Candidates,
+    threshold: Option<f64>,
+    order: &mut Vec<u32>,
+    weights: &mut [f64],
+    mean: &mut [f32],
+    var: &mut [f32],
+) -> Refit {
+    let n = c.len();
+    let (n_safe, minimise_cost) = c.safety(threshold, cfg.min_safe);
+    let value = |s: usize| -> f64 {
+        if minimise_cost {
+            -(c.costs[s] as f64)
+        } else {
+            c.scores[s] as f64
+        }
+    };
+    let candidate = |s: usize| minimise_cost || c.safe(s, threshold);
+    let best = (0..n)
+        .filter(|&s| candidate(s))
+        .map(value)
+        .filter(|v| !v.is_nan())
+        .fold(f64::NEG_INFINITY, f64::max);
+    let mut total_w = 0.0;
+    for (s, w) in weights.iter_mut().enumerate().take(n) {
+        let v = value(s);
+        *w = if candidate(s) && v.is_finite() && best.is_finite() {
+            (cfg.kappa * (v - best)).exp()
+        } else {
+            0.0
+        };
+        total_w += *w;
+    }
+    if total_w <= 0.0 {
+        // Every score non-finite: keep the distribution.
+        weights.iter_mut().for_each(|w| *w = 1.0 / n as f64);
+        total_w = 1.0;
+    }
+    let norm = total_w + 1e-10;
+    let keep = cfg.mppi_keep as f32;
+    for x in 0..c.hw {
+        let at = |s: usize| c.actions[s * c.hw + x] as f64;
+        let m = (0..n).map(|s| weights[s] * at(s)).sum::<f64>() / norm;
+        let v = (0..n)
+            .map(|s| weights[s] * (at(s) - m).powi(2))
+            .sum::<f64>()
+            / total_w;
+        mean[x] = m as f32;
+        var[x] = keep * var[x] + (1.0 - keep) * v as f32;
+    }
+    let weighted =
+        |f: &[f32]| ((0..n).map(|s| weights[s] * f[s] as f64).sum::<f64>() / total_w) as f32;
+    // Actor usage: actor sequences among the top `elites` by return.
+    order.clear();
+    order.extend(0..n as u32);
+    let e = cfg.elites.min(n);
+    top_k(order, e, |s| c.scores[s as usize]);
+    order.truncate(e);
+    Refit {
+        predicted_return: weighted(c.scores),
+        predicted_cost: weighted(c.costs),
+        actor_elites: c.actor_count(order, cfg.population),
+        safe_fraction: n_safe as f32 / n as f32,
+    }
+}
+
+/// The index drawn by weight with `u` uniform in [0, 1).
+fn pick_by_weight(weights: &[f64], u: f64) -> usize {
+    let total: f64 = weights.iter().sum();
+    let mut u = u * total;
+    for (s, &w) in weights.iter().enumerate() {
+        if u < w {
+            return s;
+        }
+        u -= w;
+    }
+    weights.len() - 1
 }
 
 /// The calling thread's CPU time, seconds (it does not advance while
@@ -1747,7 +1874,7 @@ mod tests {
             let mut out = vec![Plan::default()];
             let s0 = 0.5f32;
             p.plan(&n, &[query(&[s0])], &mut out);
-            let shard = p.shards[0].lock().unwrap();
+            let shard = p.pool.shards[0].lock().unwrap();
             let slots = shard.slots;
             let want_slots = match propagation {
                 Propagation::TsInf => 2,
@@ -1759,12 +1886,12 @@ mod tests {
             let mut on_member = vec![vec![0usize; members]; 10];
             for (g, blk) in shard.blocks.iter().enumerate() {
                 for c in blk.start..blk.start + blk.n {
-                    let fin = shard.xa[c]; // obs row 0
+                    let fin = shard.state_action[c]; // obs row 0
                     assert!(
                         (fin - (s0 + (h * (g + 1)) as f32)).abs() < 1e-5,
                         "{propagation:?}: column {c} of member {g} ended at {fin}"
                     );
-                    assert!((shard.ret[c] - (h * (g + 1)) as f32).abs() < 1e-5);
+                    assert!((shard.traj_return[c] - (h * (g + 1)) as f32).abs() < 1e-5);
                     on_member[shard.col_seq[c]][g] += 1;
                 }
             }
@@ -1782,7 +1909,7 @@ mod tests {
                 }
                 // A sequence's return is the mean over its trajectories.
                 let want = drawn.iter().map(|&g| (h * (g + 1)) as f32).sum::<f32>() / slots as f32;
-                assert!((shard.seq_ret[i] - want).abs() < 1e-4);
+                assert!((shard.seq_return[i] - want).abs() < 1e-4);
             }
             if propagation == Propagation::TsInf {
                 assert!(pairs.len() > 1, "every sequence drew the same members");
@@ -1943,7 +2070,7 @@ mod tests {
         let mut p = Planner::new(cfg, 1, 2, &Known::default).unwrap();
         let mut out = vec![Plan::default()];
         p.plan(&n, &[query(&[0.0])], &mut out);
-        let plan = p.warm[&(0, 0)].plan.clone();
+        let plan = p.warm.entries[&(0, 0)].plan.clone();
         let mut q = query(&[1.0]);
         q.step = 1;
         let start = p.start_mean(&q);
