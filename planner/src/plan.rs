@@ -371,9 +371,13 @@ impl Shard {
             start += computed_cols(n);
         }
         self.total_cols = start;
-        // Buffers take the largest layout any draw can give (every block
-        // padded by a vector) at once, so that no later draw allocates.
-        let most = n_local * k + members * LANES;
+        // Buffers take the largest layout any TS-infinity draw can give
+        // (every block padded by a vector) at once, so that no later draw
+        // allocates; with all members the layout is always the same.
+        let most = match self.cfg.propagation {
+            Propagation::AllMembers => start,
+            Propagation::TsInf => n_local * k + members * LANES,
+        };
         self.col_seq.reserve(most);
         self.col_seq.clear();
         self.col_seq.resize(start, 0);
