@@ -29,17 +29,13 @@ impl Policy {
         version: u64,
     ) -> Result<Self> {
         let out = net.spec().output_dim();
-        let act_dim = match head {
-            PolicyHead::Deterministic { .. } => out,
-            PolicyHead::SquashedGaussian { .. } => {
-                if !out.is_multiple_of(2) {
-                    return Err(anyhow!(
-                        "a squashed-Gaussian policy needs an even output width"
-                    ));
-                }
-                out / 2
-            }
-        };
+        let per = head.outputs_per_action();
+        if !out.is_multiple_of(per) {
+            return Err(anyhow!(
+                "a squashed-Gaussian policy needs an even output width"
+            ));
+        }
+        let act_dim = out / per;
         let tape = net.new_tape();
         Ok(Policy {
             net,
@@ -101,34 +97,13 @@ impl Policy {
             }
         }
         let y = self.net.forward_tape(&mut self.tape).as_slice();
-        let ad = self.act_dim;
-        match self.head {
-            PolicyHead::Deterministic { noise_std } => {
-                for (o, &v) in out.iter_mut().zip(y) {
-                    let noise = if explore && noise_std > 0.0 {
-                        noise_std * rng.normal_f32()
-                    } else {
-                        0.0
-                    };
-                    *o = (v + noise).clamp(-1.0, 1.0);
-                }
-            }
-            PolicyHead::SquashedGaussian {
-                log_std_min,
-                log_std_max,
-            } => {
-                for (col, o) in y.chunks_exact(2 * ad).zip(out.chunks_exact_mut(ad)) {
-                    let (mean, log_std) = col.split_at(ad);
-                    for i in 0..ad {
-                        let u = if explore {
-                            let std = log_std[i].clamp(log_std_min, log_std_max).exp();
-                            mean[i] + std * rng.normal_f32()
-                        } else {
-                            mean[i]
-                        };
-                        o[i] = u.tanh();
-                    }
-                }
+        let (ad, head) = (self.act_dim, self.head);
+        let draw = explore && head.explores();
+        let per_sample = head.outputs_per_action() * ad;
+        for (col, o) in y.chunks_exact(per_sample).zip(out.chunks_exact_mut(ad)) {
+            for (i, o) in o.iter_mut().enumerate() {
+                let raw_log_std = col.get(ad + i).copied().unwrap_or(0.0);
+                *o = head.act(col[i], raw_log_std, draw.then(|| rng.normal_f32()));
             }
         }
     }

@@ -358,6 +358,49 @@ pub enum PolicyHead {
     SquashedGaussian { log_std_min: f32, log_std_max: f32 },
 }
 
+impl PolicyHead {
+    /// Network outputs per action dimension: the action (1), or the mean
+    /// and the raw log-std (2; outputs `0..A` then `A..2A`).
+    pub fn outputs_per_action(self) -> usize {
+        match self {
+            PolicyHead::Deterministic { .. } => 1,
+            PolicyHead::SquashedGaussian { .. } => 2,
+        }
+    }
+
+    /// Whether exploring draws noise at all.
+    pub fn explores(self) -> bool {
+        match self {
+            PolicyHead::Deterministic { noise_std } => noise_std > 0.0,
+            PolicyHead::SquashedGaussian { .. } => true,
+        }
+    }
+
+    /// One action component in [-1, 1] from the network's outputs for it:
+    /// `out` (deterministic: the action, already squashed by the network's
+    /// tanh; squashed Gaussian: the mean), `raw_log_std` (squashed Gaussian
+    /// only) and `z`, a standard normal when exploring (`None`: the
+    /// deterministic action). The actor, the evaluator and the planner all
+    /// act through this; SAC's differentiable `squash_forward` is its twin.
+    #[inline]
+    pub fn act(self, out: f32, raw_log_std: f32, z: Option<f32>) -> f32 {
+        match (self, z) {
+            (PolicyHead::Deterministic { .. }, None) => out.clamp(-1.0, 1.0),
+            (PolicyHead::Deterministic { noise_std }, Some(z)) => {
+                (out + noise_std * z).clamp(-1.0, 1.0)
+            }
+            (PolicyHead::SquashedGaussian { .. }, None) => out.tanh(),
+            (
+                PolicyHead::SquashedGaussian {
+                    log_std_min,
+                    log_std_max,
+                },
+                Some(z),
+            ) => (out + raw_log_std.clamp(log_std_min, log_std_max).exp() * z).tanh(),
+        }
+    }
+}
+
 /// Running mean and variance of observations, shipped with policy weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NormaliserState {
@@ -392,8 +435,7 @@ impl Weights {
                     self.net
                 )))
             }
-            Some(PolicyHead::Deterministic { .. }) => act_dim,
-            Some(PolicyHead::SquashedGaussian { .. }) => 2 * act_dim,
+            Some(head) => head.outputs_per_action() * act_dim,
         };
         if input != obs_dim || output != want {
             return Err(WireError::Dimensions(format!(

@@ -388,6 +388,29 @@ impl Agent for Sac {
 mod tests {
     use super::*;
 
+    /// The training-side sample and the acting side's head give one action.
+    #[test]
+    fn squash_forward_acts_like_the_policy_head() {
+        let mut rng = Rng::new(4);
+        let head = PolicyHead::SquashedGaussian {
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        };
+        for _ in 0..200 {
+            let (m, ls, z) = (
+                rng.normal_f32() * 2.0,
+                rng.normal_f32() * 4.0,
+                rng.normal_f32(),
+            );
+            let mut a = [0.0f32];
+            squash_forward(&[m], &[ls], &[z], -5.0, 2.0, &mut a);
+            assert!(
+                (a[0] - head.act(m, ls, Some(z))).abs() < 1e-6,
+                "{m} {ls} {z}"
+            );
+        }
+    }
+
     /// The squashed-Gaussian backward against central differences (f64).
     #[test]
     fn squash_backward_matches_finite_differences() {

@@ -8,7 +8,6 @@
 
 use anyhow::{anyhow, bail, Result};
 use saferl_core::nn::ensemble::PackedEnsemble;
-use saferl_core::nn::fastmath;
 use saferl_core::nn::packed::{PackedMlp, PackedScratch};
 use saferl_core::nn::Mlp;
 use saferl_core::wire::{PolicyHead, Weights};
@@ -201,15 +200,13 @@ impl PackedPolicy {
             );
         }
         let out = w.spec.output_dim();
-        let (act_dim, rows) = match head {
-            PolicyHead::Deterministic { .. } => (out, out),
-            PolicyHead::SquashedGaussian { .. } => {
-                if !out.is_multiple_of(2) {
-                    bail!("a squashed-Gaussian actor needs an even output width");
-                }
-                (out / 2, if sampling { out } else { out / 2 })
-            }
-        };
+        let per = head.outputs_per_action();
+        if !out.is_multiple_of(per) {
+            bail!("a squashed-Gaussian actor needs an even output width");
+        }
+        let act_dim = out / per;
+        // Without sampling only the actions (or means) are computed.
+        let rows = if sampling { out } else { act_dim };
         let mlp: Mlp =
             Mlp::from_params(w.spec.clone(), w.params.clone()).map_err(|e| anyhow!(e))?;
         Ok(PackedPolicy {
@@ -245,38 +242,22 @@ impl ActorNet for PackedPolicy {
             None => obs,
         };
         let (y, ldy) = self.net.forward(x, ld, n, packed);
-        let ad = self.act_dim;
+        let (ad, head) = (self.act_dim, self.head);
+        let two_rows = head.outputs_per_action() == 2;
         for a in 0..ad {
             let row = &y[a * ldy..a * ldy + n];
             let dst = &mut out[a * ldo..a * ldo + n];
-            match (self.head, eps) {
-                // The network's own output activation (tanh for TD3) is applied already.
-                (PolicyHead::Deterministic { .. }, None) => {
+            match eps {
+                None => {
                     for (d, &v) in dst.iter_mut().zip(row) {
-                        *d = v.clamp(-1.0, 1.0);
+                        *d = head.act(v, 0.0, None);
                     }
                 }
-                (PolicyHead::Deterministic { noise_std }, Some(e)) => {
-                    for ((d, &v), &z) in dst.iter_mut().zip(row).zip(&e[a * n..(a + 1) * n]) {
-                        *d = (v + noise_std * z).clamp(-1.0, 1.0);
-                    }
-                }
-                (PolicyHead::SquashedGaussian { .. }, None) => {
-                    for (d, &v) in dst.iter_mut().zip(row) {
-                        *d = fastmath::tanh(v);
-                    }
-                }
-                (
-                    PolicyHead::SquashedGaussian {
-                        log_std_min,
-                        log_std_max,
-                    },
-                    Some(e),
-                ) => {
-                    let ls = &y[(ad + a) * ldy..(ad + a) * ldy + n];
+                Some(e) => {
+                    let e = &e[a * n..(a + 1) * n];
                     for j in 0..n {
-                        let std = fastmath::exp(ls[j].clamp(log_std_min, log_std_max));
-                        dst[j] = fastmath::tanh(row[j] + std * e[a * n + j]);
+                        let raw_log_std = if two_rows { y[(ad + a) * ldy + j] } else { 0.0 };
+                        dst[j] = head.act(row[j], raw_log_std, Some(e[j]));
                     }
                 }
             }
