@@ -249,8 +249,8 @@ impl<M: Message + Send + 'static> Inbox<M> {
 /// What a subscriber does with one (key, payload).
 type OnPayload = dyn Fn(&str, &[u8]) + Send + Sync;
 
-pub struct Latest<M> {
-    slot: Arc<(Mutex<Option<M>>, Condvar)>,
+pub struct Latest<T> {
+    slot: Arc<(Mutex<Option<T>>, Condvar)>,
     _sub: Subscriber<()>,
     session: Session,
     key_expr: String,
@@ -269,16 +269,39 @@ impl<M: Message + Send + 'static> Latest<M> {
         check: impl Fn(&str, &M) -> Result<(), WireError> + Send + Sync + 'static,
         newer: impl Fn(&M, &M) -> bool + Send + Sync + 'static,
     ) -> Result<Self> {
-        let slot: Arc<(Mutex<Option<M>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
+        let keep = move |key: &str, msg: M| check(key, &msg).map(|_| msg);
+        Latest::built(session, key_expr, rejects, keep, newer)
+    }
+}
+
+impl<T: Send + 'static> Latest<T> {
+    /// [`Latest::new`] keeping what `build` makes of each message instead
+    /// (e.g. a network packed for the planner), built in the subscriber's
+    /// callback so that readers never wait for it. A message that does not
+    /// decode or build is a rejection, counted and logged.
+    pub fn built<M: Message + Send + 'static>(
+        session: &Session,
+        key_expr: String,
+        rejects: Arc<Rejects>,
+        build: impl Fn(&str, M) -> Result<T, WireError> + Send + Sync + 'static,
+        newer: impl Fn(&T, &T) -> bool + Send + Sync + 'static,
+    ) -> Result<Self> {
+        let slot: Arc<(Mutex<Option<T>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
         let offer: Arc<OnPayload> = {
             let s = slot.clone();
             Arc::new(move |key: &str, bytes: &[u8]| {
-                if let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &check) {
-                    let mut cur = s.0.lock().unwrap();
-                    if cur.as_ref().is_none_or(|old| newer(old, &msg)) {
-                        *cur = Some(msg);
-                        s.1.notify_all();
+                let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &any) else {
+                    return;
+                };
+                match build(key, msg) {
+                    Ok(value) => {
+                        let mut cur = s.0.lock().unwrap();
+                        if cur.as_ref().is_none_or(|old| newer(old, &value)) {
+                            *cur = Some(value);
+                            s.1.notify_all();
+                        }
                     }
+                    Err(e) => rejects.reject(key, &e),
                 }
             })
         };
@@ -319,13 +342,21 @@ impl<M: Message + Send + 'static> Latest<M> {
         Ok(())
     }
 
-    /// Apply `f` to the current message, if any.
-    pub fn with<R>(&self, f: impl FnOnce(Option<&M>) -> R) -> R {
+    /// Apply `f` to the current value, if any.
+    pub fn with<R>(&self, f: impl FnOnce(Option<&T>) -> R) -> R {
         f(self.slot.0.lock().unwrap().as_ref())
     }
 
+    /// A copy of the current value (for shared pointers: the pointer).
+    pub fn get(&self) -> Option<T>
+    where
+        T: Clone,
+    {
+        self.with(|v| v.cloned())
+    }
+
     /// Wait until `ready(current)` holds or the timeout passes; returns whether it held.
-    pub fn wait_until(&self, timeout: Duration, mut ready: impl FnMut(Option<&M>) -> bool) -> bool {
+    pub fn wait_until(&self, timeout: Duration, mut ready: impl FnMut(Option<&T>) -> bool) -> bool {
         let deadline = Instant::now() + timeout;
         let mut cur = self.slot.0.lock().unwrap();
         loop {

@@ -17,7 +17,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
@@ -77,84 +77,18 @@ pub struct PlannerReport {
     pub predicted_cost_mean: f64,
 }
 
-/// The newest network of one kind, swapped by pointer.
-struct Slot<T: ?Sized> {
-    cur: Mutex<Option<Arc<T>>>,
-    version: AtomicU64,
-}
-
-impl<T: ?Sized> Slot<T> {
-    fn new() -> Arc<Self> {
-        Arc::new(Slot {
-            cur: Mutex::new(None),
-            version: AtomicU64::new(0),
-        })
-    }
-    /// Store if newer than what is held.
-    fn offer(&self, version: u64, net: Arc<T>) {
-        let mut cur = self.cur.lock().unwrap();
-        if cur.is_none() || version > self.version.load(Ordering::Relaxed) {
-            *cur = Some(net);
-            self.version.store(version, Ordering::Relaxed);
-        }
-    }
-    fn get(&self) -> Option<Arc<T>> {
-        self.cur.lock().unwrap().clone()
-    }
-}
-
-/// Subscribe to `key` and also ask for its current value; `build` turns a
-/// decoded message into a network (or a rejection).
-fn follow<M, T>(
-    session: &Session,
-    key: String,
-    slot: Arc<Slot<T>>,
-    rejects: Arc<Rejects>,
-    build: impl Fn(&M) -> std::result::Result<(u64, Arc<T>), String> + Send + Sync + 'static,
-) -> Result<zenoh::pubsub::Subscriber<()>>
-where
-    M: Message + Send + 'static,
-    T: ?Sized + Send + Sync + 'static,
-{
-    let handle = Arc::new(move |key: &str, bytes: &[u8]| {
-        if let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &any) {
-            match build(&msg) {
-                Ok((version, net)) => slot.offer(version, net),
-                Err(e) => rejects.reject(key, &WireError::Dimensions(e)),
-            }
-        }
-    });
-    let h = handle.clone();
-    let sub = session
-        .declare_subscriber(key.clone())
-        .callback(move |sample| {
-            h(sample.key_expr().as_str(), &sample.payload().to_bytes());
-        })
-        .wait()
-        .map_err(|e| anyhow!("subscribe {key}: {e}"))?;
-    // Late join: whoever holds the current weights may answer a query for them.
-    let s = session.clone();
-    std::thread::spawn(move || {
-        if let Ok(replies) = s.get(key.clone()).timeout(Duration::from_secs(2)).wait() {
-            while let Ok(reply) = replies.recv_timeout(Duration::from_millis(2100)) {
-                let Some(reply) = reply else { break };
-                if let Ok(sample) = reply.result() {
-                    handle(sample.key_expr().as_str(), &sample.payload().to_bytes());
-                }
-            }
-        }
-    });
-    Ok(sub)
-}
-
-fn dims(what: &str, got: (usize, usize), want: (usize, usize)) -> std::result::Result<(), String> {
+fn dims(
+    what: &str,
+    got: (usize, usize),
+    want: (usize, usize),
+) -> std::result::Result<(), WireError> {
     if got == want {
         Ok(())
     } else {
-        Err(format!(
+        Err(WireError::Dimensions(format!(
             "{what} has obs_dim {} act_dim {}, the environment {} and {}",
             got.0, got.1, want.0, want.1
-        ))
+        )))
     }
 }
 
@@ -169,59 +103,63 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     let rejects = Rejects::new();
     let start = Instant::now();
 
-    let model: Arc<Slot<dyn Dynamics>> = Slot::new();
-    let actor: Arc<Slot<dyn ActorNet>> = Slot::new();
-    let q1: Arc<Slot<dyn ValueNet>> = Slot::new();
-    let q2: Arc<Slot<dyn ValueNet>> = Slot::new();
+    // The newest networks, packed in the subscribers' callbacks and swapped
+    // by pointer between batches (late joiners ask for the current ones).
+    let newer_model =
+        |old: &Arc<dyn Dynamics>, new: &Arc<dyn Dynamics>| new.version() > old.version();
+    let model = Latest::built(
+        session,
+        keys.weights("dynamics"),
+        rejects.clone(),
+        move |_, w: ModelWeights| {
+            dims(
+                "the dynamics model",
+                (w.spec.obs_dim, w.spec.act_dim),
+                (od, ad),
+            )?;
+            let m: Arc<dyn Dynamics> =
+                Arc::new(PackedEnsemble::from_weights(&w).map_err(WireError::Dimensions)?);
+            Ok(m)
+        },
+        newer_model,
+    )?;
     let sampling = cfg.actor_sampling;
-    let mut subs = vec![
-        follow::<ModelWeights, dyn Dynamics>(
+    let actor = Latest::built(
+        session,
+        keys.weights("actor"),
+        rejects.clone(),
+        move |_, w: Weights| {
+            let p = PackedPolicy::from_weights(&w, od, sampling)
+                .map_err(|e| WireError::Dimensions(e.to_string()))?;
+            if p.act_dim() != ad {
+                return Err(WireError::Dimensions(format!(
+                    "the actor acts in {} dims, the environment in {ad}",
+                    p.act_dim()
+                )));
+            }
+            Ok(Arc::new(p) as Arc<dyn ActorNet>)
+        },
+        |old: &Arc<dyn ActorNet>, new: &Arc<dyn ActorNet>| new.version() > old.version(),
+    )?;
+    let critic = |name: &str| {
+        Latest::built(
             session,
-            keys.weights("dynamics"),
-            model.clone(),
+            keys.weights(name),
             rejects.clone(),
-            move |w| {
-                dims(
-                    "the dynamics model",
-                    (w.spec.obs_dim, w.spec.act_dim),
-                    (od, ad),
-                )?;
-                let m: Arc<dyn Dynamics> = Arc::new(PackedEnsemble::from_weights(w)?);
-                Ok((w.version, m))
+            move |_, w: Weights| {
+                let v = PackedValue::from_weights(&w, od, ad)
+                    .map_err(|e| WireError::Dimensions(e.to_string()))?;
+                Ok(Arc::new(v) as Arc<dyn ValueNet>)
             },
-        )?,
-        follow::<Weights, dyn ActorNet>(
-            session,
-            keys.weights("actor"),
-            actor.clone(),
-            rejects.clone(),
-            move |w| {
-                let p: Arc<dyn ActorNet> = Arc::new(
-                    PackedPolicy::from_weights(w, od, sampling).map_err(|e| e.to_string())?,
-                );
-                if p.act_dim() != ad {
-                    return Err(format!(
-                        "the actor acts in {} dims, the environment in {ad}",
-                        p.act_dim()
-                    ));
-                }
-                Ok((w.version, p))
-            },
-        )?,
-    ];
-    for (k, slot) in [("q1", &q1), ("q2", &q2)].into_iter().take(cfg.value_heads) {
-        subs.push(follow::<Weights, dyn ValueNet>(
-            session,
-            keys.weights(k),
-            slot.clone(),
-            rejects.clone(),
-            move |w| {
-                let v: Arc<dyn ValueNet> =
-                    Arc::new(PackedValue::from_weights(w, od, ad).map_err(|e| e.to_string())?);
-                Ok((w.version, v))
-            },
-        )?);
-    }
+            |old: &Arc<dyn ValueNet>, new: &Arc<dyn ValueNet>| new.version() > old.version(),
+        )
+    };
+    let q1 = critic("q1")?;
+    let q2 = if cfg.value_heads == 2 {
+        Some(critic("q2")?)
+    } else {
+        None
+    };
 
     // Queries: decoded and checked in zenoh's callback, queued for the planning thread.
     let capacity = 4 * cfg.max_batch;
@@ -282,7 +220,7 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         &mut planner,
         &model,
         &actor,
-        [&q1, &q2],
+        [Some(&q1), q2.as_ref()],
         &metrics_out,
         &rejects,
         &dropped,
@@ -290,7 +228,6 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         imagined_out,
         start,
     );
-    drop(subs);
     result
 }
 
@@ -300,9 +237,9 @@ fn serve(
     cfg: &PlannerConfig,
     rx: &Receiver<(ZQuery, PlanRequest)>,
     planner: &mut Planner,
-    model: &Slot<dyn Dynamics>,
-    actor: &Slot<dyn ActorNet>,
-    values: [&Arc<Slot<dyn ValueNet>>; 2],
+    model: &Latest<Arc<dyn Dynamics>>,
+    actor: &Latest<Arc<dyn ActorNet>>,
+    values: [Option<&Latest<Arc<dyn ValueNet>>>; 2],
     metrics_out: &Outbox<Metrics>,
     rejects: &Rejects,
     dropped: &AtomicU64,
@@ -361,7 +298,7 @@ fn serve(
         let nets = Nets {
             model: m,
             actor: actor.get(),
-            values: [values[0].get(), values[1].get()],
+            values: values.map(|v| v.and_then(Latest::get)),
         };
         let queries: Vec<Query> = batch
             .iter()
