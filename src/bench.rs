@@ -233,7 +233,6 @@ fn bench_codec(seconds: f64) -> Value {
         spec,
         params: net.params().to_vec(),
         head: None,
-        normaliser: None,
         trained_steps: 0,
         updates: 0,
     };

@@ -198,7 +198,6 @@ fn checkpoint_policy(checkpoint: &Path, env: &dyn saferl_envs::Env) -> Result<Po
     let policy = Policy::new(
         ck.policy().clone(),
         ck.meta.policy_head,
-        ck.meta.normaliser.clone(),
         ck.meta.weights_version,
     )?;
     if policy.act_dim() != spec.act_dim {

@@ -71,7 +71,6 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         params: vec![f32::INFINITY; spec.num_params()],
         spec,
         head: None,
-        normaliser: None,
         trained_steps: 0,
         updates: 0,
     };

@@ -484,9 +484,12 @@ mod tests {
         .unwrap();
         assert!(latest.wait_until(Duration::from_secs(5), |m| m
             .is_some_and(|m| m.env_steps == 2)));
-        // Header says schema 1 and kind Transitions: a wrong kind for this key.
+        // Header says this schema and kind Transitions: a wrong kind for this key.
         session
-            .put("saferl/t/weights/x", vec![1u8, 2, 3])
+            .put(
+                "saferl/t/weights/x",
+                vec![crate::wire::SCHEMA_VERSION as u8, 2, 3],
+            )
             .wait()
             .unwrap();
         board.publish(&metrics(3)).unwrap();

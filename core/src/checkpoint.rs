@@ -19,7 +19,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{Mlp, MlpSpec};
-use crate::wire::{EnvSpec, NormaliserState, PolicyHead};
+use crate::wire::{EnvSpec, PolicyHead};
 
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const META_FILE: &str = "checkpoint.json";
@@ -35,7 +35,6 @@ pub struct CheckpointMeta {
     /// The network that acts, and how its output becomes an action.
     pub policy_net: String,
     pub policy_head: PolicyHead,
-    pub normaliser: Option<NormaliserState>,
     pub env_steps: u64,
     pub updates: u64,
     pub weights_version: u64,
@@ -199,7 +198,6 @@ mod tests {
                     log_std_min: -20.0,
                     log_std_max: 2.0,
                 },
-                normaliser: None,
                 env_steps: 10,
                 updates: 5,
                 weights_version: 2,

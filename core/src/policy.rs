@@ -1,33 +1,24 @@
 //! A policy network as actors, evaluators and `saferl eval` run it: the
-//! network, its head (how outputs become actions in [-1, 1]) and an optional
-//! observation normaliser, with preallocated buffers.
+//! network and its head (how outputs become actions in [-1, 1]), with
+//! preallocated buffers.
 
 use anyhow::{anyhow, Result};
 use nalgebra::DMatrix;
 
 use crate::nn::{Mlp, Tape};
 use crate::rng::Rng;
-use crate::wire::{NormaliserState, PolicyHead, Weights};
-
-/// Clip of normalised observations, as in common RL practice.
-const NORM_CLIP: f32 = 10.0;
+use crate::wire::{PolicyHead, Weights};
 
 pub struct Policy {
     net: Mlp,
     head: PolicyHead,
-    normaliser: Option<NormaliserState>,
     pub version: u64,
     act_dim: usize,
     tape: Tape,
 }
 
 impl Policy {
-    pub fn new(
-        net: Mlp,
-        head: PolicyHead,
-        normaliser: Option<NormaliserState>,
-        version: u64,
-    ) -> Result<Self> {
+    pub fn new(net: Mlp, head: PolicyHead, version: u64) -> Result<Self> {
         let out = net.spec().output_dim();
         let per = head.outputs_per_action();
         if !out.is_multiple_of(per) {
@@ -40,7 +31,6 @@ impl Policy {
         Ok(Policy {
             net,
             head,
-            normaliser,
             version,
             act_dim,
             tape,
@@ -52,7 +42,7 @@ impl Policy {
             .head
             .ok_or_else(|| anyhow!("weights {:?} carry no policy head", w.net))?;
         let net = Mlp::from_params(w.spec.clone(), w.params.clone()).map_err(|e| anyhow!(e))?;
-        Policy::new(net, head, w.normaliser.clone(), w.version)
+        Policy::new(net, head, w.version)
     }
 
     /// Replace the parameters in place (same shape), keeping the buffers.
@@ -63,7 +53,6 @@ impl Policy {
         }
         self.net.params_mut().copy_from_slice(&w.params);
         self.head = w.head.unwrap_or(self.head);
-        self.normaliser = w.normaliser.clone();
         self.version = w.version;
         Ok(())
     }
@@ -87,15 +76,7 @@ impl Policy {
         assert_eq!(obs.len(), n * od);
         assert_eq!(out.len(), n * self.act_dim);
         let input: &mut DMatrix<f32> = self.tape.input_mut(self.net.spec(), n);
-        let x = input.as_mut_slice();
-        x.copy_from_slice(obs);
-        if let Some(norm) = &self.normaliser {
-            for col in x.chunks_exact_mut(od) {
-                for ((v, m), var) in col.iter_mut().zip(&norm.mean).zip(&norm.var) {
-                    *v = ((*v - m) / (var + 1e-8).sqrt()).clamp(-NORM_CLIP, NORM_CLIP);
-                }
-            }
-        }
+        input.as_mut_slice().copy_from_slice(obs);
         let y = self.net.forward_tape(&mut self.tape).as_slice();
         let (ad, head) = (self.act_dim, self.head);
         let draw = explore && head.explores();
@@ -125,7 +106,6 @@ mod tests {
                 log_std_min: -20.0,
                 log_std_max: 2.0,
             },
-            None,
             1,
         )
         .unwrap();
@@ -144,8 +124,7 @@ mod tests {
         sac.act(&obs, true, &mut rng, &mut b);
         assert_ne!(a, b);
         assert!(b.iter().all(|v| v.abs() <= 1.0));
-        let mut td3 =
-            Policy::new(net, PolicyHead::Deterministic { noise_std: 5.0 }, None, 1).unwrap();
+        let mut td3 = Policy::new(net, PolicyHead::Deterministic { noise_std: 5.0 }, 1).unwrap();
         let mut c = [0.0f32; 4];
         td3.act(&obs, true, &mut rng, &mut c);
         assert!(c.iter().all(|v| v.abs() <= 1.0));

@@ -12,8 +12,9 @@ use crate::codec;
 pub use crate::nn::ensemble::{MemberWeights, ModelWeights};
 use crate::nn::MlpSpec;
 
-/// Bumped whenever a message's layout changes.
-pub const SCHEMA_VERSION: u16 = 1;
+/// Bumped whenever a message's layout changes (2: `Weights` lost the
+/// observation normaliser no producer ever set).
+pub const SCHEMA_VERSION: u16 = 2;
 
 /// Largest dimension or count any message may declare (hostile-size guard).
 pub use crate::spec::{EnvSpec, SpecError, MAX_DIM};
@@ -401,14 +402,6 @@ impl PolicyHead {
     }
 }
 
-/// Running mean and variance of observations, shipped with policy weights.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct NormaliserState {
-    pub count: f64,
-    pub mean: Vec<f32>,
-    pub var: Vec<f32>,
-}
-
 /// A network's parameters with a version that only increases.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Weights {
@@ -417,7 +410,6 @@ pub struct Weights {
     pub spec: MlpSpec,
     pub params: Vec<f32>,
     pub head: Option<PolicyHead>,
-    pub normaliser: Option<NormaliserState>,
     /// Env steps the learner had consumed when it produced these weights.
     pub trained_steps: u64,
     pub updates: u64,
@@ -468,15 +460,6 @@ impl Message for Weights {
         }
         len("params", self.params.len(), total)?;
         finite("params", &self.params)?;
-        if let Some(n) = &self.normaliser {
-            len("normaliser.mean", n.mean.len(), s.sizes[0])?;
-            len("normaliser.var", n.var.len(), s.sizes[0])?;
-            finite("normaliser.mean", &n.mean)?;
-            finite("normaliser.var", &n.var)?;
-            if n.var.iter().any(|&v| v < 0.0) || !n.count.is_finite() {
-                return Err(WireError::Dimensions("negative variance".into()));
-            }
-        }
         if let Some(PolicyHead::SquashedGaussian {
             log_std_min,
             log_std_max,
@@ -819,7 +802,6 @@ mod tests {
                 log_std_min: -20.0,
                 log_std_max: 2.0,
             }),
-            normaliser: None,
             trained_steps: 10,
             updates: 5,
         };
@@ -973,10 +955,10 @@ mod tests {
             Err(WireError::WrongKind { .. })
         ));
         let mut future = msgs[1].clone();
-        future[0] = 2; // schema version 2 (one varint byte)
+        future[0] = SCHEMA_VERSION as u8 + 1; // the next schema version (one varint byte)
         assert!(matches!(
             decode::<TransitionBatch>(&future),
-            Err(WireError::Schema { got: 2, .. })
+            Err(WireError::Schema { got, .. }) if got == SCHEMA_VERSION + 1
         ));
         let mut long = msgs[1].clone();
         long.push(0);

@@ -151,7 +151,6 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             spec: net.spec().clone(),
             params: net.params().to_vec(),
             head,
-            normaliser: None,
             trained_steps: consumed,
             updates,
         };
@@ -590,7 +589,6 @@ pub fn save_checkpoint(
                 .collect(),
             policy_net: "actor".into(),
             policy_head: head,
-            normaliser: None,
             env_steps,
             updates,
             weights_version: version,

@@ -77,7 +77,6 @@ fn weights(net: &str, spec: MlpSpec, head: Option<PolicyHead>, rng: &mut Rng) ->
         spec,
         params: mlp.params().to_vec(),
         head,
-        normaliser: None,
         trained_steps: 0,
         updates: 0,
     }

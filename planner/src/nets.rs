@@ -16,8 +16,6 @@ use saferl_core::wire::{PolicyHead, Weights};
 #[derive(Default, Debug)]
 pub struct Scratch {
     pub packed: PackedScratch,
-    /// Normalised inputs, when a network carries an observation normaliser.
-    pub norm: Vec<f32>,
 }
 
 /// A dynamics model: `members` slots, each stepping columns in place.
@@ -136,53 +134,11 @@ pub trait ValueNet: Send + Sync {
     }
 }
 
-/// Clip of normalised observations, as `saferl_core::policy::Policy` applies it.
-const NORM_CLIP: f32 = 10.0;
-
-/// A normaliser applied explicitly (it clips, so it cannot be folded into layer 0).
-#[derive(Clone, Debug)]
-struct InputNorm {
-    mean: Vec<f32>,
-    inv_std: Vec<f32>,
-}
-
-impl InputNorm {
-    fn from_weights(w: &Weights) -> Option<Self> {
-        w.normaliser.as_ref().map(|n| InputNorm {
-            mean: n.mean.clone(),
-            inv_std: n.var.iter().map(|v| 1.0 / (v + 1e-8).sqrt()).collect(),
-        })
-    }
-
-    /// The first `rows` inputs of n columns, normalised into `buf` (leading dimension `ld`).
-    fn apply<'b>(
-        &self,
-        x: &[f32],
-        ld: usize,
-        n: usize,
-        rows: usize,
-        buf: &'b mut Vec<f32>,
-    ) -> &'b [f32] {
-        let cols = saferl_core::nn::packed::computed_cols(n);
-        if buf.len() < rows * ld {
-            buf.resize(rows * ld, 0.0);
-        }
-        for f in 0..rows {
-            let (m, s) = (self.mean[f], self.inv_std[f]);
-            for j in 0..cols {
-                buf[f * ld + j] = ((x[f * ld + j] - m) * s).clamp(-NORM_CLIP, NORM_CLIP);
-            }
-        }
-        &buf[..rows * ld]
-    }
-}
-
 /// The actor of a `weights/actor` message, packed.
 pub struct PackedPolicy {
     net: PackedMlp,
     head: PolicyHead,
     act_dim: usize,
-    norm: Option<InputNorm>,
     version: u64,
 }
 
@@ -213,7 +169,6 @@ impl PackedPolicy {
             net: PackedMlp::new(&mlp, None, Some(rows)),
             head,
             act_dim,
-            norm: InputNorm::from_weights(w),
             version: w.version,
         })
     }
@@ -236,12 +191,7 @@ impl ActorNet for PackedPolicy {
         ldo: usize,
         scratch: &mut Scratch,
     ) {
-        let Scratch { packed, norm } = scratch;
-        let x = match &self.norm {
-            Some(nm) => nm.apply(obs, ld, n, self.net.input_dim(), norm),
-            None => obs,
-        };
-        let (y, ldy) = self.net.forward(x, ld, n, packed);
+        let (y, ldy) = self.net.forward(obs, ld, n, &mut scratch.packed);
         let (ad, head) = (self.act_dim, self.head);
         let two_rows = head.outputs_per_action() == 2;
         for a in 0..ad {
@@ -271,7 +221,6 @@ impl ActorNet for PackedPolicy {
 /// A critic of a `weights/q1` (or `q2`) message: MLP on [obs; act] -> 1.
 pub struct PackedValue {
     net: PackedMlp,
-    norm: Option<InputNorm>,
     version: u64,
 }
 
@@ -289,7 +238,6 @@ impl PackedValue {
             Mlp::from_params(w.spec.clone(), w.params.clone()).map_err(|e| anyhow!(e))?;
         Ok(PackedValue {
             net: PackedMlp::new(&mlp, None, None),
-            norm: InputNorm::from_weights(w),
             version: w.version,
         })
     }
@@ -300,12 +248,7 @@ impl ValueNet for PackedValue {
         self.version
     }
     fn value(&self, xa: &[f32], ld: usize, n: usize, out: &mut [f32], scratch: &mut Scratch) {
-        let Scratch { packed, norm } = scratch;
-        let x = match &self.norm {
-            Some(nm) => nm.apply(xa, ld, n, self.net.input_dim(), norm),
-            None => xa,
-        };
-        let (y, _) = self.net.forward(x, ld, n, packed);
+        let (y, _) = self.net.forward(xa, ld, n, &mut scratch.packed);
         out[..n].copy_from_slice(&y[..n]);
     }
     fn flops_per_sample(&self) -> usize {

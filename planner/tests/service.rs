@@ -54,7 +54,6 @@ fn mlp_weights(net: &str, sizes: Vec<usize>, head: Option<PolicyHead>, rng: &mut
         spec,
         params: mlp.params().to_vec(),
         head,
-        normaliser: None,
         trained_steps: 0,
         updates: 0,
     }
