@@ -370,11 +370,6 @@ impl<T: Send + 'static> Latest<T> {
             cur = self.slot.1.wait_timeout(cur, deadline - now).unwrap().0;
         }
     }
-
-    /// Wake any waiter (e.g. on shutdown) without a new message.
-    pub fn notify(&self) {
-        self.slot.1.notify_all();
-    }
 }
 
 /// A publisher of a message whose latest value matters (weights, specs):

@@ -83,9 +83,6 @@ impl Keys {
     pub fn weights(&self, net: &str) -> String {
         format!("{}/weights/{net}", self.prefix)
     }
-    pub fn all_weights(&self) -> String {
-        format!("{}/weights/*", self.prefix)
-    }
     /// Model transitions a planner met while planning (LOOP's replay
     /// augmentation, thesis 2.5.4).
     pub fn imagined(&self, planner: u32) -> String {
@@ -120,9 +117,6 @@ impl Keys {
     pub fn alive(&self, role: Role, id: u32) -> String {
         format!("{}/alive/{role}/{id}", self.prefix)
     }
-    pub fn all_alive(&self) -> String {
-        format!("{}/alive/**", self.prefix)
-    }
     /// The actor id at the end of an actor's key (`.../exp/3` -> 3).
     pub fn actor_of(key: &str) -> Option<u32> {
         key.rsplit('/').next()?.parse().ok()
@@ -137,11 +131,6 @@ impl Keys {
                 "message from actor {actor} on key {key}"
             ))),
         }
-    }
-
-    /// Liveliness keys are not data: the recorder and replay skip them.
-    pub fn is_liveliness(&self, key: &str) -> bool {
-        key.starts_with(&format!("{}/alive/", self.prefix))
     }
 }
 

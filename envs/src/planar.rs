@@ -339,13 +339,6 @@ impl PlanarBody {
         }
     }
 
-    /// Change the integration parameters (substeps, contact softness, ...)
-    /// for experiments; takes effect from the next reset.
-    pub fn tune(&mut self, f: impl FnOnce(&mut World)) {
-        f(&mut self.template);
-        self.world.clone_from(&self.template);
-    }
-
     /// Number of generalized coordinates (= velocities): 3 root + one per hinge.
     pub fn nq(&self) -> usize {
         3 + self.signs.len()
@@ -469,11 +462,6 @@ impl PlanarBody {
             s.capsule(world(g.from), world(g.to), g.radius as f32, color);
         }
         s
-    }
-
-    /// Number of bodies (torso included).
-    pub fn num_bodies(&self) -> usize {
-        self.bodies.len()
     }
 
     /// Kinetic energy of the whole body (for sanity checks).

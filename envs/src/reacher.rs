@@ -182,19 +182,6 @@ impl Reacher {
         self.target
     }
 
-    /// Link poses for rendering: each link's origin and angle.
-    pub fn link_poses(&self) -> [[f32; 3]; 2] {
-        let p = |h: RigidBodyHandle| {
-            let pose = self.world.bodies[h].position();
-            [
-                pose.translation.x,
-                pose.translation.y,
-                pose.rotation.angle(),
-            ]
-        };
-        [p(self.links[0]), p(self.links[1])]
-    }
-
     fn write_obs(&self, obs: &mut [f32]) {
         let ([q0, q1], [v0, v1]) = self.joints();
         let tip = self.fingertip();

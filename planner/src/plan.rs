@@ -920,11 +920,6 @@ impl Planner {
         }
     }
 
-    /// Forget every warm start (e.g. after a model reset).
-    pub fn clear_warm_starts(&mut self) {
-        self.warm.entries.clear();
-    }
-
     /// The starting mean of a query (the middle of the box without warm starts).
     fn warm_mean(&self, query: &Query, m: &mut [f32]) {
         m.fill(0.5 * (LOW + HIGH));

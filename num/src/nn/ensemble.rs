@@ -81,12 +81,6 @@ impl EnsembleSpec {
     pub fn target_dim(&self) -> usize {
         self.obs_dim + 1 + self.predict_cost as usize
     }
-    pub fn reward_index(&self) -> usize {
-        self.obs_dim
-    }
-    pub fn cost_index(&self) -> Option<usize> {
-        self.predict_cost.then_some(self.obs_dim + 1)
-    }
     /// The architecture every member has.
     pub fn member_spec(&self) -> MlpSpec {
         let mut sizes = vec![self.input_dim()];
@@ -715,9 +709,6 @@ impl Ensemble {
     }
     pub fn holdout_mse(&self) -> &[f32] {
         &self.holdout_mse
-    }
-    pub fn input_normaliser(&self) -> (&[f32], &[f32]) {
-        (&self.input_mean, &self.input_std)
     }
     pub fn logvar_bounds(&self) -> (&[f32], &[f32]) {
         (&self.max_logvar, &self.min_logvar)

@@ -231,12 +231,6 @@ impl<T: Float> Mlp<T> {
         Tape::new(&self.spec)
     }
 
-    /// Copy parameters from another network of the same spec.
-    pub fn copy_from(&mut self, other: &Mlp<T>) {
-        assert_eq!(self.spec, other.spec);
-        self.params.copy_from_slice(&other.params);
-    }
-
     /// Layer `l`'s weight `[out, in]` row-major and bias, as slices.
     pub fn layer(&self, l: usize) -> (&[T], &[T]) {
         let s = &self.slots[l];
