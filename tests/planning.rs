@@ -14,6 +14,18 @@ use saferl_core::bus::{any, Latest, NetOptions, Rejects};
 use saferl_core::record::Recording;
 use saferl_core::wire::{AnyMessage, Metrics};
 
+/// A small ensemble fitted briefly, and one evaluation episode: the end of
+/// every test config here.
+const TINY_MODEL: &str = r#"[dynamics]
+members = 3
+elites = 2
+hidden = [32, 32]
+weight_decay = [2.5e-5, 5e-5, 1e-4]
+max_epochs = 2
+[eval]
+episodes = 1
+"#;
+
 /// A tiny, fast LOOP-TD3 config on pendulum: small networks, a small
 /// ensemble refitted often, a small CEM-AG population.
 fn loop_config(dir: &Path, name: &str, steps: u64) -> PathBuf {
@@ -47,16 +59,12 @@ elites = 4
 iterations = 2
 particles = 2
 propagation = "ts_inf"
-[dynamics]
-members = 3
-elites = 2
-hidden = [32, 32]
-weight_decay = [2.5e-5, 5e-5, 1e-4]
-max_epochs = 2
-[eval]
-episodes = 1
-"#
+{TINY_MODEL}"#
     );
+    write_config(dir, name, &text)
+}
+
+fn write_config(dir: &Path, name: &str, text: &str) -> PathBuf {
     let path = dir.join(format!("{name}.toml"));
     std::fs::write(&path, text).unwrap();
     path
@@ -252,18 +260,9 @@ terminal_value = "last_action"
 cost_threshold = 0.2
 cost = "observed"
 min_safe = 4
-[dynamics]
-members = 3
-elites = 2
-hidden = [32, 32]
-weight_decay = [2.5e-5, 5e-5, 1e-4]
-max_epochs = 2
-[eval]
-episodes = 1
-"#
+{TINY_MODEL}"#
     );
-    let cfg = dir.join(format!("{name}.toml"));
-    std::fs::write(&cfg, text).unwrap();
+    let cfg = write_config(dir.as_path(), name, &text);
     let summary = dir.join("summary.json");
     run_ok(saferl().args([
         "run",
