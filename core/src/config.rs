@@ -226,6 +226,11 @@ pub struct RecordConfig {
     pub chunk_kib: u64,
     /// Close the current chunk at least this often, so a crash loses at most this much.
     pub flush_every_s: f64,
+    /// Record a network's weights (`weights/<net>`) only when its version is
+    /// at least this many past the last one recorded on that key; 1 records
+    /// every publication. Runs that publish every step (LOOP with one env
+    /// step per batch) would otherwise record gigabytes of weights.
+    pub weights_every: u64,
 }
 
 impl Default for RecordConfig {
@@ -236,6 +241,7 @@ impl Default for RecordConfig {
             compression: Compression::Zstd,
             chunk_kib: 1024,
             flush_every_s: 1.0,
+            weights_every: 1,
         }
     }
 }
@@ -460,6 +466,7 @@ impl Config {
         positive("actor.wait_timeout_s", self.actor.wait_timeout_s)?;
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;
         positive("record.flush_every_s", self.record.flush_every_s)?;
+        positive("record.weights_every", self.record.weights_every as f64)?;
         match &self.mpc {
             None if self.planner.is_some() || self.dynamics.is_some() => {
                 return err("config tables `planner` and `dynamics` need a `[loop]` table");

@@ -418,6 +418,40 @@ impl Consistency {
 
 /// The recorder role: every sample under the run's key space into one MCAP
 /// file, until a `control/stop` message (plus a short quiet period) or `stop`.
+/// `record.weights_every`: which network weights the recorder keeps.
+struct WeightsThinning {
+    every: u64,
+    last: HashMap<String, u64>,
+}
+
+impl WeightsThinning {
+    fn new(every: u64) -> Self {
+        WeightsThinning {
+            every: every.max(1),
+            last: HashMap::new(),
+        }
+    }
+
+    /// Whether to record `msg` on `key`: everything but network weights, and
+    /// those at least `every` versions past the last one kept on the key.
+    fn keep(&mut self, key: &str, msg: &AnyMessage) -> bool {
+        let AnyMessage::Weights(w) = msg else {
+            return true;
+        };
+        if self.every == 1 {
+            return true;
+        }
+        let due = self
+            .last
+            .get(key)
+            .is_none_or(|&v| w.version >= v.saturating_add(self.every));
+        if due {
+            self.last.insert(key.to_string(), w.version);
+        }
+        due
+    }
+}
+
 pub fn run_recorder(
     session: &Session,
     keys: &Keys,
@@ -465,6 +499,7 @@ pub fn run_recorder(
         dims: HashMap::new(),
         imagined: keys.all_imagined().trim_end_matches('*').to_string(),
     };
+    let mut thinning = WeightsThinning::new(cfg.weights_every);
     let mut messages = 0u64;
     let stop_key = keys.stop();
     let mut stopping_since: Option<Instant> = None;
@@ -474,6 +509,7 @@ pub fn run_recorder(
             Ok((key, bytes, t)) => {
                 match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m))
                 {
+                    Ok(msg) if !thinning.keep(&key, &msg) => {}
                     Ok(msg) => {
                         recorder.write(&key, &bytes, &msg, t)?;
                         messages += 1;
@@ -502,6 +538,7 @@ pub fn run_recorder(
                         match wire::decode_any(&bytes)
                             .and_then(|m| consistency.check(&key, &m).map(|_| m))
                         {
+                            Ok(msg) if !thinning.keep(&key, &msg) => {}
                             Ok(msg) => {
                                 recorder.write(&key, &bytes, &msg, t)?;
                                 messages += 1;
@@ -622,6 +659,47 @@ mod tests {
             }
         }
         r.finish().unwrap();
+    }
+
+    /// With `weights_every = 3`, versions 1..=10 of a net keep 1, 4, 7, 10,
+    /// each key on its own; other messages are always kept.
+    #[test]
+    fn weights_are_thinned_by_version_per_key() {
+        let weights = |version: u64| {
+            AnyMessage::Weights(crate::wire::Weights {
+                net: "actor".into(),
+                version,
+                spec: crate::nn::MlpSpec::new(
+                    vec![1, 1],
+                    crate::nn::Activation::Relu,
+                    crate::nn::Activation::Identity,
+                ),
+                params: vec![0.0, 0.0],
+                head: None,
+                trained_steps: 0,
+                updates: 0,
+            })
+        };
+        let mut thin = WeightsThinning::new(3);
+        let kept = |thin: &mut WeightsThinning, key: &str| -> Vec<u64> {
+            (1..=10).filter(|&v| thin.keep(key, &weights(v))).collect()
+        };
+        assert_eq!(kept(&mut thin, "saferl/t/weights/actor"), vec![1, 4, 7, 10]);
+        assert_eq!(kept(&mut thin, "saferl/t/weights/q1"), vec![1, 4, 7, 10]);
+        let episode = AnyMessage::Episode(EpisodeSummary {
+            actor: 0,
+            episode: 0,
+            env_index: 0,
+            ret: 0.0,
+            cost: 0.0,
+            length: 1,
+            env_steps: 1,
+            policy_version: 0,
+            terminated: true,
+        });
+        assert!(thin.keep("saferl/t/episode/0", &episode));
+        let mut all = WeightsThinning::new(1);
+        assert_eq!(kept(&mut all, "saferl/t/weights/actor").len(), 10);
     }
 
     #[test]
