@@ -7,7 +7,6 @@ use std::sync::{Arc, OnceLock};
 
 use anyhow::{anyhow, Result};
 use saferl_core::bus::NetOptions;
-use saferl_core::config::planner::CostSource;
 use saferl_core::config::Config;
 
 use crate::{ExperimentArgs, NetArgs};
@@ -80,7 +79,6 @@ fn check_against_env(config: &Config) -> Result<()> {
     let p = config.planner();
     if config.plans() && p.cost_threshold.is_some() {
         let env = saferl_envs::make(&config.env.name).map_err(|e| anyhow!(e))?;
-        let probe = vec![0.0; env.spec().obs_dim];
         if !env.spec().has_cost {
             return Err(anyhow!(
                 "config key `planner.cost_threshold`: {} has no constraint cost; \
@@ -88,14 +86,9 @@ fn check_against_env(config: &Config) -> Result<()> {
                 config.env.name
             ));
         }
-        if p.cost == CostSource::Observed && env.observed_cost(&probe).is_none() {
-            return Err(anyhow!(
-                "config key `planner.cost`: \"observed\" needs an environment whose cost is \
-                 known from the observation, and {} has none; allowed: \"learned\" (the \
-                 dynamics model's cost output)",
-                config.env.name
-            ));
-        }
+        saferl_planner::Known::of_env(&config.env.name)
+            .check(&p)
+            .map_err(|e| anyhow!("{e} (env.name = {:?})", config.env.name))?;
     }
     Ok(())
 }

@@ -80,6 +80,20 @@ impl Known {
             cost,
         }
     }
+
+    /// Whether `cfg`'s cost rule can be applied with these functions: an
+    /// observed cost needs the environment to have one.
+    pub fn check(&self, cfg: &PlannerConfig) -> Result<(), String> {
+        if cfg.cost_threshold.is_some() && cfg.cost == CostSource::Observed && self.cost.is_none() {
+            return Err(
+                "config key `planner.cost`: \"observed\" needs an environment whose \
+                 cost is known from the observation, and this one has none; allowed: \
+                 \"learned\" (the dynamics model's cost output)"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
 }
 
 /// What a batch is planned with. Cloning copies pointers only.
@@ -762,6 +776,8 @@ impl Shard {
             return;
         }
         self.eligible.clear();
+        // Room for every column at once: a later draw never allocates.
+        self.eligible.reserve(self.n_local() * self.slots);
         let s_per_q = self.cfg.sequences();
         for (b, blk) in self.blocks.iter().enumerate() {
             for c in blk.start..blk.start + blk.n {
@@ -827,8 +843,6 @@ pub struct Planner {
     order: Vec<u32>,
     weights: Vec<f64>,
     pi0: Vec<f32>,
-    /// Actor-proposed elites per query, summed over the iterations.
-    actor_elites: Vec<usize>,
     s0buf: Vec<f32>,
     scratch: Scratch,
     warm: WarmStarts,
@@ -850,14 +864,8 @@ impl Planner {
     ) -> Result<Self, String> {
         cfg.validate()?;
         let shards: Vec<Known> = (0..cfg.threads).map(|_| known()).collect();
+        shards[0].check(&cfg)?;
         let observed_cost = shards[0].cost.is_some();
-        if cfg.cost_threshold.is_some() && cfg.cost == CostSource::Observed && !observed_cost {
-            return Err(
-                "planner.cost = \"observed\": this environment has no cost known \
-                 from the observation; allowed: \"learned\" (the dynamics model's cost)"
-                    .into(),
-            );
-        }
         let shards: Vec<Arc<Mutex<Shard>>> = shards
             .into_iter()
             .enumerate()
@@ -878,7 +886,6 @@ impl Planner {
             order: Vec::new(),
             weights: Vec::new(),
             pi0: Vec::new(),
-            actor_elites: Vec::new(),
             s0buf: Vec::new(),
             scratch: Scratch::default(),
             warm: WarmStarts::default(),
@@ -1048,10 +1055,11 @@ impl Planner {
             self.run_phase(Job::Actor);
         }
 
-        // 3. Iterations.
-        let mut actor_elites = std::mem::take(&mut self.actor_elites);
-        actor_elites.clear();
-        actor_elites.resize(nq, 0);
+        // 3. Iterations. Each plan's actor_elite_fraction counts the actor's
+        //    elites over the iterations until the last one turns it into the fraction.
+        for plan in out[..nq].iter_mut() {
+            plan.actor_elite_fraction = 0.0;
+        }
         let costed = self.observed_cost || nets.model.has_cost();
         let safe_rule = self.cfg.cost_threshold.filter(|_| costed);
         for it in 0..self.cfg.iterations {
@@ -1110,14 +1118,12 @@ impl Planner {
                         var,
                     ),
                 };
-                actor_elites[q] += refit.actor_elites;
                 let plan = &mut out[q];
+                plan.actor_elite_fraction += refit.actor_elites as f32;
                 plan.safe_fraction = refit.safe_fraction;
                 if last {
                     plan.predicted_return = refit.predicted_return;
                     plan.predicted_cost = refit.predicted_cost;
-                }
-                if last {
                     // 4. The executed sequence: the mean, or in MPPI training a
                     //    population member drawn by weight.
                     if self.cfg.optimizer == Optimizer::Mppi && query.explore {
@@ -1129,7 +1135,7 @@ impl Planner {
                     // Figure 2.7: the fraction of actor-proposed sequences that
                     // make the elites, averaged over the iterations.
                     plan.actor_elite_fraction = if actor_ok {
-                        actor_elites[q] as f32
+                        plan.actor_elite_fraction
                             / (self.cfg.actor_trajectories * self.cfg.iterations) as f32
                     } else {
                         0.0
@@ -1147,8 +1153,6 @@ impl Planner {
                 }
             }
         }
-
-        self.actor_elites = actor_elites;
 
         // Keep each plan for the warm start.
         if self.cfg.warm_start {

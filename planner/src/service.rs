@@ -105,8 +105,6 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
 
     // The newest networks, packed in the subscribers' callbacks and swapped
     // by pointer between batches (late joiners ask for the current ones).
-    let newer_model =
-        |old: &Arc<dyn Dynamics>, new: &Arc<dyn Dynamics>| new.version() > old.version();
     let model = Latest::built(
         session,
         keys.weights("dynamics"),
@@ -121,7 +119,7 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
                 Arc::new(PackedEnsemble::from_weights(&w).map_err(WireError::Dimensions)?);
             Ok(m)
         },
-        newer_model,
+        |old: &Arc<dyn Dynamics>, new: &Arc<dyn Dynamics>| new.version() > old.version(),
     )?;
     let sampling = cfg.actor_sampling;
     let actor = Latest::built(
