@@ -9,8 +9,8 @@ use anyhow::{anyhow, Result};
 use saferl_core::config::{Config, Registered};
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
-use saferl_core::wire::{self, TransitionBatch, Weights};
 use saferl_learner::{make_agent, Batch, ReplayBuffer};
+use saferl_wire::{self as wire, TransitionBatch, Weights};
 use serde_json::{json, Value};
 
 /// Calls per second over about `seconds`: the mean, and the best of chunks of

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use anyhow::{anyhow, Result};
-use saferl_core::bus::NetOptions;
+use saferl_bus::NetOptions;
 use saferl_core::config::Config;
 
 use crate::{ExperimentArgs, NetArgs};
@@ -25,7 +25,7 @@ pub fn init_tracing() {
 /// The planner role's options for a LOOP run (`None` for a model-free one).
 pub fn planner_options(
     config: &Config,
-    keys: &saferl_core::keys::Keys,
+    keys: &saferl_wire::keys::Keys,
     id: u32,
     stop: Arc<AtomicBool>,
     ready: Option<std::sync::mpsc::Sender<()>>,

@@ -3,10 +3,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::plot::{line_chart, smooth, Series};
 use anyhow::{anyhow, Result};
-use saferl_core::plot::{line_chart, smooth, Series};
-use saferl_core::record::{replay as replay_recording, Recording};
-use saferl_core::wire::AnyMessage;
+use saferl_record::{replay as replay_recording, Recording};
+use saferl_wire::AnyMessage;
 use serde_json::json;
 use zenoh::Wait;
 
@@ -162,7 +162,7 @@ pub fn replay(file: &Path, net: &NetArgs, speed: Option<f64>, run: Option<String
     }
     let rename = match run {
         Some(new) => {
-            saferl_core::keys::check_run_name(&new).map_err(|e| anyhow!("--run: {e}"))?;
+            saferl_wire::keys::check_run_name(&new).map_err(|e| anyhow!("--run: {e}"))?;
             let old = rec
                 .metadata
                 .get("run")

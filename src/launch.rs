@@ -1,7 +1,8 @@
 //! `saferl launch`: the roles as separate processes on this machine.
 //!
-//! The learner listens on a loopback rendezvous endpoint; the recorder and
-//! the actors connect to it and find each other by gossip. On two or more
+//! The roles come from the one table (`roles::ROLES`). The learner listens
+//! on a loopback rendezvous endpoint; the others connect to it and find
+//! each other by gossip. On two or more
 //! cores the learner gets its own core and the actors and recorder share
 //! the other. Ctrl-C (or SIGTERM) is passed on to every child, which then
 //! finishes its checkpoint or recording before exiting.
@@ -13,7 +14,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 
+use saferl_wire::keys::Role;
+
 use crate::common::{load_config, run_dir, stop_flag, write_json};
+use crate::roles::ROLES;
 use crate::run::recording_path;
 use crate::ExperimentArgs;
 
@@ -45,6 +49,16 @@ fn forward_args(exp: &ExperimentArgs, dir: &Path) -> Vec<String> {
     a
 }
 
+/// A word as a POSIX shell reads it back.
+fn shell_quote(word: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "-_./:=+,@".contains(c);
+    if !word.is_empty() && word.chars().all(plain) {
+        word.to_string()
+    } else {
+        format!("'{}'", word.replace('\'', "'\\''"))
+    }
+}
+
 fn interrupt(child: &Child) {
     // SAFETY: kill(2) with a pid we spawned and still own (not yet reaped).
     unsafe {
@@ -52,7 +66,12 @@ fn interrupt(child: &Child) {
     }
 }
 
-pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result<()> {
+pub fn launch(
+    exp: &ExperimentArgs,
+    port: u16,
+    summary: Option<&Path>,
+    print_only: bool,
+) -> Result<()> {
     let config = load_config(exp)?;
     let dir = run_dir(&config, exp);
     std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
@@ -60,7 +79,7 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     let exe = std::env::current_exe()?;
     let rendezvous = format!("tcp/127.0.0.1:{port}");
     let cores = core_affinity::get_core_ids().map_or(1, |c| c.len());
-    let (learner_cpu, actor_cpu) = if cores >= 2 {
+    let (hub_cpu, other_cpu) = if cores >= 2 {
         (Some(1), Some(0))
     } else {
         (None, None)
@@ -69,55 +88,61 @@ pub fn launch(exp: &ExperimentArgs, port: u16, summary: Option<&Path>) -> Result
     let learner_summary = dir.join("learner-summary.json");
     let stop = stop_flag();
 
-    let spawn = |name: &str, role: &str, extra: Vec<String>, cpu: Option<usize>| -> Result<Proc> {
-        let mut cmd = Command::new(&exe);
-        cmd.arg(role).args(&common).args(&extra);
-        if let Some(c) = cpu {
-            cmd.args(["--cpu", &c.to_string()]);
+    // One process per instance of each role in the table; the hub (the
+    // learner) first, listening where the others connect.
+    let mut plan: Vec<(String, Vec<String>)> = Vec::new();
+    let rows = ROLES
+        .iter()
+        .filter(|r| r.hub)
+        .chain(ROLES.iter().filter(|r| !r.hub));
+    for row in rows {
+        let n = (row.instances)(&config);
+        for id in 0..n {
+            let mut args = vec![row.command.to_string()];
+            args.extend(common.iter().cloned());
+            if row.hub {
+                args.extend(["--listen".into(), rendezvous.clone()]);
+                args.extend(["--summary".into(), learner_summary.display().to_string()]);
+            } else {
+                args.extend(["--connect".into(), rendezvous.clone()]);
+                args.extend(["--listen".into(), "tcp/127.0.0.1:0".into()]);
+            }
+            if n > 1 || row.role == Role::Actor {
+                args.extend(["--id".into(), id.to_string()]);
+            }
+            if let Some(c) = if row.hub { hub_cpu } else { other_cpu } {
+                args.extend(["--cpu".into(), c.to_string()]);
+            }
+            let name = match n {
+                1 => row.role.to_string(),
+                _ => format!("{}-{id}", row.role),
+            };
+            plan.push((name, args));
         }
-        let child = cmd.spawn().with_context(|| format!("start {name}"))?;
+    }
+    if print_only {
+        for (_, args) in &plan {
+            let quoted: Vec<String> = args.iter().map(|a| shell_quote(a)).collect();
+            println!(
+                "{} {}",
+                shell_quote(&exe.display().to_string()),
+                quoted.join(" ")
+            );
+        }
+        return Ok(());
+    }
+    let mut procs = Vec::new();
+    for (name, args) in plan {
+        let child = Command::new(&exe)
+            .args(&args)
+            .spawn()
+            .with_context(|| format!("start {name}"))?;
         eprintln!("launch: {name} (pid {})", child.id());
-        Ok(Proc {
-            name: name.into(),
+        procs.push(Proc {
+            name,
             child,
             status: None,
-        })
-    };
-    let peer = |extra: &[&str]| -> Vec<String> {
-        let mut v: Vec<String> = vec![
-            "--connect".into(),
-            rendezvous.clone(),
-            "--listen".into(),
-            "tcp/127.0.0.1:0".into(),
-        ];
-        v.extend(extra.iter().map(|s| s.to_string()));
-        v
-    };
-    let mut procs = vec![spawn(
-        "learner",
-        "learner",
-        vec![
-            "--listen".into(),
-            rendezvous.clone(),
-            "--summary".into(),
-            learner_summary.display().to_string(),
-        ],
-        learner_cpu,
-    )?];
-    if config.record.enabled {
-        procs.push(spawn("recorder", "record", peer(&[]), actor_cpu)?);
-    }
-    if config.plans() {
-        procs.push(spawn("planner", "planner", peer(&[]), actor_cpu)?);
-    }
-    procs.push(spawn("evaluator", "evaluator", peer(&[]), actor_cpu)?);
-    for id in 0..config.run.actors {
-        procs.push(spawn(
-            &format!("actor-{id}"),
-            "actor",
-            peer(&["--id", &id.to_string()]),
-            actor_cpu,
-        )?);
+        });
     }
 
     let start = Instant::now();

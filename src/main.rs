@@ -4,13 +4,17 @@ mod bench;
 mod common;
 mod inspect;
 mod launch;
+mod plot;
 mod render;
 mod roles;
 mod run;
+mod tools;
 
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
+use roles::AloneArgs;
+use saferl_wire::keys::Role;
 
 #[derive(Parser)]
 #[command(
@@ -95,6 +99,9 @@ enum Command {
         port: u16,
         #[arg(long)]
         summary: Option<PathBuf>,
+        /// Print the command of each process (one per line) instead of starting them.
+        #[arg(long)]
+        print: bool,
     },
     /// Run one actor process, joining a run by its name.
     Actor {
@@ -256,12 +263,57 @@ fn main() {
             summary,
             quiet,
         } => run::run(&exp, &net, summary.as_deref(), quiet),
-        Command::Launch { exp, port, summary } => launch::launch(&exp, port, summary.as_deref()),
-        Command::Actor { exp, net, id } => roles::actor(&exp, &net, id),
-        Command::Planner { exp, net, id } => roles::planner(&exp, &net, id),
-        Command::Evaluator { exp, net, id } => roles::evaluator(&exp, &net, id),
-        Command::Learner { exp, net, summary } => roles::learner(&exp, &net, summary.as_deref()),
-        Command::Record { exp, net, path } => roles::record(&exp, &net, path.as_deref()),
+        Command::Launch {
+            exp,
+            port,
+            summary,
+            print,
+        } => launch::launch(&exp, port, summary.as_deref(), print),
+        Command::Actor { exp, net, id } => roles::alone(
+            Role::Actor,
+            &exp,
+            &net,
+            AloneArgs {
+                id,
+                ..Default::default()
+            },
+        ),
+        Command::Planner { exp, net, id } => roles::alone(
+            Role::Planner,
+            &exp,
+            &net,
+            AloneArgs {
+                id,
+                ..Default::default()
+            },
+        ),
+        Command::Evaluator { exp, net, id } => roles::alone(
+            Role::Evaluator,
+            &exp,
+            &net,
+            AloneArgs {
+                id,
+                ..Default::default()
+            },
+        ),
+        Command::Learner { exp, net, summary } => roles::alone(
+            Role::Learner,
+            &exp,
+            &net,
+            AloneArgs {
+                summary,
+                ..Default::default()
+            },
+        ),
+        Command::Record { exp, net, path } => roles::alone(
+            Role::Recorder,
+            &exp,
+            &net,
+            AloneArgs {
+                recording: path,
+                ..Default::default()
+            },
+        ),
         Command::Replay {
             file,
             net,
@@ -283,16 +335,16 @@ fn main() {
             episodes,
             seed,
             json,
-        } => roles::eval(&checkpoint, env.as_deref(), episodes, seed, json),
+        } => tools::eval(&checkpoint, env.as_deref(), episodes, seed, json),
         Command::Render {
             env,
             policy,
             out,
             seed,
             max_steps,
-        } => roles::render(&env, policy.as_deref(), &out, seed, max_steps),
-        Command::Algos { json } => roles::algos(json),
-        Command::Envs { json } => roles::envs(json),
+        } => tools::render(&env, policy.as_deref(), &out, seed, max_steps),
+        Command::Algos { json } => tools::algos(json),
+        Command::Envs { json } => tools::envs(json),
         Command::Bench {
             what,
             name,

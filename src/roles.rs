@@ -1,372 +1,303 @@
-//! One role per process (`saferl actor|planner|evaluator|learner|record`),
-//! plus `eval`, `algos`, `envs` and `render`.
+//! The roles of a run, one table: `saferl run` starts them as threads,
+//! `saferl launch` as processes, and `saferl <role>` runs one alone.
+//!
+//! Every role is `fn(&Session, RoleContext) -> Result<RoleReport>`; a new
+//! role is one row of [`ROLES`] (and its subcommand in `main.rs`).
 
-use std::path::Path;
-use std::time::Instant;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::mpsc::Sender;
+use std::sync::Arc;
 
-use anyhow::{anyhow, Context, Result};
-use saferl_actor::{run_actor, ActorOptions};
-use saferl_core::checkpoint::Checkpoint;
-use saferl_core::keys::{Keys, Role};
-use saferl_core::policy::Policy;
-use saferl_core::record::run_recorder;
-use saferl_learner::{evaluate, run_evaluator, run_learner, EvaluatorOptions, LearnerOptions};
-use serde_json::json;
-use zenoh::Wait;
+use anyhow::{anyhow, Result};
+use saferl_actor::{run_actor, ActorOptions, ActorReport};
+use saferl_core::config::Config;
+use saferl_learner::{
+    run_evaluator, run_learner, EvaluatorOptions, EvaluatorReport, LearnerOptions, LearnerReport,
+};
+use saferl_planner::PlannerReport;
+use saferl_record::{run_recorder, RecorderReport};
+use saferl_wire::keys::{Keys, Role};
+use zenoh::{Session, Wait};
 
 use crate::common::{
     load_config, net_options, pin, planner_options, recording_metadata, run_dir, stop_flag,
     write_json,
 };
-use crate::run::recording_path;
+use crate::run::{recording_path, summary_json, Reports};
 use crate::{ExperimentArgs, NetArgs};
 
-pub fn actor(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
-    pin(net.cpu);
-    let config = load_config(exp)?;
-    if id >= config.run.actors {
+/// What a role is started with, whichever way it runs.
+pub struct RoleContext {
+    pub config: Config,
+    pub keys: Keys,
+    /// Its id among the instances of its role.
+    pub id: u32,
+    /// The run folder (checkpoints, the recording).
+    pub run_dir: PathBuf,
+    /// Where the recorder writes (default: the config's recording path).
+    pub recording: Option<PathBuf>,
+    /// Set to stop: Ctrl-C, or the end of the run for a role that serves.
+    pub stop: Arc<AtomicBool>,
+    /// Told once the role listens; whoever starts it waits, so that nothing
+    /// the role must hear is published before it subscribed.
+    pub ready: Option<Sender<()>>,
+}
+
+impl RoleContext {
+    /// Tell the starter now (for roles that have nothing to subscribe to first).
+    fn started(&mut self) {
+        if let Some(r) = self.ready.take() {
+            let _ = r.send(());
+        }
+    }
+}
+
+/// What a role reports when it ends.
+pub enum RoleReport {
+    Recorder(RecorderReport),
+    Planner(PlannerReport),
+    Evaluator(EvaluatorReport),
+    Learner(Box<LearnerReport>),
+    Actor(ActorReport),
+}
+
+impl RoleReport {
+    /// One line for the terminal when the role ran alone.
+    pub fn line(&self, id: u32) -> String {
+        match self {
+            RoleReport::Recorder(r) => format!(
+                "recording: {} ({} messages, {} rejected)",
+                r.path.display(),
+                r.messages,
+                r.rejected
+            ),
+            RoleReport::Planner(r) => format!(
+                "planner {id}: {} queries, {} replies in {} batches ({} without a model, {} dropped, {} rejected), {:.1} GFLOP/s",
+                r.queries, r.replies, r.batches, r.no_model, r.dropped, r.rejected, r.gflops
+            ),
+            RoleReport::Evaluator(r) => format!(
+                "evaluator {id}: {} evaluations, {} episodes in {:.1} s ({} rejected)",
+                r.evaluations, r.episodes, r.eval_s, r.rejected
+            ),
+            RoleReport::Learner(r) => format!(
+                "evaluation: return {:.1} ± {:.1} over {} episodes, cost {:.2}\ncheckpoint: {}",
+                r.eval.return_mean(),
+                r.eval.return_std(),
+                r.eval.returns.len(),
+                r.eval.cost_mean(),
+                r.checkpoint.display()
+            ),
+            RoleReport::Actor(r) => format!(
+                "actor {id}: {} env steps, {} episodes in {:.1} s",
+                r.env_steps, r.episodes, r.wall_s
+            ),
+        }
+    }
+}
+
+/// One row of [`ROLES`].
+pub struct RoleRow {
+    pub role: Role,
+    /// The subcommand that runs one instance alone: `saferl <command>`.
+    pub command: &'static str,
+    /// How many instances a run of this config starts (0: none).
+    pub instances: fn(&Config) -> u32,
+    /// Serves the others until the learner is done (then told to stop)
+    /// rather than finishing work of its own.
+    pub serves: bool,
+    /// The rendezvous of `saferl launch`: it listens where the others
+    /// connect, starts first and gets a core of its own.
+    pub hub: bool,
+    pub start: fn(&Session, RoleContext) -> Result<RoleReport>,
+}
+
+/// Every role, in the order `saferl run` starts them: those that listen
+/// (recorder, planner, evaluator) before those that publish.
+pub static ROLES: &[RoleRow] = &[
+    RoleRow {
+        role: Role::Recorder,
+        command: "record",
+        instances: |c| c.record.enabled as u32,
+        serves: false, // it stops on the learner's stop message
+        hub: false,
+        start: recorder,
+    },
+    RoleRow {
+        role: Role::Planner,
+        command: "planner",
+        instances: |c| c.mpc.as_ref().is_some_and(|l| l.embedded_planner) as u32,
+        serves: true,
+        hub: false,
+        start: planner,
+    },
+    RoleRow {
+        role: Role::Evaluator,
+        command: "evaluator",
+        instances: |_| 1,
+        serves: true,
+        hub: false,
+        start: evaluator,
+    },
+    RoleRow {
+        role: Role::Learner,
+        command: "learner",
+        instances: |_| 1,
+        serves: false,
+        hub: true,
+        start: learner,
+    },
+    RoleRow {
+        role: Role::Actor,
+        command: "actor",
+        instances: |c| c.run.actors,
+        serves: false,
+        hub: false,
+        start: actor,
+    },
+];
+
+pub fn row(role: Role) -> &'static RoleRow {
+    ROLES
+        .iter()
+        .find(|r| r.role == role)
+        .expect("every role has a row")
+}
+
+fn recorder(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
+    let path = ctx
+        .recording
+        .clone()
+        .or_else(|| recording_path(&ctx.config, &ctx.run_dir))
+        .unwrap_or_else(|| ctx.run_dir.join("recording.mcap"));
+    let r = run_recorder(
+        session,
+        &ctx.keys,
+        &ctx.config.record,
+        &path,
+        recording_metadata(&ctx.config),
+        ctx.stop,
+        ctx.ready,
+    )?;
+    Ok(RoleReport::Recorder(r))
+}
+
+fn planner(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
+    let opts =
+        planner_options(&ctx.config, &ctx.keys, ctx.id, ctx.stop, ctx.ready).ok_or_else(|| {
+            anyhow!("the config has no [loop] table: a model-free run has nothing to plan")
+        })?;
+    Ok(RoleReport::Planner(saferl_planner::run_planner(
+        session, opts,
+    )?))
+}
+
+fn evaluator(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
+    let r = run_evaluator(
+        session,
+        EvaluatorOptions {
+            config: ctx.config,
+            keys: ctx.keys,
+            id: ctx.id,
+            stop: ctx.stop,
+            ready: ctx.ready,
+        },
+    )?;
+    Ok(RoleReport::Evaluator(r))
+}
+
+fn learner(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
+    ctx.started();
+    let r = run_learner(
+        session,
+        LearnerOptions {
+            config: ctx.config,
+            keys: ctx.keys,
+            run_dir: ctx.run_dir,
+            stop: ctx.stop,
+        },
+    )?;
+    Ok(RoleReport::Learner(Box::new(r)))
+}
+
+fn actor(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
+    if ctx.id >= ctx.config.run.actors {
         return Err(anyhow!(
-            "--id {id}: the run has run.actors = {} (ids 0..{})",
-            config.run.actors,
-            config.run.actors
+            "--id {}: the run has run.actors = {} (ids 0..{})",
+            ctx.id,
+            ctx.config.run.actors,
+            ctx.config.run.actors
         ));
     }
-    let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
-    let session = net_options(net).open()?;
+    ctx.started();
+    // Nothing is published before those who must hear it are there.
     let mut wait_for = vec![Role::Learner];
-    if config.record.enabled {
+    if ctx.config.record.enabled {
         wait_for.push(Role::Recorder);
     }
-    let report = run_actor(
-        &session,
+    let r = run_actor(
+        session,
         ActorOptions {
-            config,
-            keys,
-            id,
-            stop: stop_flag(),
+            config: ctx.config,
+            keys: ctx.keys,
+            id: ctx.id,
+            stop: ctx.stop,
             wait_for,
         },
     )?;
-    eprintln!(
-        "actor {id}: {} env steps, {} episodes in {:.1} s",
-        report.env_steps, report.episodes, report.wall_s
-    );
-    session.close().wait().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
+    Ok(RoleReport::Actor(r))
 }
 
-pub fn planner(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
-    pin(net.cpu);
-    let config = load_config(exp)?;
-    let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
-    let opts = planner_options(&config, &keys, id, stop_flag(), None).ok_or_else(|| {
-        anyhow!("the config has no [loop] table: a model-free run has nothing to plan")
-    })?;
-    let session = net_options(net).open()?;
-    let r = saferl_planner::run_planner(&session, opts)?;
-    eprintln!(
-        "planner {id}: {} queries, {} replies in {} batches ({} without a model, {} dropped, {} rejected), {:.1} GFLOP/s",
-        r.queries, r.replies, r.batches, r.no_model, r.dropped, r.rejected, r.gflops
-    );
-    session.close().wait().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
+/// What `saferl <role>` takes beyond the experiment and the network.
+#[derive(Default)]
+pub struct AloneArgs {
+    pub id: u32,
+    /// The learner's summary JSON.
+    pub summary: Option<PathBuf>,
+    /// The recorder's file.
+    pub recording: Option<PathBuf>,
 }
 
-pub fn evaluator(exp: &ExperimentArgs, net: &NetArgs, id: u32) -> Result<()> {
-    pin(net.cpu);
-    let config = load_config(exp)?;
-    let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
-    let session = net_options(net).open()?;
-    let r = run_evaluator(
-        &session,
-        EvaluatorOptions {
-            config,
-            keys,
-            id,
-            stop: stop_flag(),
-            ready: None,
-        },
-    )?;
-    eprintln!(
-        "evaluator {id}: {} evaluations, {} episodes in {:.1} s ({} rejected)",
-        r.evaluations, r.episodes, r.eval_s, r.rejected
-    );
-    session.close().wait().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
-}
-
-pub fn learner(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>) -> Result<()> {
+/// `saferl <role>`: one instance of a role in this process, joining the
+/// run by its name.
+pub fn alone(role: Role, exp: &ExperimentArgs, net: &NetArgs, args: AloneArgs) -> Result<()> {
     pin(net.cpu);
     let config = load_config(exp)?;
     let dir = run_dir(&config, exp);
-    std::fs::create_dir_all(&dir)?;
+    if role == Role::Learner {
+        std::fs::create_dir_all(&dir)?;
+    }
     let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
     let session = net_options(net).open()?;
-    let start = Instant::now();
-    let report = run_learner(
-        &session,
-        LearnerOptions {
-            config: config.clone(),
-            keys,
-            run_dir: dir.clone(),
-            stop: stop_flag(),
-        },
-    )?;
-    let e = &report.eval;
-    println!(
-        "evaluation: return {:.1} ± {:.1} over {} episodes, cost {:.2}",
-        e.return_mean(),
-        e.return_std(),
-        e.returns.len(),
-        e.cost_mean()
-    );
-    println!("checkpoint: {}", report.checkpoint.display());
-    let value = json!({
-        "run": config.run.name,
-        "run_dir": dir,
-        "env": config.env.name,
-        "algo": config.agent.algo,
-        "seed": config.run.seed,
-        "lockstep": config.run.lockstep,
-        "env_steps": report.env_steps,
-        "updates": report.updates,
-        "wall_s": start.elapsed().as_secs_f64(),
-        "eval_return_mean": e.return_mean(),
-        "eval_return_std": e.return_std(),
-        "eval_cost_mean": e.cost_mean(),
-        "eval_returns": e.returns,
-        "recording": recording_path(&config, &dir).filter(|p| p.exists()),
-        "checkpoint": report.checkpoint,
-        "weights_version": report.weights_version,
-        "update_gflops": report.update_gflops,
-        "rejected": report.rejected,
-        "eval_actor_return_mean": report.eval_actor.as_ref().map(|e| e.return_mean()),
-        "eval_plan_fallbacks": report.eval_fallbacks,
-        "model_version": report.model_version,
-        "model_fit_s": report.model_fit_s,
-        "imagined_transitions": report.imagined,
-    });
-    if let Some(p) = summary {
-        write_json(p, &value)?;
-    }
-    session.close().wait().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
-}
-
-pub fn record(exp: &ExperimentArgs, net: &NetArgs, path: Option<&Path>) -> Result<()> {
-    pin(net.cpu);
-    let config = load_config(exp)?;
-    let dir = run_dir(&config, exp);
-    let path = path
-        .map(Path::to_path_buf)
-        .or_else(|| recording_path(&config, &dir))
-        .unwrap_or_else(|| dir.join("recording.mcap"));
-    let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
-    let session = net_options(net).open()?;
-    let report = run_recorder(
-        &session,
-        &keys,
-        &config.record,
-        &path,
-        recording_metadata(&config),
-        stop_flag(),
-        None,
-    )?;
-    println!(
-        "recording: {} ({} messages, {} rejected)",
-        report.path.display(),
-        report.messages,
-        report.rejected
-    );
-    session.close().wait().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
-}
-
-/// The deterministic policy of a checkpoint, checked against an environment.
-fn checkpoint_policy(checkpoint: &Path, env: &dyn saferl_envs::Env) -> Result<Policy> {
-    let ck = Checkpoint::load(checkpoint)
-        .with_context(|| format!("load checkpoint {}", checkpoint.display()))?;
-    let spec = env.spec();
-    let policy_in = ck.policy().spec().input();
-    if spec.obs_dim != policy_in {
-        return Err(anyhow!(
-            "environment {} has {} observations; the checkpoint's policy takes {policy_in}",
-            spec.name,
-            spec.obs_dim
-        ));
-    }
-    let policy = Policy::new(
-        ck.policy().clone(),
-        ck.meta.policy_head,
-        ck.meta.weights_version,
-    )?;
-    if policy.act_dim() != spec.act_dim {
-        return Err(anyhow!(
-            "environment {} has {} action dimensions; the checkpoint's policy has {}",
-            spec.name,
-            spec.act_dim,
-            policy.act_dim()
-        ));
-    }
-    Ok(policy)
-}
-
-pub fn render(
-    env: &str,
-    policy: Option<&Path>,
-    out: &Path,
-    seed: u64,
-    max_steps: Option<usize>,
-) -> Result<()> {
-    let mut e = saferl_envs::make(env).map_err(|e| anyhow!(e))?;
-    let opts = crate::render::RenderOptions {
-        seed,
-        max_steps,
-        ..Default::default()
+    let start = std::time::Instant::now();
+    let ctx = RoleContext {
+        config: config.clone(),
+        keys,
+        id: args.id,
+        run_dir: dir.clone(),
+        recording: args.recording,
+        stop: stop_flag(),
+        ready: None,
     };
-    let act_dim = e.spec().act_dim;
-    let report = match policy {
-        Some(ck) => {
-            let mut p = checkpoint_policy(ck, e.as_ref())?;
-            let mut rng = saferl_core::rng::Rng::new(seed);
-            let mut act = |obs: &[f32]| {
-                let mut a = vec![0.0; act_dim];
-                p.act(obs, false, &mut rng, &mut a);
-                a
-            };
-            crate::render::render_episode(e.as_mut(), &mut act, out, &opts)
-        }
-        None => {
-            let mut act = crate::render::random_policy(act_dim, seed);
-            crate::render::render_episode(e.as_mut(), &mut act, out, &opts)
-        }
-    }
-    .map_err(|e| anyhow!(e))?;
-    println!(
-        "{}: {} steps, {} frames, return {:.1}, cost {:.1}{}",
-        out.display(),
-        report.steps,
-        report.frames,
-        report.episode_return,
-        report.episode_cost,
-        if report.terminated {
-            " (terminated)"
-        } else {
-            ""
-        }
-    );
-    Ok(())
-}
-
-pub fn eval(
-    checkpoint: &Path,
-    env: Option<&str>,
-    episodes: usize,
-    seed: u64,
-    json_out: bool,
-) -> Result<()> {
-    let meta = Checkpoint::load(checkpoint)
-        .with_context(|| format!("load checkpoint {}", checkpoint.display()))?
-        .meta;
-    let name = env.map_or(meta.env.name.clone(), str::to_string);
-    // The policy acts at the action repeat it was trained with.
-    let repeat = toml::from_str::<toml::Table>(&meta.config)
-        .ok()
-        .and_then(|t| t.get("env")?.get("action_repeat")?.as_integer())
-        .unwrap_or(1) as usize;
-    let mut env = saferl_envs::make_repeated(&name, repeat).map_err(|e| anyhow!(e))?;
-    let mut policy = checkpoint_policy(checkpoint, env.as_ref())?;
-    let r = evaluate(env.as_mut(), &mut policy, episodes, seed);
-    if json_out {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&json!({
-                "env": name,
-                "episodes": episodes,
-                "return_mean": r.return_mean(),
-                "return_std": r.return_std(),
-                "cost_mean": r.cost_mean(),
-                "returns": r.returns,
-                "costs": r.costs,
-                "lengths": r.lengths,
-            }))?
+    let report = (row(role).start)(&session, ctx)?;
+    println!("{}", report.line(args.id));
+    if let (RoleReport::Learner(l), Some(path)) = (&report, &args.summary) {
+        let reports = Reports {
+            learner: l,
+            actors: &[],
+            recorder: None,
+            planner: None,
+        };
+        let recording = recording_path(&config, &dir).filter(|p| p.exists());
+        let value = summary_json(
+            &config,
+            &dir,
+            start.elapsed().as_secs_f64(),
+            &reports,
+            recording,
         );
-    } else {
-        println!(
-            "{name}: return {:.1} ± {:.1} over {episodes} episodes, cost {:.2}",
-            r.return_mean(),
-            r.return_std(),
-            r.cost_mean()
-        );
+        write_json(path, &value)?;
     }
-    Ok(())
-}
-
-pub fn algos(json_out: bool) -> Result<()> {
-    let algos = saferl_learner::ALGORITHMS;
-    if json_out {
-        let rows: Vec<serde_json::Value> = algos
-            .iter()
-            .map(|a| {
-                json!({
-                    "name": a.name,
-                    "schedule": a.schedule.name(),
-                    "table": a.name,
-                    "defaults": (a.defaults)(),
-                    "summary": a.doc,
-                })
-            })
-            .collect();
-        println!("{}", serde_json::to_string_pretty(&rows)?);
-        return Ok(());
-    }
-    for a in algos {
-        println!("{:<8} {:<11} {}", a.name, a.schedule.name(), a.doc);
-        let table = toml::to_string(&(a.defaults)())?;
-        println!("  [{}]", a.name);
-        for line in table.lines() {
-            println!("  {line}");
-        }
-    }
-    Ok(())
-}
-
-pub fn envs(json_out: bool) -> Result<()> {
-    let rows: Vec<serde_json::Value> = saferl_envs::REGISTRY
-        .iter()
-        .map(|info| {
-            let env = (info.make)();
-            let s = env.spec();
-            json!({
-                "name": info.name,
-                "obs_dim": s.obs_dim,
-                "act_dim": s.act_dim,
-                "horizon": s.horizon,
-                "has_cost": s.has_cost,
-                "summary": info.summary,
-            })
-        })
-        .collect();
-    if json_out {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
-    } else {
-        println!(
-            "{:<22} {:>4} {:>4} {:>8} {:>5}  summary",
-            "name", "obs", "act", "horizon", "cost"
-        );
-        for info in saferl_envs::REGISTRY {
-            let env = (info.make)();
-            let s = env.spec();
-            println!(
-                "{:<22} {:>4} {:>4} {:>8} {:>5}  {}",
-                info.name,
-                s.obs_dim,
-                s.act_dim,
-                s.horizon,
-                if s.has_cost { "yes" } else { "no" },
-                info.summary
-            );
-        }
-    }
+    session.close().wait().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }

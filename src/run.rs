@@ -9,19 +9,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use saferl_actor::{run_actor, ActorOptions, ActorReport};
-use saferl_core::bus::{decode_counted, Rejects};
+use saferl_actor::ActorReport;
+use saferl_bus::{decode_counted, Rejects};
 use saferl_core::config::Config;
-use saferl_core::keys::{Keys, Role};
-use saferl_core::record::{run_recorder, RecorderReport};
-use saferl_core::wire::{EpisodeSummary, Metrics};
-use saferl_learner::{run_evaluator, run_learner, EvaluatorOptions, LearnerOptions, LearnerReport};
+use saferl_learner::LearnerReport;
+use saferl_record::RecorderReport;
+use saferl_wire::keys::{Keys, Role};
+use saferl_wire::{EpisodeSummary, Metrics};
 use serde_json::json;
 use zenoh::{Session, Wait};
 
-use crate::common::{
-    load_config, net_options, planner_options, recording_metadata, run_dir, stop_flag, write_json,
-};
+use crate::common::{load_config, net_options, run_dir, stop_flag, write_json};
+use crate::roles::{RoleContext, RoleReport, ROLES};
 use crate::{ExperimentArgs, NetArgs};
 
 pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: bool) -> Result<()> {
@@ -33,147 +32,88 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
     let keys = Keys::new(&config.run.name).map_err(|e| anyhow!(e))?;
     let session = net_options(net).open()?;
     let stop = stop_flag();
+    let services_stop = Arc::new(AtomicBool::new(false));
     let start = Instant::now();
-
-    // The recorder subscribes before anything is published.
-    let recording_path = recording_path(&config, &dir);
-    let recorder = match &recording_path {
-        Some(path) => {
-            let (ready_tx, ready_rx) = mpsc::channel();
-            let (s, k, c, p, m, st) = (
-                session.clone(),
-                keys.clone(),
-                config.record.clone(),
-                path.clone(),
-                recording_metadata(&config),
-                stop.clone(),
-            );
-            let handle = thread::Builder::new()
-                .name("recorder".into())
-                .spawn(move || run_recorder(&s, &k, &c, &p, m, st, Some(ready_tx)))?;
-            if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
-                return Err(anyhow!("the recorder did not start: {:?}", handle.join()));
-            }
-            Some(handle)
-        }
-        None => None,
-    };
     let monitor = Monitor::start(&session, &keys, config.run.env_steps, quiet)?;
 
-    // LOOP: the planner answers before the first actor asks.
-    let planner_stop = Arc::new(AtomicBool::new(false));
-    let planner = match config.mpc.as_ref().filter(|l| l.embedded_planner) {
-        Some(_) => {
+    // Every role as a thread, in table order; each is waited for until it
+    // listens, so that nothing is published before its subscribers exist.
+    let mut running = Vec::new();
+    for row in ROLES {
+        for id in 0..(row.instances)(&config) {
             let (ready_tx, ready_rx) = mpsc::channel();
-            let opts = planner_options(&config, &keys, 0, planner_stop.clone(), Some(ready_tx))
-                .expect("a LOOP config");
-            let s = session.clone();
-            let handle = thread::Builder::new()
-                .name("planner".into())
-                .spawn(move || saferl_planner::run_planner(&s, opts))?;
-            if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
-                return Err(anyhow!("the planner did not start: {:?}", handle.join()));
-            }
-            Some(handle)
-        }
-        None => None,
-    };
-    // The evaluator listens before the learner can ask.
-    let evaluator_stop = Arc::new(AtomicBool::new(false));
-    let evaluator = {
-        let (ready_tx, ready_rx) = mpsc::channel();
-        let opts = EvaluatorOptions {
-            config: config.clone(),
-            keys: keys.clone(),
-            id: 0,
-            stop: evaluator_stop.clone(),
-            ready: Some(ready_tx),
-        };
-        let s = session.clone();
-        let handle = thread::Builder::new()
-            .name("evaluator".into())
-            .spawn(move || run_evaluator(&s, opts))?;
-        if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
-            return Err(anyhow!("the evaluator did not start: {:?}", handle.join()));
-        }
-        handle
-    };
-    let learner = {
-        let (s, opts) = (
-            session.clone(),
-            LearnerOptions {
-                config: config.clone(),
-                keys: keys.clone(),
-                run_dir: dir.clone(),
-                stop: stop.clone(),
-            },
-        );
-        thread::Builder::new()
-            .name("learner".into())
-            .spawn(move || run_learner(&s, opts))?
-    };
-    let mut actors = Vec::new();
-    for id in 0..config.run.actors {
-        let (s, opts) = (
-            session.clone(),
-            ActorOptions {
+            let ctx = RoleContext {
                 config: config.clone(),
                 keys: keys.clone(),
                 id,
-                stop: stop.clone(),
-                wait_for: vec![Role::Learner],
-            },
-        );
-        actors.push(
-            thread::Builder::new()
-                .name(format!("actor-{id}"))
-                .spawn(move || run_actor(&s, opts))?,
-        );
-    }
-    let mut actor_reports: Vec<ActorReport> = Vec::new();
-    for a in actors {
-        match a.join().map_err(|_| anyhow!("an actor thread panicked"))? {
-            Ok(r) => actor_reports.push(r),
-            Err(e) => {
-                // Without data the learner cannot finish: stop it, keep what it has.
-                stop.store(true, Ordering::SeqCst);
-                tracing::error!("{e:#}");
+                run_dir: dir.clone(),
+                recording: None,
+                stop: if row.serves {
+                    services_stop.clone()
+                } else {
+                    stop.clone()
+                },
+                ready: Some(ready_tx),
+            };
+            let s = session.clone();
+            let name = format!("{}-{id}", row.role);
+            let handle = thread::Builder::new()
+                .name(name.clone())
+                .spawn(move || (row.start)(&s, ctx))?;
+            if ready_rx.recv_timeout(Duration::from_secs(30)).is_err() {
+                let why = match handle.join() {
+                    Ok(Err(e)) => format!("{e:#}"),
+                    Ok(Ok(_)) => "it ended at once".into(),
+                    Err(_) => "it panicked".into(),
+                };
+                return Err(anyhow!("{name} did not start: {why}"));
             }
+            running.push((row, name, handle));
         }
     }
-    let learner_report = learner
-        .join()
-        .map_err(|_| anyhow!("the learner thread panicked"))??;
-    planner_stop.store(true, Ordering::SeqCst);
-    evaluator_stop.store(true, Ordering::SeqCst);
-    evaluator
-        .join()
-        .map_err(|_| anyhow!("the evaluator thread panicked"))??;
-    let planner_report = match planner {
-        Some(h) => Some(
-            h.join()
-                .map_err(|_| anyhow!("the planner thread panicked"))??,
-        ),
-        None => None,
-    };
-    let recorder_report = match recorder {
-        Some(h) => Some(
-            h.join()
-                .map_err(|_| anyhow!("the recorder thread panicked"))??,
-        ),
-        None => None,
-    };
+    // Actors and the learner finish on their own; then the services are told to.
+    let mut reports = Vec::new();
+    let (services, finishers): (Vec<_>, Vec<_>) =
+        running.into_iter().partition(|(row, _, _)| row.serves);
+    for (row, name, handle) in finishers.into_iter().rev() {
+        match handle.join().map_err(|_| anyhow!("{name} panicked"))? {
+            Ok(r) => reports.push(r),
+            // Without data the learner cannot finish: stop it, keep what it has.
+            Err(e) if row.role == Role::Actor => {
+                stop.store(true, Ordering::SeqCst);
+                tracing::error!("{name}: {e:#}");
+            }
+            Err(e) => return Err(e.context(name)),
+        }
+    }
+    services_stop.store(true, Ordering::SeqCst);
+    for (_, name, handle) in services {
+        reports.push(handle.join().map_err(|_| anyhow!("{name} panicked"))??);
+    }
     monitor.finish();
     let wall_s = start.elapsed().as_secs_f64();
+    let mut actors = Vec::new();
+    let (mut learner, mut recorder, mut planner) = (None, None, None);
+    for r in reports {
+        match r {
+            RoleReport::Actor(a) => actors.push(a),
+            RoleReport::Learner(l) => learner = Some(l),
+            RoleReport::Recorder(r) => recorder = Some(r),
+            RoleReport::Planner(p) => planner = Some(p),
+            RoleReport::Evaluator(_) => {}
+        }
+    }
+    actors.reverse(); // joined last to first
+    let learner = learner.ok_or_else(|| anyhow!("the run had no learner"))?;
     report(
         &config,
         &dir,
         wall_s,
         &Reports {
-            learner: &learner_report,
-            actors: &actor_reports,
-            recorder: recorder_report.as_ref(),
-            planner: planner_report.as_ref(),
+            learner: &learner,
+            actors: &actors,
+            recorder: recorder.as_ref(),
+            planner: planner.as_ref(),
         },
         summary,
     )?;
@@ -201,6 +141,61 @@ pub struct Reports<'a> {
     pub actors: &'a [ActorReport],
     pub recorder: Option<&'a RecorderReport>,
     pub planner: Option<&'a saferl_planner::PlannerReport>,
+}
+
+/// The summary JSON of a run (keys documented in the README); fields that
+/// only other roles know are left out when their reports are absent.
+pub fn summary_json(
+    config: &Config,
+    dir: &Path,
+    wall_s: f64,
+    reports: &Reports,
+    recording: Option<PathBuf>,
+) -> serde_json::Value {
+    let Reports {
+        learner,
+        actors,
+        recorder,
+        planner,
+    } = *reports;
+    let eval = &learner.eval;
+    let planned: u64 = actors.iter().map(|a| a.planned).sum();
+    let fallbacks: u64 = actors.iter().map(|a| a.fallbacks).sum();
+    let mut value = json!({
+        "run": config.run.name,
+        "run_dir": dir,
+        "env": config.env.name,
+        "algo": config.agent.algo,
+        "seed": config.run.seed,
+        "lockstep": config.run.lockstep,
+        "env_steps": learner.env_steps,
+        "updates": learner.updates,
+        "wall_s": wall_s,
+        "eval_return_mean": eval.return_mean(),
+        "eval_return_std": eval.return_std(),
+        "eval_cost_mean": eval.cost_mean(),
+        "eval_returns": eval.returns,
+        "recording": recording,
+        "checkpoint": learner.checkpoint,
+        "weights_version": learner.weights_version,
+        "update_gflops": learner.update_gflops,
+        "eval_actor_return_mean": learner.eval_actor.as_ref().map(|e| e.return_mean()),
+        "eval_plan_fallbacks": learner.eval_fallbacks,
+        "model_version": learner.model_version,
+        "model_fit_s": learner.model_fit_s,
+        "imagined_transitions": learner.imagined,
+        "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
+            + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
+    });
+    if !actors.is_empty() {
+        value["actor_env_steps"] = json!(actors.iter().map(|a| a.env_steps).collect::<Vec<_>>());
+        value["planned_steps"] = json!(planned);
+        value["plan_fallbacks"] = json!(fallbacks);
+    }
+    if planner.is_some() {
+        value["planner"] = json!(planner);
+    }
+    value
 }
 
 /// Print the end-of-run lines and write the summary JSON (keys documented in the README).
@@ -248,36 +243,13 @@ pub fn report(
             p.gflops
         );
     }
-    let value = json!({
-        "run": config.run.name,
-        "run_dir": dir,
-        "env": config.env.name,
-        "algo": config.agent.algo,
-        "seed": config.run.seed,
-        "lockstep": config.run.lockstep,
-        "env_steps": learner.env_steps,
-        "updates": learner.updates,
-        "wall_s": wall_s,
-        "eval_return_mean": eval.return_mean(),
-        "eval_return_std": eval.return_std(),
-        "eval_cost_mean": eval.cost_mean(),
-        "eval_returns": eval.returns,
-        "recording": recorder.map(|r| r.path.clone()),
-        "checkpoint": learner.checkpoint,
-        "weights_version": learner.weights_version,
-        "update_gflops": learner.update_gflops,
-        "actor_env_steps": actors.iter().map(|a| a.env_steps).collect::<Vec<_>>(),
-        "eval_actor_return_mean": learner.eval_actor.as_ref().map(|e| e.return_mean()),
-        "eval_plan_fallbacks": learner.eval_fallbacks,
-        "model_version": learner.model_version,
-        "model_fit_s": learner.model_fit_s,
-        "imagined_transitions": learner.imagined,
-        "planned_steps": planned,
-        "plan_fallbacks": fallbacks,
-        "planner": planner,
-        "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
-            + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
-    });
+    let value = summary_json(
+        config,
+        dir,
+        wall_s,
+        reports,
+        recorder.map(|r| r.path.clone()),
+    );
     write_json(&dir.join("summary.json"), &value)?;
     if let Some(p) = summary {
         write_json(p, &value)?;
@@ -316,7 +288,7 @@ impl Monitor {
                     sample.key_expr().as_str(),
                     &bytes,
                     &r1,
-                    &saferl_core::bus::any,
+                    &saferl_bus::any,
                 ) {
                     let mut p = s1.lock().unwrap();
                     p.returns.push(e.ret);
@@ -335,7 +307,7 @@ impl Monitor {
                     sample.key_expr().as_str(),
                     &bytes,
                     &rejects,
-                    &saferl_core::bus::any,
+                    &saferl_bus::any,
                 ) {
                     let mut p = s2.lock().unwrap();
                     match m.role.as_str() {

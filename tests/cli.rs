@@ -284,3 +284,40 @@ fn envs_and_benchmarks_print_json() {
     assert_eq!(p["settings"]["population"], 100);
     assert_eq!(p["settings"]["horizon"], 5);
 }
+
+#[test]
+fn launch_prints_one_command_per_role_instance_from_the_role_table() {
+    let dir = scratch("cli-launch-print");
+    let out = dir.join("run");
+    let lines = |config: &str, set: &[&str]| -> Vec<String> {
+        let mut args = vec!["launch", config, "--print", "--out", out.to_str().unwrap()];
+        for s in set {
+            args.extend(["--set", s]);
+        }
+        let o = run_ok(saferl().args(&args));
+        String::from_utf8(o.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| l.split(' ').nth(1).unwrap().to_string())
+            .collect()
+    };
+    // The learner first (it is the rendezvous), then the table's order.
+    assert_eq!(
+        lines("configs/sac-pendulum.toml", &["run.actors=2"]),
+        ["learner", "record", "evaluator", "actor", "actor"]
+    );
+    assert_eq!(
+        lines(
+            "configs/loop-td3-pendulum.toml",
+            &["record.enabled=false", "run.lockstep=false"]
+        ),
+        ["learner", "planner", "evaluator", "actor"]
+    );
+    assert_eq!(
+        lines(
+            "configs/loop-td3-pendulum.toml",
+            &["loop.embedded_planner=false"]
+        ),
+        ["learner", "record", "evaluator", "actor"]
+    );
+}

@@ -6,10 +6,10 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use saferl_core::bus::NetOptions;
+use saferl_bus::NetOptions;
 use saferl_core::nn::{Activation, MlpSpec};
-use saferl_core::record::Recording;
-use saferl_core::wire::{self, TransitionBatch, Weights};
+use saferl_record::Recording;
+use saferl_wire::{self as wire, TransitionBatch, Weights};
 use zenoh::Wait;
 
 #[test]
@@ -41,7 +41,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     .open()
     .unwrap();
     assert!(
-        saferl_core::bus::wait_for_liveliness(
+        saferl_bus::wait_for_liveliness(
             &session,
             "saferl/hostile/alive/learner/*",
             Duration::from_secs(30)

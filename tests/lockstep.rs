@@ -3,8 +3,8 @@
 mod common;
 
 use common::*;
-use saferl_core::record::Recording;
-use saferl_core::wire::AnyMessage;
+use saferl_record::Recording;
+use saferl_wire::AnyMessage;
 
 fn run_once(dir: &std::path::Path, cfg: &std::path::Path, tag: &str) -> std::path::PathBuf {
     let out = dir.join(tag);

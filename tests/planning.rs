@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use common::*;
-use saferl_core::bus::{any, Latest, NetOptions, Rejects};
-use saferl_core::record::Recording;
-use saferl_core::wire::{AnyMessage, Metrics};
+use saferl_bus::{any, Latest, NetOptions, Rejects};
+use saferl_record::Recording;
+use saferl_wire::{AnyMessage, Metrics};
 
 /// A small ensemble fitted briefly, and one evaluation episode: the end of
 /// every test config here.

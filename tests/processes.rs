@@ -6,8 +6,8 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use saferl_core::record::Recording;
-use saferl_core::wire::AnyMessage;
+use saferl_record::Recording;
+use saferl_wire::AnyMessage;
 
 #[test]
 fn actor_learner_and_recorder_as_separate_processes() {
@@ -158,7 +158,7 @@ fn every_broker_config_parses() {
     for entry in std::fs::read_dir(dir).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "json5") {
-            saferl_core::bus::NetOptions {
+            saferl_bus::NetOptions {
                 config_file: Some(path.clone()),
                 ..Default::default()
             }

@@ -5,9 +5,9 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use saferl_core::bus::NetOptions;
-use saferl_core::record::Recording;
-use saferl_core::wire::{self, EpisodeSummary};
+use saferl_bus::NetOptions;
+use saferl_record::Recording;
+use saferl_wire::{self as wire, EpisodeSummary};
 use zenoh::Wait;
 
 fn episode(i: u64) -> Vec<u8> {
@@ -53,7 +53,7 @@ fn a_killed_recorder_leaves_a_readable_recording() {
         }
         .open()
         .unwrap();
-        assert!(saferl_core::bus::wait_for_liveliness(
+        assert!(saferl_bus::wait_for_liveliness(
             &session,
             "saferl/crash/alive/recorder/*",
             Duration::from_secs(30)

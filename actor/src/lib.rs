@@ -14,17 +14,17 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_core::bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
+use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
 use saferl_core::config::planner::Optimizer;
 use saferl_core::config::Config;
-use saferl_core::keys::{Keys, Role};
 use saferl_core::planning::PlanClient;
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
-use saferl_core::wire::{
+use saferl_envs::VecEnv;
+use saferl_wire::keys::{Keys, Role};
+use saferl_wire::{
     ActorSpec, Control, EpisodeSummary, Metrics, PlanReply, PlanRequest, TransitionBatch, Weights,
 };
-use saferl_envs::VecEnv;
 use zenoh::Session;
 
 /// Actor i's random stream is derived from (seed, ACTOR_STREAM + i).

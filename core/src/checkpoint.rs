@@ -19,7 +19,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{Mlp, MlpSpec};
-use crate::wire::{EnvSpec, PolicyHead};
+use saferl_wire::{EnvSpec, PolicyHead};
 
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const META_FILE: &str = "checkpoint.json";

@@ -425,7 +425,7 @@ impl Config {
 
     /// Range checks that types alone cannot express.
     pub fn validate(&self, env_names: &[&str]) -> Result<(), ConfigError> {
-        crate::keys::check_run_name(&self.run.name)
+        saferl_wire::keys::check_run_name(&self.run.name)
             .or_else(|e| err(format!("config key `run.name`: {e}")))?;
         positive("run.env_steps", self.run.env_steps as f64)?;
         positive("run.actors", self.run.actors as f64)?;

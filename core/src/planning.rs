@@ -10,11 +10,11 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::bus::{decode_counted, Rejects};
 use crate::policy::Policy;
 use crate::rng::Rng;
-use crate::wire::{self, PlanReply, PlanRequest, WireError};
 use anyhow::{anyhow, Result};
+use saferl_bus::{decode_counted, Rejects};
+use saferl_wire::{self as wire, PlanReply, PlanRequest, WireError};
 use zenoh::{Session, Wait};
 
 pub struct PlanClient {

@@ -7,7 +7,7 @@ use nalgebra::DMatrix;
 
 use crate::nn::{Mlp, Tape};
 use crate::rng::Rng;
-use crate::wire::{PolicyHead, Weights};
+use saferl_wire::{PolicyHead, Weights};
 
 pub struct Policy {
     net: Mlp,

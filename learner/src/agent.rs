@@ -7,7 +7,7 @@
 use saferl_core::config::{parse_table, tidy_floats, AgentConfig, AlgoTable, Config, ConfigError};
 use saferl_core::nn::Mlp;
 use saferl_core::rng::Rng;
-use saferl_core::wire::PolicyHead;
+use saferl_wire::PolicyHead;
 use serde::{de::DeserializeOwned, Serialize};
 
 use crate::replay::Batch;

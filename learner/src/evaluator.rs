@@ -14,12 +14,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_core::bus::{any, declare_alive, Inbox, Latest, Outbox, Rejects};
+use saferl_bus::{any, declare_alive, Inbox, Latest, Outbox, Rejects};
 use saferl_core::config::Config;
-use saferl_core::keys::{Keys, Role};
 use saferl_core::planning::{PlanClient, PlannedPolicy};
 use saferl_core::policy::Policy;
-use saferl_core::wire::{Control, EvalRequest, Evaluation, Metrics};
+use saferl_wire::keys::{Keys, Role};
+use saferl_wire::{Control, EvalRequest, Evaluation, Metrics};
 use zenoh::Session;
 
 use crate::eval::{evaluate, EvalResult};

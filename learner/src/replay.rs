@@ -3,7 +3,7 @@
 use nalgebra::DMatrix;
 use saferl_core::nn::reshape;
 use saferl_core::rng::Rng;
-use saferl_core::wire::TransitionBatch;
+use saferl_wire::TransitionBatch;
 
 /// A sampled minibatch, column b = transition b (the networks' layout).
 #[derive(Clone, Debug)]

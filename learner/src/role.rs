@@ -14,14 +14,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_core::bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
+use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
 use saferl_core::config::Config;
-use saferl_core::keys::{Keys, Role};
 use saferl_core::nn::ensemble::{Ensemble, FitReport};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
-use saferl_core::wire::{
+use saferl_wire::keys::{Keys, Role};
+use saferl_wire::{
     Control, EnvSpec, EpisodeSummary, EvalRequest, Evaluation, Metrics, ModelWeights,
     TransitionBatch, Weights,
 };

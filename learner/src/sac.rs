@@ -14,7 +14,7 @@ use nalgebra::DMatrix;
 use saferl_core::config::{AgentConfig, ConfigError};
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Float, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
-use saferl_core::wire::PolicyHead;
+use saferl_wire::PolicyHead;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Algorithm, Params, Schedule, UpdateStats};

@@ -7,9 +7,9 @@ use std::sync::Arc;
 
 use saferl_core::config::planner::{PlannerConfig, Propagation};
 use saferl_core::nn::ensemble::{Ensemble, EnsembleConfig, PackedEnsemble};
-use saferl_core::record::Recording;
-use saferl_core::wire::{AnyMessage, ModelWeights, Weights};
 use saferl_planner::{Nets, PackedPolicy, PackedValue, Plan, Planner, Query};
+use saferl_record::Recording;
+use saferl_wire::{AnyMessage, ModelWeights, Weights};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

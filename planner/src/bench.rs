@@ -14,7 +14,7 @@ use saferl_core::nn::ensemble::{Ensemble, EnsembleConfig, PackedEnsemble};
 use saferl_core::nn::packed::simd_kernel;
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
-use saferl_core::wire::{PolicyHead, Weights};
+use saferl_wire::{PolicyHead, Weights};
 use serde_json::{json, Value};
 use std::sync::Arc;
 

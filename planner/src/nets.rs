@@ -10,7 +10,7 @@ use anyhow::{anyhow, bail, Result};
 use saferl_core::nn::ensemble::PackedEnsemble;
 use saferl_core::nn::packed::{PackedMlp, PackedScratch};
 use saferl_core::nn::Mlp;
-use saferl_core::wire::{PolicyHead, Weights};
+use saferl_wire::{PolicyHead, Weights};
 
 /// Buffers a network call may use (grown once, reused).
 #[derive(Default, Debug)]

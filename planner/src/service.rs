@@ -21,11 +21,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_core::bus::{any, declare_alive, decode_counted, Latest, Outbox, Rejects};
-use saferl_core::keys::{Keys, Role};
+use saferl_bus::{any, declare_alive, decode_counted, Latest, Outbox, Rejects};
 use saferl_core::nn::ensemble::PackedEnsemble;
-use saferl_core::wire::{
-    self, Control, Message, Metrics, ModelWeights, PlanReply, PlanRequest, TransitionBatch,
+use saferl_wire::keys::{Keys, Role};
+use saferl_wire::{
+    self as wire, Control, Message, Metrics, ModelWeights, PlanReply, PlanRequest, TransitionBatch,
     Weights, WireError,
 };
 use serde::Serialize;

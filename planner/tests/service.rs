@@ -6,13 +6,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Barrier};
 use std::time::{Duration, Instant};
 
-use saferl_core::bus::{NetOptions, Outbox};
-use saferl_core::keys::Keys;
+use saferl_bus::{NetOptions, Outbox};
 use saferl_core::nn::ensemble::{Ensemble, EnsembleConfig};
 use saferl_core::nn::{Activation, Mlp, MlpSpec};
 use saferl_core::rng::Rng;
-use saferl_core::wire::{self, ModelWeights, PlanReply, PlanRequest, PolicyHead, Weights};
 use saferl_planner::{run_planner, PlannerConfig, PlannerOptions};
+use saferl_wire::keys::Keys;
+use saferl_wire::{self as wire, ModelWeights, PlanReply, PlanRequest, PolicyHead, Weights};
 use zenoh::{Session, Wait};
 
 fn request(actor: u32, obs: Vec<f32>) -> PlanRequest {

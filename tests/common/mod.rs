@@ -174,10 +174,10 @@ pub fn role(role: &str, cfg: &Path, out: &Path, rendezvous: &str, extra: &[&str]
 
 /// Episode returns in recorded order, from a recording.
 pub fn episode_returns(path: &Path) -> Vec<f64> {
-    let rec = saferl_core::record::Recording::read(path).unwrap();
+    let rec = saferl_record::Recording::read(path).unwrap();
     rec.decoded()
         .filter_map(|(_, m)| match m {
-            Ok(saferl_core::wire::AnyMessage::Episode(e)) => Some(e.ret),
+            Ok(saferl_wire::AnyMessage::Episode(e)) => Some(e.ret),
             _ => None,
         })
         .collect()

@@ -1,4 +1,4 @@
-//! Recording a run's key space to MCAP, reading it back, and replaying it.
+//! saferl-record: recording a run's key space to MCAP, reading it back, and replaying it.
 //!
 //! Layout of a recording:
 //! - one channel per key expression, message encoding `saferl-bincode`, the
@@ -25,10 +25,10 @@ use anyhow::{anyhow, Context, Result};
 use serde::Serialize;
 use zenoh::{Session, Wait};
 
-use crate::bus::Rejects;
-use crate::config::{Compression, RecordConfig};
-use crate::keys::Keys;
-use crate::wire::{self, AnyMessage, Control, Kind};
+use saferl_bus::Rejects;
+use saferl_core::config::{Compression, RecordConfig};
+use saferl_wire::keys::Keys;
+use saferl_wire::{self as wire, AnyMessage, Control, Kind};
 
 pub const BINARY_ENCODING: &str = "saferl-bincode";
 pub const SCHEMA_ENCODING: &str = "saferl-serde";
@@ -58,7 +58,7 @@ pub struct McapRecorder {
 fn schema_text(kind: Kind) -> String {
     format!(
         "{}: serde struct encoded by bincode 2 (standard config, varint) after a header \
-         (schema_version u16 = {}, kind u8 = {}); see saferl core/src/wire.rs",
+         (schema_version u16 = {}, kind u8 = {}); see saferl wire/src/lib.rs",
         kind.type_name(),
         wire::SCHEMA_VERSION,
         kind as u8
@@ -489,7 +489,8 @@ pub fn run_recorder(
         .timeout(Duration::from_secs(2))
         .wait()
         .map_err(|e| anyhow!("query {}: {e}", keys.specs()))?;
-    let _alive = crate::bus::declare_alive(session, keys.alive(crate::keys::Role::Recorder, 0))?;
+    let _alive =
+        saferl_bus::declare_alive(session, keys.alive(saferl_wire::keys::Role::Recorder, 0))?;
     let mut recorder = McapRecorder::create(path, cfg, metadata)?;
     if let Some(r) = ready {
         let _ = r.send(());
@@ -611,7 +612,7 @@ pub fn replay(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wire::{EpisodeSummary, Metrics};
+    use saferl_wire::{EpisodeSummary, Metrics};
 
     fn episode(i: u64) -> EpisodeSummary {
         EpisodeSummary {
@@ -666,13 +667,13 @@ mod tests {
     #[test]
     fn weights_are_thinned_by_version_per_key() {
         let weights = |version: u64| {
-            AnyMessage::Weights(crate::wire::Weights {
+            AnyMessage::Weights(saferl_wire::Weights {
                 net: "actor".into(),
                 version,
-                spec: crate::nn::MlpSpec::new(
+                spec: saferl_num::nn::MlpSpec::new(
                     vec![1, 1],
-                    crate::nn::Activation::Relu,
-                    crate::nn::Activation::Identity,
+                    saferl_num::nn::Activation::Relu,
+                    saferl_num::nn::Activation::Identity,
                 ),
                 params: vec![0.0, 0.0],
                 head: None,

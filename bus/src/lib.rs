@@ -1,4 +1,4 @@
-//! zenoh, the way every saferl role uses it: open a session for a mode,
+//! saferl-bus: zenoh, the way every saferl role uses it: open a session for a mode,
 //! publish messages, and receive them decoded and validated.
 //!
 //! Receiving goes through [`decode_counted`]: a payload that does not decode,
@@ -18,7 +18,7 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::{Session, Wait};
 
-use crate::wire::{self, Kind, Message, WireError};
+use saferl_wire::{self as wire, Kind, Message, WireError};
 
 /// How a process joins zenoh.
 #[derive(Clone, Debug, Default)]
@@ -447,7 +447,7 @@ pub fn declare_alive(session: &Session, key: String) -> Result<zenoh::liveliness
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wire::Metrics;
+    use saferl_wire::Metrics;
 
     fn metrics(step: u64) -> Metrics {
         Metrics {
@@ -483,7 +483,7 @@ mod tests {
         session
             .put(
                 "saferl/t/weights/x",
-                vec![crate::wire::SCHEMA_VERSION as u8, 2, 3],
+                vec![saferl_wire::SCHEMA_VERSION as u8, 2, 3],
             )
             .wait()
             .unwrap();

@@ -124,10 +124,10 @@ impl Keys {
 
     /// Reject a message whose `actor` field disagrees with the key it came on
     /// (a forged or misrouted message).
-    pub fn check_actor(key: &str, actor: u32) -> Result<(), crate::wire::WireError> {
+    pub fn check_actor(key: &str, actor: u32) -> Result<(), crate::WireError> {
         match Self::actor_of(key) {
             Some(id) if id == actor => Ok(()),
-            _ => Err(crate::wire::WireError::Dimensions(format!(
+            _ => Err(crate::WireError::Dimensions(format!(
                 "message from actor {actor} on key {key}"
             ))),
         }

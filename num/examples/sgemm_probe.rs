@@ -1,4 +1,4 @@
-use saferl_core::nn::{gemm, Strided};
+use saferl_num::nn::{gemm, Strided};
 fn main() {
     let (m, k, n) = (256usize, 256usize, 256usize);
     let a = vec![0.5f32; m * k];

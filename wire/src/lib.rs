@@ -1,4 +1,5 @@
-//! Messages that cross the wire, in a versioned envelope.
+//! saferl-wire: messages that cross the wire, in a versioned envelope, the
+//! one codec ([`codec`]) and the run's key space ([`keys`]).
 //!
 //! A payload is `header (schema version, kind)` followed by the body, both
 //! encoded by [`crate::codec`]. [`decode`] is the only way in: it checks the
@@ -8,18 +9,19 @@
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::codec;
-pub use crate::nn::ensemble::{MemberWeights, ModelWeights};
-use crate::nn::MlpSpec;
+pub mod codec;
+pub mod keys;
+pub use saferl_num::nn::ensemble::{MemberWeights, ModelWeights};
+use saferl_num::nn::MlpSpec;
 
 /// Bumped whenever a message's layout changes (2: `Weights` lost the
 /// observation normaliser no producer ever set).
 pub const SCHEMA_VERSION: u16 = 2;
 
 /// Largest dimension or count any message may declare (hostile-size guard).
-pub use crate::spec::{EnvSpec, SpecError, MAX_DIM};
+pub use saferl_num::spec::{EnvSpec, SpecError, MAX_DIM};
 // The dimension checks every message shares (their errors convert to WireError).
-use crate::spec::{dim, finite, len};
+use saferl_num::spec::{dim, finite, len};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[repr(u8)]
@@ -732,9 +734,9 @@ impl Message for PlanReply {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::ensemble::{Ensemble, EnsembleConfig, EnsembleSpec};
-    use crate::nn::Activation;
-    use crate::rng::Rng;
+    use saferl_num::nn::ensemble::{Ensemble, EnsembleConfig, EnsembleSpec};
+    use saferl_num::nn::Activation;
+    use saferl_num::rng::Rng;
 
     fn sample_model() -> ModelWeights {
         let spec = EnsembleSpec {
