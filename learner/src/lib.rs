@@ -3,15 +3,19 @@
 //!
 //! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`)
 //! and has one row in the registry (`agent.rs`, [`ALGORITHMS`]);
-//! `critic.rs` holds the twin critics both share; `role.rs` the schedule.
+//! `critic.rs` holds the twin critics both share; `schedule.rs` how an
+//! algorithm consumes data (off-policy replay); `dynamics.rs` the models
+//! trained beside an agent (LOOP's ensemble); `role.rs` the learner role.
 
 pub mod agent;
 pub mod critic;
+pub mod dynamics;
 pub mod eval;
 pub mod evaluator;
 pub mod replay;
 pub mod role;
 pub mod sac;
+pub mod schedule;
 pub mod td3;
 
 pub use agent::{algorithm, make_agent, Agent, AlgoEntry, Schedule, UpdateStats, ALGORITHMS};

@@ -1,8 +1,9 @@
 //! The learner role: transitions in, gradient updates, weights and metrics out.
 //!
-//! Schedule: after warm-up, the learner owes `updates_per_step` updates per
-//! consumed env step. After each batch it performs the updates it owes, then
-//! acknowledges the batch (`control/ack/<actor>`) with the current weights
+//! Each batch of transitions goes to the algorithm's schedule
+//! (`schedule.rs`), which stores it and performs the updates it owes (the
+//! agent, its publication and checkpoints are the [`Trainee`]). Then the
+//! learner acknowledges the batch (`control/ack/<actor>`) with the current weights
 //! version. A lockstep actor waits for that acknowledgement, which makes a
 //! seeded run bit-identical; an async actor only stays within
 //! `run.max_lag_steps` of it.
@@ -17,20 +18,20 @@ use anyhow::{anyhow, Result};
 use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
 use saferl_core::config::Config;
-use saferl_core::nn::ensemble::{Ensemble, FitReport};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
 use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{
-    Control, EnvSpec, EpisodeSummary, EvalRequest, Evaluation, Metrics, ModelWeights,
+    Control, EnvSpec, EpisodeSummary, EvalRequest, Evaluation, Metrics, PolicyHead,
     TransitionBatch, Weights,
 };
 use zenoh::Session;
 
-use crate::agent::{make_agent, Agent, UpdateStats};
+use crate::agent::{algorithm, make_agent, Agent, UpdateStats};
 use crate::eval::EvalResult;
 use crate::evaluator::{evaluate_policy, Evals};
-use crate::replay::{Batch, ReplayBuffer};
+use crate::replay::Batch;
+use crate::schedule::{schedule_for, DataSchedule};
 
 /// The learner's random stream (minibatches, policy noise), apart from the actors'.
 pub const LEARNER_STREAM: u64 = 0x1EA2;
@@ -72,9 +73,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let spec: EnvSpec = eval_env.spec().clone();
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
-    let mut agent = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
-    let mut buffer = ReplayBuffer::new(od, ad, cfg.agent.buffer_capacity);
-    let mut batch = Batch::new();
+    let agent = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
+    let kind = algorithm(&cfg.agent.algo).map_err(|e| anyhow!(e))?.schedule;
 
     let rejects = Rejects::new();
     let exp: Inbox<TransitionBatch> = Inbox::new(
@@ -94,80 +94,13 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         rejects.clone(),
         |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
     )?;
-    // LOOP's replay augmentation: the planners' imagined transitions.
-    let augment = cfg.mpc.as_ref().filter(|l| l.augment);
-    let imagined: Option<Inbox<TransitionBatch>> = match augment {
-        Some(_) => Some(Inbox::new(
-            session,
-            keys.all_imagined(),
-            64,
-            rejects.clone(),
-            move |_, b: &TransitionBatch| b.check_dims(od, ad),
-        )?),
-        None => None,
-    };
-    let mut imagined_buffer = augment.map(|l| ReplayBuffer::new(od, ad, l.augment_capacity.max(1)));
-    let weights_out: Board<Weights> = Board::new(session, keys.weights("actor"))?;
-    // LOOP: the planner's terminal value (twin critics) and dynamics ensemble.
-    let mut model = if cfg.plans() {
-        let mut model_rng = Rng::derive(cfg.run.seed, MODEL_STREAM);
-        let ensemble = Ensemble::new(od, ad, spec.has_cost, cfg.dynamics(), &mut model_rng);
-        Some(ModelTrainer {
-            ensemble,
-            rng: model_rng,
-            out: Board::new(session, keys.weights("dynamics"))?,
-            next_fit: cfg.agent.warmup_steps.max(1),
-            every: cfg.mpc.as_ref().map_or(250, |l| l.model_train_every),
-            version: 0,
-            last: None,
-            fit_time: Duration::ZERO,
-        })
-    } else {
-        None
-    };
+    let mut schedule = schedule_for(kind, session, keys, cfg, &spec, &rejects)?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
     let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
-
-    // LOOP's planner takes the twin critics as its terminal value.
-    let critics_out: Option<[Board<Weights>; 2]> = if cfg.plans() {
-        Some([
-            Board::new(session, keys.weights("q1"))?,
-            Board::new(session, keys.weights("q2"))?,
-        ])
-    } else {
-        None
-    };
-    // Every publication round gives each published network the same, new version.
-    let mut published_version = 0u64;
-    let mut publish = |agent: &dyn Agent, consumed: u64, updates: u64| -> Result<Weights> {
-        let (net, head) = agent.policy();
-        published_version += 1;
-        let weights = |name: &str, net: &saferl_core::nn::Mlp, head| Weights {
-            net: name.into(),
-            version: published_version,
-            spec: net.spec().clone(),
-            params: net.params().to_vec(),
-            head,
-            trained_steps: consumed,
-            updates,
-        };
-        let actor = weights("actor", net, Some(head));
-        weights_out.publish(&actor)?;
-        if let Some(boards) = &critics_out {
-            let critics = agent
-                .critics()
-                .ok_or_else(|| anyhow!("LOOP needs an algorithm with twin critics"))?;
-            for ((board, q), name) in boards.iter().zip(critics).zip(["q1", "q2"]) {
-                board.publish(&weights(name, q, None))?;
-            }
-        }
-        Ok(actor)
-    };
-    // The last published actor weights: their version is the one acks name.
-    let mut published = publish(agent.as_ref(), 0, 0)?;
+    let mut t = Trainee::new(session, &opts, &spec, agent, rng)?;
     let evaluations = Evaluations {
         session,
         opts: &opts,
@@ -176,15 +109,16 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
 
     let start = Instant::now();
     let mut consumed: BTreeMap<u32, u64> = BTreeMap::new();
-    let mut updates: u64 = 0;
     let mut stats = Stats {
         start,
-        last: UpdateStats::default(),
         recent_returns: Default::default(),
         rejects: rejects.clone(),
-        update_time: Duration::ZERO,
-        flops_per_update: agent.flops_per_update(cfg.agent.batch_size),
-        imagined: 0,
+        flops_per_update: t.agent.flops_per_update(cfg.agent.batch_size),
+    };
+    let metrics = |stats: &Stats, t: &Trainee, schedule: &dyn DataSchedule, steps| {
+        let mut m = stats.metrics(steps, t);
+        schedule.push_metrics(&mut m);
+        m
     };
     let mut last_metrics = Instant::now();
     let mut next_eval = if cfg.eval.every_steps > 0 {
@@ -203,7 +137,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
                 stats.recent_returns.pop_front();
             }
         }
-        if opts.stop.load(Ordering::Relaxed) {
+        if t.stopping() {
             tracing::info!("learner stopping early at {} env steps", total(&consumed));
             break;
         }
@@ -221,71 +155,14 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         };
         last_data = Instant::now();
         let b = received.msg;
-        buffer.extend(&b);
         let c = consumed.entry(b.actor).or_default();
         *c = (*c).max(b.env_steps);
         let now_consumed = total(&consumed);
-        let due = if now_consumed > cfg.agent.warmup_steps {
-            (cfg.agent.updates_per_step * (now_consumed - cfg.agent.warmup_steps) as f64) as u64
-        } else {
-            0
-        };
-        if let Some(m) = model.as_mut() {
-            if now_consumed >= m.next_fit {
-                m.fit(&buffer, now_consumed)?;
-                tracing::info!(
-                    "dynamics v{} fitted on {} transitions: {} epochs, holdout mse {:.4}",
-                    m.version,
-                    buffer.len(),
-                    m.last.as_ref().map_or(0, |r| r.epochs),
-                    m.holdout_mse()
-                );
-            }
-        }
-        let t0 = Instant::now();
-        if let (Some(inbox), Some(m)) = (&imagined, imagined_buffer.as_mut()) {
-            while let Some(b) = inbox.try_recv() {
-                m.extend(&b.msg);
-                stats.imagined += b.msg.len() as u64;
-            }
-        }
-        let mix = imagined_buffer
-            .as_ref()
-            .zip(augment)
-            .map(|(m, l)| (m, l.augment_fraction));
-        while updates < due && !buffer.is_empty() {
-            buffer.sample_mixed(mix, cfg.agent.batch_size, &mut rng, &mut batch);
-            stats.last = agent.update(&batch, &mut rng);
-            updates += 1;
-            if updates.is_multiple_of(cfg.agent.publish_every) {
-                published = publish(agent.as_ref(), now_consumed, updates)?;
-            }
-            if cfg.checkpoint.every_updates > 0
-                && updates.is_multiple_of(cfg.checkpoint.every_updates)
-            {
-                let dir = opts
-                    .run_dir
-                    .join("checkpoints")
-                    .join(format!("update-{updates}"));
-                save_checkpoint(
-                    agent.as_ref(),
-                    cfg,
-                    &spec,
-                    &dir,
-                    now_consumed,
-                    updates,
-                    published.version,
-                )?;
-            }
-            if opts.stop.load(Ordering::Relaxed) {
-                break;
-            }
-        }
-        stats.update_time += t0.elapsed();
+        schedule.consume(&b, now_consumed, &mut t)?;
         // LOOP: the planner's actor and critics lag the learner by one batch
         // of updates at most, whatever `publish_every` says.
-        if cfg.plans() && published.updates != updates {
-            published = publish(agent.as_ref(), now_consumed, updates)?;
+        if cfg.plans() {
+            t.publish_if_moved(now_consumed)?;
         }
         let ack = acks.entry(b.actor).or_insert_with(|| {
             Outbox::new(session, keys.ack(b.actor)).expect("declare ack publisher")
@@ -293,82 +170,201 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         ack.send(&Control::Ack {
             actor: b.actor,
             consumed_steps: b.env_steps,
-            weights_version: published.version,
+            weights_version: t.published.version,
         })?;
         if now_consumed >= next_eval && now_consumed < budget {
             next_eval += cfg.eval.every_steps;
             // Evaluate what the agent is now: publish it first if it moved on.
-            if published.updates != updates {
-                published = publish(agent.as_ref(), now_consumed, updates)?;
-            }
+            t.publish_if_moved(now_consumed)?;
             let r = evaluations.evaluate(
-                &published,
+                &t.published,
                 now_consumed,
-                updates,
+                t.updates,
                 false,
                 eval_env.as_mut(),
             )?;
-            let mut m = stats.metrics(now_consumed, updates);
+            let mut m = metrics(&stats, &t, schedule.as_ref(), now_consumed);
             if let Some(r) = r {
                 r.push_metrics(&mut m);
             }
-            model_metrics(model.as_ref(), &mut m);
             metrics_out.send(&m)?;
         } else if last_metrics.elapsed() > Duration::from_secs(1) {
             last_metrics = Instant::now();
-            let mut m = stats.metrics(now_consumed, updates);
-            model_metrics(model.as_ref(), &mut m);
-            metrics_out.send(&m)?;
+            metrics_out.send(&metrics(&stats, &t, schedule.as_ref(), now_consumed))?;
         }
-        if now_consumed >= budget && updates >= due {
+        if now_consumed >= budget && schedule.caught_up(now_consumed, t.updates) {
             break;
         }
     }
 
     // Finish: final weights, checkpoint, deterministic evaluation, stop.
     let consumed_total = total(&consumed);
-    if published.updates != updates {
-        published = publish(agent.as_ref(), consumed_total, updates)?;
-    }
-    let ck_dir = opts.run_dir.join("checkpoints").join("final");
-    save_checkpoint(
-        agent.as_ref(),
-        cfg,
-        &spec,
-        &ck_dir,
-        consumed_total,
-        updates,
-        published.version,
-    )?;
+    t.publish_if_moved(consumed_total)?;
+    let ck_dir = t.checkpoint("final", consumed_total)?;
     let evals = evaluations
-        .evaluate(&published, consumed_total, updates, true, eval_env.as_mut())?
+        .evaluate(
+            &t.published,
+            consumed_total,
+            t.updates,
+            true,
+            eval_env.as_mut(),
+        )?
         .expect("the last evaluation is waited for");
-    let mut m = stats.metrics(consumed_total, updates);
+    let mut m = metrics(&stats, &t, schedule.as_ref(), consumed_total);
     if evals.evaluator.is_none() {
         evals.push_metrics(&mut m); // (else the evaluator published them)
     }
-    model_metrics(model.as_ref(), &mut m);
     metrics_out.send(&m)?;
-    let eval = evals.main;
     stop_out.send(&Control::Stop {
         reason: "learner finished".into(),
     })?;
-    let wall_s = start.elapsed().as_secs_f64();
-    Ok(LearnerReport {
+    let mut report = LearnerReport {
         env_steps: consumed_total,
-        updates,
-        wall_s,
-        weights_version: published.version,
-        eval,
+        updates: t.updates,
+        wall_s: start.elapsed().as_secs_f64(),
+        weights_version: t.published.version,
+        eval: evals.main,
         checkpoint: ck_dir,
         rejected: stats.rejects.total(),
-        update_gflops: stats.gflops(updates),
+        update_gflops: stats.gflops(&t),
         eval_actor: evals.actor_only,
         eval_fallbacks: evals.fallbacks,
-        model_version: model.as_ref().map_or(0, |m| m.version),
-        imagined: stats.imagined,
-        model_fit_s: model.as_ref().map_or(0.0, |m| m.fit_time.as_secs_f64()),
-    })
+        ..Default::default()
+    };
+    schedule.report(&mut report);
+    Ok(report)
+}
+
+/// The agent in training, whatever its schedule: it counts its updates,
+/// publishes its networks every `agent.publish_every` updates (every
+/// publication gives each network the same, new version) and checkpoints
+/// every `checkpoint.every_updates`.
+pub struct Trainee<'a> {
+    pub agent: Box<dyn Agent>,
+    /// The learner's stream: minibatches, then the agent's own noise.
+    pub rng: Rng,
+    pub updates: u64,
+    pub last: UpdateStats,
+    pub update_time: Duration,
+    /// The last published actor weights: their version is the one acks name.
+    pub published: Weights,
+    actor_out: Board<Weights>,
+    /// LOOP: the planner's terminal value (twin critics).
+    critics_out: Option<[Board<Weights>; 2]>,
+    opts: &'a LearnerOptions,
+    spec: EnvSpec,
+}
+
+impl<'a> Trainee<'a> {
+    fn new(
+        session: &Session,
+        opts: &'a LearnerOptions,
+        spec: &EnvSpec,
+        agent: Box<dyn Agent>,
+        rng: Rng,
+    ) -> Result<Self> {
+        let keys = &opts.keys;
+        let critics_out = match opts.config.plans() {
+            true => Some([
+                Board::new(session, keys.weights("q1"))?,
+                Board::new(session, keys.weights("q2"))?,
+            ]),
+            false => None,
+        };
+        let (net, head) = agent.policy();
+        let mut t = Trainee {
+            published: weights("actor", 0, net, Some(head), 0, 0),
+            agent,
+            rng,
+            updates: 0,
+            last: UpdateStats::default(),
+            update_time: Duration::ZERO,
+            actor_out: Board::new(session, keys.weights("actor"))?,
+            critics_out,
+            opts,
+            spec: spec.clone(),
+        };
+        t.publish(0)?;
+        Ok(t)
+    }
+
+    pub fn stopping(&self) -> bool {
+        self.opts.stop.load(Ordering::Relaxed)
+    }
+
+    /// One gradient step on `batch`, then what its count makes due.
+    pub fn update(&mut self, batch: &Batch, consumed: u64) -> Result<()> {
+        self.last = self.agent.update(batch, &mut self.rng);
+        self.updates += 1;
+        let cfg = &self.opts.config;
+        if self.updates.is_multiple_of(cfg.agent.publish_every) {
+            self.publish(consumed)?;
+        }
+        let every = cfg.checkpoint.every_updates;
+        if every > 0 && self.updates.is_multiple_of(every) {
+            self.checkpoint(&format!("update-{}", self.updates), consumed)?;
+        }
+        Ok(())
+    }
+
+    fn publish(&mut self, consumed: u64) -> Result<()> {
+        let version = self.published.version + 1;
+        let (net, head) = self.agent.policy();
+        let actor = weights("actor", version, net, Some(head), consumed, self.updates);
+        self.actor_out.publish(&actor)?;
+        if let Some(boards) = &self.critics_out {
+            let critics = self
+                .agent
+                .critics()
+                .ok_or_else(|| anyhow!("LOOP needs an algorithm with twin critics"))?;
+            for ((board, q), name) in boards.iter().zip(critics).zip(["q1", "q2"]) {
+                board.publish(&weights(name, version, q, None, consumed, self.updates))?;
+            }
+        }
+        self.published = actor;
+        Ok(())
+    }
+
+    /// Publish unless the published weights are the agent's current ones.
+    pub fn publish_if_moved(&mut self, consumed: u64) -> Result<()> {
+        if self.published.updates != self.updates {
+            self.publish(consumed)?;
+        }
+        Ok(())
+    }
+
+    /// A checkpoint folder `<run_dir>/checkpoints/<name>`.
+    fn checkpoint(&self, name: &str, consumed: u64) -> Result<PathBuf> {
+        let dir = self.opts.run_dir.join("checkpoints").join(name);
+        save_checkpoint(
+            self.agent.as_ref(),
+            &self.opts.config,
+            &self.spec,
+            &dir,
+            consumed,
+            self.updates,
+            self.published.version,
+        )
+    }
+}
+
+fn weights(
+    name: &str,
+    version: u64,
+    net: &saferl_core::nn::Mlp,
+    head: Option<PolicyHead>,
+    trained_steps: u64,
+    updates: u64,
+) -> Weights {
+    Weights {
+        net: name.into(),
+        version,
+        spec: net.spec().clone(),
+        params: net.params().to_vec(),
+        head,
+        trained_steps,
+        updates,
+    }
 }
 
 /// Where evaluations happen: the run's evaluator when one is alive (the
@@ -454,89 +450,36 @@ impl Evaluations<'_> {
     }
 }
 
-/// The learner's model stream (member initialisation, holdout split, minibatches).
-pub const MODEL_STREAM: u64 = 0xD1A6;
-
-/// LOOP's dynamics ensemble: refit on the whole buffer every
-/// `loop.model_train_every` consumed env steps, published with a new version.
-struct ModelTrainer {
-    ensemble: Ensemble,
-    rng: Rng,
-    out: Board<ModelWeights>,
-    next_fit: u64,
-    every: u64,
-    version: u64,
-    last: Option<FitReport>,
-    fit_time: Duration,
-}
-
-impl ModelTrainer {
-    fn fit(&mut self, buffer: &ReplayBuffer, consumed: u64) -> Result<()> {
-        let t = Instant::now();
-        let report = self.ensemble.fit(&buffer.model_data(), &mut self.rng);
-        self.fit_time += t.elapsed();
-        self.version += 1;
-        self.out
-            .publish(&self.ensemble.to_weights(self.version, consumed))?;
-        self.last = Some(report);
-        while self.next_fit <= consumed {
-            self.next_fit += self.every;
-        }
-        Ok(())
-    }
-
-    /// Mean holdout MSE of the elites.
-    fn holdout_mse(&self) -> f64 {
-        let mse = self.ensemble.holdout_mse();
-        let e = self.ensemble.elites();
-        e.iter().map(|&i| mse[i] as f64).sum::<f64>() / e.len().max(1) as f64
-    }
-}
-
-fn model_metrics(model: Option<&ModelTrainer>, m: &mut Metrics) {
-    if let Some(t) = model {
-        m.push("model_version", t.version as f64);
-        m.push("model_fit_s", t.fit_time.as_secs_f64());
-        if t.last.is_some() {
-            m.push("model_holdout_mse", t.holdout_mse());
-        }
-    }
-}
-
 /// What the learner reports about itself, gathered as it goes.
 struct Stats {
     start: Instant,
-    last: UpdateStats,
     recent_returns: std::collections::VecDeque<f64>,
     rejects: Arc<Rejects>,
-    update_time: Duration,
     flops_per_update: f64,
-    /// Imagined transitions received (replay augmentation).
-    imagined: u64,
 }
 
 impl Stats {
-    fn gflops(&self, updates: u64) -> f64 {
-        if self.update_time.is_zero() {
+    fn gflops(&self, t: &Trainee) -> f64 {
+        if t.update_time.is_zero() {
             0.0
         } else {
-            self.flops_per_update * updates as f64 / self.update_time.as_secs_f64() / 1e9
+            self.flops_per_update * t.updates as f64 / t.update_time.as_secs_f64() / 1e9
         }
     }
 
-    fn metrics(&self, env_steps: u64, updates: u64) -> Metrics {
+    fn metrics(&self, env_steps: u64, t: &Trainee) -> Metrics {
         let mut m = Metrics {
             role: "learner".into(),
             id: 0,
             env_steps,
-            updates,
+            updates: t.updates,
             wall_s: self.start.elapsed().as_secs_f64(),
             values: Vec::new(),
         };
-        let s = &self.last;
+        let s = &t.last;
         m.push(
             "updates_per_s",
-            updates as f64 / self.update_time.as_secs_f64().max(1e-9),
+            t.updates as f64 / t.update_time.as_secs_f64().max(1e-9),
         );
         m.push("critic_loss", s.critic_loss as f64);
         m.push("q_mean", s.q_mean as f64);
@@ -554,10 +497,7 @@ impl Stats {
             m.push("recent_return", self.recent_returns.iter().sum::<f64>() / n);
         }
         m.push("rejected", self.rejects.total() as f64);
-        m.push("update_gflops", self.gflops(updates));
-        if self.imagined > 0 {
-            m.push("imagined_transitions", self.imagined as f64);
-        }
+        m.push("update_gflops", self.gflops(t));
         m
     }
 }
