@@ -9,7 +9,7 @@ use anyhow::{anyhow, Result};
 use saferl_core::config::{Config, Registered};
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
-use saferl_learner::{make_agent, Batch, ReplayBuffer};
+use saferl_learner::{make_agent, Batch, Learning, ReplayBuffer};
 use saferl_wire::{self as wire, TransitionBatch, Weights};
 use serde_json::{json, Value};
 
@@ -129,7 +129,11 @@ fn agent_config(algo: &str, hidden: &[usize]) -> Config {
 fn bench_update(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
     let cfg = agent_config(algo, &[256, 256]);
     let mut rng = Rng::new(0);
-    let mut agent = make_agent(&cfg, obs_dim, act_dim, &mut rng).expect("a registered algorithm");
+    let Learning::OffPolicy(mut agent) =
+        make_agent(&cfg, obs_dim, act_dim, &mut rng).expect("a registered algorithm")
+    else {
+        panic!("{algo}: the update benchmark times off-policy minibatch updates");
+    };
     let mut buffer = ReplayBuffer::new(obs_dim, act_dim, 10_000);
     let (mut o, mut a, mut no) = (vec![0.0; obs_dim], vec![0.0; act_dim], vec![0.0; obs_dim]);
     for _ in 0..10_000 {

@@ -70,6 +70,7 @@ pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
     }
     let config =
         Config::load(&exp.config, &overrides, registered!()).map_err(|e| anyhow!("{e}"))?;
+    saferl_learner::agent::check_run(&config).map_err(|e| anyhow!("{e}"))?;
     check_against_env(&config)?;
     Ok(config)
 }

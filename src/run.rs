@@ -184,6 +184,7 @@ pub fn summary_json(
         "model_version": learner.model_version,
         "model_fit_s": learner.model_fit_s,
         "imagined_transitions": learner.imagined,
+        "stale_transitions": learner.stale,
         "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
             + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
     });

@@ -38,6 +38,16 @@ fn malformed_configs_name_the_key_and_the_allowed_values() {
         &["env.name", "pendulum", "inverted-pendulum"],
     );
     fails_with(&["run", c, "--set", "agent.colour=1"], &["colour"]);
+    let ppo = "configs/ppo-inverted-pendulum.toml";
+    fails_with(
+        &["run", ppo, "--set", "agent.warmup_steps=100"],
+        &["agent.warmup_steps", "on-policy"],
+    );
+    fails_with(
+        &["run", ppo, "--set", "run.actors=3"],
+        &["ppo.rollout_steps", "run.actors"],
+    );
+    fails_with(&["run", ppo, "--set", "ppo.clip=-0.2"], &["ppo.clip"]);
     fails_with(&["run", c, "--set", "run.name=\"a/b\""], &["run.name"]);
     let bad = dir.join("syntax.toml");
     std::fs::write(&bad, "[run\nname = 1").unwrap();

@@ -1,7 +1,7 @@
-//! A learning run that must reach a stated return: SAC on Pendulum-v1 with
+//! Learning runs that must reach a stated return: SAC on Pendulum-v1 with
 //! RL Zoo's settings reaches a mean evaluation return of at least -250 over
 //! 10 episodes within 15,000 env steps (seeded, lockstep: the same result
-//! on every run on the same machine).
+//! on every run on the same machine); PPO balances the inverted pendulum.
 
 mod common;
 
@@ -33,5 +33,41 @@ fn sac_solves_pendulum_within_15000_steps() {
     assert!(
         ret >= -250.0,
         "mean evaluation return {ret} < -250 after 15,000 steps"
+    );
+}
+
+/// PPO (on-policy: rollouts of one version collected by the actors on the
+/// learner's request) balances the rapier inverted pendulum for the whole
+/// episode (1000) within 40,960 env steps; seeds 0, 1 and 2 all reach 1000
+/// by 30,720 steps.
+#[test]
+fn ppo_solves_inverted_pendulum_within_40960_steps() {
+    let dir = scratch("learning-ppo-inverted-pendulum");
+    let summary = dir.join("summary.json");
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/ppo-inverted-pendulum.toml"
+    );
+    run_ok(saferl().args([
+        "run",
+        config,
+        "--seed",
+        "0",
+        "--quiet",
+        "--steps",
+        "40960",
+        "--set",
+        "eval.every_steps=0",
+        "--out",
+        dir.join("run").to_str().unwrap(),
+        "--summary",
+        summary.to_str().unwrap(),
+    ]));
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    assert_eq!(s["updates"], 20, "40,960 steps are 20 rollouts of 2048");
+    let ret = s["eval_return_mean"].as_f64().unwrap();
+    assert!(
+        ret >= 950.0,
+        "mean evaluation return {ret} < 950 after 40,960 steps"
     );
 }

@@ -98,3 +98,53 @@ fn two_lockstep_runs_are_bit_identical() {
         assert_ne!(bits(&ra), bits(&episode_returns(&c)));
     }
 }
+
+/// On-policy with two asynchronous actors of two envs each: the learner's
+/// collection requests make every rollout exactly the same transitions, so
+/// two runs agree bit for bit without lockstep, and no step is stale.
+#[test]
+fn on_policy_runs_with_two_async_actors_are_bit_identical() {
+    let dir = scratch("on-policy-async");
+    let cfg = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/ppo-inverted-pendulum.toml"
+    );
+    let run = |tag: &str, seed: &str| {
+        let out = dir.join(tag);
+        let summary = dir.join(format!("{tag}.json"));
+        run_ok(saferl().args([
+            "run",
+            cfg,
+            "--quiet",
+            "--steps",
+            "8192",
+            "--seed",
+            seed,
+            "--set",
+            "run.actors=2",
+            "--set",
+            "env.num_envs=2",
+            "--set",
+            "ppo.rollout_steps=1024",
+            "--set",
+            "eval.every_steps=4096",
+            "--out",
+            out.to_str().unwrap(),
+            "--summary",
+            summary.to_str().unwrap(),
+        ]));
+        let s: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        (out.join("recording.mcap"), s)
+    };
+    let (a, sa) = run("a", "0");
+    let (b, sb) = run("b", "0");
+    assert_eq!(sa["run"], sb["run"]);
+    assert!(!sa["lockstep"].as_bool().unwrap());
+    assert_eq!(sa["updates"], 8, "8192 steps are 8 rollouts of 1024");
+    assert_eq!(sa["stale_transitions"], 0);
+    assert_eq!(last_weights(&a), last_weights(&b), "final weights differ");
+    assert_eq!(evaluations(&a), evaluations(&b), "evaluations differ");
+    let (c, _) = run("c", "1");
+    assert_ne!(last_weights(&a), last_weights(&c));
+}

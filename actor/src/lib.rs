@@ -8,6 +8,12 @@
 //! - Every `actor.batch_steps` env steps a batch goes out; in lockstep the
 //!   actor then waits for the learner's acknowledgement and the weights it
 //!   names, otherwise it only stays within `run.max_lag_steps` of the learner.
+//! - Each transition carries the version of the policy that chose it and,
+//!   where the actor knows it exactly, the action's log-density under the
+//!   behaviour distribution (what on-policy estimators need).
+//! - An on-policy learner posts collection requests (`control/collect`: N
+//!   steps of version V): the actor acts with exactly V for its share of N,
+//!   sends its batch and waits for the next request, so no step is stale.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -24,6 +30,7 @@ use saferl_envs::VecEnv;
 use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{
     ActorSpec, Control, EpisodeSummary, Metrics, PlanReply, PlanRequest, TransitionBatch, Weights,
+    WireError,
 };
 use zenoh::Session;
 
@@ -61,6 +68,38 @@ pub fn share(total: u64, actors: u32, id: u32) -> u64 {
     } else {
         base
     }
+}
+
+/// The version and steps of a collection request.
+fn request(c: Option<&Control>) -> Option<(u64, u64)> {
+    match c {
+        Some(Control::Collect {
+            weights_version,
+            steps,
+        }) => Some((*weights_version, *steps)),
+        _ => None,
+    }
+}
+
+/// Wait until `ready` holds for the latest request; `false` when the run
+/// stops first (Ctrl-C or the learner's stop message).
+fn wait_or_stop(
+    collect: &Latest<Control>,
+    mut ready: impl FnMut(Option<&Control>) -> bool,
+    timeout: Duration,
+    stop: &AtomicBool,
+    stop_msg: &Latest<Control>,
+) -> bool {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+            return false;
+        }
+        if collect.wait_until(Duration::from_millis(100), &mut ready) {
+            return true;
+        }
+    }
+    false
 }
 
 pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
@@ -101,6 +140,17 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     )?;
     let stop_msg: Latest<Control> =
         Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
+    // An on-policy learner's collection requests; newer versions replace older.
+    let collect: Latest<Control> = Latest::new(
+        session,
+        keys.collect(),
+        rejects.clone(),
+        |_, c: &Control| match c {
+            Control::Collect { .. } => Ok(()),
+            _ => Err(WireError::Dimensions("not a collection request".into())),
+        },
+        |old, new| request(Some(new)).map(|r| r.0) > request(Some(old)).map(|r| r.0),
+    )?;
     let exp_out: Outbox<TransitionBatch> = Outbox::new(session, keys.exp(id))?;
     let episode_out: Outbox<EpisodeSummary> = Outbox::new(session, keys.episode(id))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Actor, id))?;
@@ -119,6 +169,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     // The learner's first weights may have gone out before this actor could
     // see it: ask again now that it is known to be there.
     weights.ask()?;
+    collect.ask()?;
     let spec_board: Board<ActorSpec> = Board::new(session, keys.spec(id))?;
     spec_board.publish(&ActorSpec {
         actor: id,
@@ -152,6 +203,11 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     let batch_steps = cfg.actor.batch_steps;
     let mut batch = TransitionBatch::new(id, od, ad);
     let mut actions = vec![0.0f32; n * ad];
+    let mut logp = vec![0.0f32; n];
+    // Whether every action of the batch so far has an exact behaviour density.
+    let mut batch_exact = true;
+    // The version acted with, and the env steps acted with it.
+    let mut acted: (u64, u64) = (0, 0);
     let mut obs_before = vec![0.0f32; n * od];
     let mut steps: u64 = 0;
     let mut episodes: u64 = 0;
@@ -162,6 +218,22 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     while steps < budget {
         if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
             break;
+        }
+        // An on-policy learner's request: exactly its version, for this
+        // actor's share of its steps; then wait for the next request.
+        if let Some((version, steps_wanted)) = collect.with(request) {
+            if acted.0 == version && acted.1 >= share(steps_wanted, cfg.run.actors, id) {
+                let newer = |c: Option<&Control>| request(c).is_some_and(|r| r.0 > version);
+                if !wait_or_stop(&collect, newer, timeout, &opts.stop, &stop_msg) {
+                    break;
+                }
+                continue;
+            }
+            if policy.as_ref().map_or(0, |p| p.version) < version
+                && !weights.wait_until(timeout, |w| w.is_some_and(|w| w.version >= version))
+            {
+                bail!("actor {id}: weights version {version} did not arrive within {timeout:?}");
+            }
         }
         // Swap in newer weights between steps.
         weights.with(|w| -> Result<()> {
@@ -176,10 +248,12 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         })?;
         let version = policy.as_ref().map_or(0, |p| p.version);
         obs_before.copy_from_slice(envs.obs());
-        if steps < warmup {
+        let exact = if steps < warmup {
             for a in actions.iter_mut() {
                 *a = rng.uniform_f32(-1.0, 1.0);
             }
+            logp.fill(-(ad as f32) * std::f32::consts::LN_2);
+            true
         } else {
             let p = match policy.as_mut() {
                 Some(p) => p,
@@ -190,10 +264,18 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
                     continue;
                 }
             };
-            p.act(&obs_before, true, &mut rng, &mut actions);
-            if let Some(pl) = planning.as_mut() {
-                pl.act(id, &envs, &obs_before, &mut rng, &mut actions)?;
+            let exact = p.act_logp(&obs_before, &mut rng, &mut actions, &mut logp);
+            match planning.as_mut() {
+                Some(pl) => {
+                    pl.act(id, &envs, &obs_before, &mut rng, &mut actions)?;
+                    false
+                }
+                None => exact,
             }
+        };
+        if !exact && batch_exact {
+            batch_exact = false;
+            batch.behaviour_logp.clear();
         }
         envs.step_unit(&actions);
         let (results, next) = (envs.results(), envs.next_obs());
@@ -209,8 +291,18 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
                 r.episode,
                 version,
             );
+            if batch_exact {
+                batch.behaviour_logp.push(logp[i]);
+            }
         }
         steps += n as u64;
+        if acted.0 != version {
+            acted = (version, 0);
+        }
+        acted.1 += n as u64;
+        let request_met = collect.with(request).is_some_and(|(v, wanted)| {
+            acted.0 == v && acted.1 >= share(wanted, cfg.run.actors, id)
+        });
         for (i, r) in results.iter().enumerate() {
             if let Some((ret, cost, length)) = r.finished {
                 episodes += 1;
@@ -227,11 +319,12 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
                 })?;
             }
         }
-        if batch.len() as u64 >= batch_steps || steps >= budget {
+        if batch.len() as u64 >= batch_steps || steps >= budget || request_met {
             batch.seq = seq;
             batch.env_steps = steps;
             exp_out.send(&batch)?;
             batch.clear();
+            batch_exact = true;
             seq += 1;
             let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
             let acked = wait_for_learner(

@@ -71,6 +71,31 @@ impl Policy {
     /// `explore` samples (SAC) or adds Gaussian noise (deterministic heads);
     /// otherwise the action is deterministic (evaluation).
     pub fn act(&mut self, obs: &[f32], explore: bool, rng: &mut Rng, out: &mut [f32]) {
+        self.act_into(obs, explore, rng, out, None);
+    }
+
+    /// Exploring actions as [`act`](Self::act) draws them, and each one's
+    /// log-density under the distribution it was drawn from (`logp`, one per
+    /// observation). `false` (and `logp` untouched) where the head has no
+    /// exact density.
+    pub fn act_logp(
+        &mut self,
+        obs: &[f32],
+        rng: &mut Rng,
+        out: &mut [f32],
+        logp: &mut [f32],
+    ) -> bool {
+        self.act_into(obs, true, rng, out, Some(logp))
+    }
+
+    fn act_into(
+        &mut self,
+        obs: &[f32],
+        explore: bool,
+        rng: &mut Rng,
+        out: &mut [f32],
+        mut logp: Option<&mut [f32]>,
+    ) -> bool {
         let od = self.obs_dim();
         let n = obs.len() / od;
         assert_eq!(obs.len(), n * od);
@@ -81,12 +106,29 @@ impl Policy {
         let (ad, head) = (self.act_dim, self.head);
         let draw = explore && head.explores();
         let per_sample = head.outputs_per_action() * ad;
-        for (col, o) in y.chunks_exact(per_sample).zip(out.chunks_exact_mut(ad)) {
+        let mut exact = draw;
+        for (b, (col, o)) in y
+            .chunks_exact(per_sample)
+            .zip(out.chunks_exact_mut(ad))
+            .enumerate()
+        {
+            let mut density = 0.0f32;
             for (i, o) in o.iter_mut().enumerate() {
                 let raw_log_std = col.get(ad + i).copied().unwrap_or(0.0);
-                *o = head.act(col[i], raw_log_std, draw.then(|| rng.normal_f32()));
+                let z = draw.then(|| rng.normal_f32());
+                *o = head.act(col[i], raw_log_std, z);
+                if let (Some(z), true) = (z, logp.is_some()) {
+                    match head.log_density(raw_log_std, z, *o) {
+                        Some(d) => density += d,
+                        None => exact = false,
+                    }
+                }
+            }
+            if let (Some(l), true) = (logp.as_deref_mut(), exact) {
+                l[b] = density;
             }
         }
+        exact && logp.is_some()
     }
 }
 

@@ -1,7 +1,7 @@
 //! Run one algorithm's update in a loop, for profilers: `profile_update sac|td3 [iters]`.
 use saferl_core::config::{Config, Registered};
 use saferl_core::rng::Rng;
-use saferl_learner::{make_agent, Batch, ReplayBuffer};
+use saferl_learner::{make_agent, Batch, Learning, ReplayBuffer};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -11,7 +11,9 @@ fn main() {
     let cfg = Config::from_toml(&text, &[], Registered::default()).unwrap();
     let mut rng = Rng::new(0);
     let (od, ad) = (3, 1);
-    let mut agent = make_agent(&cfg, od, ad, &mut rng).unwrap();
+    let Learning::OffPolicy(mut agent) = make_agent(&cfg, od, ad, &mut rng).unwrap() else {
+        panic!("{algo} is not off-policy");
+    };
     let mut buf = ReplayBuffer::new(od, ad, 10_000);
     for _ in 0..10_000 {
         let o: Vec<f32> = (0..od).map(|_| rng.normal_f32()).collect();

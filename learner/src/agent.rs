@@ -11,10 +11,11 @@ use saferl_wire::PolicyHead;
 use serde::{de::DeserializeOwned, Serialize};
 
 use crate::replay::Batch;
-use crate::{sac::Sac, td3::Td3};
+use crate::rollout::Rollout;
+use crate::{ppo::Ppo, sac::Sac, td3::Td3};
 
 /// Every algorithm the learner runs, one row each.
-pub static ALGORITHMS: &[AlgoEntry] = &[entry::<Sac>(), entry::<Td3>()];
+pub static ALGORITHMS: &[AlgoEntry] = &[entry::<Sac>(), entry::<Td3>(), entry::<Ppo>()];
 
 /// Diagnostics of one gradient step.
 #[derive(Clone, Copy, Debug, Default)]
@@ -25,11 +26,13 @@ pub struct UpdateStats {
     pub q_mean: f32,
     pub alpha: Option<f32>,
     pub entropy: Option<f32>,
+    /// On-policy: the estimated KL(old || new) and the fraction of clipped ratios.
+    pub approx_kl: Option<f32>,
+    pub clip_fraction: Option<f32>,
 }
 
+/// What the learner publishes and checkpoints of any algorithm.
 pub trait Agent: Send {
-    /// One gradient step on a sampled minibatch.
-    fn update(&mut self, batch: &Batch, rng: &mut Rng) -> UpdateStats;
     /// The acting network and its head.
     fn policy(&self) -> (&Mlp, PolicyHead);
     /// The twin critics Q1, Q2 on [obs; action], where the algorithm has
@@ -45,17 +48,57 @@ pub trait Agent: Send {
     fn flops_per_update(&self, batch: usize) -> f64;
 }
 
+/// Learns from minibatches sampled from a replay buffer.
+pub trait OffPolicyAgent: Agent {
+    /// One gradient step on a sampled minibatch.
+    fn update(&mut self, batch: &Batch, rng: &mut Rng) -> UpdateStats;
+}
+
+/// Learns from rollouts of its own current policy.
+pub trait OnPolicyAgent: Agent {
+    /// Env steps of one rollout, over all actors.
+    fn rollout_steps(&self) -> u64;
+    /// One policy improvement on a whole rollout of the current policy.
+    fn update(&mut self, rollout: &Rollout, rng: &mut Rng) -> UpdateStats;
+}
+
+/// An agent, typed by how it learns.
+pub enum Learning {
+    OffPolicy(Box<dyn OffPolicyAgent>),
+    OnPolicy(Box<dyn OnPolicyAgent>),
+}
+
+impl Learning {
+    pub fn agent(&self) -> &dyn Agent {
+        match self {
+            Learning::OffPolicy(a) => a.as_ref(),
+            Learning::OnPolicy(a) => a.as_ref(),
+        }
+    }
+
+    pub fn schedule(&self) -> Schedule {
+        match self {
+            Learning::OffPolicy(_) => Schedule::OffPolicy,
+            Learning::OnPolicy(_) => Schedule::OnPolicy,
+        }
+    }
+}
+
 /// How an algorithm consumes data: the learner's schedule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Schedule {
     /// A replay buffer and an updates-to-data ratio (TD3, SAC, LOOP's agents).
     OffPolicy,
+    /// Rollouts of one policy version, collected across the actors, then
+    /// one improvement and the next version (PPO, LBPO, CPO, ...).
+    OnPolicy,
 }
 
 impl Schedule {
     pub fn name(self) -> &'static str {
         match self {
             Schedule::OffPolicy => "off-policy",
+            Schedule::OnPolicy => "on-policy",
         }
     }
 }
@@ -64,6 +107,10 @@ impl Schedule {
 pub trait Params: Serialize + DeserializeOwned + Default {
     /// Range checks that types alone cannot express; errors name the key.
     fn check(&self) -> Result<(), ConfigError>;
+    /// Checks against the rest of the run's config (other tables' keys).
+    fn check_run(&self, _config: &Config) -> Result<(), ConfigError> {
+        Ok(())
+    }
 }
 
 /// What one registry row needs to know of an algorithm.
@@ -81,10 +128,13 @@ pub trait Algorithm: Agent + Sized + 'static {
         params: &Self::Params,
         rng: &mut Rng,
     ) -> Self;
+    /// The agent as its schedule drives it (`Learning::OffPolicy(Box::new(self))`
+    /// or `OnPolicy`), matching `SCHEDULE`.
+    fn learning(self) -> Learning;
 }
 
 /// How a row builds its agent from a config and the environment's sizes.
-type Build = fn(&Config, usize, usize, &mut Rng) -> Result<Box<dyn Agent>, ConfigError>;
+type Build = fn(&Config, usize, usize, &mut Rng) -> Result<Learning, ConfigError>;
 
 /// One row of [`ALGORITHMS`].
 pub struct AlgoEntry {
@@ -95,6 +145,8 @@ pub struct AlgoEntry {
     pub defaults: fn() -> toml::Table,
     /// Parse and check a config's table for this algorithm.
     pub check: fn(&toml::Table) -> Result<(), ConfigError>,
+    /// Check the table against the rest of a loaded config.
+    pub check_run: fn(&Config) -> Result<(), ConfigError>,
     build: Build,
 }
 
@@ -106,8 +158,13 @@ pub const fn entry<A: Algorithm>() -> AlgoEntry {
         schedule: A::SCHEDULE,
         defaults: defaults::<A>,
         check: check::<A>,
+        check_run: check_against_run::<A>,
         build: build::<A>,
     }
+}
+
+fn check_against_run<A: Algorithm>(config: &Config) -> Result<(), ConfigError> {
+    params::<A>(&config.algo_table)?.check_run(config)
 }
 
 fn params<A: Algorithm>(table: &toml::Table) -> Result<A::Params, ConfigError> {
@@ -135,9 +192,9 @@ fn build<A: Algorithm>(
     obs_dim: usize,
     act_dim: usize,
     rng: &mut Rng,
-) -> Result<Box<dyn Agent>, ConfigError> {
+) -> Result<Learning, ConfigError> {
     let p = params::<A>(&config.algo_table)?;
-    Ok(Box::new(A::new(obs_dim, act_dim, &config.agent, &p, rng)))
+    Ok(A::new(obs_dim, act_dim, &config.agent, &p, rng).learning())
 }
 
 /// The registry row of a name, or an error that lists the names.
@@ -165,13 +222,18 @@ pub fn tables() -> Vec<AlgoTable> {
         .collect()
 }
 
+/// What the config's algorithm requires of the rest of the config.
+pub fn check_run(config: &Config) -> Result<(), ConfigError> {
+    (algorithm(&config.agent.algo)?.check_run)(config)
+}
+
 /// The agent a config asks for.
 pub fn make_agent(
     config: &Config,
     obs_dim: usize,
     act_dim: usize,
     rng: &mut Rng,
-) -> Result<Box<dyn Agent>, ConfigError> {
+) -> Result<Learning, ConfigError> {
     (algorithm(&config.agent.algo)?.build)(config, obs_dim, act_dim, rng)
 }
 
@@ -187,6 +249,19 @@ mod tests {
             assert!(!a.doc.is_empty());
             (a.check)(&(a.defaults)()).unwrap_or_else(|e| panic!("{}: {e}", a.name));
             (a.check)(&toml::Table::new()).unwrap_or_else(|e| panic!("{}: {e}", a.name));
+            // What the row says of its schedule is what its agent is.
+            let text = format!(
+                "[run]\nname = \"t\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n\
+                 [agent]\nalgo = \"{}\"\nhidden = [4]\nwarmup_steps = 0\n",
+                a.name
+            );
+            let registered = saferl_core::config::Registered {
+                envs: &["pendulum"],
+                algos: &tables(),
+            };
+            let config = Config::from_toml(&text, &[], registered).unwrap();
+            let agent = make_agent(&config, 3, 1, &mut Rng::new(0)).unwrap();
+            assert_eq!(agent.schedule(), a.schedule, "{}", a.name);
         }
     }
 
@@ -202,7 +277,7 @@ mod tests {
         let bad: toml::Table = toml::from_str("bogus = 1").unwrap();
         let e = (sac.check)(&bad).unwrap_err().0;
         assert!(e.contains("bogus"), "{e}");
-        let e = algorithm("ppo").err().unwrap().0;
+        let e = algorithm("dqn").err().unwrap().0;
         assert!(e.contains("sac") && e.contains("td3"), "{e}");
     }
 }

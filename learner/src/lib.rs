@@ -12,13 +12,18 @@ pub mod critic;
 pub mod dynamics;
 pub mod eval;
 pub mod evaluator;
+pub mod ppo;
 pub mod replay;
 pub mod role;
+pub mod rollout;
 pub mod sac;
 pub mod schedule;
 pub mod td3;
 
-pub use agent::{algorithm, make_agent, Agent, AlgoEntry, Schedule, UpdateStats, ALGORITHMS};
+pub use agent::{
+    algorithm, make_agent, Agent, AlgoEntry, Learning, OffPolicyAgent, OnPolicyAgent, Schedule,
+    UpdateStats, ALGORITHMS,
+};
 pub use eval::{evaluate, EvalResult};
 pub use evaluator::{run_evaluator, EvaluatorOptions, EvaluatorReport};
 pub use replay::{Batch, ReplayBuffer};

@@ -27,10 +27,11 @@ use saferl_wire::{
 };
 use zenoh::Session;
 
-use crate::agent::{algorithm, make_agent, Agent, UpdateStats};
+use crate::agent::{make_agent, Agent, Learning, UpdateStats};
 use crate::eval::EvalResult;
 use crate::evaluator::{evaluate_policy, Evals};
 use crate::replay::Batch;
+use crate::rollout::Rollout;
 use crate::schedule::{schedule_for, DataSchedule};
 
 /// The learner's random stream (minibatches, policy noise), apart from the actors'.
@@ -63,6 +64,8 @@ pub struct LearnerReport {
     pub model_fit_s: f64,
     /// Imagined transitions received from planners (replay augmentation).
     pub imagined: u64,
+    /// On-policy: transitions of an older policy version, dropped.
+    pub stale: u64,
 }
 
 pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
@@ -73,8 +76,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let spec: EnvSpec = eval_env.spec().clone();
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
-    let agent = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
-    let kind = algorithm(&cfg.agent.algo).map_err(|e| anyhow!(e))?.schedule;
+    let learning = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
 
     let rejects = Rejects::new();
     let exp: Inbox<TransitionBatch> = Inbox::new(
@@ -94,13 +96,14 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         rejects.clone(),
         |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
     )?;
-    let mut schedule = schedule_for(kind, session, keys, cfg, &spec, &rejects)?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
+    let mut t = Trainee::new(session, &opts, &spec, learning, rng)?;
+    let mut schedule = schedule_for(&t, session, keys, cfg, &spec, &rejects)?;
+    // Alive once the first weights (and an on-policy request) are out.
     let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
-    let mut t = Trainee::new(session, &opts, &spec, agent, rng)?;
     let evaluations = Evaluations {
         session,
         opts: &opts,
@@ -113,7 +116,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         start,
         recent_returns: Default::default(),
         rejects: rejects.clone(),
-        flops_per_update: t.agent.flops_per_update(cfg.agent.batch_size),
+        flops_per_update: t.agent().flops_per_update(cfg.agent.batch_size),
     };
     let metrics = |stats: &Stats, t: &Trainee, schedule: &dyn DataSchedule, steps| {
         let mut m = stats.metrics(steps, t);
@@ -240,7 +243,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
 /// publication gives each network the same, new version) and checkpoints
 /// every `checkpoint.every_updates`.
 pub struct Trainee<'a> {
-    pub agent: Box<dyn Agent>,
+    pub learning: Learning,
     /// The learner's stream: minibatches, then the agent's own noise.
     pub rng: Rng,
     pub updates: u64,
@@ -260,7 +263,7 @@ impl<'a> Trainee<'a> {
         session: &Session,
         opts: &'a LearnerOptions,
         spec: &EnvSpec,
-        agent: Box<dyn Agent>,
+        learning: Learning,
         rng: Rng,
     ) -> Result<Self> {
         let keys = &opts.keys;
@@ -271,10 +274,10 @@ impl<'a> Trainee<'a> {
             ]),
             false => None,
         };
-        let (net, head) = agent.policy();
+        let (net, head) = learning.agent().policy();
         let mut t = Trainee {
             published: weights("actor", 0, net, Some(head), 0, 0),
-            agent,
+            learning,
             rng,
             updates: 0,
             last: UpdateStats::default(),
@@ -292,14 +295,40 @@ impl<'a> Trainee<'a> {
         self.opts.stop.load(Ordering::Relaxed)
     }
 
-    /// One gradient step on `batch`, then what its count makes due.
-    pub fn update(&mut self, batch: &Batch, consumed: u64) -> Result<()> {
-        self.last = self.agent.update(batch, &mut self.rng);
+    pub fn agent(&self) -> &dyn Agent {
+        self.learning.agent()
+    }
+
+    /// One gradient step on `batch` (off-policy), then what its count makes due.
+    pub fn update_minibatch(&mut self, batch: &Batch, consumed: u64) -> Result<()> {
+        let Learning::OffPolicy(agent) = &mut self.learning else {
+            return Err(anyhow!("a minibatch update needs an off-policy agent"));
+        };
+        self.last = agent.update(batch, &mut self.rng);
         self.updates += 1;
-        let cfg = &self.opts.config;
-        if self.updates.is_multiple_of(cfg.agent.publish_every) {
+        if self
+            .updates
+            .is_multiple_of(self.opts.config.agent.publish_every)
+        {
             self.publish(consumed)?;
         }
+        self.maybe_checkpoint(consumed)
+    }
+
+    /// One improvement on a rollout of the current policy (on-policy),
+    /// published at once: the next rollout needs the next version.
+    pub fn update_rollout(&mut self, rollout: &Rollout, consumed: u64) -> Result<()> {
+        let Learning::OnPolicy(agent) = &mut self.learning else {
+            return Err(anyhow!("a rollout update needs an on-policy agent"));
+        };
+        self.last = agent.update(rollout, &mut self.rng);
+        self.updates += 1;
+        self.publish(consumed)?;
+        self.maybe_checkpoint(consumed)
+    }
+
+    fn maybe_checkpoint(&mut self, consumed: u64) -> Result<()> {
+        let cfg = &self.opts.config;
         let every = cfg.checkpoint.every_updates;
         if every > 0 && self.updates.is_multiple_of(every) {
             self.checkpoint(&format!("update-{}", self.updates), consumed)?;
@@ -309,12 +338,13 @@ impl<'a> Trainee<'a> {
 
     fn publish(&mut self, consumed: u64) -> Result<()> {
         let version = self.published.version + 1;
-        let (net, head) = self.agent.policy();
+        let (net, head) = self.learning.agent().policy();
         let actor = weights("actor", version, net, Some(head), consumed, self.updates);
         self.actor_out.publish(&actor)?;
         if let Some(boards) = &self.critics_out {
             let critics = self
-                .agent
+                .learning
+                .agent()
                 .critics()
                 .ok_or_else(|| anyhow!("LOOP needs an algorithm with twin critics"))?;
             for ((board, q), name) in boards.iter().zip(critics).zip(["q1", "q2"]) {
@@ -337,7 +367,7 @@ impl<'a> Trainee<'a> {
     fn checkpoint(&self, name: &str, consumed: u64) -> Result<PathBuf> {
         let dir = self.opts.run_dir.join("checkpoints").join(name);
         save_checkpoint(
-            self.agent.as_ref(),
+            self.learning.agent(),
             &self.opts.config,
             &self.spec,
             &dir,
@@ -491,6 +521,12 @@ impl Stats {
         }
         if let Some(e) = s.entropy {
             m.push("entropy", e as f64);
+        }
+        if let Some(k) = s.approx_kl {
+            m.push("approx_kl", k as f64);
+        }
+        if let Some(c) = s.clip_fraction {
+            m.push("clip_fraction", c as f64);
         }
         if !self.recent_returns.is_empty() {
             let n = self.recent_returns.len() as f64;

@@ -14,17 +14,13 @@ use nalgebra::DMatrix;
 use saferl_core::config::{AgentConfig, ConfigError};
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Float, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
-use saferl_wire::PolicyHead;
+use saferl_wire::{PolicyHead, HALF_LOG_2PI, SQUASH_EPS};
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, Algorithm, Params, Schedule, UpdateStats};
+use crate::agent::{Agent, Algorithm, Learning, OffPolicyAgent, Params, Schedule, UpdateStats};
 use crate::critic::TwinCritic;
 use crate::replay::Batch;
 use saferl_core::config::positive;
-
-/// SB3's epsilon in log(1 - tanh(u)^2 + eps).
-const SQUASH_EPS: f64 = 1e-6;
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// a = tanh(mean + exp(clamp(raw_log_std)) * eps); returns log pi(a).
 pub fn squash_forward<T: Float>(
@@ -124,6 +120,9 @@ impl Algorithm for Sac {
     const DOC: &'static str =
         "Soft Actor-Critic (Haarnoja et al. 2018): squashed-Gaussian actor, twin critics, learnt temperature";
     const SCHEDULE: Schedule = Schedule::OffPolicy;
+    fn learning(self) -> Learning {
+        Learning::OffPolicy(Box::new(self))
+    }
     type Params = SacConfig;
     fn new(
         obs_dim: usize,
@@ -255,7 +254,7 @@ impl Sac {
     }
 }
 
-impl Agent for Sac {
+impl OffPolicyAgent for Sac {
     fn update(&mut self, batch: &Batch, rng: &mut Rng) -> UpdateStats {
         let n = batch.len();
         let ad = self.act_dim;
@@ -334,9 +333,12 @@ impl Agent for Sac {
             q_mean,
             alpha: Some(alpha),
             entropy: Some(-mean_logp as f32),
+            ..Default::default()
         }
     }
+}
 
+impl Agent for Sac {
     fn policy(&self) -> (&Mlp, PolicyHead) {
         (
             &self.actor,

@@ -5,17 +5,18 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use saferl_bus::{Inbox, Rejects};
+use saferl_bus::{Board, Inbox, Rejects};
 use saferl_core::config::Config;
 use saferl_wire::keys::Keys;
-use saferl_wire::{EnvSpec, Metrics, TransitionBatch};
+use saferl_wire::{Control, EnvSpec, Metrics, TransitionBatch};
 use std::sync::Arc;
 use zenoh::Session;
 
-use crate::agent::Schedule;
+use crate::agent::{Learning, Schedule};
 use crate::dynamics::{BesideModel, DynamicsFit};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::role::{LearnerReport, Trainee};
+use crate::rollout::Rollout;
 
 pub trait DataSchedule {
     /// One batch of an actor's transitions arrived; `consumed` counts the
@@ -27,17 +28,18 @@ pub trait DataSchedule {
     fn report(&self, r: &mut LearnerReport);
 }
 
-/// The schedule of a registry row's kind.
+/// The schedule of the trainee's kind.
 pub fn schedule_for(
-    kind: Schedule,
+    t: &Trainee,
     session: &Session,
     keys: &Keys,
     cfg: &Config,
     spec: &EnvSpec,
     rejects: &Arc<Rejects>,
 ) -> Result<Box<dyn DataSchedule>> {
-    Ok(match kind {
+    Ok(match t.learning.schedule() {
         Schedule::OffPolicy => Box::new(OffPolicy::new(session, keys, cfg, spec, rejects)?),
+        Schedule::OnPolicy => Box::new(OnPolicy::new(session, keys, t)?),
     })
 }
 
@@ -133,7 +135,7 @@ impl DataSchedule for OffPolicy {
         while t.updates < owed && !self.buffer.is_empty() && !t.stopping() {
             self.buffer
                 .sample_mixed(mix, self.batch_size, &mut t.rng, &mut self.batch);
-            t.update(&self.batch, consumed)?;
+            t.update_minibatch(&self.batch, consumed)?;
         }
         t.update_time += start.elapsed();
         Ok(())
@@ -159,5 +161,117 @@ impl DataSchedule for OffPolicy {
             r.model_fit_s = time.as_secs_f64();
         }
         r.imagined = self.augmentation.as_ref().map_or(0, |a| a.received);
+    }
+}
+
+/// On-policy: the learner asks the actors for `rollout_steps` env steps of
+/// its current policy version (`control/collect`), keeps exactly the
+/// transitions of that version (others are stale: dropped and counted),
+/// improves the policy once on the whole rollout, publishes the next
+/// version and asks for its rollout (PPO, LBPO, CPO, ...).
+pub struct OnPolicy {
+    steps: u64,
+    version: u64,
+    held: Vec<TransitionBatch>,
+    kept: u64,
+    stale: u64,
+    without_density: u64,
+    rollout: Rollout,
+    requests: Board<Control>,
+}
+
+impl OnPolicy {
+    pub fn new(session: &Session, keys: &Keys, t: &Trainee) -> Result<Self> {
+        let Learning::OnPolicy(agent) = &t.learning else {
+            anyhow::bail!("the on-policy schedule needs an on-policy agent");
+        };
+        let steps = agent.rollout_steps();
+        let s = OnPolicy {
+            steps,
+            version: t.published.version,
+            held: Vec::new(),
+            kept: 0,
+            stale: 0,
+            without_density: 0,
+            rollout: Rollout::default(),
+            requests: Board::new(session, keys.collect())?,
+        };
+        s.ask()?;
+        Ok(s)
+    }
+
+    fn ask(&self) -> Result<()> {
+        self.requests.publish(&Control::Collect {
+            weights_version: self.version,
+            steps: self.steps,
+        })
+    }
+}
+
+impl DataSchedule for OnPolicy {
+    fn consume(&mut self, b: &TransitionBatch, consumed: u64, t: &mut Trainee) -> Result<()> {
+        if b.behaviour_logp.is_empty() {
+            self.without_density += b.len() as u64;
+            tracing::warn!(
+                actor = b.actor,
+                "dropping {} transitions without behaviour log-densities",
+                b.len()
+            );
+            return Ok(());
+        }
+        let mut mine = TransitionBatch::new(b.actor, b.obs_dim, b.act_dim);
+        mine.seq = b.seq;
+        mine.env_steps = b.env_steps;
+        let (od, ad) = (b.obs_dim, b.act_dim);
+        for i in 0..b.len() {
+            if b.policy_version[i] != self.version {
+                self.stale += 1;
+                continue;
+            }
+            mine.push(
+                &b.obs[i * od..(i + 1) * od],
+                &b.action[i * ad..(i + 1) * ad],
+                b.reward[i],
+                b.cost[i],
+                &b.next_obs[i * od..(i + 1) * od],
+                b.terminated[i],
+                b.truncated[i],
+                b.episode[i],
+                b.policy_version[i],
+            );
+            mine.behaviour_logp.push(b.behaviour_logp[i]);
+        }
+        self.kept += mine.len() as u64;
+        if !mine.is_empty() {
+            self.held.push(mine);
+        }
+        if self.kept < self.steps {
+            return Ok(());
+        }
+        let start = Instant::now();
+        self.rollout.assemble(&mut self.held);
+        t.update_rollout(&self.rollout, consumed)?;
+        t.update_time += start.elapsed();
+        self.held.clear();
+        self.kept = 0;
+        self.version = t.published.version;
+        self.ask()
+    }
+
+    fn caught_up(&self, _consumed: u64, _updates: u64) -> bool {
+        true // it improves the policy as rollouts complete, owing nothing
+    }
+
+    fn push_metrics(&self, m: &mut Metrics) {
+        m.push("rollout_version", self.version as f64);
+        m.push("rollout_kept", self.kept as f64);
+        m.push("stale_transitions", self.stale as f64);
+        if self.without_density > 0 {
+            m.push("transitions_without_density", self.without_density as f64);
+        }
+    }
+
+    fn report(&self, r: &mut LearnerReport) {
+        r.stale = self.stale;
     }
 }

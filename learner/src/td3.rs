@@ -14,7 +14,7 @@ use saferl_core::rng::Rng;
 use saferl_wire::PolicyHead;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, Algorithm, Params, Schedule, UpdateStats};
+use crate::agent::{Agent, Algorithm, Learning, OffPolicyAgent, Params, Schedule, UpdateStats};
 use crate::critic::TwinCritic;
 use crate::replay::Batch;
 use saferl_core::config::{non_negative, positive};
@@ -58,6 +58,9 @@ impl Algorithm for Td3 {
     const DOC: &'static str =
         "TD3 (Fujimoto et al. 2018): deterministic actor, twin critics, target smoothing, delayed actor updates";
     const SCHEDULE: Schedule = Schedule::OffPolicy;
+    fn learning(self) -> Learning {
+        Learning::OffPolicy(Box::new(self))
+    }
     type Params = Td3Config;
     fn new(
         obs_dim: usize,
@@ -123,7 +126,7 @@ pub struct Td3 {
     dq_da: DMatrix<f32>,
 }
 
-impl Agent for Td3 {
+impl OffPolicyAgent for Td3 {
     fn update(&mut self, batch: &Batch, rng: &mut Rng) -> UpdateStats {
         let n = batch.len();
         let ad = self.actor.spec().output_dim();
@@ -193,9 +196,12 @@ impl Agent for Td3 {
             q_mean,
             alpha: None,
             entropy: None,
+            ..Default::default()
         }
     }
+}
 
+impl Agent for Td3 {
     fn policy(&self) -> (&Mlp, PolicyHead) {
         (
             &self.actor,

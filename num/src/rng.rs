@@ -86,6 +86,14 @@ impl Rng {
     }
 
     /// Standard normal by the Box-Muller transform (pairs cached).
+    /// Fisher-Yates: a uniformly random order of `xs`.
+    pub fn shuffle<T>(&mut self, xs: &mut [T]) {
+        for i in (1..xs.len()).rev() {
+            let j = self.below(i as u64 + 1) as usize;
+            xs.swap(i, j);
+        }
+    }
+
     pub fn normal(&mut self) -> f64 {
         if let Some(z) = self.spare_normal.take() {
             return z;

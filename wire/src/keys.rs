@@ -100,6 +100,10 @@ impl Keys {
     pub fn ack(&self, actor: u32) -> String {
         format!("{}/control/ack/{actor}", self.prefix)
     }
+    /// An on-policy learner's collection request to the actors.
+    pub fn collect(&self) -> String {
+        format!("{}/control/collect", self.prefix)
+    }
     /// The learner's evaluation requests to the evaluator.
     pub fn eval_requests(&self) -> String {
         format!("{}/control/eval", self.prefix)

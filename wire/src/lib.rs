@@ -15,8 +15,9 @@ pub use saferl_num::nn::ensemble::{MemberWeights, ModelWeights};
 use saferl_num::nn::MlpSpec;
 
 /// Bumped whenever a message's layout changes (2: `Weights` lost the
-/// observation normaliser no producer ever set).
-pub const SCHEMA_VERSION: u16 = 2;
+/// observation normaliser no producer ever set; 3: transitions carry the
+/// behaviour policy's log-density, `Control::Collect`).
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// Largest dimension or count any message may declare (hostile-size guard).
 pub use saferl_num::spec::{EnvSpec, SpecError, MAX_DIM};
@@ -233,6 +234,11 @@ pub struct TransitionBatch {
     pub truncated: Vec<bool>,
     pub episode: Vec<u64>,
     pub policy_version: Vec<u64>,
+    /// log pi_b(a|s): the density of each action under the distribution the
+    /// actor drew it from (what on-policy estimators need). Empty unless
+    /// every action of the batch was drawn from a density the actor knows
+    /// exactly: a squashed-Gaussian policy, or the uniform warm-up.
+    pub behaviour_logp: Vec<f32>,
 }
 
 impl TransitionBatch {
@@ -285,6 +291,7 @@ impl TransitionBatch {
         self.truncated.clear();
         self.episode.clear();
         self.policy_version.clear();
+        self.behaviour_logp.clear();
     }
     /// Check against the dimensions a receiver expects.
     pub fn check_dims(&self, obs_dim: usize, act_dim: usize) -> Result<(), WireError> {
@@ -315,6 +322,10 @@ impl Message for TransitionBatch {
         len("truncated", self.truncated.len(), n)?;
         len("episode", self.episode.len(), n)?;
         len("policy_version", self.policy_version.len(), n)?;
+        if !self.behaviour_logp.is_empty() {
+            len("behaviour_logp", self.behaviour_logp.len(), n)?;
+        }
+        finite("behaviour_logp", &self.behaviour_logp)?;
         finite("obs", &self.obs)?;
         finite("next_obs", &self.next_obs)?;
         finite("action", &self.action)?;
@@ -350,6 +361,12 @@ impl Message for EpisodeSummary {
         Ok(())
     }
 }
+
+/// The epsilon in log(1 - tanh(u)^2 + eps) (SB3's), wherever a squashed
+/// Gaussian's density is taken.
+pub const SQUASH_EPS: f64 = 1e-6;
+/// log(2 pi) / 2.
+pub const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// How the actor turns a policy network's output into an action in [-1, 1]^A
 /// (then scaled to the action bounds).
@@ -400,6 +417,30 @@ impl PolicyHead {
                 },
                 Some(z),
             ) => (out + raw_log_std.clamp(log_std_min, log_std_max).exp() * z).tanh(),
+        }
+    }
+
+    /// The log-density of one component `a` of an action that [`act`](Self::act)
+    /// drew with the standard normal `z`: for the squashed Gaussian,
+    /// log N(u; mean, std) - log(1 - tanh(u)^2), with SB3's epsilon inside the
+    /// log; `None` for deterministic heads (their noise is clipped, so no
+    /// exact density).
+    #[inline]
+    pub fn log_density(self, raw_log_std: f32, z: f32, a: f32) -> Option<f32> {
+        match self {
+            PolicyHead::Deterministic { .. } => None,
+            PolicyHead::SquashedGaussian {
+                log_std_min,
+                log_std_max,
+            } => {
+                let ls = raw_log_std.clamp(log_std_min, log_std_max);
+                Some(
+                    -0.5 * z * z
+                        - ls
+                        - HALF_LOG_2PI as f32
+                        - (1.0 - a * a + SQUASH_EPS as f32).ln(),
+                )
+            }
         }
     }
 }
@@ -611,14 +652,27 @@ pub enum Control {
     },
     /// Every role should finish up.
     Stop { reason: String },
+    /// An on-policy learner (`control/collect`) wants `steps` env steps of
+    /// the policy of `weights_version`, over all actors: each actor acts
+    /// with exactly that version for its share, then waits for the next
+    /// request. Off-policy learners never send one.
+    Collect { weights_version: u64, steps: u64 },
 }
 
 impl Message for Control {
     const KIND: Kind = Kind::Control;
     fn validate(&self) -> Result<(), WireError> {
-        Ok(())
+        match self {
+            Control::Collect { steps, .. } if *steps == 0 || *steps > MAX_STEPS => Err(
+                WireError::Dimensions(format!("a collection request for {steps} steps")),
+            ),
+            _ => Ok(()),
+        }
     }
 }
+
+/// Most env steps one collection request may ask for.
+pub const MAX_STEPS: u64 = 1 << 24;
 
 /// The learner asks the evaluator (`control/eval`) to evaluate exactly these
 /// weights, at this point of training.
@@ -1004,6 +1058,30 @@ mod tests {
         batch.action[0] = 0.0;
         assert!(decode::<TransitionBatch>(&encode(&batch)).is_ok());
         assert!(batch.check_dims(3, 1).is_err());
+        // Behaviour log-densities: none, or one finite value per transition.
+        batch.behaviour_logp = vec![-1.0, -2.0];
+        assert!(matches!(
+            decode::<TransitionBatch>(&encode(&batch)),
+            Err(WireError::Dimensions(_))
+        ));
+        batch.behaviour_logp = vec![f32::NAN];
+        assert_eq!(
+            decode::<TransitionBatch>(&encode(&batch)),
+            Err(WireError::NonFinite("behaviour_logp"))
+        );
+        batch.behaviour_logp = vec![-1.0];
+        assert!(decode::<TransitionBatch>(&encode(&batch)).is_ok());
+        // A collection request must ask for some steps, and not absurdly many.
+        for steps in [0, MAX_STEPS + 1] {
+            let c = Control::Collect {
+                weights_version: 1,
+                steps,
+            };
+            assert!(matches!(
+                decode::<Control>(&encode(&c)),
+                Err(WireError::Dimensions(_))
+            ));
+        }
     }
 
     /// Fuzz the decoder: arbitrary bytes, and valid messages with bytes flipped,

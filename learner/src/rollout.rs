@@ -1,0 +1,214 @@
+//! On-policy data: one rollout of one policy version, laid out trajectory
+//! by trajectory, and generalised advantage estimation over it.
+
+use std::collections::BTreeMap;
+
+use nalgebra::DMatrix;
+use saferl_core::nn::reshape;
+use saferl_wire::TransitionBatch;
+
+/// Transitions of one policy version, column b = transition b, ordered by
+/// (actor, episode, step): every trajectory segment is contiguous and ends
+/// where `segment_end` is set (the episode ended, or the rollout cut it).
+#[derive(Clone, Debug, Default)]
+pub struct Rollout {
+    pub obs: DMatrix<f32>,
+    pub action: DMatrix<f32>,
+    pub next_obs: DMatrix<f32>,
+    pub reward: Vec<f32>,
+    pub cost: Vec<f32>,
+    /// 1.0 where the MDP ended (no bootstrap), else 0.0.
+    pub terminated: Vec<f32>,
+    pub segment_end: Vec<bool>,
+    /// log pi_b(a|s) as the actor drew the action.
+    pub behaviour_logp: Vec<f32>,
+}
+
+impl Rollout {
+    pub fn len(&self) -> usize {
+        self.reward.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.reward.is_empty()
+    }
+
+    /// Lay out `batches` (each an actor's, with a behaviour density for
+    /// every row): sorted by actor and sequence number, then grouped by
+    /// episode, so the order never depends on how the actors' batches
+    /// interleaved on the way in.
+    pub fn assemble(&mut self, batches: &mut [TransitionBatch]) {
+        batches.sort_by_key(|b| (b.actor, b.seq));
+        let mut rows: BTreeMap<(u32, u64), Vec<(usize, usize)>> = BTreeMap::new();
+        for (bi, b) in batches.iter().enumerate() {
+            for (i, &episode) in b.episode.iter().enumerate() {
+                rows.entry((b.actor, episode)).or_default().push((bi, i));
+            }
+        }
+        let n: usize = rows.values().map(Vec::len).sum();
+        let (od, ad) = batches.first().map_or((0, 0), |b| (b.obs_dim, b.act_dim));
+        reshape(&mut self.obs, od, n);
+        reshape(&mut self.action, ad, n);
+        reshape(&mut self.next_obs, od, n);
+        self.reward.clear();
+        self.cost.clear();
+        self.terminated.clear();
+        self.segment_end.clear();
+        self.behaviour_logp.clear();
+        let mut col = 0;
+        for segment in rows.values() {
+            for (k, &(bi, i)) in segment.iter().enumerate() {
+                let b = &batches[bi];
+                let copy = |dst: &mut DMatrix<f32>, src: &[f32], d: usize| {
+                    dst.as_mut_slice()[col * d..(col + 1) * d]
+                        .copy_from_slice(&src[i * d..(i + 1) * d]);
+                };
+                copy(&mut self.obs, &b.obs, od);
+                copy(&mut self.action, &b.action, ad);
+                copy(&mut self.next_obs, &b.next_obs, od);
+                self.reward.push(b.reward[i]);
+                self.cost.push(b.cost[i]);
+                self.terminated.push(b.terminated[i] as u8 as f32);
+                self.segment_end.push(k + 1 == segment.len());
+                self.behaviour_logp.push(b.behaviour_logp[i]);
+                col += 1;
+            }
+        }
+    }
+}
+
+/// Generalised advantage estimation (Schulman et al. 2016) of a signal
+/// (reward or cost) over a rollout: with `value` V(s_t) and `next_value`
+/// V(s_{t+1}) per transition,
+/// delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t),
+/// A_t = delta_t + gamma lambda A_{t+1} within a segment (0 after its end).
+/// Writes the advantages and the value targets A_t + V(s_t).
+#[allow(clippy::too_many_arguments)]
+pub fn gae(
+    signal: &[f32],
+    value: &[f32],
+    next_value: &[f32],
+    terminated: &[f32],
+    segment_end: &[bool],
+    gamma: f32,
+    lambda: f32,
+    advantage: &mut Vec<f32>,
+    target: &mut Vec<f32>,
+) {
+    let n = signal.len();
+    advantage.resize(n, 0.0);
+    target.resize(n, 0.0);
+    let mut next_adv = 0.0f32;
+    for t in (0..n).rev() {
+        if segment_end[t] {
+            next_adv = 0.0;
+        }
+        let delta = signal[t] + gamma * (1.0 - terminated[t]) * next_value[t] - value[t];
+        next_adv = delta + gamma * lambda * next_adv;
+        advantage[t] = next_adv;
+        target[t] = next_adv + value[t];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gae_with_lambda_one_is_the_discounted_return_minus_the_value() {
+        // One segment of 3 that terminates: A_t = sum_k gamma^k r_{t+k} - V(s_t).
+        let (r, v) = ([1.0f32, 2.0, 3.0], [0.5f32, -1.0, 2.0]);
+        let next_v = [v[1], v[2], 9.0]; // the last is ignored: terminated
+        let (mut a, mut y) = (Vec::new(), Vec::new());
+        let g = 0.9f32;
+        gae(
+            &r,
+            &v,
+            &next_v,
+            &[0.0, 0.0, 1.0],
+            &[false, false, true],
+            g,
+            1.0,
+            &mut a,
+            &mut y,
+        );
+        let returns = [1.0 + g * 2.0 + g * g * 3.0, 2.0 + g * 3.0, 3.0];
+        for t in 0..3 {
+            assert!((a[t] - (returns[t] - v[t])).abs() < 1e-5, "{a:?}");
+            assert!((y[t] - returns[t]).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn gae_with_lambda_zero_is_the_td_error_and_segments_do_not_leak() {
+        // Two segments: [0, 1] cut by the rollout (bootstraps), [2] terminated.
+        let (r, v, next_v) = ([1.0f32, 1.0, 5.0], [0.0f32, 0.3, 0.7], [0.3f32, 0.9, 4.0]);
+        let (mut a, mut y) = (Vec::new(), Vec::new());
+        let (g, l) = (0.99f32, 0.0f32);
+        gae(
+            &r,
+            &v,
+            &next_v,
+            &[0.0, 0.0, 1.0],
+            &[false, true, true],
+            g,
+            l,
+            &mut a,
+            &mut y,
+        );
+        assert!((a[0] - (1.0 + g * 0.3 - 0.0)).abs() < 1e-6);
+        assert!((a[1] - (1.0 + g * 0.9 - 0.3)).abs() < 1e-6);
+        assert!((a[2] - (5.0 - 0.7)).abs() < 1e-6);
+        // lambda = 0.5: the cut segment mixes, the terminated one does not see it.
+        gae(
+            &r,
+            &v,
+            &next_v,
+            &[0.0, 0.0, 1.0],
+            &[false, true, true],
+            g,
+            0.5,
+            &mut a,
+            &mut y,
+        );
+        let d1 = 1.0 + g * 0.9 - 0.3;
+        let d0 = 1.0 + g * 0.3;
+        assert!((a[1] - d1).abs() < 1e-6);
+        assert!((a[0] - (d0 + g * 0.5 * d1)).abs() < 1e-6);
+        assert!((a[2] - 4.3).abs() < 1e-6);
+    }
+
+    fn batch(actor: u32, seq: u64, episodes: &[u64], tag: f32) -> TransitionBatch {
+        let mut b = TransitionBatch::new(actor, 1, 1);
+        b.seq = seq;
+        for (k, &e) in episodes.iter().enumerate() {
+            let x = tag + k as f32;
+            b.push(&[x], &[0.0], x, 0.0, &[x + 0.5], false, false, e, 1);
+            b.behaviour_logp.push(-x);
+        }
+        b
+    }
+
+    #[test]
+    fn assembly_orders_by_actor_and_episode_whatever_the_arrival() {
+        // Two envs of actor 0 interleave episodes 0 and 1; actor 1 has one.
+        let make = || {
+            vec![
+                batch(1, 0, &[0, 0], 100.0),
+                batch(0, 1, &[0, 1], 20.0),
+                batch(0, 0, &[0, 1], 10.0),
+            ]
+        };
+        let mut r = Rollout::default();
+        r.assemble(&mut make());
+        assert_eq!(r.reward, [10.0, 20.0, 11.0, 21.0, 100.0, 101.0]);
+        assert_eq!(r.segment_end, [false, true, false, true, false, true]);
+        assert_eq!(r.behaviour_logp[0], -10.0);
+        assert_eq!(r.next_obs[(0, 3)], 21.5);
+        let mut reversed = make();
+        reversed.reverse();
+        let mut r2 = Rollout::default();
+        r2.assemble(&mut reversed);
+        assert_eq!(r.reward, r2.reward);
+        assert_eq!(r.obs, r2.obs);
+    }
+}
