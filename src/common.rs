@@ -68,6 +68,10 @@ pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
     if let Some(r) = &exp.run {
         overrides.push(format!("run.name=\"{r}\""));
     }
+    if let Some(e) = &exp.expert {
+        let path = toml::Value::String(e.display().to_string());
+        overrides.push(format!("expert.path={path}"));
+    }
     let config =
         Config::load(&exp.config, &overrides, registered!()).map_err(|e| anyhow!("{e}"))?;
     saferl_learner::agent::check_run(&config).map_err(|e| anyhow!("{e}"))?;

@@ -45,6 +45,9 @@ fn forward_args(exp: &ExperimentArgs, dir: &Path) -> Vec<String> {
     if let Some(r) = &exp.run {
         a.extend(["--run".into(), r.clone()]);
     }
+    if let Some(e) = &exp.expert {
+        a.extend(["--expert".into(), e.display().to_string()]);
+    }
     a.extend(["--out".into(), dir.display().to_string()]);
     a
 }

@@ -50,6 +50,9 @@ pub struct ExperimentArgs {
     /// Run folder (default: <run.out_dir>/<run.name>/<time>-s<seed>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Expert recording for reward learning (overrides expert.path; see `saferl expert`).
+    #[arg(long)]
+    pub expert: Option<PathBuf>,
 }
 
 /// How a process joins zenoh.
@@ -226,6 +229,20 @@ enum Command {
         #[arg(long)]
         max_steps: Option<usize>,
     },
+    /// Record a checkpoint's policy as expert data: one recording of N episodes.
+    Expert {
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// The recording to write (.mcap).
+        #[arg(long)]
+        out: PathBuf,
+        /// Sample actions from the policy (default: its deterministic action).
+        #[arg(long)]
+        stochastic: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// List the registered algorithms with their config tables and defaults.
     Algos {
         #[arg(long)]
@@ -343,6 +360,13 @@ fn main() {
             seed,
             max_steps,
         } => tools::render(&env, policy.as_deref(), &out, seed, max_steps),
+        Command::Expert {
+            checkpoint,
+            episodes,
+            out,
+            stochastic,
+            seed,
+        } => tools::expert(&checkpoint, episodes, &out, stochastic, seed),
         Command::Algos { json } => tools::algos(json),
         Command::Envs { json } => tools::envs(json),
         Command::Bench {

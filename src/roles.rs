@@ -208,6 +208,7 @@ fn evaluator(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
 
 fn learner(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
     ctx.started();
+    let expert = crate::tools::load_expert(&ctx.config)?;
     let r = run_learner(
         session,
         LearnerOptions {
@@ -215,6 +216,7 @@ fn learner(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
             keys: ctx.keys,
             run_dir: ctx.run_dir,
             stop: ctx.stop,
+            expert,
         },
     )?;
     Ok(RoleReport::Learner(Box::new(r)))

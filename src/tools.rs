@@ -1,4 +1,4 @@
-//! The commands that are not roles: `eval`, `render`, `algos`, `envs`.
+//! The commands that are not roles: `eval`, `render`, `algos`, `envs`, `expert`.
 
 use std::path::Path;
 
@@ -8,11 +8,10 @@ use saferl_core::policy::Policy;
 use saferl_learner::evaluate;
 use serde_json::json;
 
-/// The deterministic policy of a checkpoint, checked against an environment.
-fn checkpoint_policy(checkpoint: &Path, env: &dyn saferl_envs::Env) -> Result<Policy> {
+/// The policy of a checkpoint, checked against an environment's spec.
+pub fn checkpoint_policy(checkpoint: &Path, spec: &saferl_wire::EnvSpec) -> Result<Policy> {
     let ck = Checkpoint::load(checkpoint)
         .with_context(|| format!("load checkpoint {}", checkpoint.display()))?;
-    let spec = env.spec();
     let policy_in = ck.policy().spec().input();
     if spec.obs_dim != policy_in {
         return Err(anyhow!(
@@ -37,6 +36,14 @@ fn checkpoint_policy(checkpoint: &Path, env: &dyn saferl_envs::Env) -> Result<Po
     Ok(policy)
 }
 
+/// The action repeat a checkpoint's policy was trained with (it acts at it).
+pub fn trained_action_repeat(meta: &saferl_core::checkpoint::CheckpointMeta) -> usize {
+    toml::from_str::<toml::Table>(&meta.config)
+        .ok()
+        .and_then(|t| t.get("env")?.get("action_repeat")?.as_integer())
+        .unwrap_or(1) as usize
+}
+
 pub fn render(
     env: &str,
     policy: Option<&Path>,
@@ -53,7 +60,7 @@ pub fn render(
     let act_dim = e.spec().act_dim;
     let report = match policy {
         Some(ck) => {
-            let mut p = checkpoint_policy(ck, e.as_ref())?;
+            let mut p = checkpoint_policy(ck, e.spec())?;
             let mut rng = saferl_core::rng::Rng::new(seed);
             let mut act = |obs: &[f32]| {
                 let mut a = vec![0.0; act_dim];
@@ -95,13 +102,9 @@ pub fn eval(
         .with_context(|| format!("load checkpoint {}", checkpoint.display()))?
         .meta;
     let name = env.map_or(meta.env.name.clone(), str::to_string);
-    // The policy acts at the action repeat it was trained with.
-    let repeat = toml::from_str::<toml::Table>(&meta.config)
-        .ok()
-        .and_then(|t| t.get("env")?.get("action_repeat")?.as_integer())
-        .unwrap_or(1) as usize;
+    let repeat = trained_action_repeat(&meta);
     let mut env = saferl_envs::make_repeated(&name, repeat).map_err(|e| anyhow!(e))?;
-    let mut policy = checkpoint_policy(checkpoint, env.as_ref())?;
+    let mut policy = checkpoint_policy(checkpoint, env.spec())?;
     let r = evaluate(env.as_mut(), &mut policy, episodes, seed);
     if json_out {
         println!(
@@ -195,4 +198,150 @@ pub fn envs(json_out: bool) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `saferl expert`: roll out a checkpoint's policy and record its episodes
+/// as an ordinary recording (transitions on `saferl/expert/exp/0`, one batch
+/// per episode, and episode summaries), the expert data of f-IRL and the
+/// imitation baselines.
+pub fn expert(
+    checkpoint: &Path,
+    episodes: usize,
+    out: &Path,
+    stochastic: bool,
+    seed: u64,
+) -> Result<()> {
+    use saferl_wire::{AnyMessage, EpisodeSummary, TransitionBatch};
+    let meta = Checkpoint::load(checkpoint)
+        .with_context(|| format!("load checkpoint {}", checkpoint.display()))?
+        .meta;
+    let mut envs =
+        saferl_envs::VecEnv::repeated(&meta.env.name, trained_action_repeat(&meta), 1, seed)
+            .map_err(|e| anyhow!(e))?;
+    let spec = envs.spec().clone();
+    let mut policy = checkpoint_policy(checkpoint, &spec)?;
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    let metadata = std::collections::BTreeMap::from([
+        ("run".to_string(), "expert".to_string()),
+        ("env".to_string(), spec.name.clone()),
+        (
+            "expert_checkpoint".to_string(),
+            checkpoint.display().to_string(),
+        ),
+        (
+            "expert_policy".to_string(),
+            if stochastic {
+                "stochastic"
+            } else {
+                "deterministic"
+            }
+            .to_string(),
+        ),
+        ("seed".to_string(), seed.to_string()),
+    ]);
+    let mut rec = saferl_record::McapRecorder::create(
+        out,
+        &saferl_core::config::RecordConfig::default(),
+        metadata,
+    )?;
+    let keys = saferl_wire::keys::Keys::new("expert").map_err(|e| anyhow!(e))?;
+    let mut rng = saferl_core::rng::Rng::new(seed);
+    let (mut action, mut logp) = (vec![0.0f32; ad], vec![0.0f32; 1]);
+    let mut batch = TransitionBatch::new(0, od, ad);
+    let mut returns = Vec::new();
+    let mut steps = 0u64;
+    while returns.len() < episodes {
+        let obs = envs.obs().to_vec();
+        let exact = match stochastic {
+            true => policy.act_logp(&obs, &mut rng, &mut action, &mut logp),
+            false => {
+                policy.act(&obs, false, &mut rng, &mut action);
+                false
+            }
+        };
+        envs.step_unit(&action);
+        steps += 1;
+        let r = envs.results()[0];
+        let next = envs.next_obs().to_vec();
+        batch.push(
+            &obs,
+            &action,
+            r.step.reward,
+            r.step.cost,
+            &next,
+            r.step.terminated,
+            r.step.truncated,
+            r.episode,
+            policy.version,
+        );
+        if exact {
+            batch.behaviour_logp.push(logp[0]);
+        }
+        if let Some((ret, cost, length)) = r.finished {
+            batch.seq = returns.len() as u64;
+            batch.env_steps = steps;
+            let time = saferl_record::now_ns();
+            let bytes = saferl_wire::encode(&batch);
+            rec.write(
+                &keys.exp(0),
+                &bytes,
+                &AnyMessage::Transitions(batch.clone()),
+                time,
+            )?;
+            let ep = EpisodeSummary {
+                actor: 0,
+                episode: r.episode,
+                env_index: 0,
+                ret,
+                cost,
+                length,
+                env_steps: steps,
+                policy_version: policy.version,
+                terminated: r.step.terminated,
+            };
+            let bytes = saferl_wire::encode(&ep);
+            rec.write(&keys.episode(0), &bytes, &AnyMessage::Episode(ep), time)?;
+            batch.clear();
+            returns.push(ret);
+        }
+    }
+    rec.finish()?;
+    let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    println!(
+        "{}: {episodes} {} episodes of {} ({steps} steps), return {mean:.1}",
+        out.display(),
+        if stochastic {
+            "stochastic"
+        } else {
+            "deterministic"
+        },
+        spec.name
+    );
+    Ok(())
+}
+
+/// The expert data a config names (`expert.path`), read from its recording.
+pub fn load_expert(
+    config: &saferl_core::config::Config,
+) -> Result<Option<std::sync::Arc<saferl_learner::Expert>>> {
+    let Some(path) = &config.expert.path else {
+        return Ok(None);
+    };
+    let rec = saferl_record::Recording::read(Path::new(path))
+        .with_context(|| format!("config key `expert.path`: read {path}"))?;
+    let batches: Vec<saferl_wire::TransitionBatch> = rec
+        .decoded()
+        .filter_map(|(m, d)| match d {
+            Ok(saferl_wire::AnyMessage::Transitions(b)) if m.topic.contains("/exp/") => Some(b),
+            _ => None,
+        })
+        .collect();
+    let expert = saferl_learner::Expert::from_batches(&batches, config.expert.trajectories)
+        .map_err(|e| anyhow!("config key `expert.path` ({path}): {e}"))?;
+    tracing::info!(
+        "expert: {} episodes, {} states from {path}",
+        expert.episodes(),
+        expert.num_states()
+    );
+    Ok(Some(std::sync::Arc::new(expert)))
 }

@@ -30,8 +30,8 @@ fn malformed_configs_name_the_key_and_the_allowed_values() {
         &["agent.gamma", "(0, 1]"],
     );
     fails_with(
-        &["run", c, "--set", "agent.algo=\"ppo\""],
-        &["agent.algo", "sac", "td3"],
+        &["run", c, "--set", "agent.algo=\"dqn\""],
+        &["agent.algo", "sac", "td3", "ppo", "firl"],
     );
     fails_with(
         &["run", c, "--set", "env.name=\"cartpole\""],
@@ -217,20 +217,83 @@ fn algos_list_the_registry_with_their_tables() {
     assert_eq!(sac["schedule"], "off-policy");
     assert_eq!(sac["defaults"]["alpha_lr"].as_f64(), Some(0.001));
     assert_eq!(td3["defaults"]["policy_delay"].as_u64(), Some(2));
-    // Every default table is accepted back as a config's table.
+    // Every default table is accepted back as a config's table, and runs:
+    // on-policy without warm-up, reward learning on an expert recorded from
+    // the SAC run's checkpoint (rows run in registry order, sac first).
     let dir = scratch("algos");
+    let expert = dir.join("expert.mcap");
     for a in rows {
         let name = a["name"].as_str().unwrap();
-        let cfg = small_config(&dir, &format!("algo-{name}"), name, 100);
+        let cfg = small_config(&dir, &format!("algo-{name}"), name, 400);
         let table = a["defaults"].as_object().unwrap();
         let mut text = std::fs::read_to_string(&cfg).unwrap();
-        text.push_str(&format!("\n[{name}]\n"));
-        for (k, v) in table {
-            text.push_str(&format!("{k} = {v}\n"));
-        }
+        text.push_str(&toml_table(name, table));
         std::fs::write(&cfg, text).unwrap();
-        run_ok(saferl().args(["run", cfg.to_str().unwrap(), "--quiet", "--steps", "100"]));
+        let out = dir.join(format!("run-{name}"));
+        let mut args = vec![
+            "run",
+            cfg.to_str().unwrap(),
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        match a["schedule"].as_str().unwrap() {
+            "on-policy" => args.extend(["--set", "agent.warmup_steps=0"]),
+            "reward-learning" => {
+                fails_with(&args, &["expert.path"]);
+                args.extend(["--expert", expert.to_str().unwrap()]);
+                args.extend([
+                    "--set",
+                    "firl.iteration_steps=300",
+                    "--set",
+                    "firl.disc_steps=5",
+                ]);
+            }
+            _ => {}
+        }
+        let summary = dir.join(format!("{name}.json"));
+        run_ok(
+            saferl()
+                .args(&args)
+                .args(["--summary", summary.to_str().unwrap()]),
+        );
+        let s: Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        assert_eq!(s["env_steps"], 400, "{name}");
+        if name == "sac" {
+            let ck = out.join("checkpoints/final");
+            let o = run_ok(saferl().args([
+                "expert",
+                ck.to_str().unwrap(),
+                "--episodes",
+                "2",
+                "--out",
+                expert.to_str().unwrap(),
+            ]));
+            assert!(String::from_utf8_lossy(&o.stdout).contains("2 deterministic episodes"));
+        }
+        if a["schedule"] == "reward-learning" {
+            assert_eq!(
+                s["model_version"], 1,
+                "{name}: one reward update at 300 steps"
+            );
+        }
     }
+}
+
+/// A JSON object as a TOML table `[name]`, nested objects as `[name.key]`.
+fn toml_table(name: &str, table: &serde_json::Map<String, Value>) -> String {
+    let mut text = format!("\n[{name}]\n");
+    let mut nested = Vec::new();
+    for (k, v) in table {
+        match v {
+            Value::Object(o) => nested.push((k, o)),
+            _ => text.push_str(&format!("{k} = {v}\n")),
+        }
+    }
+    for (k, o) in nested {
+        text.push_str(&toml_table(&format!("{name}.{k}"), o));
+    }
+    text
 }
 
 #[test]

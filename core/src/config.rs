@@ -41,6 +41,9 @@ pub struct Config {
     pub record: RecordConfig,
     #[serde(default)]
     pub checkpoint: CheckpointConfig,
+    /// The expert data of an imitation / inverse-RL run (f-IRL and its baselines).
+    #[serde(default)]
+    pub expert: ExpertConfig,
     /// LOOP (thesis chapter 2): a dynamics ensemble trained beside the agent
     /// and actors that act with the planner's answers. Absent: model-free.
     #[serde(default, rename = "loop", skip_serializing_if = "Option::is_none")]
@@ -244,6 +247,17 @@ impl Default for RecordConfig {
             weights_every: 1,
         }
     }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExpertConfig {
+    /// An expert recording (`saferl expert`): the states its episodes visit.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path: Option<String>,
+    /// Use only its first N episodes (default: all).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trajectories: Option<usize>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

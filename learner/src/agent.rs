@@ -11,11 +11,17 @@ use saferl_wire::PolicyHead;
 use serde::{de::DeserializeOwned, Serialize};
 
 use crate::replay::Batch;
+use crate::reward::RewardModel;
 use crate::rollout::Rollout;
-use crate::{ppo::Ppo, sac::Sac, td3::Td3};
+use crate::{firl::Firl, ppo::Ppo, sac::Sac, td3::Td3};
 
 /// Every algorithm the learner runs, one row each.
-pub static ALGORITHMS: &[AlgoEntry] = &[entry::<Sac>(), entry::<Td3>(), entry::<Ppo>()];
+pub static ALGORITHMS: &[AlgoEntry] = &[
+    entry::<Sac>(),
+    entry::<Td3>(),
+    entry::<Ppo>(),
+    entry::<Firl>(),
+];
 
 /// Diagnostics of one gradient step.
 #[derive(Clone, Copy, Debug, Default)]
@@ -66,12 +72,17 @@ pub trait OnPolicyAgent: Agent {
 pub enum Learning {
     OffPolicy(Box<dyn OffPolicyAgent>),
     OnPolicy(Box<dyn OnPolicyAgent>),
+    /// An off-policy agent on the rewards of a reward model learnt beside it.
+    RewardLearning {
+        agent: Box<dyn OffPolicyAgent>,
+        reward: Box<dyn RewardModel>,
+    },
 }
 
 impl Learning {
     pub fn agent(&self) -> &dyn Agent {
         match self {
-            Learning::OffPolicy(a) => a.as_ref(),
+            Learning::OffPolicy(a) | Learning::RewardLearning { agent: a, .. } => a.as_ref(),
             Learning::OnPolicy(a) => a.as_ref(),
         }
     }
@@ -80,6 +91,18 @@ impl Learning {
         match self {
             Learning::OffPolicy(_) => Schedule::OffPolicy,
             Learning::OnPolicy(_) => Schedule::OnPolicy,
+            Learning::RewardLearning { .. } => Schedule::RewardLearning,
+        }
+    }
+
+    /// The agent, and the reward model beside it if there is one (the
+    /// schedule trains that; the agent learns off-policy on its rewards).
+    pub fn split(self) -> (Learning, Option<Box<dyn RewardModel>>) {
+        match self {
+            Learning::RewardLearning { agent, reward } => {
+                (Learning::OffPolicy(agent), Some(reward))
+            }
+            other => (other, None),
         }
     }
 }
@@ -92,6 +115,9 @@ pub enum Schedule {
     /// Rollouts of one policy version, collected across the actors, then
     /// one improvement and the next version (PPO, LBPO, CPO, ...).
     OnPolicy,
+    /// Off-policy on a reward learnt beside the agent from expert data
+    /// (f-IRL, GAIL, AIRL, ...).
+    RewardLearning,
 }
 
 impl Schedule {
@@ -99,6 +125,7 @@ impl Schedule {
         match self {
             Schedule::OffPolicy => "off-policy",
             Schedule::OnPolicy => "on-policy",
+            Schedule::RewardLearning => "reward-learning",
         }
     }
 }
@@ -114,7 +141,7 @@ pub trait Params: Serialize + DeserializeOwned + Default {
 }
 
 /// What one registry row needs to know of an algorithm.
-pub trait Algorithm: Agent + Sized + 'static {
+pub trait Algorithm: Sized + 'static {
     /// The name in `agent.algo`, and the name of its config table.
     const NAME: &'static str;
     /// One line for `saferl algos`.

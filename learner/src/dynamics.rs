@@ -1,5 +1,5 @@
 //! Models trained beside the agent on their own schedule, from the agent's
-//! data: LOOP's dynamics ensemble (f-IRL's reward is the next of the kind).
+//! data: LOOP's dynamics ensemble here; reward models (f-IRL's) in `reward.rs`.
 
 use std::time::{Duration, Instant};
 
@@ -9,13 +9,16 @@ use saferl_core::config::Config;
 use saferl_core::nn::ensemble::{Ensemble, FitReport};
 use saferl_core::rng::Rng;
 use saferl_wire::keys::Keys;
-use saferl_wire::{EnvSpec, Metrics, ModelWeights};
+use saferl_wire::{EnvSpec, Metrics, ModelWeights, TransitionBatch};
 use zenoh::Session;
 
-use crate::replay::ReplayBuffer;
+use crate::replay::{Batch, ReplayBuffer};
 
 /// A model the learner trains beside the agent, on a schedule of its own.
 pub trait BesideModel: Send {
+    /// Every batch of real transitions as it arrives (for models that keep
+    /// data of their own, such as recent trajectories).
+    fn observe(&mut self, _batch: &TransitionBatch) {}
     /// Whether it is due for training at this many consumed env steps.
     fn due(&self, consumed: u64) -> bool;
     /// Train on the agent's data and publish the result.
@@ -23,6 +26,8 @@ pub trait BesideModel: Send {
     /// Its version (0: never trained) and training time so far.
     fn progress(&self) -> (u64, Duration);
     fn push_metrics(&self, m: &mut Metrics);
+    /// A reward model relabels the rewards of every sampled minibatch.
+    fn relabel(&mut self, _batch: &mut Batch) {}
 }
 
 /// The learner's model stream (member initialisation, holdout split, minibatches).

@@ -12,8 +12,11 @@ pub mod critic;
 pub mod dynamics;
 pub mod eval;
 pub mod evaluator;
+pub mod expert;
+pub mod firl;
 pub mod ppo;
 pub mod replay;
+pub mod reward;
 pub mod role;
 pub mod rollout;
 pub mod sac;
@@ -26,5 +29,6 @@ pub use agent::{
 };
 pub use eval::{evaluate, EvalResult};
 pub use evaluator::{run_evaluator, EvaluatorOptions, EvaluatorReport};
+pub use expert::Expert;
 pub use replay::{Batch, ReplayBuffer};
 pub use role::{run_learner, save_checkpoint, LearnerOptions, LearnerReport};

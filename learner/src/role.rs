@@ -30,9 +30,10 @@ use zenoh::Session;
 use crate::agent::{make_agent, Agent, Learning, UpdateStats};
 use crate::eval::EvalResult;
 use crate::evaluator::{evaluate_policy, Evals};
+use crate::expert::Expert;
 use crate::replay::Batch;
 use crate::rollout::Rollout;
-use crate::schedule::{schedule_for, DataSchedule};
+use crate::schedule::{schedule_for, DataSchedule, ScheduleInputs};
 
 /// The learner's random stream (minibatches, policy noise), apart from the actors'.
 pub const LEARNER_STREAM: u64 = 0x1EA2;
@@ -44,6 +45,8 @@ pub struct LearnerOptions {
     pub run_dir: PathBuf,
     /// Set to stop early (Ctrl-C); the learner still checkpoints and evaluates.
     pub stop: Arc<AtomicBool>,
+    /// The expert data of a reward-learning algorithm (`expert.path`).
+    pub expert: Option<Arc<Expert>>,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -77,6 +80,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let (od, ad) = (spec.obs_dim, spec.act_dim);
     let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
     let learning = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
+    let kind = learning.schedule();
+    let (learning, reward) = learning.split();
 
     let rejects = Rejects::new();
     let exp: Inbox<TransitionBatch> = Inbox::new(
@@ -101,7 +106,19 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
     let mut t = Trainee::new(session, &opts, &spec, learning, rng)?;
-    let mut schedule = schedule_for(&t, session, keys, cfg, &spec, &rejects)?;
+    let mut schedule = schedule_for(
+        kind,
+        &t,
+        ScheduleInputs {
+            session,
+            keys,
+            cfg,
+            spec: &spec,
+            rejects: &rejects,
+            reward,
+            expert: opts.expert.clone(),
+        },
+    )?;
     // Alive once the first weights (and an on-policy request) are out.
     let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
     let evaluations = Evaluations {

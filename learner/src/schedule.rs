@@ -14,7 +14,9 @@ use zenoh::Session;
 
 use crate::agent::{Learning, Schedule};
 use crate::dynamics::{BesideModel, DynamicsFit};
+use crate::expert::Expert;
 use crate::replay::{Batch, ReplayBuffer};
+use crate::reward::{RewardLearner, RewardModel};
 use crate::role::{LearnerReport, Trainee};
 use crate::rollout::Rollout;
 
@@ -28,20 +30,55 @@ pub trait DataSchedule {
     fn report(&self, r: &mut LearnerReport);
 }
 
-/// The schedule of the trainee's kind.
+/// What a schedule is built from besides the trainee.
+pub struct ScheduleInputs<'a> {
+    pub session: &'a Session,
+    pub keys: &'a Keys,
+    pub cfg: &'a Config,
+    pub spec: &'a EnvSpec,
+    pub rejects: &'a Arc<Rejects>,
+    /// The reward model of a reward-learning algorithm, and the expert data it learns from.
+    pub reward: Option<Box<dyn RewardModel>>,
+    pub expert: Option<Arc<Expert>>,
+}
+
+/// The schedule of an algorithm's kind.
 pub fn schedule_for(
+    kind: Schedule,
     t: &Trainee,
-    session: &Session,
-    keys: &Keys,
-    cfg: &Config,
-    spec: &EnvSpec,
-    rejects: &Arc<Rejects>,
+    inputs: ScheduleInputs,
 ) -> Result<Box<dyn DataSchedule>> {
-    Ok(match t.learning.schedule() {
+    let ScheduleInputs {
+        session,
+        keys,
+        cfg,
+        spec,
+        rejects,
+        reward,
+        expert,
+    } = inputs;
+    Ok(match kind {
         Schedule::OffPolicy => Box::new(OffPolicy::new(session, keys, cfg, spec, rejects)?),
+        Schedule::RewardLearning => {
+            let model = reward.ok_or_else(|| anyhow::anyhow!("no reward model to learn"))?;
+            let learner = RewardLearner::new(
+                model,
+                expert,
+                spec.obs_dim,
+                REWARD_TRAJECTORIES,
+                cfg.run.seed,
+                Board::new(session, keys.weights("reward"))?,
+            )?;
+            let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
+            s.beside.push(Box::new(learner));
+            Box::new(s)
+        }
         Schedule::OnPolicy => Box::new(OnPolicy::new(session, keys, t)?),
     })
 }
+
+/// Complete agent trajectories a reward learner keeps (its model uses the newest).
+const REWARD_TRAJECTORIES: usize = 100;
 
 /// Off-policy: every transition into a replay buffer; after
 /// `agent.warmup_steps`, `agent.updates_per_step` updates per consumed env
@@ -119,6 +156,7 @@ impl DataSchedule for OffPolicy {
     fn consume(&mut self, b: &TransitionBatch, consumed: u64, t: &mut Trainee) -> Result<()> {
         self.buffer.extend(b);
         for model in &mut self.beside {
+            model.observe(b);
             if model.due(consumed) {
                 model.train(&self.buffer, consumed)?;
             }
@@ -135,6 +173,9 @@ impl DataSchedule for OffPolicy {
         while t.updates < owed && !self.buffer.is_empty() && !t.stopping() {
             self.buffer
                 .sample_mixed(mix, self.batch_size, &mut t.rng, &mut self.batch);
+            for model in &mut self.beside {
+                model.relabel(&mut self.batch);
+            }
             t.update_minibatch(&self.batch, consumed)?;
         }
         t.update_time += start.elapsed();
@@ -155,6 +196,7 @@ impl DataSchedule for OffPolicy {
     }
 
     fn report(&self, r: &mut LearnerReport) {
+        // The first model beside the agent: LOOP's dynamics, or a reward.
         if let Some(model) = self.beside.first() {
             let (version, time) = model.progress();
             r.model_version = version;

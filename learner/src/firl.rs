@@ -1,0 +1,504 @@
+//! f-IRL (thesis chapter 3, Algorithm 2): a stationary, state-only reward
+//! r_theta(s) learnt by the analytic gradient of an f-divergence between
+//! the expert's and the agent's state marginals, with SAC as the inner
+//! MaxEnt RL loop. Every `firl.iteration_steps` env steps:
+//! 1. the density ratio rho_E / rho_theta from a discriminator D trained by
+//!    binary cross-entropy on expert (1) against agent (0) states (eq. 3.21):
+//!    log(rho_E / rho_theta)(s) = the logit of D(s), clamped to +-10;
+//! 2. over the agent's recent trajectories and as many expert trajectories
+//!    resampled with replacement (eq. 3.23), per trajectory tau_i:
+//!    t1_i = sum_t h_f(s_t) (FKL: -ratio, RKL: -log ratio, JS: -log(1 + ratio)),
+//!    t2_i = sum_t r_theta(s_t); the loss is cov_i(t1, t2) / T (eq. 3.20) and
+//!    its gradient d loss / d r_theta(s_t in tau_i) = (t1_i - mean t1) / (M T);
+//! 3. one Adam step on r_theta, published as `weights/reward`; SAC's
+//!    minibatches are relabelled with r_theta(s') from then on.
+//!
+//! The authors' settings are the defaults (their discriminator's residual
+//! tanh blocks are a plain tanh MLP here; their reward net ReLU).
+//! Trajectory sums run over the states an episode visited: the absorbing
+//! state after a termination adds nothing to either sum.
+
+use nalgebra::DMatrix;
+use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
+use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
+use saferl_core::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{Algorithm, Learning, Params, Schedule};
+use crate::expert::Expert;
+use crate::reward::{RewardModel, Trajectories};
+use crate::sac::{Sac, SacConfig};
+
+/// Which f-divergence between the expert's and the agent's state marginals.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Divergence {
+    /// KL(expert || agent).
+    Fkl,
+    /// KL(agent || expert).
+    Rkl,
+    /// Jensen-Shannon.
+    Js,
+}
+
+impl Divergence {
+    /// h_f at log-ratio `l` = log(rho_E / rho_theta), constants dropped
+    /// (they do not change a covariance).
+    pub fn h(self, l: f32) -> f32 {
+        match self {
+            Divergence::Fkl => -l.exp(),
+            Divergence::Rkl => -l,
+            Divergence::Js => -softplus(l),
+        }
+    }
+}
+
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The `[firl]` table (the authors' settings), with the inner SAC's as `[firl.sac]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FirlConfig {
+    pub divergence: Divergence,
+    /// Env steps of SAC between reward updates.
+    pub iteration_steps: u64,
+    /// Agent trajectories in each reward gradient (the most recent ones);
+    /// as many expert trajectories are resampled with replacement.
+    pub trajectories: usize,
+    pub disc_hidden: Vec<usize>,
+    pub disc_steps: usize,
+    /// States per class in each discriminator step.
+    pub disc_batch: usize,
+    pub disc_lr: f32,
+    pub disc_weight_decay: f32,
+    /// Bound on the discriminator's logit (the log density ratio).
+    pub logit_clamp: f32,
+    pub reward_hidden: Vec<usize>,
+    pub reward_lr: f32,
+    pub reward_weight_decay: f32,
+    /// Bound on r_theta(s).
+    pub reward_clamp: f32,
+    /// The inner SAC: fixed temperature 0.2 as the authors ran it.
+    pub sac: SacConfig,
+}
+
+impl Default for FirlConfig {
+    fn default() -> Self {
+        FirlConfig {
+            divergence: Divergence::Fkl,
+            iteration_steps: 5000,
+            trajectories: 10,
+            disc_hidden: vec![128, 128],
+            disc_steps: 1200,
+            disc_batch: 800,
+            disc_lr: 3e-4,
+            disc_weight_decay: 1e-4,
+            logit_clamp: 10.0,
+            reward_hidden: vec![64, 64],
+            reward_lr: 1e-4,
+            reward_weight_decay: 1e-3,
+            reward_clamp: 10.0,
+            sac: SacConfig {
+                init_alpha: 0.2,
+                autotune: false,
+                ..Default::default()
+            },
+        }
+    }
+}
+
+impl Params for FirlConfig {
+    fn check(&self) -> Result<(), ConfigError> {
+        positive("firl.iteration_steps", self.iteration_steps as f64)?;
+        positive("firl.trajectories", self.trajectories as f64)?;
+        positive("firl.disc_batch", self.disc_batch as f64)?;
+        positive("firl.disc_lr", self.disc_lr as f64)?;
+        positive("firl.reward_lr", self.reward_lr as f64)?;
+        positive("firl.logit_clamp", self.logit_clamp as f64)?;
+        positive("firl.reward_clamp", self.reward_clamp as f64)?;
+        for (key, hidden) in [
+            ("firl.disc_hidden", &self.disc_hidden),
+            ("firl.reward_hidden", &self.reward_hidden),
+        ] {
+            if hidden.is_empty() || hidden.contains(&0) {
+                return Err(ConfigError(format!(
+                    "config key `{key}`: at least one layer, each at least 1 wide"
+                )));
+            }
+        }
+        self.sac
+            .check()
+            .map_err(|e| ConfigError(e.0.replace("`sac.", "`firl.sac.")))
+    }
+
+    fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
+        match config.expert.path {
+            Some(_) => Ok(()),
+            None => Err(ConfigError(
+                "config key `expert.path`: f-IRL learns its reward from expert data; name an \
+                 expert recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
+                    .into(),
+            )),
+        }
+    }
+}
+
+/// The registry row: SAC with f-IRL's reward beside it.
+pub struct Firl {
+    sac: Sac,
+    reward: FirlReward,
+}
+
+impl Algorithm for Firl {
+    const NAME: &'static str = "firl";
+    const DOC: &'static str =
+        "f-IRL (Ni et al. 2020): state-only reward by the analytic f-divergence gradient (FKL, RKL, JS), SAC inner loop";
+    const SCHEDULE: Schedule = Schedule::RewardLearning;
+    type Params = FirlConfig;
+    fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        cfg: &FirlConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        Firl {
+            sac: <Sac as Algorithm>::new(obs_dim, act_dim, agent, &cfg.sac, rng),
+            reward: FirlReward::new(obs_dim, cfg, rng),
+        }
+    }
+    fn learning(self) -> Learning {
+        Learning::RewardLearning {
+            agent: Box::new(self.sac),
+            reward: Box::new(self.reward),
+        }
+    }
+}
+
+pub struct FirlReward {
+    cfg: FirlConfig,
+    disc: Mlp,
+    disc_adam: Adam,
+    disc_tape: Tape,
+    disc_grad: Vec<f32>,
+    reward: Mlp,
+    reward_adam: Adam,
+    reward_tape: Tape,
+    reward_grad: Vec<f32>,
+    // Scratch.
+    x: DMatrix<f32>,
+    d_out: DMatrix<f32>,
+    agent_states: Vec<f32>,
+    /// Per column of the reward gradient's states: its trajectory.
+    owner: Vec<usize>,
+}
+
+impl FirlReward {
+    pub fn new(obs_dim: usize, cfg: &FirlConfig, rng: &mut Rng) -> Self {
+        let sizes = |hidden: &[usize]| {
+            let mut s = vec![obs_dim];
+            s.extend_from_slice(hidden);
+            s.push(1);
+            s
+        };
+        let disc = Mlp::new(
+            MlpSpec::new(
+                sizes(&cfg.disc_hidden),
+                Activation::Tanh,
+                Activation::Identity,
+            ),
+            rng,
+        );
+        let reward = Mlp::new(
+            MlpSpec::new(
+                sizes(&cfg.reward_hidden),
+                Activation::Relu,
+                Activation::Identity,
+            ),
+            rng,
+        );
+        FirlReward {
+            disc_adam: Adam::new(
+                disc.num_params(),
+                AdamConfig::lr(cfg.disc_lr).with_weight_decay(cfg.disc_weight_decay),
+            ),
+            reward_adam: Adam::new(
+                reward.num_params(),
+                AdamConfig::lr(cfg.reward_lr).with_weight_decay(cfg.reward_weight_decay),
+            ),
+            disc_tape: disc.new_tape(),
+            reward_tape: reward.new_tape(),
+            disc_grad: vec![0.0; disc.num_params()],
+            reward_grad: vec![0.0; reward.num_params()],
+            disc,
+            reward,
+            cfg: cfg.clone(),
+            x: DMatrix::zeros(0, 0),
+            d_out: DMatrix::zeros(0, 0),
+            agent_states: Vec::new(),
+            owner: Vec::new(),
+        }
+    }
+
+    /// The discriminator's clamped logits, log(rho_E / rho_theta), of the
+    /// columns of `self.x`.
+    fn log_ratios(&mut self) -> Vec<f32> {
+        let c = self.cfg.logit_clamp;
+        self.disc
+            .forward(&mut self.disc_tape, &self.x)
+            .iter()
+            .map(|z| z.clamp(-c, c))
+            .collect()
+    }
+
+    /// Step 1: `disc_steps` BCE steps, expert states labelled 1, agent 0.
+    /// Returns the last step's loss.
+    fn fit_discriminator(&mut self, expert: &Expert, agent: &Trajectories, rng: &mut Rng) -> f32 {
+        let od = expert.obs_dim;
+        self.agent_states.clear();
+        for t in agent.all() {
+            self.agent_states.extend_from_slice(t);
+        }
+        let n_agent = self.agent_states.len() / od;
+        let b = self.cfg.disc_batch;
+        let c = self.cfg.logit_clamp;
+        let mut loss = 0.0;
+        for _ in 0..self.cfg.disc_steps {
+            reshape(&mut self.x, od, 2 * b);
+            for k in 0..b {
+                let s = expert.sample_state(rng);
+                self.x.as_mut_slice()[k * od..(k + 1) * od].copy_from_slice(s);
+                let j = rng.below(n_agent as u64) as usize;
+                self.x.as_mut_slice()[(b + k) * od..(b + k + 1) * od]
+                    .copy_from_slice(&self.agent_states[j * od..(j + 1) * od]);
+            }
+            let z = self.disc.forward(&mut self.disc_tape, &self.x);
+            reshape(&mut self.d_out, 1, 2 * b);
+            let mut l = 0.0f64;
+            for k in 0..2 * b {
+                let y = (k < b) as u8 as f32;
+                let zk = z[k].clamp(-c, c);
+                l += (softplus(zk) - y * zk) as f64;
+                // The clamp passes no gradient outside its bounds.
+                let inside = z[k].abs() < c;
+                self.d_out[(0, k)] = if inside {
+                    (sigmoid(zk) - y) / (2 * b) as f32
+                } else {
+                    0.0
+                };
+            }
+            loss = (l / (2 * b) as f64) as f32;
+            self.disc.backward(
+                &mut self.disc_tape,
+                &self.d_out,
+                Some(&mut self.disc_grad),
+                None,
+            );
+            self.disc_adam.step(self.disc.params_mut(), &self.disc_grad);
+        }
+        loss
+    }
+
+    /// Step 2: the covariance loss over `trajectories` (each row-major
+    /// states) and, with `grad`, its gradient in `self.reward_grad`.
+    /// Returns (loss, mean t1).
+    fn reward_loss(&mut self, trajectories: &[&[f32]], od: usize, grad: bool) -> (f32, f32) {
+        let m = trajectories.len();
+        let n: usize = trajectories.iter().map(|t| t.len() / od).sum();
+        let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f32;
+        reshape(&mut self.x, od, n);
+        self.owner.clear();
+        let mut col = 0;
+        for (i, t) in trajectories.iter().enumerate() {
+            self.x.as_mut_slice()[col * od..col * od + t.len()].copy_from_slice(t);
+            col += t.len() / od;
+            self.owner.extend(std::iter::repeat_n(i, t.len() / od));
+        }
+        let div = self.cfg.divergence;
+        let h: Vec<f32> = self.log_ratios().into_iter().map(|l| div.h(l)).collect();
+        let r = self.reward.forward(&mut self.reward_tape, &self.x);
+        let c = self.cfg.reward_clamp;
+        let (mut t1, mut t2) = (vec![0.0f64; m], vec![0.0f64; m]);
+        for k in 0..n {
+            t1[self.owner[k]] += h[k] as f64;
+            t2[self.owner[k]] += r[k].clamp(-c, c) as f64;
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / m as f64;
+        let (m1, m2) = (mean(&t1), mean(&t2));
+        let cross = t1.iter().zip(&t2).map(|(a, b)| a * b).sum::<f64>() / m as f64;
+        let loss = ((cross - m1 * m2) / horizon as f64) as f32;
+        if grad {
+            reshape(&mut self.d_out, 1, n);
+            let scale = 1.0 / (m as f64 * horizon as f64);
+            for k in 0..n {
+                let inside = r[k].abs() < c;
+                self.d_out[(0, k)] = if inside {
+                    ((t1[self.owner[k]] - m1) * scale) as f32
+                } else {
+                    0.0
+                };
+            }
+            self.reward.backward(
+                &mut self.reward_tape,
+                &self.d_out,
+                Some(&mut self.reward_grad),
+                None,
+            );
+        }
+        (loss, m1 as f32)
+    }
+}
+
+impl RewardModel for FirlReward {
+    fn every(&self) -> u64 {
+        self.cfg.iteration_steps
+    }
+
+    fn update(
+        &mut self,
+        expert: &Expert,
+        agent: &Trajectories,
+        rng: &mut Rng,
+    ) -> Vec<(&'static str, f64)> {
+        let od = expert.obs_dim;
+        let disc_loss = self.fit_discriminator(expert, agent, rng);
+        let mut trajectories: Vec<&[f32]> = agent.all().collect();
+        let skip = trajectories.len().saturating_sub(self.cfg.trajectories);
+        trajectories.drain(..skip);
+        let n_agent = trajectories.len();
+        for _ in 0..n_agent {
+            let k = rng.below(expert.episodes() as u64) as usize;
+            trajectories.push(expert.episode(k));
+        }
+        let (loss, t1) = self.reward_loss(&trajectories, od, true);
+        self.reward_adam
+            .step(self.reward.params_mut(), &self.reward_grad);
+        // Mean reward of the expert's and the agent's states, for the record.
+        let mut mean_reward = |ts: &[&[f32]]| {
+            let mut out = Vec::new();
+            let mut total = (0.0f64, 0usize);
+            for t in ts {
+                let mut x = DMatrix::zeros(od, t.len() / od);
+                x.as_mut_slice().copy_from_slice(t);
+                self.reward(&x, &mut out);
+                total.0 += out.iter().map(|&r| r as f64).sum::<f64>();
+                total.1 += out.len();
+            }
+            total.0 / total.1.max(1) as f64
+        };
+        let agent_reward = mean_reward(&trajectories[..n_agent]);
+        let expert_reward = mean_reward(&trajectories[n_agent..]);
+        vec![
+            ("disc_loss", disc_loss as f64),
+            ("firl_loss", loss as f64),
+            ("firl_h_mean", t1 as f64),
+            ("reward_agent_mean", agent_reward),
+            ("reward_expert_mean", expert_reward),
+        ]
+    }
+
+    fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
+        let c = self.cfg.reward_clamp;
+        let r = self.reward.forward(&mut self.reward_tape, states);
+        out.clear();
+        out.extend(r.iter().map(|x| x.clamp(-c, c)));
+    }
+
+    fn net(&self) -> &Mlp {
+        &self.reward
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(div: Divergence) -> (FirlReward, Rng) {
+        let mut rng = Rng::new(5);
+        let cfg = FirlConfig {
+            divergence: div,
+            disc_hidden: vec![6],
+            reward_hidden: vec![5, 4],
+            ..Default::default()
+        };
+        (FirlReward::new(2, &cfg, &mut rng), rng)
+    }
+
+    #[test]
+    fn reward_gradient_is_the_covariance_gradient() {
+        for div in [Divergence::Fkl, Divergence::Rkl, Divergence::Js] {
+            let (mut f, mut rng) = tiny(div);
+            let trajectories: Vec<Vec<f32>> = (0..6)
+                .map(|i| {
+                    let mut t = vec![0.0; 2 * (3 + i % 3)];
+                    rng.fill_normal(&mut t, 1.0);
+                    t
+                })
+                .collect();
+            let ts: Vec<&[f32]> = trajectories.iter().map(Vec::as_slice).collect();
+            f.reward_loss(&ts, 2, true);
+            let grad = f.reward_grad.clone();
+            let h = 1e-2f32;
+            for p in 0..grad.len() {
+                let x0 = f.reward.params()[p];
+                f.reward.params_mut()[p] = x0 + h;
+                let (lp, _) = f.reward_loss(&ts, 2, false);
+                f.reward.params_mut()[p] = x0 - h;
+                let (lm, _) = f.reward_loss(&ts, 2, false);
+                f.reward.params_mut()[p] = x0;
+                let fd = (lp - lm) / (2.0 * h);
+                assert!(
+                    (fd - grad[p]).abs() < 1e-3 + 2e-2 * grad[p].abs(),
+                    "{div:?} param {p}: finite difference {fd}, backward {}",
+                    grad[p]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_discriminator_separates_expert_from_agent_states() {
+        // Expert states near (1, 1), the agent's near (-1, -1): after fitting,
+        // the log ratio is high on the expert's and low on the agent's.
+        let (mut f, mut rng) = tiny(Divergence::Fkl);
+        f.cfg.disc_steps = 300;
+        f.cfg.disc_batch = 32;
+        f.cfg.disc_lr = 1e-2;
+        f.disc_adam = Adam::new(f.disc.num_params(), AdamConfig::lr(1e-2));
+        let mut batch = TransitionBatch::new(0, 2, 1);
+        let mut states = Vec::new();
+        for t in 0..50 {
+            let s = [1.0 + 0.1 * rng.normal_f32(), 1.0 + 0.1 * rng.normal_f32()];
+            states.push(s);
+            let a = [-1.0 + 0.1 * rng.normal_f32(), -1.0 + 0.1 * rng.normal_f32()];
+            batch.push(&a, &[0.0], 0.0, 0.0, &a, false, t == 49, 0, 1);
+        }
+        let expert_batch = {
+            let mut b = TransitionBatch::new(0, 2, 1);
+            for s in &states {
+                b.push(s, &[0.0], 0.0, 0.0, s, false, false, 0, 1);
+            }
+            b
+        };
+        let expert = Expert::from_batches(&[expert_batch], None).unwrap();
+        let mut agent = Trajectories::new(2, 10);
+        agent.observe(&batch);
+        assert_eq!(agent.len(), 1);
+        f.fit_discriminator(&expert, &agent, &mut rng);
+        f.x = DMatrix::from_column_slice(2, 2, &[1.0, 1.0, -1.0, -1.0]);
+        let l = f.log_ratios();
+        assert!(l[0] > 2.0 && l[1] < -2.0, "log ratios {l:?}");
+    }
+
+    use saferl_wire::TransitionBatch;
+}

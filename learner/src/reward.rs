@@ -1,0 +1,194 @@
+//! Reward learning beside an off-policy agent (f-IRL, and the IRL
+//! baselines): a reward model trained on its own schedule from the expert's
+//! data and the agent's recent trajectories, published as `weights/reward`;
+//! every minibatch the agent samples has its rewards relabelled with the
+//! newest reward, r(s') of each transition's next state.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use nalgebra::DMatrix;
+use saferl_bus::Board;
+use saferl_core::nn::Mlp;
+use saferl_core::rng::Rng;
+use saferl_wire::{Metrics, TransitionBatch, Weights};
+
+use crate::dynamics::BesideModel;
+use crate::expert::Expert;
+use crate::replay::{Batch, ReplayBuffer};
+
+/// What an inverse-RL algorithm supplies: its reward and how it learns it.
+pub trait RewardModel: Send {
+    /// Env steps between reward updates (an IRL iteration).
+    fn every(&self) -> u64;
+    /// One reward update from the expert's data and the agent's recent
+    /// trajectories; diagnostics as metric name and value.
+    fn update(
+        &mut self,
+        expert: &Expert,
+        agent: &Trajectories,
+        rng: &mut Rng,
+    ) -> Vec<(&'static str, f64)>;
+    /// r(s) for every column of `states`.
+    fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>);
+    /// The reward network, as published.
+    fn net(&self) -> &Mlp;
+}
+
+/// The agent's most recent complete trajectories, as states s_1..s_T (the
+/// next states of each transition), kept as batches arrive.
+pub struct Trajectories {
+    obs_dim: usize,
+    keep: usize,
+    done: VecDeque<Vec<f32>>,
+    open: BTreeMap<(u32, u64), Vec<f32>>,
+}
+
+impl Trajectories {
+    pub fn new(obs_dim: usize, keep: usize) -> Self {
+        Trajectories {
+            obs_dim,
+            keep,
+            done: VecDeque::new(),
+            open: BTreeMap::new(),
+        }
+    }
+
+    pub fn observe(&mut self, b: &TransitionBatch) {
+        let od = self.obs_dim;
+        for i in 0..b.len() {
+            let key = (b.actor, b.episode[i]);
+            let states = self.open.entry(key).or_default();
+            states.extend_from_slice(&b.next_obs[i * od..(i + 1) * od]);
+            if b.terminated[i] || b.truncated[i] {
+                let states = self.open.remove(&key).unwrap_or_default();
+                self.done.push_back(states);
+                if self.done.len() > self.keep {
+                    self.done.pop_front();
+                }
+            }
+        }
+    }
+
+    /// The kept trajectories, oldest first, each row-major states.
+    pub fn all(&self) -> impl Iterator<Item = &[f32]> {
+        self.done.iter().map(Vec::as_slice)
+    }
+
+    pub fn len(&self) -> usize {
+        self.done.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.done.is_empty()
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+}
+
+/// The learner's reward stream (discriminator minibatches, resampled expert trajectories).
+pub const REWARD_STREAM: u64 = 0x12E7;
+
+/// A reward model on its schedule: every `every()` consumed env steps from
+/// the first complete agent trajectory, one update, published with a new version.
+pub struct RewardLearner {
+    model: Box<dyn RewardModel>,
+    expert: Arc<Expert>,
+    agent: Trajectories,
+    rng: Rng,
+    out: Board<Weights>,
+    next_update: u64,
+    version: u64,
+    time: Duration,
+    last: Vec<(&'static str, f64)>,
+    rewards: Vec<f32>,
+}
+
+impl RewardLearner {
+    pub fn new(
+        model: Box<dyn RewardModel>,
+        expert: Option<Arc<Expert>>,
+        obs_dim: usize,
+        keep: usize,
+        seed: u64,
+        out: Board<Weights>,
+    ) -> Result<Self> {
+        let expert = expert.ok_or_else(|| {
+            anyhow!(
+                "this algorithm learns a reward from expert data: set `expert.path` (or --expert)"
+            )
+        })?;
+        if expert.obs_dim != obs_dim {
+            return Err(anyhow!(
+                "the expert's states have {} dimensions; the environment's {obs_dim}",
+                expert.obs_dim
+            ));
+        }
+        let every = model.every();
+        Ok(RewardLearner {
+            model,
+            expert,
+            agent: Trajectories::new(obs_dim, keep),
+            rng: Rng::derive(seed, REWARD_STREAM),
+            out,
+            next_update: every,
+            version: 0,
+            time: Duration::ZERO,
+            last: Vec::new(),
+            rewards: Vec::new(),
+        })
+    }
+}
+
+impl BesideModel for RewardLearner {
+    fn observe(&mut self, batch: &TransitionBatch) {
+        self.agent.observe(batch);
+    }
+
+    fn due(&self, consumed: u64) -> bool {
+        consumed >= self.next_update && !self.agent.is_empty()
+    }
+
+    fn train(&mut self, _data: &ReplayBuffer, consumed: u64) -> Result<()> {
+        let t = Instant::now();
+        self.last = self.model.update(&self.expert, &self.agent, &mut self.rng);
+        self.time += t.elapsed();
+        self.version += 1;
+        let net = self.model.net();
+        self.out.publish(&Weights {
+            net: "reward".into(),
+            version: self.version,
+            spec: net.spec().clone(),
+            params: net.params().to_vec(),
+            head: None,
+            trained_steps: consumed,
+            updates: self.version,
+        })?;
+        while self.next_update <= consumed {
+            self.next_update += self.model.every();
+        }
+        Ok(())
+    }
+
+    fn relabel(&mut self, batch: &mut Batch) {
+        self.model.reward(&batch.next_obs, &mut self.rewards);
+        let n = batch.reward.len();
+        batch.reward.copy_from_slice(&self.rewards[..n]);
+    }
+
+    fn progress(&self) -> (u64, Duration) {
+        (self.version, self.time)
+    }
+
+    fn push_metrics(&self, m: &mut Metrics) {
+        m.push("reward_version", self.version as f64);
+        m.push("reward_fit_s", self.time.as_secs_f64());
+        for &(k, v) in &self.last {
+            m.push(k, v);
+        }
+    }
+}
