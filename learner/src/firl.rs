@@ -449,7 +449,7 @@ mod tests {
             f.reward_loss(&ts, 2, true);
             let grad = f.reward_grad.clone();
             let h = 1e-2f32;
-            for p in 0..grad.len() {
+            for (p, &g) in grad.iter().enumerate() {
                 let x0 = f.reward.params()[p];
                 f.reward.params_mut()[p] = x0 + h;
                 let (lp, _) = f.reward_loss(&ts, 2, false);
@@ -458,9 +458,8 @@ mod tests {
                 f.reward.params_mut()[p] = x0;
                 let fd = (lp - lm) / (2.0 * h);
                 assert!(
-                    (fd - grad[p]).abs() < 1e-3 + 2e-2 * grad[p].abs(),
-                    "{div:?} param {p}: finite difference {fd}, backward {}",
-                    grad[p]
+                    (fd - g).abs() < 1e-3 + 2e-2 * g.abs(),
+                    "{div:?} param {p}: finite difference {fd}, backward {g}"
                 );
             }
         }
