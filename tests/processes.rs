@@ -108,6 +108,54 @@ fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
 
 /// The multi-host shape on one machine: the learner as a zenoh router, actor
 /// and recorder as clients configured by broker-config/client.json5.
+/// On-policy, two actors: the roles as processes (`saferl launch`) learn
+/// exactly what they learn as threads of one process (`saferl run`), bit
+/// for bit, because each rollout is fixed by the collection requests.
+#[test]
+fn on_policy_processes_and_threads_learn_the_same_weights() {
+    let dir = scratch("on-policy-processes");
+    let cfg = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/ppo-inverted-pendulum.toml"
+    );
+    let common = [
+        "--steps",
+        "4096",
+        "--set",
+        "run.actors=2",
+        "--set",
+        "ppo.rollout_steps=1024",
+        "--set",
+        "record.enabled=false",
+    ];
+    let (threads, processes) = (dir.join("threads"), dir.join("processes"));
+    run_ok(
+        saferl()
+            .args(["run", cfg, "--quiet", "--out", threads.to_str().unwrap()])
+            .args(common),
+    );
+    let port = free_port().to_string();
+    run_ok(
+        saferl()
+            .args([
+                "launch",
+                cfg,
+                "--out",
+                processes.to_str().unwrap(),
+                "--port",
+                &port,
+            ])
+            .args(common),
+    );
+    let weights =
+        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
+    assert_eq!(weights(&threads), weights(&processes));
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(processes.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["updates"], 4);
+    assert_eq!(s["stale_transitions"], 0);
+}
+
 #[test]
 fn roles_meet_through_a_router_as_clients() {
     let dir = scratch("router-clients");
