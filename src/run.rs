@@ -143,6 +143,12 @@ pub struct Reports<'a> {
     pub planner: Option<&'a saferl_planner::PlannerReport>,
 }
 
+/// Actor steps acted with a plan, and with the fallback policy (LOOP).
+fn plan_counts(actors: &[ActorReport]) -> (u64, u64) {
+    let sum = |f: fn(&ActorReport) -> u64| actors.iter().map(f).sum();
+    (sum(|a| a.planned), sum(|a| a.fallbacks))
+}
+
 /// The summary JSON of a run (keys documented in the README); fields that
 /// only other roles know are left out when their reports are absent.
 pub fn summary_json(
@@ -159,8 +165,7 @@ pub fn summary_json(
         planner,
     } = *reports;
     let eval = &learner.eval;
-    let planned: u64 = actors.iter().map(|a| a.planned).sum();
-    let fallbacks: u64 = actors.iter().map(|a| a.fallbacks).sum();
+    let (planned, fallbacks) = plan_counts(actors);
     let mut value = json!({
         "run": config.run.name,
         "run_dir": dir,
@@ -233,8 +238,7 @@ pub fn report(
     if let Some(r) = recorder {
         println!("recording: {} ({} messages)", r.path.display(), r.messages);
     }
-    let planned: u64 = actors.iter().map(|a| a.planned).sum();
-    let fallbacks: u64 = actors.iter().map(|a| a.fallbacks).sum();
+    let (planned, fallbacks) = plan_counts(actors);
     if let Some(p) = planner {
         println!(
             "planner: {} plans in {} batches ({:.2} ms per plan, {:.1} GFLOP/s); actors planned {planned} steps, fell back on {fallbacks}",

@@ -264,24 +264,12 @@ impl DataSchedule for OnPolicy {
         let mut mine = TransitionBatch::new(b.actor, b.obs_dim, b.act_dim);
         mine.seq = b.seq;
         mine.env_steps = b.env_steps;
-        let (od, ad) = (b.obs_dim, b.act_dim);
         for i in 0..b.len() {
-            if b.policy_version[i] != self.version {
+            if b.policy_version[i] == self.version {
+                mine.push_from(b, i);
+            } else {
                 self.stale += 1;
-                continue;
             }
-            mine.push(
-                &b.obs[i * od..(i + 1) * od],
-                &b.action[i * ad..(i + 1) * ad],
-                b.reward[i],
-                b.cost[i],
-                &b.next_obs[i * od..(i + 1) * od],
-                b.terminated[i],
-                b.truncated[i],
-                b.episode[i],
-                b.policy_version[i],
-            );
-            mine.behaviour_logp.push(b.behaviour_logp[i]);
         }
         self.kept += mine.len() as u64;
         if !mine.is_empty() {

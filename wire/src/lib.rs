@@ -281,6 +281,25 @@ impl TransitionBatch {
         self.episode.push(episode);
         self.policy_version.push(policy_version);
     }
+    /// Append transition `i` of `src` (same dimensions), its behaviour
+    /// log-density included when `src` has them.
+    pub fn push_from(&mut self, src: &TransitionBatch, i: usize) {
+        let (od, ad) = (src.obs_dim, src.act_dim);
+        self.push(
+            &src.obs[i * od..(i + 1) * od],
+            &src.action[i * ad..(i + 1) * ad],
+            src.reward[i],
+            src.cost[i],
+            &src.next_obs[i * od..(i + 1) * od],
+            src.terminated[i],
+            src.truncated[i],
+            src.episode[i],
+            src.policy_version[i],
+        );
+        if let Some(&l) = src.behaviour_logp.get(i) {
+            self.behaviour_logp.push(l);
+        }
+    }
     pub fn clear(&mut self) {
         self.obs.clear();
         self.action.clear();
