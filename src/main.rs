@@ -192,8 +192,8 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value = "evaluation return")]
         title: String,
-        /// Evaluation return that counts as solved.
-        #[arg(long)]
+        /// Evaluation return that counts as solved (may be negative: `--solved -200`).
+        #[arg(long, allow_negative_numbers = true)]
         solved: Option<f64>,
         #[arg(long)]
         json: bool,
