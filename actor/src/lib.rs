@@ -82,24 +82,33 @@ fn request(c: Option<&Control>) -> Option<(u64, u64)> {
 }
 
 /// Wait until `ready` holds for the latest request; `false` when the run
-/// stops first (Ctrl-C or the learner's stop message).
+/// stops first (Ctrl-C, the learner's stop message, or the learner gone). A
+/// learner that is alive but busy (a long update) is waited for.
 fn wait_or_stop(
+    session: &Session,
+    learner_alive: &str,
     collect: &Latest<Control>,
     mut ready: impl FnMut(Option<&Control>) -> bool,
     timeout: Duration,
     stop: &AtomicBool,
     stop_msg: &Latest<Control>,
-) -> bool {
-    let start = Instant::now();
-    while start.elapsed() < timeout {
+) -> Result<bool> {
+    let mut deadline = Instant::now() + timeout;
+    loop {
         if stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
-            return false;
+            return Ok(false);
         }
         if collect.wait_until(Duration::from_millis(100), &mut ready) {
-            return true;
+            return Ok(true);
+        }
+        if Instant::now() >= deadline {
+            if !wait_for_liveliness(session, learner_alive, Duration::from_secs(2))? {
+                tracing::warn!("the learner left while this actor waited for its next request");
+                return Ok(false);
+            }
+            deadline = Instant::now() + timeout;
         }
     }
-    false
 }
 
 pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
@@ -224,7 +233,17 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         if let Some((version, steps_wanted)) = collect.with(request) {
             if acted.0 == version && acted.1 >= share(steps_wanted, cfg.run.actors, id) {
                 let newer = |c: Option<&Control>| request(c).is_some_and(|r| r.0 > version);
-                if !wait_or_stop(&collect, newer, timeout, &opts.stop, &stop_msg) {
+                let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+                let go_on = wait_or_stop(
+                    session,
+                    &learner_alive,
+                    &collect,
+                    newer,
+                    timeout,
+                    &opts.stop,
+                    &stop_msg,
+                )?;
+                if !go_on {
                     break;
                 }
                 continue;

@@ -156,6 +156,9 @@ struct Warm {
 enum Job {
     Actor,
     Iterate,
+    /// Nothing, answered late: the pool's first blocking waits happen at
+    /// its creation (see [`Pool::new`]).
+    Prime,
     Exit,
 }
 
@@ -428,7 +431,7 @@ impl Shard {
         match job {
             Job::Actor => self.actor_phase(),
             Job::Iterate => self.iterate(),
-            Job::Exit => {}
+            Job::Prime | Job::Exit => {}
         }
         self.cpu_s += thread_cpu_s() - t;
     }
@@ -1194,6 +1197,9 @@ impl Pool {
                             if job == Job::Exit {
                                 break;
                             }
+                            if job == Job::Prime {
+                                std::thread::sleep(std::time::Duration::from_millis(2));
+                            }
                             shard.lock().unwrap().run(job);
                             if done_tx.send(()).is_err() {
                                 break;
@@ -1208,7 +1214,13 @@ impl Pool {
                 }
             })
             .collect();
-        Pool { shards, workers }
+        let pool = Pool { shards, workers };
+        // A thread's first blocking wait allocates its waiting context, and
+        // a channel's first waiter its waker entry. Wait on every worker now,
+        // not in the first plan whose workers happen to finish after this
+        // thread (on a loaded machine): planning then allocates nothing.
+        pool.run(Job::Prime);
+        pool
     }
 
     /// Run one phase on every shard and wait for all of them.
