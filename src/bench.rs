@@ -210,8 +210,70 @@ fn bench_nn(seconds: f64) -> Value {
             out[a.name] = bench_update(a.name, 3, 1, seconds, peak);
             out[format!("{}_17x6", a.name)] = bench_update(a.name, 17, 6, seconds, peak);
         }
+        if a.schedule == saferl_learner::Schedule::OnPolicy {
+            out[a.name] = bench_improvement(a.name, 3, 1, seconds, peak);
+            out[format!("{}_17x6", a.name)] = bench_improvement(a.name, 17, 6, seconds, peak);
+        }
     }
     out
+}
+
+/// One on-policy improvement on a rollout of the algorithm's default
+/// length drawn from its own policy (64x64 tanh networks, SB3's PPO sizes).
+fn bench_improvement(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
+    let text = format!(
+        "[run]\nname = \"bench\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\nhidden = [64, 64]\nactivation = \"tanh\"\nwarmup_steps = 0\n"
+    );
+    let registered = Registered {
+        envs: &[],
+        algos: &saferl_learner::agent::tables(),
+    };
+    let cfg = Config::from_toml(&text, &[], registered).expect("a valid benchmark config");
+    let mut rng = Rng::new(0);
+    let Learning::OnPolicy(mut agent) =
+        make_agent(&cfg, obs_dim, act_dim, &mut rng).expect("a registered algorithm")
+    else {
+        panic!("{algo}: the improvement benchmark times on-policy updates");
+    };
+    let n = agent.rollout_steps() as usize;
+    let (net, head) = agent.policy();
+    let mut policy = saferl_core::policy::Policy::new(net.clone(), head, 1).expect("a policy");
+    let mut r = saferl_learner::rollout::Rollout {
+        obs: nalgebra::DMatrix::zeros(obs_dim, n),
+        next_obs: nalgebra::DMatrix::zeros(obs_dim, n),
+        action: nalgebra::DMatrix::zeros(act_dim, n),
+        ..Default::default()
+    };
+    rng.fill_normal(r.obs.as_mut_slice(), 1.0);
+    rng.fill_normal(r.next_obs.as_mut_slice(), 1.0);
+    r.behaviour_logp = vec![0.0; n];
+    let obs = r.obs.as_slice().to_vec();
+    policy.act_logp(
+        &obs,
+        &mut rng,
+        r.action.as_mut_slice(),
+        &mut r.behaviour_logp,
+    );
+    r.reward = (0..n).map(|_| rng.normal_f32()).collect();
+    r.cost = vec![0.0; n];
+    r.terminated = vec![0.0; n];
+    r.segment_end = (0..n).map(|i| i % 200 == 199).collect();
+    let (ips, best) = rates(seconds, 1, || {
+        agent.update(&r, &mut rng);
+    });
+    let flops = agent.flops_per_update(0);
+    json!({
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "hidden": [64, 64],
+        "rollout_steps": n,
+        "improvements_per_s": ips,
+        "ms_per_improvement": 1e3 / ips,
+        "best_ms_per_improvement": 1e3 / best,
+        "gflop_per_improvement": flops / 1e9,
+        "gflops": ips * flops / 1e9,
+        "fraction_of_sgemm": ips * flops / 1e9 / peak,
+    })
 }
 
 fn bench_codec(seconds: f64) -> Value {
