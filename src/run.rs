@@ -212,12 +212,7 @@ pub fn report(
     reports: &Reports,
     summary: Option<&Path>,
 ) -> Result<()> {
-    let Reports {
-        learner,
-        actors,
-        recorder,
-        planner,
-    } = *reports;
+    let (learner, recorder, planner) = (reports.learner, reports.recorder, reports.planner);
     let eval = &learner.eval;
     println!(
         "evaluation: return {:.1} ± {:.1} over {} episodes, cost {:.2}",
@@ -238,7 +233,7 @@ pub fn report(
     if let Some(r) = recorder {
         println!("recording: {} ({} messages)", r.path.display(), r.messages);
     }
-    let (planned, fallbacks) = plan_counts(actors);
+    let (planned, fallbacks) = plan_counts(reports.actors);
     if let Some(p) = planner {
         println!(
             "planner: {} plans in {} batches ({:.2} ms per plan, {:.1} GFLOP/s); actors planned {planned} steps, fell back on {fallbacks}",

@@ -7,26 +7,30 @@ mod common;
 
 use common::*;
 
+/// Run a shipped config (seed 0, no evaluations on the way) with `extra`
+/// arguments and return its summary.
+fn learn(name: &str, config: &str, extra: &[&str]) -> serde_json::Value {
+    let dir = scratch(name);
+    let summary = dir.join("summary.json");
+    let config = format!("{}/configs/{config}", env!("CARGO_MANIFEST_DIR"));
+    run_ok(
+        saferl()
+            .args(["run", &config, "--seed", "0", "--quiet"])
+            .args(["--set", "eval.every_steps=0"])
+            .args(["--out", dir.join("run").to_str().unwrap()])
+            .args(["--summary", summary.to_str().unwrap()])
+            .args(extra),
+    );
+    serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap()
+}
+
 #[test]
 fn sac_solves_pendulum_within_15000_steps() {
-    let dir = scratch("learning-sac-pendulum");
-    let summary = dir.join("summary.json");
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/sac-pendulum.toml");
-    run_ok(saferl().args([
-        "run",
-        config,
-        "--seed",
-        "0",
-        "--lockstep",
-        "--quiet",
-        "--set",
-        "eval.every_steps=0",
-        "--out",
-        dir.join("run").to_str().unwrap(),
-        "--summary",
-        summary.to_str().unwrap(),
-    ]));
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let s = learn(
+        "learning-sac-pendulum",
+        "sac-pendulum.toml",
+        &["--lockstep"],
+    );
     assert_eq!(s["env_steps"], 15000);
     let ret = s["eval_return_mean"].as_f64().unwrap();
     assert_eq!(s["eval_returns"].as_array().unwrap().len(), 10);
@@ -42,28 +46,11 @@ fn sac_solves_pendulum_within_15000_steps() {
 /// by 30,720 steps.
 #[test]
 fn ppo_solves_inverted_pendulum_within_40960_steps() {
-    let dir = scratch("learning-ppo-inverted-pendulum");
-    let summary = dir.join("summary.json");
-    let config = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/configs/ppo-inverted-pendulum.toml"
+    let s = learn(
+        "learning-ppo-inverted-pendulum",
+        "ppo-inverted-pendulum.toml",
+        &["--steps", "40960"],
     );
-    run_ok(saferl().args([
-        "run",
-        config,
-        "--seed",
-        "0",
-        "--quiet",
-        "--steps",
-        "40960",
-        "--set",
-        "eval.every_steps=0",
-        "--out",
-        dir.join("run").to_str().unwrap(),
-        "--summary",
-        summary.to_str().unwrap(),
-    ]));
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
     assert_eq!(s["updates"], 20, "40,960 steps are 20 rollouts of 2048");
     let ret = s["eval_return_mean"].as_f64().unwrap();
     assert!(
