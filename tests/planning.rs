@@ -334,3 +334,45 @@ min_safe = 4
         "{err}"
     );
 }
+
+/// LOOP in lockstep: two seeded runs with evaluations on the way (the
+/// evaluator's queries go to the planner too) train bit-identical weights
+/// and episodes, and end with the same final evaluation. Training and
+/// evaluation queries plan on separate planners; replay augmentation (its
+/// imagined transitions reach the learner asynchronously) stays outside
+/// the guarantee.
+#[test]
+fn loop_lockstep_runs_are_bit_identical_with_evaluations_on_the_way() {
+    let dir = scratch("loop-lockstep");
+    let cfg = loop_config(&dir, "loop-lockstep", 600);
+    let run = |tag: &str| {
+        let out = dir.join(tag);
+        let summary = dir.join(format!("{tag}.json"));
+        run_ok(saferl().args([
+            "run",
+            cfg.to_str().unwrap(),
+            "--lockstep",
+            "--quiet",
+            "--set",
+            "loop.augment=false",
+            "--set",
+            "eval.every_steps=200",
+            "--out",
+            out.to_str().unwrap(),
+            "--summary",
+            summary.to_str().unwrap(),
+        ]));
+        let s: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        let weights = std::fs::read(out.join("checkpoints/final/model.safetensors")).unwrap();
+        (episode_returns(&out.join("recording.mcap")), weights, s)
+    };
+    let (ra, wa, sa) = run("a");
+    let (rb, wb, sb) = run("b");
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(ra.len(), 3, "600 steps of pendulum are 3 episodes");
+    assert_eq!(bits(&ra), bits(&rb), "episode returns differ");
+    assert!(wa == wb, "final weights differ");
+    assert_eq!(sa["eval_returns"], sb["eval_returns"]);
+    assert!(sa["planned_steps"].as_u64().unwrap() > 0);
+}

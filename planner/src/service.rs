@@ -34,7 +34,7 @@ use zenoh::{Session, Wait};
 
 use crate::config::PlannerConfig;
 use crate::nets::{ActorNet, Dynamics, PackedPolicy, PackedValue, ValueNet};
-use crate::plan::{imagined_row, Known, Nets, Plan, Planner, Query};
+use crate::plan::{imagined_row, Known, Nets, Plan, Planner, PlannerStats, Query};
 
 /// Imagined transitions go to the learner in batches of this many.
 const IMAGINED_BATCH: usize = 256;
@@ -210,7 +210,7 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
 
     let env_name = opts.env.clone();
     let known = move || Known::of_env(&env_name);
-    let mut planner = Planner::new(cfg.clone(), od, ad, &known).map_err(|e| anyhow!(e))?;
+    let mut planner = Planners::new(&cfg, od, ad, &known)?;
     let result = serve(
         &opts,
         &cfg,
@@ -229,12 +229,76 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     result
 }
 
+/// Training and evaluation queries plan on separate planners (their own
+/// random streams and warm starts): the evaluator's queries never change
+/// what training samples, so a seeded lockstep run stays bit-identical
+/// with evaluations on the way.
+struct Planners {
+    training: Planner,
+    evaluation: Planner,
+    groups: [Vec<usize>; 2],
+    plans: [Vec<Plan>; 2],
+}
+
+impl Planners {
+    fn new(cfg: &PlannerConfig, od: usize, ad: usize, known: &dyn Fn() -> Known) -> Result<Self> {
+        let eval_cfg = PlannerConfig {
+            seed: cfg.seed ^ EVALUATION_STREAM,
+            ..cfg.clone()
+        };
+        Ok(Planners {
+            training: Planner::new(cfg.clone(), od, ad, known).map_err(|e| anyhow!(e))?,
+            evaluation: Planner::new(eval_cfg, od, ad, known).map_err(|e| anyhow!(e))?,
+            groups: [Vec::new(), Vec::new()],
+            plans: [
+                vec![Plan::default(); cfg.max_batch],
+                vec![Plan::default(); cfg.max_batch],
+            ],
+        })
+    }
+
+    /// Plan every query, each on its kind's planner, answers in query order.
+    fn plan(&mut self, nets: &Nets, queries: &[Query], out: &mut [Plan]) {
+        for g in &mut self.groups {
+            g.clear();
+        }
+        for (i, q) in queries.iter().enumerate() {
+            self.groups[usize::from(!q.explore)].push(i);
+        }
+        for (k, planner) in [&mut self.training, &mut self.evaluation]
+            .into_iter()
+            .enumerate()
+        {
+            if self.groups[k].is_empty() {
+                continue;
+            }
+            let qs: Vec<Query> = self.groups[k].iter().map(|&i| queries[i]).collect();
+            planner.plan(nets, &qs, &mut self.plans[k]);
+            for (j, &i) in self.groups[k].iter().enumerate() {
+                std::mem::swap(&mut out[i], &mut self.plans[k][j]);
+            }
+        }
+    }
+
+    fn stats(&self) -> PlannerStats {
+        let (t, e) = (self.training.stats(), self.evaluation.stats());
+        PlannerStats {
+            batches: t.batches + e.batches,
+            queries: t.queries + e.queries,
+            flops: t.flops + e.flops,
+        }
+    }
+}
+
+/// The evaluation planner's seed is the training one's with these bits flipped.
+const EVALUATION_STREAM: u64 = 0xE7A1_0000;
+
 #[allow(clippy::too_many_arguments)]
 fn serve(
     opts: &PlannerOptions,
     cfg: &PlannerConfig,
     rx: &Receiver<(ZQuery, PlanRequest)>,
-    planner: &mut Planner,
+    planner: &mut Planners,
     model: &Latest<Arc<dyn Dynamics>>,
     actor: &Latest<Arc<dyn ActorNet>>,
     values: [Option<&Latest<Arc<dyn ValueNet>>>; 2],
@@ -353,7 +417,7 @@ fn serve(
             }
         }
         if let Some(im) = imagined.as_mut() {
-            im.send(planner, report.model_version)?;
+            im.send(&mut planner.training, report.model_version)?;
         }
         publish_metrics(
             &mut last_metrics,
