@@ -250,8 +250,9 @@ pub fn expert(
     let mut batch = TransitionBatch::new(0, od, ad);
     let mut returns = Vec::new();
     let mut steps = 0u64;
+    let mut obs = vec![0.0f32; od];
     while returns.len() < episodes {
-        let obs = envs.obs().to_vec();
+        obs.copy_from_slice(envs.obs());
         let exact = match stochastic {
             true => policy.act_logp(&obs, &mut rng, &mut action, &mut logp),
             false => {
@@ -262,13 +263,12 @@ pub fn expert(
         envs.step_unit(&action);
         steps += 1;
         let r = envs.results()[0];
-        let next = envs.next_obs().to_vec();
         batch.push(
             &obs,
             &action,
             r.step.reward,
             r.step.cost,
-            &next,
+            envs.next_obs(),
             r.step.terminated,
             r.step.truncated,
             r.episode,

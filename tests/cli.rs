@@ -107,7 +107,7 @@ fn run_summary_inspect_and_eval_give_documented_json() {
         "--summary",
         summary.to_str().unwrap(),
     ]));
-    let s: Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let s: Value = read_json(&summary);
     for key in [
         "env_steps",
         "updates",
@@ -257,7 +257,7 @@ fn algos_list_the_registry_with_their_tables() {
                 .args(&args)
                 .args(["--summary", summary.to_str().unwrap()]),
         );
-        let s: Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        let s: Value = read_json(&summary);
         assert_eq!(s["env_steps"], 400, "{name}");
         if name == "sac" {
             let ck = out.join("checkpoints/final");

@@ -83,7 +83,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         std::thread::sleep(Duration::from_millis(20));
     }
     run.wait_ok(Duration::from_secs(180));
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let s: serde_json::Value = read_json(&summary);
     assert_eq!(s["env_steps"], 30_000, "the run finished its budget");
     assert!(s["eval_return_mean"].as_f64().unwrap().is_finite());
     // learner: 60 exp payloads; actor: 20 weights; recorder: all 100.

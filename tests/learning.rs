@@ -21,7 +21,7 @@ fn learn(name: &str, config: &str, extra: &[&str]) -> serde_json::Value {
             .args(["--summary", summary.to_str().unwrap()])
             .args(extra),
     );
-    serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap()
+    read_json(&summary)
 }
 
 #[test]

@@ -133,8 +133,7 @@ fn on_policy_runs_with_two_async_actors_are_bit_identical() {
             "--summary",
             summary.to_str().unwrap(),
         ]));
-        let s: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        let s: serde_json::Value = read_json(&summary);
         (out.join("recording.mcap"), s)
     };
     let (a, sa) = run("a", "0");

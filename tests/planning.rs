@@ -194,8 +194,7 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
             _ => {}
         }
     }
-    let summary: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("learner.json")).unwrap()).unwrap();
+    let summary: serde_json::Value = read_json(dir.join("learner.json"));
     let consumed = summary["env_steps"].as_u64().unwrap();
     assert!(
         consumed as usize <= transitions,
@@ -273,7 +272,7 @@ min_safe = 4
         "--summary",
         summary.to_str().unwrap(),
     ]));
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let s: serde_json::Value = read_json(&summary);
     let rec = Recording::read(Path::new(s["recording"].as_str().unwrap())).unwrap();
     let lengths: Vec<u64> = rec
         .decoded()
@@ -307,7 +306,7 @@ min_safe = 4
         "--summary",
         summary.to_str().unwrap(),
     ]));
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let s: serde_json::Value = read_json(&summary);
     assert!(s["planner"]["replies"].as_u64().unwrap() > 50, "{s}");
     assert_eq!(
         s["planner"]["safe_fraction_mean"].as_f64(),
@@ -362,8 +361,7 @@ fn loop_lockstep_runs_are_bit_identical_with_evaluations_on_the_way() {
             "--summary",
             summary.to_str().unwrap(),
         ]));
-        let s: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+        let s: serde_json::Value = read_json(&summary);
         let weights = std::fs::read(out.join("checkpoints/final/model.safetensors")).unwrap();
         (episode_returns(&out.join("recording.mcap")), weights, s)
     };

@@ -52,8 +52,7 @@ fn actor_learner_and_recorder_as_separate_processes() {
         versions.windows(2).all(|w| w[0] < w[1]),
         "weights versions increase: {versions:?}"
     );
-    let summary: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("learner.json")).unwrap()).unwrap();
+    let summary: serde_json::Value = read_json(dir.join("learner.json"));
     assert_eq!(summary["env_steps"], 1500);
     assert_eq!(summary["updates"], 1300);
 }
@@ -150,8 +149,7 @@ fn on_policy_processes_and_threads_learn_the_same_weights() {
     let weights =
         |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
     assert_eq!(weights(&threads), weights(&processes));
-    let s: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(processes.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = read_json(processes.join("summary.json"));
     assert_eq!(s["updates"], 4);
     assert_eq!(s["stale_transitions"], 0);
 }

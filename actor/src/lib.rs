@@ -217,6 +217,13 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     let mut batch_exact = true;
     // The version acted with, and the env steps acted with it.
     let mut acted: (u64, u64) = (0, 0);
+    // Whether this actor has done its share of the latest collection request.
+    let request_met = |acted: (u64, u64)| {
+        collect.with(request).is_some_and(|(version, wanted)| {
+            acted.0 == version && acted.1 >= share(wanted, cfg.run.actors, id)
+        })
+    };
+    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
     let mut obs_before = vec![0.0f32; n * od];
     let mut steps: u64 = 0;
     let mut episodes: u64 = 0;
@@ -230,10 +237,9 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         }
         // An on-policy learner's request: exactly its version, for this
         // actor's share of its steps; then wait for the next request.
-        if let Some((version, steps_wanted)) = collect.with(request) {
-            if acted.0 == version && acted.1 >= share(steps_wanted, cfg.run.actors, id) {
+        if let Some((version, _)) = collect.with(request) {
+            if request_met(acted) {
                 let newer = |c: Option<&Control>| request(c).is_some_and(|r| r.0 > version);
-                let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
                 let go_on = wait_or_stop(
                     session,
                     &learner_alive,
@@ -319,9 +325,6 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             acted = (version, 0);
         }
         acted.1 += n as u64;
-        let request_met = collect.with(request).is_some_and(|(v, wanted)| {
-            acted.0 == v && acted.1 >= share(wanted, cfg.run.actors, id)
-        });
         for (i, r) in results.iter().enumerate() {
             if let Some((ret, cost, length)) = r.finished {
                 episodes += 1;
@@ -338,14 +341,13 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
                 })?;
             }
         }
-        if batch.len() as u64 >= batch_steps || steps >= budget || request_met {
+        if batch.len() as u64 >= batch_steps || steps >= budget || request_met(acted) {
             batch.seq = seq;
             batch.env_steps = steps;
             exp_out.send(&batch)?;
             batch.clear();
             batch_exact = true;
             seq += 1;
-            let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
             let acked = wait_for_learner(
                 session,
                 &learner_alive,

@@ -46,10 +46,7 @@ impl TwinCritic {
         lr: f32,
         rng: &mut Rng,
     ) -> Self {
-        let mut sizes = vec![obs_dim + act_dim];
-        sizes.extend_from_slice(hidden);
-        sizes.push(1);
-        let spec = MlpSpec::new(sizes, act, Activation::Identity);
+        let spec = MlpSpec::layered(obs_dim + act_dim, hidden, 1, act, Activation::Identity);
         let q = [Mlp::new(spec.clone(), rng), Mlp::new(spec.clone(), rng)];
         let target = q.clone();
         let n = q[0].num_params();

@@ -205,23 +205,21 @@ pub struct FirlReward {
 
 impl FirlReward {
     pub fn new(obs_dim: usize, cfg: &FirlConfig, rng: &mut Rng) -> Self {
-        let sizes = |hidden: &[usize]| {
-            let mut s = vec![obs_dim];
-            s.extend_from_slice(hidden);
-            s.push(1);
-            s
-        };
         let disc = Mlp::new(
-            MlpSpec::new(
-                sizes(&cfg.disc_hidden),
+            MlpSpec::layered(
+                obs_dim,
+                &cfg.disc_hidden,
+                1,
                 Activation::Tanh,
                 Activation::Identity,
             ),
             rng,
         );
         let reward = Mlp::new(
-            MlpSpec::new(
-                sizes(&cfg.reward_hidden),
+            MlpSpec::layered(
+                obs_dim,
+                &cfg.reward_hidden,
+                1,
                 Activation::Relu,
                 Activation::Identity,
             ),

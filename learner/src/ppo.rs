@@ -148,16 +148,9 @@ impl Algorithm for Ppo {
         cfg: &PpoConfig,
         rng: &mut Rng,
     ) -> Self {
-        let sizes = |out: usize| {
-            let mut s = vec![obs_dim];
-            s.extend_from_slice(&agent.hidden);
-            s.push(out);
-            s
-        };
-        let mut policy = Mlp::new(
-            MlpSpec::new(sizes(2 * act_dim), agent.activation, Activation::Identity),
-            rng,
-        );
+        let spec =
+            |out, output| MlpSpec::layered(obs_dim, &agent.hidden, out, agent.activation, output);
+        let mut policy = Mlp::new(spec(2 * act_dim, Activation::Identity), rng);
         // SB3 starts the policy near its mean action 0 (output gain 0.01),
         // with every dimension at the same log-std.
         let last = policy.spec().layers() - 1;
@@ -170,10 +163,7 @@ impl Algorithm for Ppo {
             p[b + i] *= 0.01;
             p[b + act_dim + i] = cfg.init_log_std;
         }
-        let value = Mlp::new(
-            MlpSpec::new(sizes(1), agent.activation, Activation::Identity),
-            rng,
-        );
+        let value = Mlp::new(spec(1, Activation::Identity), rng);
         let (np, nv) = (policy.num_params(), value.num_params());
         Ppo {
             policy_adam: Adam::new(np, AdamConfig::lr(agent.actor_lr)),
@@ -340,7 +330,6 @@ impl OnPolicyAgent for Ppo {
         let mb = self.cfg.minibatch_size.min(n.max(1));
         let (mut policy_loss, mut value_loss, mut kl, mut clip_frac) = (0.0, 0.0, 0.0, 0.0);
         let mut adv = Vec::with_capacity(mb);
-        let mut x_v = DMatrix::<f32>::zeros(rollout.obs.nrows(), mb);
         for _ in 0..self.cfg.epochs {
             self.order.clear();
             self.order.extend(0..n);
@@ -369,14 +358,11 @@ impl OnPolicyAgent for Ppo {
                 clip_norm(&mut self.policy_grad, self.cfg.max_grad_norm);
                 self.policy_adam
                     .step(self.policy.params_mut(), &self.policy_grad);
-                // c. Value.
-                let od = rollout.obs.nrows();
-                reshape(&mut x_v, od, idx.len());
-                for (k, &j) in idx.iter().enumerate() {
-                    x_v.as_mut_slice()[k * od..(k + 1) * od]
-                        .copy_from_slice(&rollout.obs.as_slice()[j * od..(j + 1) * od]);
-                }
-                let y = self.value.forward(&mut self.value_tape, &x_v).as_slice();
+                // c. Value, on the observations the policy step gathered.
+                let y = self
+                    .value
+                    .forward(&mut self.value_tape, self.policy_tape.input())
+                    .as_slice();
                 reshape(&mut self.d_v, 1, idx.len());
                 let inv = 1.0 / idx.len() as f32;
                 let mut vl = 0.0f64;

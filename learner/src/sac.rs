@@ -131,11 +131,14 @@ impl Algorithm for Sac {
         sac: &SacConfig,
         rng: &mut Rng,
     ) -> Self {
-        let mut sizes = vec![obs_dim];
-        sizes.extend_from_slice(&agent.hidden);
-        sizes.push(2 * act_dim);
         let actor = Mlp::new(
-            MlpSpec::new(sizes, agent.activation, Activation::Identity),
+            MlpSpec::layered(
+                obs_dim,
+                &agent.hidden,
+                2 * act_dim,
+                agent.activation,
+                Activation::Identity,
+            ),
             rng,
         );
         let critic = TwinCritic::new(

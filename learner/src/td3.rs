@@ -69,10 +69,14 @@ impl Algorithm for Td3 {
         cfg: &Td3Config,
         rng: &mut Rng,
     ) -> Self {
-        let mut sizes = vec![obs_dim];
-        sizes.extend_from_slice(&agent.hidden);
-        sizes.push(act_dim);
-        let actor = Mlp::new(MlpSpec::new(sizes, agent.activation, Activation::Tanh), rng);
+        let spec = MlpSpec::layered(
+            obs_dim,
+            &agent.hidden,
+            act_dim,
+            agent.activation,
+            Activation::Tanh,
+        );
+        let actor = Mlp::new(spec, rng);
         let critic = TwinCritic::new(
             obs_dim,
             act_dim,

@@ -265,6 +265,13 @@ impl Planners {
         for (i, q) in queries.iter().enumerate() {
             self.groups[usize::from(!q.explore)].push(i);
         }
+        // One kind only (the usual batch): plan it as it came, no copies.
+        if self.groups[1].is_empty() {
+            return self.training.plan(nets, queries, out);
+        }
+        if self.groups[0].is_empty() {
+            return self.evaluation.plan(nets, queries, out);
+        }
         for (k, planner) in [&mut self.training, &mut self.evaluation]
             .into_iter()
             .enumerate()

@@ -182,3 +182,10 @@ pub fn episode_returns(path: &Path) -> Vec<f64> {
         })
         .collect()
 }
+
+/// A JSON file (a run's summary), parsed.
+pub fn read_json(path: impl AsRef<Path>) -> serde_json::Value {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
+}

@@ -62,6 +62,20 @@ impl MlpSpec {
             output,
         }
     }
+    /// `input`, then the `hidden` widths, then `output`.
+    pub fn layered(
+        input: usize,
+        hidden_sizes: &[usize],
+        output: usize,
+        hidden: Activation,
+        output_activation: Activation,
+    ) -> Self {
+        let mut sizes = Vec::with_capacity(hidden_sizes.len() + 2);
+        sizes.push(input);
+        sizes.extend_from_slice(hidden_sizes);
+        sizes.push(output);
+        Self::new(sizes, hidden, output_activation)
+    }
     pub fn input(&self) -> usize {
         self.sizes[0]
     }
