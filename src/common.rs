@@ -1,11 +1,12 @@
 //! What every command shares: config loading, run folders, zenoh options,
 //! Ctrl-C, CPU pinning, logging.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Result};
 use saferl_bus::NetOptions;
 use saferl_core::config::Config;
 
@@ -103,6 +104,13 @@ pub fn run_dir(config: &Config, exp: &ExperimentArgs) -> PathBuf {
     if let Some(o) = &exp.out {
         return o.clone();
     }
+    if let Some(r) = &exp.resume {
+        // A checkpoint folder is <run>/checkpoints/<name>.
+        return match r.join(saferl_core::checkpoint::META_FILE).exists() {
+            true => r.ancestors().nth(2).unwrap_or(r).to_path_buf(),
+            false => r.clone(),
+        };
+    }
     Path::new(&config.run.out_dir)
         .join(&config.run.name)
         .join(format!("{}-s{}", utc_stamp(), config.run.seed))
@@ -191,6 +199,97 @@ pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
     }
     std::fs::write(path, serde_json::to_vec_pretty(value)?)
         .map_err(|e| anyhow!("write {}: {e}", path.display()))
+}
+
+/// The checkpoint a run goes on from (`--resume`): its folder and metadata.
+pub struct ResumeFrom {
+    pub dir: PathBuf,
+    pub meta: saferl_core::checkpoint::CheckpointMeta,
+}
+
+impl ResumeFrom {
+    /// Where the learner had consumed this actor's data.
+    pub fn actor(&self, id: u32) -> Option<saferl_core::checkpoint::ActorPoint> {
+        self.meta.resume.as_ref()?.actors.get(&id).copied()
+    }
+}
+
+/// Config keys a resumed run may change: its budget and how it is watched.
+const RESUMABLE_CHANGES: &[&str] = &[
+    "run.env_steps",
+    "run.out_dir",
+    "actor.wait_timeout_s",
+    "checkpoint.",
+    "eval.",
+    "record.",
+];
+
+/// The checkpoint of `--resume`, checked against the config.
+pub fn resume_from(
+    exp: &ExperimentArgs,
+    config: &Config,
+) -> Result<Option<std::sync::Arc<ResumeFrom>>> {
+    let Some(path) = &exp.resume else {
+        return Ok(None);
+    };
+    let (dir, meta) = saferl_core::checkpoint::checkpoints_of(path)?
+        .into_iter()
+        .next()
+        .ok_or_else(|| anyhow!("--resume {}: no checkpoint there", path.display()))?;
+    if meta.resume.is_none() {
+        bail!(
+            "--resume {}: the checkpoint holds no resume point (written by an older saferl)",
+            dir.display()
+        );
+    }
+    let flat = |toml_text: &str| -> Result<BTreeMap<String, String>> {
+        let table: toml::Table = toml::from_str(toml_text)?;
+        let mut out = BTreeMap::new();
+        flatten("", &toml::Value::Table(table), &mut out);
+        Ok(out)
+    };
+    let (now, then) = (flat(&config.to_toml())?, flat(&meta.config)?);
+    let keys: std::collections::BTreeSet<&String> = now.keys().chain(then.keys()).collect();
+    let differ: Vec<String> = keys
+        .into_iter()
+        .filter(|k| now.get(*k) != then.get(*k))
+        .filter(|k| !RESUMABLE_CHANGES.iter().any(|p| k.starts_with(p)))
+        .map(|k| {
+            let show = |m: &BTreeMap<String, String>| m.get(k).cloned().unwrap_or("unset".into());
+            format!(
+                "{k} ({} in the checkpoint, {} now)",
+                show(&then),
+                show(&now)
+            )
+        })
+        .collect();
+    if !differ.is_empty() {
+        bail!(
+            "--resume {}: the config differs from the checkpoint's in {}; a resumed run may change only {}",
+            dir.display(),
+            differ.join(", "),
+            RESUMABLE_CHANGES.join(", ")
+        );
+    }
+    Ok(Some(std::sync::Arc::new(ResumeFrom { dir, meta })))
+}
+
+fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&key, v, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
 }
 
 #[cfg(test)]

@@ -1,4 +1,6 @@
-//! `saferl inspect` and `saferl replay`: reading recordings back.
+//! `saferl inspect`, `saferl replay` and `saferl compare`: reading
+//! recordings back. Each reads a run's segments as one run (a run folder,
+//! its first segment or any later one: see `saferl_record::segments`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -53,7 +55,8 @@ pub fn curves(rec: &Recording) -> Curves {
 }
 
 pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
-    let rec = Recording::read(file)?;
+    let (rec, segments) = Recording::read_run_segments(file)?;
+    let transitions: usize = rec.transition_batches().iter().map(|b| b.len()).sum();
     let channels = rec.channel_counts();
     let mut encodings: BTreeMap<&str, (&str, &str)> = BTreeMap::new();
     for m in &rec.messages {
@@ -63,11 +66,13 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
     }
     let c = curves(&rec);
     let plot_path: PathBuf = plot.map(Path::to_path_buf).unwrap_or_else(|| {
-        let stem = file
+        // Next to the run's first segment.
+        let first = &segments.paths[0];
+        let stem = first
             .file_stem()
             .and_then(|s| s.to_str())
             .unwrap_or("recording");
-        file.with_file_name(format!("{stem}-curve.png"))
+        first.with_file_name(format!("{stem}-curve.png"))
     });
     let title = rec
         .metadata
@@ -101,6 +106,8 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
     if json_out {
         let value = json!({
             "file": file,
+            "segments": segments.paths,
+            "superseded": segments.superseded,
             "truncated": rec.truncated,
             "metadata": rec.metadata.iter().filter(|(k, _)| *k != "config").collect::<BTreeMap<_, _>>(),
             "channels": channels.iter().map(|(k, n)| json!({
@@ -109,6 +116,7 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
                 "encoding": encodings.get(k.as_str()).map(|e| e.0),
                 "schema": encodings.get(k.as_str()).map(|e| e.1),
             })).collect::<Vec<_>>(),
+            "transitions": transitions,
             "episodes": returns.len(),
             "episode_returns": returns,
             "episode_lengths": c.lengths,
@@ -121,6 +129,19 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
         return Ok(());
     }
     println!("{}", file.display());
+    if segments.paths.len() > 1 {
+        println!(
+            "  segments: {} ({}); {} superseded messages dropped",
+            segments.paths.len(),
+            segments
+                .paths
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            segments.superseded
+        );
+    }
     if let Some(t) = &rec.truncated {
         println!("  note: the file ends early ({t}); read up to its last complete chunk");
     }
@@ -132,6 +153,7 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
         let (e, s) = encodings.get(k.as_str()).copied().unwrap_or(("", ""));
         println!("  {k:<48} {n:>9}  {e} / {s}");
     }
+    println!("  transitions: {transitions}");
     if !returns.is_empty() {
         let last: Vec<f64> = returns[returns.len().saturating_sub(10)..].to_vec();
         println!(
@@ -150,13 +172,19 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-pub fn replay(file: &Path, net: &NetArgs, speed: Option<f64>, run: Option<String>) -> Result<()> {
+pub fn replay(
+    file: &Path,
+    net: &NetArgs,
+    speed: Option<f64>,
+    run: Option<String>,
+    with_control: bool,
+) -> Result<()> {
     if let Some(s) = speed {
         if !(s.is_finite() && s > 0.0) {
             return Err(anyhow!("--speed {s}: must be a positive number"));
         }
     }
-    let rec = Recording::read(file)?;
+    let rec = Recording::read_run(file)?;
     if let Some(t) = &rec.truncated {
         eprintln!("replay: the file ends early ({t}); replaying what it holds");
     }
@@ -174,8 +202,20 @@ pub fn replay(file: &Path, net: &NetArgs, speed: Option<f64>, run: Option<String
     let session = net_options(net).open()?;
     // Let subscribers that connect to us discover us before the first message.
     std::thread::sleep(std::time::Duration::from_millis(500));
-    let sent = replay_recording(&session, &rec, speed, rename, &stop_flag())?;
-    println!("replayed {sent} messages from {}", file.display());
+    let counts = replay_recording(&session, &rec, speed, rename, with_control, &stop_flag())?;
+    let control = if with_control {
+        "control messages included".to_string()
+    } else {
+        format!(
+            "{} control messages dropped (--with-control replays them)",
+            counts.control_dropped
+        )
+    };
+    println!(
+        "replayed {} messages from {}; {control}",
+        counts.sent,
+        file.display()
+    );
     session.close().wait().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
@@ -204,7 +244,7 @@ pub fn compare(
         let mut runs = Vec::new();
         let mut markers = Vec::new();
         for f in files.split(',') {
-            let rec = Recording::read(Path::new(f))?;
+            let rec = Recording::read_run(Path::new(f))?;
             let evals = curves(&rec).evals;
             for &(x, y) in &evals {
                 by_step.entry(x as u64).or_default().push(y);

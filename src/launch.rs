@@ -48,6 +48,9 @@ fn forward_args(exp: &ExperimentArgs, dir: &Path) -> Vec<String> {
     if let Some(e) = &exp.expert {
         a.extend(["--expert".into(), e.display().to_string()]);
     }
+    if let Some(r) = &exp.resume {
+        a.extend(["--resume".into(), r.display().to_string()]);
+    }
     a.extend(["--out".into(), dir.display().to_string()]);
     a
 }

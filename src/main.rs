@@ -2,6 +2,7 @@
 
 mod bench;
 mod common;
+mod export;
 mod inspect;
 mod launch;
 mod plot;
@@ -53,6 +54,12 @@ pub struct ExperimentArgs {
     /// Expert recording for reward learning (overrides expert.path; see `saferl expert`).
     #[arg(long)]
     pub expert: Option<PathBuf>,
+    /// Go on from a run's newest checkpoint (a run folder) or from a
+    /// checkpoint folder: the run continues in its folder, bit for bit in
+    /// lockstep. Only run.env_steps, checkpoint.*, eval.* and record.* may
+    /// differ from the checkpoint's config.
+    #[arg(long, value_name = "RUN_DIR|CHECKPOINT")]
+    pub resume: Option<PathBuf>,
 }
 
 /// How a process joins zenoh.
@@ -145,6 +152,10 @@ enum Command {
         net: NetArgs,
         #[arg(long)]
         summary: Option<PathBuf>,
+        /// Learn offline from recorded transitions (a recording or a run
+        /// folder; repeatable), in recorded order, without actors.
+        #[arg(long = "from", value_name = "REC")]
+        from: Vec<PathBuf>,
     },
     /// Record a run's key space to MCAP.
     Record {
@@ -156,7 +167,8 @@ enum Command {
         #[arg(long)]
         path: Option<PathBuf>,
     },
-    /// Republish a recording onto zenoh.
+    /// Republish a recording (a run folder or any of its segments: all of
+    /// them, as one run) onto zenoh; control messages only with --with-control.
     Replay {
         file: PathBuf,
         #[command(flatten)]
@@ -170,6 +182,22 @@ enum Command {
         /// Publish under this run name instead of the recorded one.
         #[arg(long)]
         run: Option<String>,
+        /// Also replay control messages (stop, acks, collection and
+        /// evaluation requests): they steer whatever run has the name.
+        #[arg(long)]
+        with_control: bool,
+    },
+    /// Write a run's transitions (npz or csv), episodes and metrics (csv) for
+    /// numpy and pandas: every segment of the run, superseded steps dropped.
+    Export {
+        /// A recording (.mcap, any segment) or a run folder.
+        file: PathBuf,
+        /// Folder to write into (created).
+        #[arg(long)]
+        out: PathBuf,
+        /// Transitions as transitions.npz (numpy) or transitions.csv.
+        #[arg(long, value_enum, default_value_t = export::Format::Npz)]
+        format: export::Format,
     },
     /// Print a recording's channels, counts, episodes and returns; draw its learning curve.
     Inspect {
@@ -313,12 +341,18 @@ fn main() {
                 ..Default::default()
             },
         ),
-        Command::Learner { exp, net, summary } => roles::alone(
+        Command::Learner {
+            exp,
+            net,
+            summary,
+            from,
+        } => roles::alone(
             Role::Learner,
             &exp,
             &net,
             AloneArgs {
                 summary,
+                from,
                 ..Default::default()
             },
         ),
@@ -337,7 +371,15 @@ fn main() {
             fast,
             speed,
             run,
-        } => inspect::replay(&file, &net, if fast { None } else { Some(speed) }, run),
+            with_control,
+        } => inspect::replay(
+            &file,
+            &net,
+            if fast { None } else { Some(speed) },
+            run,
+            with_control,
+        ),
+        Command::Export { file, out, format } => export::export(&file, &out, format),
         Command::Inspect { file, json, plot } => inspect::inspect(&file, json, plot.as_deref()),
         Command::Compare {
             groups,

@@ -21,11 +21,14 @@ use saferl_wire::keys::{Keys, Role};
 use zenoh::{Session, Wait};
 
 use crate::common::{
-    load_config, net_options, pin, planner_options, recording_metadata, run_dir, stop_flag,
-    write_json,
+    load_config, net_options, pin, planner_options, recording_metadata, resume_from, run_dir,
+    stop_flag, write_json, ResumeFrom,
 };
 use crate::run::{recording_path, summary_json, Reports};
 use crate::{ExperimentArgs, NetArgs};
+use saferl_core::checkpoint::Checkpoint;
+use saferl_learner::role::{decode_data, LearnerResume};
+use saferl_record::Recording;
 
 /// What a role is started with, whichever way it runs.
 pub struct RoleContext {
@@ -42,6 +45,10 @@ pub struct RoleContext {
     /// Told once the role listens; whoever starts it waits, so that nothing
     /// the role must hear is published before it subscribed.
     pub ready: Option<Sender<()>>,
+    /// The checkpoint the run goes on from (`--resume`).
+    pub resume: Option<Arc<ResumeFrom>>,
+    /// The learner learns from these recordings instead of actors (`--from`).
+    pub offline: Vec<PathBuf>,
 }
 
 impl RoleContext {
@@ -165,17 +172,38 @@ pub fn row(role: Role) -> &'static RoleRow {
 }
 
 fn recorder(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
-    let path = ctx
+    let mut path = ctx
         .recording
         .clone()
         .or_else(|| recording_path(&ctx.config, &ctx.run_dir))
         .unwrap_or_else(|| ctx.run_dir.join("recording.mcap"));
+    let mut metadata = recording_metadata(&ctx.config);
+    // A resumed run records a new segment beside the old ones.
+    if let Some(r) = &ctx.resume {
+        path = saferl_record::next_segment_path(&path);
+        let point = r.meta.resume.clone().unwrap_or_default();
+        let from: std::collections::BTreeMap<String, u64> = point
+            .actors
+            .iter()
+            .map(|(a, p)| (a.to_string(), p.env_steps))
+            .collect();
+        metadata.insert(
+            saferl_record::RESUMED_FROM.into(),
+            serde_json::to_string(&from)?,
+        );
+        let segment = path
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .and_then(|s| s.rsplit_once('-'))
+            .map_or("0".to_string(), |(_, k)| k.to_string());
+        metadata.insert(saferl_record::SEGMENT.into(), segment);
+    }
     let r = run_recorder(
         session,
         &ctx.keys,
         &ctx.config.record,
         &path,
-        recording_metadata(&ctx.config),
+        metadata,
         ctx.stop,
         ctx.ready,
     )?;
@@ -209,6 +237,19 @@ fn evaluator(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
 fn learner(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
     ctx.started();
     let expert = crate::tools::load_expert(&ctx.config)?;
+    if ctx.resume.is_some() && !ctx.offline.is_empty() {
+        return Err(anyhow!(
+            "--resume and --from together: an offline learner starts from its recordings' beginning"
+        ));
+    }
+    let resume = match &ctx.resume {
+        Some(r) => Some(learner_resume(r, &ctx)?),
+        None => None,
+    };
+    let offline = match ctx.offline.is_empty() {
+        true => None,
+        false => Some(recorded_transitions(&ctx.offline)?),
+    };
     let r = run_learner(
         session,
         LearnerOptions {
@@ -217,9 +258,58 @@ fn learner(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
             run_dir: ctx.run_dir,
             stop: ctx.stop,
             expert,
+            resume,
+            offline,
         },
     )?;
     Ok(RoleReport::Learner(Box::new(r)))
+}
+
+/// The checkpoint and the data the learner had consumed up to it: the
+/// checkpoint's own data file, else the run's recording (all segments).
+fn learner_resume(r: &ResumeFrom, ctx: &RoleContext) -> Result<LearnerResume> {
+    let checkpoint = Checkpoint::load(&r.dir)?;
+    let point = r.meta.resume.clone().unwrap_or_default();
+    let data = match &point.data_file {
+        Some(file) => decode_data(&std::fs::read(r.dir.join(file))?)?,
+        None => {
+            let path = ctx
+                .recording
+                .clone()
+                .or_else(|| recording_path(&ctx.config, &ctx.run_dir))
+                .unwrap_or_else(|| ctx.run_dir.join("recording.mcap"));
+            if !path.exists() {
+                return Err(anyhow!(
+                    "--resume: the checkpoint holds no data and there is no recording at {} to refill the learner from (record the run, or set checkpoint.store_buffer = true)",
+                    path.display()
+                ));
+            }
+            Recording::read_run(&path)?.transition_batches()
+        }
+    };
+    Ok(LearnerResume { checkpoint, data })
+}
+
+/// Every recorded transition batch of these recordings, in recorded order;
+/// each (recording, actor) pair becomes an actor of its own.
+fn recorded_transitions(paths: &[PathBuf]) -> Result<Vec<saferl_wire::TransitionBatch>> {
+    let mut ids: std::collections::BTreeMap<(usize, u32), u32> = Default::default();
+    let mut out = Vec::new();
+    for (k, path) in paths.iter().enumerate() {
+        let batches = Recording::read_run(path)?.transition_batches();
+        if batches.is_empty() {
+            return Err(anyhow!(
+                "--from {}: no recorded transitions",
+                path.display()
+            ));
+        }
+        for mut b in batches {
+            let next = ids.len() as u32;
+            b.actor = *ids.entry((k, b.actor)).or_insert(next);
+            out.push(b);
+        }
+    }
+    Ok(out)
 }
 
 fn actor(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
@@ -245,6 +335,7 @@ fn actor(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
             id: ctx.id,
             stop: ctx.stop,
             wait_for,
+            resume: ctx.resume.as_ref().and_then(|r| r.actor(ctx.id)),
         },
     )?;
     Ok(RoleReport::Actor(r))
@@ -258,6 +349,8 @@ pub struct AloneArgs {
     pub summary: Option<PathBuf>,
     /// The recorder's file.
     pub recording: Option<PathBuf>,
+    /// The learner's recordings to learn from offline.
+    pub from: Vec<PathBuf>,
 }
 
 /// `saferl <role>`: one instance of a role in this process, joining the
@@ -266,6 +359,7 @@ pub fn alone(role: Role, exp: &ExperimentArgs, net: &NetArgs, args: AloneArgs) -
     pin(net.cpu);
     let config = load_config(exp)?;
     let dir = run_dir(&config, exp);
+    let resume = resume_from(exp, &config)?;
     if role == Role::Learner {
         std::fs::create_dir_all(&dir)?;
     }
@@ -280,6 +374,8 @@ pub fn alone(role: Role, exp: &ExperimentArgs, net: &NetArgs, args: AloneArgs) -
         recording: args.recording,
         stop: stop_flag(),
         ready: None,
+        resume,
+        offline: args.from,
     };
     let report = (row(role).start)(&session, ctx)?;
     println!("{}", report.line(args.id));

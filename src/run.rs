@@ -19,13 +19,14 @@ use saferl_wire::{EpisodeSummary, Metrics};
 use serde_json::json;
 use zenoh::{Session, Wait};
 
-use crate::common::{load_config, net_options, run_dir, stop_flag, write_json};
+use crate::common::{load_config, net_options, resume_from, run_dir, stop_flag, write_json};
 use crate::roles::{RoleContext, RoleReport, ROLES};
 use crate::{ExperimentArgs, NetArgs};
 
 pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: bool) -> Result<()> {
     let config = load_config(exp)?;
     let dir = run_dir(&config, exp);
+    let resume = resume_from(exp, &config)?;
     std::fs::create_dir_all(&dir)
         .with_context(|| format!("create run folder {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), config.to_toml())?;
@@ -54,6 +55,8 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
                     stop.clone()
                 },
                 ready: Some(ready_tx),
+                resume: resume.clone(),
+                offline: Vec::new(),
             };
             let s = session.clone();
             let name = format!("{}-{id}", row.role);

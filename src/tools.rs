@@ -327,15 +327,10 @@ pub fn load_expert(
     let Some(path) = &config.expert.path else {
         return Ok(None);
     };
-    let rec = saferl_record::Recording::read(Path::new(path))
-        .with_context(|| format!("config key `expert.path`: read {path}"))?;
-    let batches: Vec<saferl_wire::TransitionBatch> = rec
-        .decoded()
-        .filter_map(|(m, d)| match d {
-            Ok(saferl_wire::AnyMessage::Transitions(b)) if m.topic.contains("/exp/") => Some(b),
-            _ => None,
-        })
-        .collect();
+    // The same reading as `learner --from`: a recording or a run folder, all segments.
+    let batches = saferl_record::Recording::read_run(Path::new(path))
+        .with_context(|| format!("config key `expert.path`: read {path}"))?
+        .transition_batches();
     let expert = saferl_learner::Expert::from_batches(&batches, config.expert.trajectories)
         .map_err(|e| anyhow!("config key `expert.path` ({path}): {e}"))?;
     tracing::info!(

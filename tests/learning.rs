@@ -1,7 +1,8 @@
 //! Learning runs that must reach a stated return: SAC on Pendulum-v1 with
 //! RL Zoo's settings reaches a mean evaluation return of at least -250 over
 //! 10 episodes within 15,000 env steps (seeded, lockstep: the same result
-//! on every run on the same machine); PPO balances the inverted pendulum.
+//! on every run on the same machine), and so does SAC learning offline from
+//! that run's recording; PPO balances the inverted pendulum.
 
 mod common;
 
@@ -37,6 +38,39 @@ fn sac_solves_pendulum_within_15000_steps() {
     assert!(
         ret >= -250.0,
         "mean evaluation return {ret} < -250 after 15,000 steps"
+    );
+
+    // Offline: another seed's learner (its own initialisation and
+    // minibatches) on the run's recorded transitions, no actors.
+    let run = std::path::Path::new(s["run_dir"].as_str().unwrap());
+    let offline = run.with_file_name("offline");
+    let summary = run.with_file_name("offline.json");
+    let config = format!("{}/configs/sac-pendulum.toml", env!("CARGO_MANIFEST_DIR"));
+    run_ok(saferl().args([
+        "learner",
+        &config,
+        "--from",
+        run.to_str().unwrap(),
+        "--seed",
+        "1",
+        "--run",
+        "offline-sac-pendulum",
+        "--set",
+        "eval.every_steps=0",
+        "--out",
+        offline.to_str().unwrap(),
+        "--summary",
+        summary.to_str().unwrap(),
+    ]));
+    let o = read_json(&summary);
+    assert_eq!(
+        o["env_steps"], 15000,
+        "every recorded transition learnt from"
+    );
+    let ret = o["eval_return_mean"].as_f64().unwrap();
+    assert!(
+        ret >= -250.0,
+        "offline: mean evaluation return {ret} < -250 from the run's 15,000 recorded steps"
     );
 }
 

@@ -100,6 +100,110 @@ impl Watch {
     }
 }
 
+/// A learner restarted without `--resume` counts its versions from 1
+/// again: the actor and the planner, which ran on, forget the versions they
+/// held when its predecessor's liveliness token went, and take the new
+/// learner's weights and model (the actor acts with the new policy version,
+/// the planner plans with the new model).
+#[test]
+fn a_restarted_learner_is_heard_by_the_actor_and_planner_that_ran_on() {
+    let dir = scratch("learner-restart");
+    let name = "learner-restart";
+    let cfg = loop_config(&dir, name, 1_000_000);
+    let hub = free_endpoint();
+    // The test's session is the rendezvous, so that the learner can go and come.
+    let session = NetOptions {
+        listen: vec![hub.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let start_role = |role: &str, out: &str, extra: &[&str]| {
+        let mut cmd = saferl();
+        cmd.args([
+            role,
+            cfg.to_str().unwrap(),
+            "--out",
+            dir.join(out).to_str().unwrap(),
+        ])
+        .args(["--connect", &hub, "--listen", "tcp/127.0.0.1:0"])
+        .args([
+            "--set",
+            "record.enabled=false",
+            "--set",
+            "actor.wait_timeout_s=60",
+        ])
+        .args(extra);
+        Proc::spawn(role, &mut cmd)
+    };
+    let watch = Watch {
+        latest: Latest::new(
+            &session,
+            format!("saferl/{name}/metrics/actor/0"),
+            Rejects::new(),
+            any,
+            |old: &Metrics, new: &Metrics| new.wall_s >= old.wall_s,
+        )
+        .unwrap(),
+    };
+    let mut first = start_role("learner", "first", &[]);
+    let mut planner = start_role("planner", "run", &[]);
+    let mut actor = start_role("actor", "run", &[]);
+    let minute = Duration::from_secs(60);
+    watch.until("the first learner's versions grow", 2 * minute, |w| {
+        w.value("policy_version") >= 30.0 && w.value("plan_model_version") >= 3.0
+    });
+    // What the actor and planner hold now (a later metrics message may
+    // carry no plan diagnostics: read them before the kill).
+    let (policy_before, model_before) = (
+        watch.value("policy_version"),
+        watch.value("plan_model_version"),
+    );
+    assert!(policy_before >= 30.0 && model_before >= 3.0);
+    first.signal(libc::SIGKILL);
+    let _ = first.child.take().map(|mut c| c.wait());
+    // Its token goes when zenoh notices (the lease); then a new learner.
+    let learner_key = format!("saferl/{name}/alive/learner/*");
+    let gone = Instant::now();
+    while saferl_bus::wait_for_liveliness(&session, &learner_key, Duration::from_millis(300))
+        .unwrap()
+    {
+        assert!(gone.elapsed() < minute, "the killed learner's token stays");
+    }
+    // The new learner joins a run already thousands of steps in: with one
+    // update per 100 steps it owes few, and with a model fit every 5,000
+    // steps its versions stay below the first's for the rest of the test
+    // (ignored, without forgetting).
+    let slow = [
+        "--set",
+        "agent.updates_per_step=0.01",
+        "--set",
+        "loop.model_train_every=5000",
+    ];
+    let mut second = start_role("learner", "second", &slow);
+    watch.until(
+        "the actor acts with the new learner's weights",
+        2 * minute,
+        |w| {
+            let v = w.value("policy_version");
+            v >= 1.0 && v < policy_before
+        },
+    );
+    watch.until(
+        "the planner plans with the new learner's model",
+        2 * minute,
+        |w| {
+            let m = w.value("plan_model_version");
+            m >= 1.0 && m < model_before
+        },
+    );
+    actor.signal(libc::SIGINT);
+    actor.wait_ok(minute);
+    second.signal(libc::SIGINT);
+    second.wait_ok(2 * minute);
+    planner.wait_ok(minute);
+}
+
 #[test]
 fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning() {
     let dir = scratch("loop-processes");

@@ -57,53 +57,210 @@ fn actor_learner_and_recorder_as_separate_processes() {
     assert_eq!(summary["updates"], 1300);
 }
 
+/// Ctrl-C and SIGTERM (a cluster scheduler's pre-emption) stop a launched
+/// run cleanly: complete recording, and a checkpoint to resume from.
 #[test]
-fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c() {
-    let dir = scratch("launch-ctrl-c");
-    // A budget far beyond what the test waits for: it must be interrupted.
-    let cfg = small_config(&dir, "launch-ctrl-c", "td3", 1_000_000);
-    let mut launch = Proc::spawn(
-        "launch",
-        saferl().args([
+fn launch_runs_the_roles_as_processes_and_stops_cleanly_on_ctrl_c_and_sigterm() {
+    for (name, sig) in [("int", libc::SIGINT), ("term", libc::SIGTERM)] {
+        let dir = scratch(&format!("launch-stop-{name}"));
+        // A budget far beyond what the test waits for: it must be interrupted.
+        let cfg = small_config(&dir, &format!("launch-stop-{name}"), "td3", 1_000_000);
+        let mut launch = Proc::spawn(
+            "launch",
+            saferl().args([
+                "launch",
+                cfg.to_str().unwrap(),
+                "--out",
+                dir.to_str().unwrap(),
+                "--port",
+                &free_port().to_string(),
+            ]),
+        );
+        // Wait until training is visibly under way: the recorder has written chunks.
+        let rec_path = dir.join("recording.mcap");
+        let start = std::time::Instant::now();
+        loop {
+            let n = Recording::read(&rec_path)
+                .map(|r| r.messages.len())
+                .unwrap_or(0);
+            if n > 50 {
+                break;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(120),
+                "no training progress within 120 s"
+            );
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        launch.signal(sig);
+        let out = launch.wait_ok(Duration::from_secs(90));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(stdout.contains("recording:"), "{name}: {stdout}");
+        // A clean stop: the recording is complete (summary and footer written)
+        // and the learner left a checkpoint to resume from.
+        let rec = Recording::read(&rec_path).unwrap();
+        assert!(
+            rec.truncated.is_none(),
+            "{name}: recording cut off: {:?}",
+            rec.truncated
+        );
+        let meta = read_json(dir.join("checkpoints/stopped/checkpoint.json"));
+        assert!(meta["resume"]["actors"]["0"]["env_steps"].as_u64().unwrap() > 0);
+        assert!(dir.join("checkpoints/stopped/model.safetensors").exists());
+    }
+}
+
+/// The learner of a launched run is killed (SIGKILL: no checkpoint on the
+/// way out) past half its budget; `launch --resume` goes on from its last
+/// periodic checkpoint, refilling the replay buffer from the recording.
+/// The run completes its budget, every actor step recorded once across
+/// the two segments, and learns as the uninterrupted seeds do.
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_and_completes_the_run() {
+    use std::io::BufRead;
+    let dir = scratch("kill-resume");
+    let budget = 8000u64;
+    let cfg = dir.join("kill-resume.toml");
+    std::fs::write(&cfg, KILL_RESUME_CONFIG).unwrap();
+    let every = [
+        "--set",
+        "checkpoint.every_steps=500",
+        "--set",
+        "checkpoint.keep=2",
+    ];
+    let mut first = std::process::Command::new(env!("CARGO_BIN_EXE_saferl"));
+    first
+        .args([
             "launch",
             cfg.to_str().unwrap(),
             "--out",
             dir.to_str().unwrap(),
-            "--port",
-            &free_port().to_string(),
-        ]),
-    );
-    // Wait until training is visibly under way: the recorder has written chunks.
-    let rec_path = dir.join("recording.mcap");
-    let start = std::time::Instant::now();
-    loop {
-        let n = Recording::read(&rec_path)
-            .map(|r| r.messages.len())
-            .unwrap_or(0);
-        if n > 50 {
-            break;
+        ])
+        .args(["--port", &free_port().to_string()])
+        .args(every)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped());
+    let mut launch = first.spawn().unwrap();
+    let stderr = launch.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if let Some(pid) = line
+                .strip_prefix("launch: learner (pid ")
+                .and_then(|r| r.strip_suffix(')'))
+            {
+                let _ = tx.send(pid.parse::<i32>().unwrap());
+            }
         }
+    });
+    let learner_pid = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the learner's pid");
+    // Past half the budget, with a checkpoint there.
+    let start = std::time::Instant::now();
+    let newest = || {
+        std::fs::read_dir(dir.join("checkpoints"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| std::fs::read(e.path().join("checkpoint.json")).ok())
+            .filter_map(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .filter_map(|m| m["env_steps"].as_u64())
+            .max()
+            .unwrap_or(0)
+    };
+    while newest() < budget / 2 {
         assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "no training progress within 120 s"
+            start.elapsed() < Duration::from_secs(300),
+            "no checkpoint past half the budget"
         );
-        std::thread::sleep(Duration::from_millis(500));
+        std::thread::sleep(Duration::from_millis(100));
     }
-    launch.signal(libc::SIGINT);
-    let out = launch.wait_ok(Duration::from_secs(90));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("recording:"), "{stdout}");
-    // A clean stop: the recording is complete (summary and footer written)
-    // and the learner left its final checkpoint.
-    let rec = Recording::read(&rec_path).unwrap();
-    assert!(
-        rec.truncated.is_none(),
-        "recording cut off: {:?}",
-        rec.truncated
+    // SAFETY: kill(2) on the learner process launch started.
+    unsafe {
+        libc::kill(learner_pid, libc::SIGKILL);
+    }
+    let status = launch.wait().unwrap();
+    assert!(!status.success(), "launch reports the killed learner");
+    assert!(!dir.join("checkpoints/final").exists());
+    let killed_at = newest();
+    assert!(killed_at < budget, "killed before the end ({killed_at})");
+
+    let summary = dir.join("resumed.json");
+    run_ok(
+        saferl()
+            .args([
+                "launch",
+                cfg.to_str().unwrap(),
+                "--resume",
+                dir.to_str().unwrap(),
+            ])
+            .args(["--port", &free_port().to_string()])
+            .args(every)
+            .args(["--summary", summary.to_str().unwrap()]),
     );
-    assert!(dir.join("checkpoints/final/model.safetensors").exists());
-    assert!(dir.join("checkpoints/final/checkpoint.json").exists());
+    let s = read_json(&summary);
+    assert_eq!(
+        s["env_steps"], budget,
+        "the resumed run completes its budget"
+    );
+    // Counters continuous: read as one run, the actor's batches follow each
+    // other step for step, none lost and none twice.
+    let rec = Recording::read_run(&dir).unwrap();
+    let mut steps = 0u64;
+    for b in rec.transition_batches() {
+        assert_eq!(
+            b.env_steps,
+            steps + b.len() as u64,
+            "batch {} follows on",
+            b.seq
+        );
+        steps = b.env_steps;
+    }
+    assert_eq!(steps, budget);
+    let mut last_episode_end = 0;
+    for (_, m) in rec.decoded() {
+        if let Ok(AnyMessage::Episode(e)) = m {
+            assert!(e.env_steps > last_episode_end, "episodes in order");
+            last_episode_end = e.env_steps;
+        }
+    }
+    // Learning went on: within the spread of uninterrupted seeds.
+    let ret = s["eval_return_mean"].as_f64().unwrap();
+    assert!(ret >= KILLED_RUN_FLOOR, "final return {ret}");
 }
+
+/// SAC on pendulum, small enough for CI (3 to 6 s a run on 2 cores).
+const KILL_RESUME_CONFIG: &str = r#"
+[run]
+name = "kill-resume"
+seed = 0
+env_steps = 8000
+[env]
+name = "pendulum"
+[agent]
+algo = "sac"
+hidden = [64, 64]
+batch_size = 128
+actor_lr = 1e-3
+critic_lr = 1e-3
+warmup_steps = 1000
+publish_every = 20
+[actor]
+batch_steps = 50
+wait_timeout_s = 30
+[eval]
+episodes = 4
+"#;
+
+/// Ten uninterrupted seeds (0-9) of this config with `saferl run` ended at
+/// -227, -123, -122, -89, -120, -895, -146, -145, -184 and -199 (README,
+/// Resume); an untrained policy scores about -1200 to -1500. The floor is
+/// the worst seed's, rounded down.
+const KILLED_RUN_FLOOR: f64 = -900.0;
 
 /// The multi-host shape on one machine: the learner as a zenoh router, actor
 /// and recorder as clients configured by broker-config/client.json5.

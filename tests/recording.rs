@@ -111,7 +111,8 @@ fn replay_republishes_a_recording_under_a_new_run_name() {
     let original = dir.join("orig/recording.mcap");
     let copy = dir.join("copy.mcap");
     let endpoint = &free_endpoint();
-    // The recorder of the new run stops by itself on the replayed control/stop.
+    // The recorder of the new run stops by itself on the replayed control/stop
+    // (control messages are replayed with --with-control only).
     let mut rec = Proc::spawn(
         "recorder",
         saferl().args([
@@ -132,6 +133,7 @@ fn replay_republishes_a_recording_under_a_new_run_name() {
         "--fast",
         "--run",
         "replayed",
+        "--with-control",
         "--connect",
         endpoint,
     ]));
@@ -148,4 +150,123 @@ fn replay_republishes_a_recording_under_a_new_run_name() {
     b2.sort();
     assert_eq!(r, b2, "every message arrives once under the new name");
     assert_eq!(episode_returns(&original), episode_returns(&copy));
+}
+
+/// A replay without `--with-control` sends no control message (no stop,
+/// no acknowledgement, no collection request): it cannot stop or steer a
+/// live run of the recorded name. With the flag it sends them all.
+#[test]
+fn replay_sends_no_control_messages_unless_asked() {
+    use saferl_wire::{AnyMessage, Control};
+    use std::sync::{Arc, Mutex};
+
+    let dir = scratch("replay-control");
+    let path = dir.join("live.mcap");
+    let mut rec = saferl_record::McapRecorder::create(
+        &path,
+        &saferl_core::config::RecordConfig::default(),
+        std::collections::BTreeMap::from([("run".to_string(), "live".to_string())]),
+    )
+    .unwrap();
+    for i in 0..20 {
+        let bytes = episode(i);
+        let msg = wire::decode_any(&bytes).unwrap();
+        rec.write("saferl/live/episode/0", &bytes, &msg, i).unwrap();
+        let ack = Control::Ack {
+            actor: 0,
+            consumed_steps: i,
+            weights_version: i,
+        };
+        rec.write(
+            "saferl/live/control/ack/0",
+            &wire::encode(&ack),
+            &AnyMessage::Control(ack),
+            i,
+        )
+        .unwrap();
+    }
+    let controls = [
+        (
+            "saferl/live/control/collect",
+            Control::Collect {
+                weights_version: 1,
+                steps: 100,
+            },
+        ),
+        (
+            "saferl/live/control/stop",
+            Control::Stop {
+                reason: "budget".into(),
+            },
+        ),
+    ];
+    for (key, c) in controls {
+        rec.write(key, &wire::encode(&c), &AnyMessage::Control(c), 30)
+            .unwrap();
+    }
+    rec.finish().unwrap();
+
+    // A live run of that name: a session that sees every key under it.
+    let endpoint = free_endpoint();
+    let session = NetOptions {
+        listen: vec![endpoint.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let seen: Arc<Mutex<Vec<String>>> = Arc::default();
+    let s = seen.clone();
+    let _sub = session
+        .declare_subscriber("saferl/live/**")
+        .callback(move |sample| {
+            s.lock()
+                .unwrap()
+                .push(sample.key_expr().as_str().to_string())
+        })
+        .wait()
+        .unwrap();
+    let wait_for = |n: usize| {
+        let start = std::time::Instant::now();
+        while seen.lock().unwrap().len() < n && start.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        std::mem::take(&mut *seen.lock().unwrap())
+    };
+
+    let out = run_ok(saferl().args([
+        "replay",
+        path.to_str().unwrap(),
+        "--fast",
+        "--connect",
+        &endpoint,
+    ]));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        said.contains("replayed 20 messages") && said.contains("22 control messages dropped"),
+        "{said}"
+    );
+    let keys = wait_for(20);
+    assert_eq!(keys.len(), 20, "{keys:?}");
+    assert!(
+        keys.iter().all(|k| k == "saferl/live/episode/0"),
+        "{keys:?}"
+    );
+
+    let out = run_ok(saferl().args([
+        "replay",
+        path.to_str().unwrap(),
+        "--fast",
+        "--with-control",
+        "--connect",
+        &endpoint,
+    ]));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("replayed 42 messages"));
+    let keys = wait_for(42);
+    assert_eq!(keys.len(), 42, "{keys:?}");
+    assert!(keys.iter().any(|k| k == "saferl/live/control/stop"));
+    assert_eq!(
+        keys.iter().filter(|k| k.contains("/control/ack/")).count(),
+        20
+    );
 }

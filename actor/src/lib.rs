@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
 use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
+use saferl_core::checkpoint::ActorPoint;
 use saferl_core::config::planner::Optimizer;
 use saferl_core::config::Config;
 use saferl_core::planning::PlanClient;
@@ -36,6 +37,8 @@ use zenoh::Session;
 
 /// Actor i's random stream is derived from (seed, ACTOR_STREAM + i).
 pub const ACTOR_STREAM: u64 = 0xAC70;
+/// The label of the actor's action stream (warm-up actions, policy noise).
+const ACTION_STREAM: u64 = 1;
 
 pub struct ActorOptions {
     pub config: Config,
@@ -45,6 +48,9 @@ pub struct ActorOptions {
     /// Roles whose liveliness tokens must exist before the first step
     /// (the learner, and the recorder when recording), so nothing is lost.
     pub wait_for: Vec<Role>,
+    /// Go on from where a checkpoint's learner had consumed this actor's
+    /// data (`--resume`): its steps, batches and episodes; new episodes.
+    pub resume: Option<ActorPoint>,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -120,7 +126,12 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         .map_err(|e| anyhow!(e))?;
     let spec = envs.spec().clone();
     let (od, ad, n) = (spec.obs_dim, spec.act_dim, envs.len());
-    let mut rng = Rng::derive(seed, 1);
+    // The actor's stream is keyed by the batch it fills, so that an actor
+    // resumed at a batch draws what it would have drawn there.
+    let action_stream = |seq: u64| Rng::keyed(seed, &[ACTION_STREAM, seq]);
+    let at = opts.resume.unwrap_or_default();
+    envs.start_at(at.next_episode);
+    let mut rng = action_stream(at.next_seq);
 
     let rejects = Rejects::new();
     let weights: Latest<Weights> = Latest::new(
@@ -160,6 +171,14 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         },
         |old, new| request(Some(new)).map(|r| r.0) > request(Some(old)).map(|r| r.0),
     )?;
+    // A learner that leaves takes its versions with it: its successor
+    // (restarted, or resumed from a checkpoint) is heard whatever they are.
+    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+    let _forget = [
+        weights.forget_when_gone(&learner_alive)?,
+        ack.forget_when_gone(&learner_alive)?,
+        collect.forget_when_gone(&learner_alive)?,
+    ];
     let exp_out: Outbox<TransitionBatch> = Outbox::new(session, keys.exp(id))?;
     let episode_out: Outbox<EpisodeSummary> = Outbox::new(session, keys.episode(id))?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Actor, id))?;
@@ -223,11 +242,10 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             acted.0 == version && acted.1 >= share(wanted, cfg.run.actors, id)
         })
     };
-    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
     let mut obs_before = vec![0.0f32; n * od];
-    let mut steps: u64 = 0;
-    let mut episodes: u64 = 0;
-    let mut seq: u64 = 0;
+    let mut steps: u64 = at.env_steps;
+    let mut episodes: u64 = at.episodes;
+    let mut seq: u64 = at.next_seq;
     let start = Instant::now();
     let mut last_metrics = Instant::now();
 
@@ -264,7 +282,8 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         weights.with(|w| -> Result<()> {
             if let Some(w) = w {
                 match &mut policy {
-                    Some(p) if w.version > p.version => p.update_from(w)?,
+                    // Another version: newer, or a new learner's.
+                    Some(p) if w.version != p.version => p.update_from(w)?,
                     None => policy = Some(Policy::from_weights(w)?),
                     _ => {}
                 }
@@ -348,6 +367,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             batch.clear();
             batch_exact = true;
             seq += 1;
+            rng = action_stream(seq);
             let acked = wait_for_learner(
                 session,
                 &learner_alive,
@@ -529,6 +549,17 @@ fn wait_for_learner(
             return Ok(acked_version);
         }
         if stop.load(Ordering::Relaxed) {
+            return Ok(0);
+        }
+        // The learner left and another came (restarted or resumed): it
+        // never heard what this actor sent before it, so waiting for those
+        // acknowledgements would wait for ever. Go on; it acknowledges what
+        // it hears from now on.
+        if ack.forgotten() > 0
+            && ack.with(|m| m.is_none())
+            && wait_for_liveliness(session, learner_alive, Duration::from_millis(500))?
+        {
+            tracing::info!("a new learner joined the run; going on without older acknowledgements");
             return Ok(0);
         }
         if Instant::now() >= deadline {

@@ -251,6 +251,8 @@ type OnPayload = dyn Fn(&str, &[u8]) + Send + Sync;
 
 pub struct Latest<T> {
     slot: Arc<(Mutex<Option<T>>, Condvar)>,
+    /// How often the value was forgotten ([`Latest::forget_when_gone`]).
+    forgotten: Arc<std::sync::atomic::AtomicU64>,
     _sub: Subscriber<()>,
     session: Session,
     key_expr: String,
@@ -315,6 +317,7 @@ impl<T: Send + 'static> Latest<T> {
             .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
         let latest = Latest {
             slot,
+            forgotten: Default::default(),
             _sub: sub,
             session: session.clone(),
             key_expr,
@@ -340,6 +343,38 @@ impl<T: Send + 'static> Latest<T> {
             .wait()
             .map_err(|e| anyhow!("query {}: {e}", self.key_expr))?;
         Ok(())
+    }
+
+    /// Forget the current value whenever the publisher whose liveliness
+    /// token matches `alive_key` leaves, so that its successor's messages
+    /// are taken whatever their versions: a learner restarted without
+    /// `--resume` counts its versions from 1 again, a resumed one from its
+    /// checkpoint's. Keep the returned subscriber as long as this.
+    pub fn forget_when_gone(&self, alive_key: &str) -> Result<Subscriber<()>> {
+        let slot = self.slot.clone();
+        let forgotten = self.forgotten.clone();
+        let key = self.key_expr.clone();
+        self.session
+            .liveliness()
+            .declare_subscriber(alive_key)
+            // Tokens already there too: a publisher that joined before this
+            // subscriber must be seen to leave.
+            .history(true)
+            .callback(move |sample| {
+                if sample.kind() == zenoh::sample::SampleKind::Delete {
+                    tracing::info!("{} left: forgetting the last {key}", sample.key_expr());
+                    *slot.0.lock().unwrap() = None;
+                    forgotten.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    slot.1.notify_all();
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("liveliness subscriber {alive_key}: {e}"))
+    }
+
+    /// How many times the value was forgotten because its publisher left.
+    pub fn forgotten(&self) -> u64 {
+        self.forgotten.load(std::sync::atomic::Ordering::SeqCst)
     }
 
     /// Apply `f` to the current value, if any.
@@ -492,6 +527,43 @@ mod tests {
             .is_some_and(|m| m.env_steps == 3)));
         assert_eq!(rejects.total(), 1);
         assert_eq!(rejects.by_cause().get("kind"), Some(&1));
+    }
+
+    /// A publisher that leaves takes its versions with it: what its
+    /// successor publishes is taken even with a lower version.
+    #[test]
+    fn a_successor_is_heard_whatever_its_versions() {
+        let session = NetOptions::embedded().open().unwrap();
+        let key = "saferl/t2/weights/x".to_string();
+        let latest: Latest<Metrics> = Latest::new(
+            &session,
+            key.clone(),
+            Rejects::new(),
+            any,
+            |old: &Metrics, new: &Metrics| new.env_steps > old.env_steps,
+        )
+        .unwrap();
+        let _forget = latest
+            .forget_when_gone("saferl/t2/alive/learner/*")
+            .unwrap();
+        let first = declare_alive(&session, "saferl/t2/alive/learner/0".into()).unwrap();
+        let board: Board<Metrics> = Board::new(&session, key.clone()).unwrap();
+        board.publish(&metrics(50)).unwrap();
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m
+            .is_some_and(|m| m.env_steps == 50)));
+        // Without a leave, a lower version is ignored.
+        board.publish(&metrics(3)).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(latest.get().map(|m| m.env_steps), Some(50));
+        drop(first);
+        drop(board);
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m.is_none()));
+        assert_eq!(latest.forgotten(), 1);
+        let _second = declare_alive(&session, "saferl/t2/alive/learner/0".into()).unwrap();
+        let board: Board<Metrics> = Board::new(&session, key).unwrap();
+        board.publish(&metrics(1)).unwrap();
+        assert!(latest.wait_until(Duration::from_secs(5), |m| m
+            .is_some_and(|m| m.env_steps == 1)));
     }
 
     #[test]

@@ -265,6 +265,21 @@ pub struct ExpertConfig {
 pub struct CheckpointConfig {
     /// Also write a checkpoint every this many updates (0: only at the end).
     pub every_updates: u64,
+    /// Also write one every this many consumed env steps (0: none), after
+    /// the updates of the batch that crossed the mark.
+    pub every_steps: u64,
+    /// Keep the newest this many periodic checkpoints (0: all); `final`
+    /// and `stopped` are kept apart from these.
+    pub keep: usize,
+    /// Take a due periodic checkpoint at the first batch boundary where
+    /// every actor's last step ended an episode: a resume from it is then
+    /// exact (environment states are not saved; a resumed actor starts new
+    /// episodes). Exact with one env copy per actor.
+    pub at_episode_end: bool,
+    /// Store the learner's data (what refills its buffers on resume) in
+    /// each checkpoint, for runs that do not record: a resume then needs
+    /// no recording.
+    pub store_buffer: bool,
 }
 
 fn yes() -> bool {

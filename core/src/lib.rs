@@ -12,4 +12,4 @@ pub mod config;
 pub mod planning;
 pub mod policy;
 
-pub use saferl_num::{nn, rng, spec};
+pub use saferl_num::{nn, rng, spec, state};

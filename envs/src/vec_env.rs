@@ -14,9 +14,11 @@ pub struct VecStep {
     pub finished: Option<(f64, f64, u64)>,
 }
 
-/// N copies of an environment. Copy i is first reset with a seed derived
-/// from (seed, i) and afterwards continues its own generator, so the whole
-/// vector is reproducible from one seed.
+/// N copies of an environment. Every episode gets an id (copy i starts
+/// episode i; each later one the next free id) and is reset with a seed
+/// keyed by (seed, id): an episode's start depends on its id alone, so a
+/// vector started at episode k ([`VecEnv::start_at`]) goes on exactly as
+/// one that got there by stepping.
 pub struct VecEnv {
     envs: Vec<Box<dyn Env>>,
     spec: EnvSpec,
@@ -31,6 +33,7 @@ pub struct VecEnv {
     ep_cost: Vec<f64>,
     ep_len: Vec<u64>,
     next_episode_id: u64,
+    seed: u64,
 }
 
 impl VecEnv {
@@ -49,15 +52,11 @@ impl VecEnv {
         Ok(Self::from_envs(envs, seed))
     }
 
-    pub fn from_envs(mut envs: Vec<Box<dyn Env>>, seed: u64) -> Self {
+    pub fn from_envs(envs: Vec<Box<dyn Env>>, seed: u64) -> Self {
         let spec = envs[0].spec().clone();
         let (n, od) = (envs.len(), spec.obs_dim);
-        let mut obs = vec![0.0; n * od];
-        for (i, env) in envs.iter_mut().enumerate() {
-            let s = Rng::derive(seed, i as u64).next_u64();
-            env.reset(Some(s), &mut obs[i * od..(i + 1) * od]);
-        }
-        VecEnv {
+        let obs = vec![0.0; n * od];
+        let mut v = VecEnv {
             spec,
             next_obs: obs.clone(),
             obs,
@@ -69,7 +68,28 @@ impl VecEnv {
             ep_len: vec![0; n],
             next_episode_id: n as u64,
             envs,
+            seed,
+        };
+        v.start_at(0);
+        v
+    }
+
+    /// Reset every copy into a new episode: ids `first`, `first + 1`, ...
+    pub fn start_at(&mut self, first: u64) {
+        let od = self.spec.obs_dim;
+        for i in 0..self.envs.len() {
+            let id = first + i as u64;
+            self.envs[i].reset(
+                Some(episode_seed(self.seed, id)),
+                &mut self.obs[i * od..(i + 1) * od],
+            );
+            self.episode[i] = id;
+            self.ep_return[i] = 0.0;
+            self.ep_cost[i] = 0.0;
+            self.ep_len[i] = 0;
         }
+        self.next_obs.copy_from_slice(&self.obs);
+        self.next_episode_id = first + self.envs.len() as u64;
     }
 
     pub fn spec(&self) -> &EnvSpec {
@@ -132,7 +152,7 @@ impl VecEnv {
             let cur = &mut self.obs[i * od..(i + 1) * od];
             if step.terminated || step.truncated {
                 result.finished = Some((self.ep_return[i], self.ep_cost[i], self.ep_len[i]));
-                env.reset(None, cur);
+                env.reset(Some(episode_seed(self.seed, self.next_episode_id)), cur);
                 self.episode[i] = self.next_episode_id;
                 self.next_episode_id += 1;
                 self.ep_return[i] = 0.0;
@@ -145,6 +165,10 @@ impl VecEnv {
         }
         &self.results
     }
+}
+
+fn episode_seed(seed: u64, episode: u64) -> u64 {
+    Rng::keyed(seed, &[episode]).next_u64()
 }
 
 fn spec_act(envs: &[Box<dyn Env>]) -> usize {
@@ -175,5 +199,23 @@ mod tests {
         let b = VecEnv::new("pendulum", 2, 1).unwrap();
         assert_eq!(a.obs(), b.obs());
         assert_ne!(a.obs()[..3], a.obs()[3..]);
+    }
+
+    /// A vector started at episode k steps exactly as one that got there.
+    #[test]
+    fn starting_at_an_episode_matches_stepping_there() {
+        let mut stepped = VecEnv::new("pendulum", 2, 7).unwrap();
+        for _ in 0..400 {
+            stepped.step_unit(&[0.3, -0.3]);
+        }
+        let mut started = VecEnv::new("pendulum", 2, 7).unwrap();
+        started.start_at(4);
+        assert_eq!(stepped.obs(), started.obs());
+        for _ in 0..250 {
+            let a = stepped.step_unit(&[0.1, 0.2]).to_vec();
+            let b = started.step_unit(&[0.1, 0.2]).to_vec();
+            assert_eq!(a, b);
+            assert_eq!(stepped.obs(), started.obs());
+        }
     }
 }

@@ -7,6 +7,7 @@
 use saferl_core::config::{parse_table, tidy_floats, AgentConfig, AlgoTable, Config, ConfigError};
 use saferl_core::nn::Mlp;
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 use saferl_wire::PolicyHead;
 use serde::{de::DeserializeOwned, Serialize};
 
@@ -46,10 +47,9 @@ pub trait Agent: Send {
     fn critics(&self) -> Option<[&Mlp; 2]> {
         None
     }
-    /// Every network, named, for checkpoints.
-    fn nets(&self) -> Vec<(String, &Mlp)>;
-    /// Non-network state (temperature, optimiser moments) for checkpoints.
-    fn extra_state(&self) -> Vec<(String, Vec<f32>)>;
+    /// Every network and piece of training state (optimiser moments, the
+    /// temperature, counters), named: checkpoints save it, resumes restore it.
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
     /// Floating-point operations of one update at this batch size (GEMM work).
     fn flops_per_update(&self, batch: usize) -> f64;
 }
@@ -84,6 +84,13 @@ impl Learning {
         match self {
             Learning::OffPolicy(a) | Learning::RewardLearning { agent: a, .. } => a.as_ref(),
             Learning::OnPolicy(a) => a.as_ref(),
+        }
+    }
+
+    pub fn agent_mut(&mut self) -> &mut dyn Agent {
+        match self {
+            Learning::OffPolicy(a) | Learning::RewardLearning { agent: a, .. } => a.as_mut(),
+            Learning::OnPolicy(a) => a.as_mut(),
         }
     }
 

@@ -7,6 +7,7 @@
 use nalgebra::DMatrix;
 use saferl_core::nn::{polyak, reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 
 pub struct TwinCritic {
     pub q: [Mlp; 2],
@@ -178,19 +179,15 @@ impl TwinCritic {
         }
     }
 
-    /// Adam moments for checkpoints, as (name, values).
-    pub fn optimiser_state(&self, prefix: &str) -> Vec<(String, Vec<f32>)> {
-        let mut v = Vec::new();
+    /// The critics, their targets and optimisers (`q1`, `q1_target`, `q1.adam.*`, ...).
+    pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
         for k in 0..2 {
-            let (t, m, s) = self.adam[k].state();
-            v.push((format!("{prefix}q{}.adam.m", k + 1), m.to_vec()));
-            v.push((format!("{prefix}q{}.adam.v", k + 1), s.to_vec()));
-            v.push((
-                format!("{prefix}q{}.adam.t", k + 1),
-                saferl_core::nn::counter_to_f32s(t),
-            ));
+            let q = format!("q{}", k + 1);
+            v.net(&q, &mut self.q[k])?;
+            v.net(&format!("{q}_target"), &mut self.target[k])?;
+            self.adam[k].visit(&format!("{q}.adam"), v)?;
         }
-        v
+        Ok(())
     }
 }
 
@@ -265,9 +262,11 @@ mod tests {
         let zeros = vec![0.0; c.q[0].num_params()];
         c.adam[0].restore(count, &zeros, &zeros);
         c.adam[1].restore(count + 1, &zeros, &zeros);
-        let state: std::collections::BTreeMap<_, _> = c.optimiser_state("x.").into_iter().collect();
-        let steps = |name: &str| saferl_core::nn::counter_from_f32s(&state[name]);
-        assert_eq!(steps("x.q1.adam.t"), Some(count));
-        assert_eq!(steps("x.q2.adam.t"), Some(count + 1));
+        let mut state = saferl_core::state::StateSaver::default();
+        c.visit_state(&mut state).unwrap();
+        let steps = |name: &str| saferl_core::nn::counter_from_f32s(&state.tensors[name]);
+        assert_eq!(steps("q1.adam.t"), Some(count));
+        assert_eq!(steps("q2.adam.t"), Some(count + 1));
+        assert!(state.nets.contains_key("q1_target") && state.nets.contains_key("q2"));
     }
 }

@@ -8,6 +8,7 @@ use saferl_bus::Board;
 use saferl_core::config::Config;
 use saferl_core::nn::ensemble::{Ensemble, FitReport};
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 use saferl_wire::keys::Keys;
 use saferl_wire::{EnvSpec, Metrics, ModelWeights, TransitionBatch};
 use zenoh::Session;
@@ -28,6 +29,10 @@ pub trait BesideModel: Send {
     fn push_metrics(&self, m: &mut Metrics);
     /// A reward model relabels the rewards of every sampled minibatch.
     fn relabel(&mut self, _batch: &mut Batch) {}
+    /// Its whole state, for checkpoints and resumes.
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
+    /// Publish the restored model again (a resumed learner).
+    fn republish(&self) -> Result<()>;
 }
 
 /// The learner's model stream (member initialisation, holdout split, minibatches).
@@ -43,6 +48,7 @@ pub struct DynamicsFit {
     next_fit: u64,
     every: u64,
     version: u64,
+    trained_steps: u64,
     last: Option<FitReport>,
     fit_time: Duration,
 }
@@ -64,6 +70,7 @@ impl DynamicsFit {
             next_fit: cfg.agent.warmup_steps.max(1),
             every: cfg.mpc.as_ref().map_or(250, |l| l.model_train_every),
             version: 0,
+            trained_steps: 0,
             last: None,
             fit_time: Duration::ZERO,
         })
@@ -87,8 +94,8 @@ impl BesideModel for DynamicsFit {
         let report = self.ensemble.fit(&data.model_data(), &mut self.rng);
         self.fit_time += t.elapsed();
         self.version += 1;
-        self.out
-            .publish(&self.ensemble.to_weights(self.version, consumed))?;
+        self.trained_steps = consumed;
+        self.republish()?;
         tracing::info!(
             "dynamics v{} fitted on {} transitions: {} epochs, holdout mse {:.4}",
             self.version,
@@ -105,6 +112,22 @@ impl BesideModel for DynamicsFit {
 
     fn progress(&self) -> (u64, Duration) {
         (self.version, self.fit_time)
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        self.ensemble.visit("dynamics", v)?;
+        v.rng("dynamics", &mut self.rng)?;
+        v.counter("dynamics.next_fit", &mut self.next_fit)?;
+        v.counter("dynamics.version", &mut self.version)?;
+        v.counter("dynamics.trained_steps", &mut self.trained_steps)
+    }
+
+    fn republish(&self) -> Result<()> {
+        if self.version > 0 {
+            self.out
+                .publish(&self.ensemble.to_weights(self.version, self.trained_steps))?;
+        }
+        Ok(())
     }
 
     fn push_metrics(&self, m: &mut Metrics) {

@@ -22,6 +22,7 @@ use nalgebra::DMatrix;
 use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Algorithm, Learning, Params, Schedule};
@@ -360,6 +361,13 @@ impl FirlReward {
 impl RewardModel for FirlReward {
     fn every(&self) -> u64 {
         self.cfg.iteration_steps
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net("reward", &mut self.reward)?;
+        self.reward_adam.visit("reward.adam", v)?;
+        v.net("discriminator", &mut self.disc)?;
+        self.disc_adam.visit("discriminator.adam", v)
     }
 
     fn update(

@@ -19,6 +19,7 @@ use nalgebra::DMatrix;
 use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 use saferl_wire::{PolicyHead, HALF_LOG_2PI, SQUASH_EPS};
 use serde::{Deserialize, Serialize};
 
@@ -413,25 +414,11 @@ impl Agent for Ppo {
         )
     }
 
-    fn nets(&self) -> Vec<(String, &Mlp)> {
-        vec![
-            ("actor".into(), &self.policy),
-            ("value".into(), &self.value),
-        ]
-    }
-
-    fn extra_state(&self) -> Vec<(String, Vec<f32>)> {
-        let mut out = Vec::new();
-        for (name, adam) in [
-            ("policy_adam", &self.policy_adam),
-            ("value_adam", &self.value_adam),
-        ] {
-            let (t, m, v) = adam.state();
-            out.push((format!("{name}.t"), saferl_core::nn::counter_to_f32s(t)));
-            out.push((format!("{name}.m"), m.to_vec()));
-            out.push((format!("{name}.v"), v.to_vec()));
-        }
-        out
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net("actor", &mut self.policy)?;
+        v.net("value", &mut self.value)?;
+        self.policy_adam.visit("policy_adam", v)?;
+        self.value_adam.visit("value_adam", v)
     }
 
     fn flops_per_update(&self, _batch: usize) -> f64 {

@@ -4,6 +4,7 @@
 //! every minibatch the agent samples has its rewards relabelled with the
 //! newest reward, r(s') of each transition's next state.
 
+use saferl_core::state::StateVisitor;
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -35,6 +36,8 @@ pub trait RewardModel: Send {
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>);
     /// The reward network, as published.
     fn net(&self) -> &Mlp;
+    /// Its networks and optimisers, for checkpoints and resumes.
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
 }
 
 /// The agent's most recent complete trajectories, as states s_1..s_T (the
@@ -103,6 +106,7 @@ pub struct RewardLearner {
     out: Board<Weights>,
     next_update: u64,
     version: u64,
+    trained_steps: u64,
     time: Duration,
     last: Vec<(&'static str, f64)>,
     rewards: Vec<f32>,
@@ -137,9 +141,25 @@ impl RewardLearner {
             out,
             next_update: every,
             version: 0,
+            trained_steps: 0,
             time: Duration::ZERO,
             last: Vec::new(),
             rewards: Vec::new(),
+        })
+    }
+}
+
+impl RewardLearner {
+    fn publish(&self) -> Result<()> {
+        let net = self.model.net();
+        self.out.publish(&Weights {
+            net: "reward".into(),
+            version: self.version,
+            spec: net.spec().clone(),
+            params: net.params().to_vec(),
+            head: None,
+            trained_steps: self.trained_steps,
+            updates: self.version,
         })
     }
 }
@@ -158,18 +178,25 @@ impl BesideModel for RewardLearner {
         self.last = self.model.update(&self.expert, &self.agent, &mut self.rng);
         self.time += t.elapsed();
         self.version += 1;
-        let net = self.model.net();
-        self.out.publish(&Weights {
-            net: "reward".into(),
-            version: self.version,
-            spec: net.spec().clone(),
-            params: net.params().to_vec(),
-            head: None,
-            trained_steps: consumed,
-            updates: self.version,
-        })?;
+        self.trained_steps = consumed;
+        self.publish()?;
         while self.next_update <= consumed {
             self.next_update += self.model.every();
+        }
+        Ok(())
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        self.model.visit_state(v)?;
+        v.rng("reward", &mut self.rng)?;
+        v.counter("reward.next_update", &mut self.next_update)?;
+        v.counter("reward.version", &mut self.version)?;
+        v.counter("reward.trained_steps", &mut self.trained_steps)
+    }
+
+    fn republish(&self) -> Result<()> {
+        if self.version > 0 {
+            self.publish()?;
         }
         Ok(())
     }

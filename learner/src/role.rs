@@ -7,6 +7,13 @@
 //! version. A lockstep actor waits for that acknowledgement, which makes a
 //! seeded run bit-identical; an async actor only stays within
 //! `run.max_lag_steps` of it.
+//!
+//! Checkpoints are taken between batches (every `checkpoint.every_updates`
+//! or `every_steps`, at the end, and when stopped): the agent's and the
+//! schedule's whole state, the learner's random stream, and where each
+//! actor's data stood ([`ResumePoint`]). A resumed learner restores them,
+//! refills its buffers with the data it had consumed, in its order, and
+//! goes on as if it had never stopped.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -16,10 +23,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
 use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
-use saferl_core::checkpoint::{Checkpoint, CheckpointMeta};
+use saferl_core::checkpoint::{rotate, Checkpoint, CheckpointMeta, ResumePoint};
 use saferl_core::config::Config;
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
+use saferl_core::state::{StateRestorer, StateSaver, StateVisitor};
 use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{
     Control, EnvSpec, EpisodeSummary, EvalRequest, Evaluation, Metrics, PolicyHead,
@@ -47,6 +55,50 @@ pub struct LearnerOptions {
     pub stop: Arc<AtomicBool>,
     /// The expert data of a reward-learning algorithm (`expert.path`).
     pub expert: Option<Arc<Expert>>,
+    /// Go on from a checkpoint (`--resume`).
+    pub resume: Option<LearnerResume>,
+    /// Learn from recorded transitions instead of actors (`--from`), in
+    /// their recorded order.
+    pub offline: Option<Vec<TransitionBatch>>,
+}
+
+/// A checkpoint to go on from, and the data the learner had consumed up
+/// to it (from the run's recording or the checkpoint's own data file), in
+/// any order: the checkpoint's [`ResumePoint`] orders it.
+pub struct LearnerResume {
+    pub checkpoint: Checkpoint,
+    pub data: Vec<TransitionBatch>,
+}
+
+/// The name of the data file a checkpoint holds with `checkpoint.store_buffer`.
+pub const DATA_FILE: &str = "data.bin";
+
+/// Encode consumed batches for [`DATA_FILE`]: wire messages, each behind its length.
+pub fn encode_data(batches: &[TransitionBatch]) -> Vec<u8> {
+    let mut out = Vec::new();
+    for b in batches {
+        let bytes = saferl_wire::encode(b);
+        out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+        out.extend_from_slice(&bytes);
+    }
+    out
+}
+
+/// Decode [`encode_data`]'s bytes.
+pub fn decode_data(mut bytes: &[u8]) -> Result<Vec<TransitionBatch>> {
+    let mut out = Vec::new();
+    while !bytes.is_empty() {
+        let (len, rest) = bytes
+            .split_first_chunk::<8>()
+            .ok_or_else(|| anyhow!("the data file ends inside a length"))?;
+        let len = u64::from_le_bytes(*len) as usize;
+        if rest.len() < len {
+            return Err(anyhow!("the data file ends inside a batch"));
+        }
+        out.push(saferl_wire::decode(&rest[..len])?);
+        bytes = &rest[len..];
+    }
+    Ok(out)
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -71,7 +123,10 @@ pub struct LearnerReport {
     pub stale: u64,
 }
 
-pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerReport> {
+pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<LearnerReport> {
+    // The data to refill from is used once: take it rather than copy it.
+    let resumed_data = opts.resume.as_mut().map(|r| std::mem::take(&mut r.data));
+    let mut offline = opts.offline.take().map(std::collections::VecDeque::from);
     let cfg = &opts.config;
     let keys = &opts.keys;
     let mut eval_env =
@@ -81,7 +136,23 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let mut rng = Rng::derive(cfg.run.seed, LEARNER_STREAM);
     let learning = make_agent(cfg, od, ad, &mut rng).map_err(|e| anyhow!(e))?;
     let kind = learning.schedule();
-    let (learning, reward) = learning.split();
+    let (mut learning, reward) = learning.split();
+    let mut point = ResumePoint::default();
+    let mut restored = (0u64, 0u64); // (updates, weights version)
+    if let Some(r) = &opts.resume {
+        let ck = &r.checkpoint;
+        let mut from = StateRestorer {
+            nets: &ck.nets,
+            tensors: &ck.extra,
+        };
+        learning
+            .agent_mut()
+            .visit_state(&mut from)
+            .and_then(|_| from.rng("learner", &mut rng))
+            .map_err(|e| anyhow!("resume: {e}"))?;
+        point = ck.meta.resume.clone().unwrap_or_default();
+        restored = (ck.meta.updates, ck.meta.weights_version);
+    }
 
     let rejects = Rejects::new();
     let exp: Inbox<TransitionBatch> = Inbox::new(
@@ -105,7 +176,7 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
-    let mut t = Trainee::new(session, &opts, &spec, learning, rng)?;
+    let mut t = Trainee::new(session, &opts, &spec, learning, rng, restored)?;
     let mut schedule = schedule_for(
         kind,
         &t,
@@ -119,8 +190,36 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             expert: opts.expert.clone(),
         },
     )?;
+    // The data it had consumed back in its buffers, its state restored
+    // and what it had published out again.
+    let mut history: Vec<TransitionBatch> = Vec::new();
+    if let (Some(r), Some(data)) = (&opts.resume, resumed_data) {
+        let data = point.replay_order(data)?;
+        for b in &data {
+            schedule.refill(b);
+        }
+        if cfg.checkpoint.store_buffer {
+            history = data;
+        }
+        let ck = &r.checkpoint;
+        schedule
+            .visit_state(&mut StateRestorer {
+                nets: &ck.nets,
+                tensors: &ck.extra,
+            })
+            .map_err(|e| anyhow!("resume: {e}"))?;
+        schedule.republish()?;
+        tracing::info!(
+            "resumed at {} env steps, {} updates, weights version {}",
+            point.env_steps(),
+            t.updates,
+            t.published.version
+        );
+    }
     // Alive once the first weights (and an on-policy request) are out.
-    let _alive = declare_alive(session, keys.alive(Role::Learner, 0))?;
+    // A token of its own, so that receivers see this learner leave even
+    // when a successor's token is already there (they forget its versions).
+    let _alive = declare_alive(session, keys.alive(Role::Learner, incarnation()))?;
     let evaluations = Evaluations {
         session,
         opts: &opts,
@@ -128,7 +227,11 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     };
 
     let start = Instant::now();
-    let mut consumed: BTreeMap<u32, u64> = BTreeMap::new();
+    let mut consumed: BTreeMap<u32, u64> = point
+        .actors
+        .iter()
+        .map(|(&a, p)| (a, p.env_steps))
+        .collect();
     let mut stats = Stats {
         start,
         recent_returns: Default::default(),
@@ -141,13 +244,17 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
         m
     };
     let mut last_metrics = Instant::now();
-    let mut next_eval = if cfg.eval.every_steps > 0 {
-        cfg.eval.every_steps
-    } else {
-        u64::MAX
+    let every_eval = cfg.eval.every_steps;
+    let mut next_eval = match every_eval {
+        0 => u64::MAX,
+        e => (point.env_steps() / e + 1) * e,
     };
     let budget = cfg.run.env_steps;
     let mut last_data = Instant::now();
+    let mut checkpoints = Checkpoints {
+        at: (point.env_steps(), t.updates),
+        history,
+    };
 
     let total = |c: &BTreeMap<u32, u64>| c.values().sum::<u64>();
     loop {
@@ -161,7 +268,14 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             tracing::info!("learner stopping early at {} env steps", total(&consumed));
             break;
         }
-        let Some(received) = exp.recv_timeout(Duration::from_millis(50)) else {
+        let next = match offline.as_mut() {
+            Some(batches) => match batches.pop_front() {
+                Some(b) if total(&consumed) < budget => Some(b),
+                _ => break,
+            },
+            None => exp.recv_timeout(Duration::from_millis(50)).map(|r| r.msg),
+        };
+        let Some(b) = next else {
             if total(&consumed) >= budget {
                 break;
             }
@@ -174,24 +288,29 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             continue;
         };
         last_data = Instant::now();
-        let b = received.msg;
         let c = consumed.entry(b.actor).or_default();
         *c = (*c).max(b.env_steps);
         let now_consumed = total(&consumed);
         schedule.consume(&b, now_consumed, &mut t)?;
+        point.consumed(&b);
+        if cfg.checkpoint.store_buffer {
+            checkpoints.history.push(b.clone());
+        }
         // LOOP: the planner's actor and critics lag the learner by one batch
         // of updates at most, whatever `publish_every` says.
         if cfg.plans() {
             t.publish_if_moved(now_consumed)?;
         }
-        let ack = acks.entry(b.actor).or_insert_with(|| {
-            Outbox::new(session, keys.ack(b.actor)).expect("declare ack publisher")
-        });
-        ack.send(&Control::Ack {
-            actor: b.actor,
-            consumed_steps: b.env_steps,
-            weights_version: t.published.version,
-        })?;
+        if offline.is_none() {
+            let ack = acks.entry(b.actor).or_insert_with(|| {
+                Outbox::new(session, keys.ack(b.actor)).expect("declare ack publisher")
+            });
+            ack.send(&Control::Ack {
+                actor: b.actor,
+                consumed_steps: b.env_steps,
+                weights_version: t.published.version,
+            })?;
+        }
         if now_consumed >= next_eval && now_consumed < budget {
             next_eval += cfg.eval.every_steps;
             // Evaluate what the agent is now: publish it first if it moved on.
@@ -212,6 +331,18 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
             last_metrics = Instant::now();
             metrics_out.send(&metrics(&stats, &t, schedule.as_ref(), now_consumed))?;
         }
+        let boundary = !cfg.checkpoint.at_episode_end || point.at_episode_end();
+        if let Some(name) = checkpoints
+            .due(cfg, now_consumed, t.updates)
+            .filter(|_| boundary)
+        {
+            checkpoints.save(&mut t, schedule.as_mut(), &point, &name)?;
+            rotate(
+                &opts.run_dir.join("checkpoints"),
+                "update-",
+                cfg.checkpoint.keep,
+            )?;
+        }
         if now_consumed >= budget && schedule.caught_up(now_consumed, t.updates) {
             break;
         }
@@ -220,7 +351,8 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     // Finish: final weights, checkpoint, deterministic evaluation, stop.
     let consumed_total = total(&consumed);
     t.publish_if_moved(consumed_total)?;
-    let ck_dir = t.checkpoint("final", consumed_total)?;
+    let last = if t.stopping() { "stopped" } else { "final" };
+    let ck_dir = checkpoints.save(&mut t, schedule.as_mut(), &point, last)?;
     let evals = evaluations
         .evaluate(
             &t.published,
@@ -255,10 +387,9 @@ pub fn run_learner(session: &Session, opts: LearnerOptions) -> Result<LearnerRep
     Ok(report)
 }
 
-/// The agent in training, whatever its schedule: it counts its updates,
+/// The agent in training, whatever its schedule: it counts its updates and
 /// publishes its networks every `agent.publish_every` updates (every
-/// publication gives each network the same, new version) and checkpoints
-/// every `checkpoint.every_updates`.
+/// publication gives each network the same, new version).
 pub struct Trainee<'a> {
     pub learning: Learning,
     /// The learner's stream: minibatches, then the agent's own noise.
@@ -282,6 +413,7 @@ impl<'a> Trainee<'a> {
         spec: &EnvSpec,
         learning: Learning,
         rng: Rng,
+        (updates, version): (u64, u64),
     ) -> Result<Self> {
         let keys = &opts.keys;
         let critics_out = match opts.config.plans() {
@@ -292,11 +424,19 @@ impl<'a> Trainee<'a> {
             false => None,
         };
         let (net, head) = learning.agent().policy();
+        // A resumed learner publishes again what it had published.
+        let mut published = weights("actor", version.saturating_sub(1), net, Some(head), 0, 0);
+        if let Some(r) = &opts.resume {
+            if let Some(p) = r.checkpoint.extra.get(PUBLISHED) {
+                published.params.clone_from(p);
+            }
+            published.trained_steps = r.checkpoint.meta.env_steps;
+        }
         let mut t = Trainee {
-            published: weights("actor", 0, net, Some(head), 0, 0),
+            published,
             learning,
             rng,
-            updates: 0,
+            updates,
             last: UpdateStats::default(),
             update_time: Duration::ZERO,
             actor_out: Board::new(session, keys.weights("actor"))?,
@@ -304,8 +444,20 @@ impl<'a> Trainee<'a> {
             opts,
             spec: spec.clone(),
         };
-        t.publish(0)?;
+        match &opts.resume {
+            Some(_) => t.publish_again()?,
+            None => t.publish(0)?,
+        }
         Ok(t)
+    }
+
+    /// Publish `published` with the next version (a resumed learner's
+    /// first publication: the weights its checkpoint had last published).
+    fn publish_again(&mut self) -> Result<()> {
+        let mut actor = self.published.clone();
+        actor.version += 1;
+        actor.updates = self.updates;
+        self.publish_weights(actor)
     }
 
     pub fn stopping(&self) -> bool {
@@ -329,7 +481,7 @@ impl<'a> Trainee<'a> {
         {
             self.publish(consumed)?;
         }
-        self.maybe_checkpoint(consumed)
+        Ok(())
     }
 
     /// One improvement on a rollout of the current policy (on-policy),
@@ -340,23 +492,18 @@ impl<'a> Trainee<'a> {
         };
         self.last = agent.update(rollout, &mut self.rng);
         self.updates += 1;
-        self.publish(consumed)?;
-        self.maybe_checkpoint(consumed)
-    }
-
-    fn maybe_checkpoint(&mut self, consumed: u64) -> Result<()> {
-        let cfg = &self.opts.config;
-        let every = cfg.checkpoint.every_updates;
-        if every > 0 && self.updates.is_multiple_of(every) {
-            self.checkpoint(&format!("update-{}", self.updates), consumed)?;
-        }
-        Ok(())
+        self.publish(consumed)
     }
 
     fn publish(&mut self, consumed: u64) -> Result<()> {
         let version = self.published.version + 1;
         let (net, head) = self.learning.agent().policy();
         let actor = weights("actor", version, net, Some(head), consumed, self.updates);
+        self.publish_weights(actor)
+    }
+
+    /// Publish the actor and, for LOOP, the critics under its version.
+    fn publish_weights(&mut self, actor: Weights) -> Result<()> {
         self.actor_out.publish(&actor)?;
         if let Some(boards) = &self.critics_out {
             let critics = self
@@ -365,7 +512,15 @@ impl<'a> Trainee<'a> {
                 .critics()
                 .ok_or_else(|| anyhow!("LOOP needs an algorithm with twin critics"))?;
             for ((board, q), name) in boards.iter().zip(critics).zip(["q1", "q2"]) {
-                board.publish(&weights(name, version, q, None, consumed, self.updates))?;
+                let w = weights(
+                    name,
+                    actor.version,
+                    q,
+                    None,
+                    actor.trained_steps,
+                    self.updates,
+                );
+                board.publish(&w)?;
             }
         }
         self.published = actor;
@@ -379,19 +534,83 @@ impl<'a> Trainee<'a> {
         }
         Ok(())
     }
+}
 
-    /// A checkpoint folder `<run_dir>/checkpoints/<name>`.
-    fn checkpoint(&self, name: &str, consumed: u64) -> Result<PathBuf> {
-        let dir = self.opts.run_dir.join("checkpoints").join(name);
-        save_checkpoint(
-            self.learning.agent(),
-            &self.opts.config,
-            &self.spec,
-            &dir,
-            consumed,
-            self.updates,
-            self.published.version,
-        )
+/// A number telling this learner process from its predecessors and successors.
+fn incarnation() -> u32 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos() ^ d.as_secs() as u32);
+    nanos ^ std::process::id().rotate_left(16)
+}
+
+/// The checkpoint tensor holding the last published actor parameters
+/// (with `agent.publish_every > 1` they may lag the agent's).
+const PUBLISHED: &str = "published.actor";
+
+/// When and what the learner checkpoints.
+struct Checkpoints {
+    /// (env steps, updates) at the last checkpoint.
+    at: (u64, u64),
+    /// With `checkpoint.store_buffer`: every batch consumed, in order.
+    history: Vec<TransitionBatch>,
+}
+
+impl Checkpoints {
+    /// The name of the periodic checkpoint due now, if one is.
+    fn due(&self, cfg: &Config, env_steps: u64, updates: u64) -> Option<String> {
+        let crossed = |every: u64, before: u64, now: u64| every > 0 && now / every > before / every;
+        let c = &cfg.checkpoint;
+        (crossed(c.every_updates, self.at.1, updates)
+            || crossed(c.every_steps, self.at.0, env_steps))
+        .then(|| format!("update-{updates}"))
+    }
+
+    /// Write `<run_dir>/checkpoints/<name>`: the agent, the schedule, the
+    /// learner's stream, the published weights and where the data stood.
+    fn save(
+        &mut self,
+        t: &mut Trainee,
+        schedule: &mut dyn DataSchedule,
+        point: &ResumePoint,
+        name: &str,
+    ) -> Result<PathBuf> {
+        let opts = t.opts;
+        let mut state = StateSaver::default();
+        t.learning
+            .agent_mut()
+            .visit_state(&mut state)
+            .and_then(|_| state.rng("learner", &mut t.rng))
+            .and_then(|_| schedule.visit_state(&mut state))
+            .map_err(|e| anyhow!("checkpoint: {e}"))?;
+        state
+            .tensors
+            .insert(PUBLISHED.into(), t.published.params.clone());
+        let data = opts
+            .config
+            .checkpoint
+            .store_buffer
+            .then(|| encode_data(&self.history));
+        let mut point = point.clone();
+        point.data_file = data.as_ref().map(|_| DATA_FILE.to_string());
+        let env_steps = point.env_steps();
+        let dir = opts.run_dir.join("checkpoints").join(name);
+        let files: Vec<(&str, &[u8])> = data.iter().map(|d| (DATA_FILE, d.as_slice())).collect();
+        let (_, head) = t.learning.agent().policy();
+        let mut ck = checkpoint_of(
+            state,
+            head,
+            &opts.config,
+            &t.spec,
+            env_steps,
+            t.updates,
+            t.published.version,
+        );
+        ck.meta.resume = Some(point);
+        ck.save(&dir, &files)?;
+        self.at = (env_steps, t.updates);
+        tracing::info!("checkpoint {} at {env_steps} env steps", dir.display());
+        Ok(dir)
     }
 }
 
@@ -555,9 +774,9 @@ impl Stats {
     }
 }
 
-/// Write the agent's networks and state as a checkpoint folder.
+/// Write an agent's networks and state as a checkpoint folder.
 pub fn save_checkpoint(
-    agent: &dyn Agent,
+    agent: &mut dyn Agent,
     cfg: &Config,
     env: &EnvSpec,
     dir: &Path,
@@ -565,13 +784,26 @@ pub fn save_checkpoint(
     updates: u64,
     version: u64,
 ) -> Result<PathBuf> {
+    let mut state = StateSaver::default();
+    agent.visit_state(&mut state).map_err(|e| anyhow!(e))?;
     let (_, head) = agent.policy();
-    let nets: BTreeMap<String, saferl_core::nn::Mlp> = agent
-        .nets()
-        .into_iter()
-        .map(|(n, m)| (n, m.clone()))
-        .collect();
-    let ck = Checkpoint {
+    checkpoint_of(state, head, cfg, env, env_steps, updates, version).save(dir, &[])
+}
+
+fn checkpoint_of(
+    state: StateSaver,
+    head: PolicyHead,
+    cfg: &Config,
+    env: &EnvSpec,
+    env_steps: u64,
+    updates: u64,
+    version: u64,
+) -> Checkpoint {
+    let StateSaver {
+        nets,
+        tensors: extra,
+    } = state;
+    Checkpoint {
         meta: CheckpointMeta {
             saferl_version: env!("CARGO_PKG_VERSION").into(),
             algo: cfg.agent.algo.clone(),
@@ -586,9 +818,10 @@ pub fn save_checkpoint(
             updates,
             weights_version: version,
             config: cfg.to_toml(),
+            model_sha3_256: None,
+            resume: None,
         },
         nets,
-        extra: agent.extra_state().into_iter().collect(),
-    };
-    ck.save(dir)
+        extra,
+    }
 }

@@ -14,6 +14,7 @@ use nalgebra::DMatrix;
 use saferl_core::config::{AgentConfig, ConfigError};
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Float, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 use saferl_wire::{PolicyHead, HALF_LOG_2PI, SQUASH_EPS};
 use serde::{Deserialize, Serialize};
 
@@ -356,24 +357,15 @@ impl Agent for Sac {
         Some([&self.critic.q[0], &self.critic.q[1]])
     }
 
-    fn nets(&self) -> Vec<(String, &Mlp)> {
-        vec![
-            ("actor".into(), &self.actor),
-            ("q1".into(), &self.critic.q[0]),
-            ("q2".into(), &self.critic.q[1]),
-            ("q1_target".into(), &self.critic.target[0]),
-            ("q2_target".into(), &self.critic.target[1]),
-        ]
-    }
-
-    fn extra_state(&self) -> Vec<(String, Vec<f32>)> {
-        let mut v = vec![("log_alpha".to_string(), vec![self.log_alpha])];
-        let (t, m, s) = self.actor_adam.state();
-        v.push(("actor.adam.m".into(), m.to_vec()));
-        v.push(("actor.adam.v".into(), s.to_vec()));
-        v.push(("actor.adam.t".into(), saferl_core::nn::counter_to_f32s(t)));
-        v.extend(self.critic.optimiser_state(""));
-        v
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net("actor", &mut self.actor)?;
+        self.actor_adam.visit("actor.adam", v)?;
+        self.critic.visit_state(v)?;
+        v.floats("log_alpha", std::slice::from_mut(&mut self.log_alpha))?;
+        if let Some(adam) = self.alpha_adam.as_mut() {
+            adam.visit("log_alpha.adam", v)?;
+        }
+        Ok(())
     }
 
     fn flops_per_update(&self, batch: usize) -> f64 {
@@ -475,16 +467,33 @@ mod tests {
         assert!((logp - (gauss / jac).ln()).abs() < 1e-5);
     }
 
-    /// The actor's Adam step count past 2^24 comes back exactly.
+    /// Saved state restores into another SAC exactly: its networks,
+    /// optimiser moments, temperature and step counts past 2^24.
     #[test]
-    fn extra_state_keeps_the_step_count_past_2_pow_24_exact() {
+    fn state_restores_exactly_with_counters_past_2_pow_24() {
+        use saferl_core::state::{StateRestorer, StateSaver};
         let agent: AgentConfig = toml::from_str("algo = \"sac\"\nhidden = [4]").unwrap();
         let mut sac = Sac::new(2, 1, &agent, &SacConfig::default(), &mut Rng::new(1));
         let count = (1u64 << 40) + 3;
-        let zeros = vec![0.0; sac.actor.num_params()];
-        sac.actor_adam.restore(count, &zeros, &zeros);
-        let extra: std::collections::BTreeMap<_, _> = sac.extra_state().into_iter().collect();
-        let steps = saferl_core::nn::counter_from_f32s(&extra["actor.adam.t"]);
-        assert_eq!(steps, Some(count));
+        let ones = vec![0.5; sac.actor.num_params()];
+        sac.actor_adam.restore(count, &ones, &ones);
+        sac.log_alpha = -0.25;
+        let mut saved = StateSaver::default();
+        sac.visit_state(&mut saved).unwrap();
+        let mut other = Sac::new(2, 1, &agent, &SacConfig::default(), &mut Rng::new(2));
+        other
+            .visit_state(&mut StateRestorer {
+                nets: &saved.nets,
+                tensors: &saved.tensors,
+            })
+            .unwrap();
+        let mut again = StateSaver::default();
+        other.visit_state(&mut again).unwrap();
+        assert_eq!(again.tensors, saved.tensors);
+        for (name, net) in &saved.nets {
+            assert_eq!(again.nets[name].params(), net.params(), "{name}");
+        }
+        assert_eq!(other.actor_adam.state().0, count);
+        assert_eq!(other.log_alpha, -0.25);
     }
 }

@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::Result;
 use saferl_bus::{Board, Inbox, Rejects};
 use saferl_core::config::Config;
+use saferl_core::state::StateVisitor;
 use saferl_wire::keys::Keys;
 use saferl_wire::{Control, EnvSpec, Metrics, TransitionBatch};
 use std::sync::Arc;
@@ -28,6 +29,14 @@ pub trait DataSchedule {
     fn caught_up(&self, consumed: u64, updates: u64) -> bool;
     fn push_metrics(&self, m: &mut Metrics);
     fn report(&self, r: &mut LearnerReport);
+    /// Store a batch consumed before a resume, without training on it
+    /// (what `consume` stores of it).
+    fn refill(&mut self, batch: &TransitionBatch);
+    /// Its state beyond the stored data (models beside the agent, counters),
+    /// for checkpoints and resumes.
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
+    /// After a resume: publish what it had published (models beside the agent).
+    fn republish(&self) -> Result<()>;
 }
 
 /// What a schedule is built from besides the trainee.
@@ -154,9 +163,8 @@ impl OffPolicy {
 
 impl DataSchedule for OffPolicy {
     fn consume(&mut self, b: &TransitionBatch, consumed: u64, t: &mut Trainee) -> Result<()> {
-        self.buffer.extend(b);
+        self.refill(b);
         for model in &mut self.beside {
-            model.observe(b);
             if model.due(consumed) {
                 model.train(&self.buffer, consumed)?;
             }
@@ -203,6 +211,21 @@ impl DataSchedule for OffPolicy {
             r.model_fit_s = time.as_secs_f64();
         }
         r.imagined = self.augmentation.as_ref().map_or(0, |a| a.received);
+    }
+
+    fn refill(&mut self, b: &TransitionBatch) {
+        self.buffer.extend(b);
+        for model in &mut self.beside {
+            model.observe(b);
+        }
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        self.beside.iter_mut().try_for_each(|m| m.visit_state(v))
+    }
+
+    fn republish(&self) -> Result<()> {
+        self.beside.iter().try_for_each(|m| m.republish())
     }
 }
 
@@ -252,29 +275,7 @@ impl OnPolicy {
 
 impl DataSchedule for OnPolicy {
     fn consume(&mut self, b: &TransitionBatch, consumed: u64, t: &mut Trainee) -> Result<()> {
-        if b.behaviour_logp.is_empty() {
-            self.without_density += b.len() as u64;
-            tracing::warn!(
-                actor = b.actor,
-                "dropping {} transitions without behaviour log-densities",
-                b.len()
-            );
-            return Ok(());
-        }
-        let mut mine = TransitionBatch::new(b.actor, b.obs_dim, b.act_dim);
-        mine.seq = b.seq;
-        mine.env_steps = b.env_steps;
-        for i in 0..b.len() {
-            if b.policy_version[i] == self.version {
-                mine.push_from(b, i);
-            } else {
-                self.stale += 1;
-            }
-        }
-        self.kept += mine.len() as u64;
-        if !mine.is_empty() {
-            self.held.push(mine);
-        }
+        self.refill(b);
         if self.kept < self.steps {
             return Ok(());
         }
@@ -303,5 +304,41 @@ impl DataSchedule for OnPolicy {
 
     fn report(&self, r: &mut LearnerReport) {
         r.stale = self.stale;
+    }
+
+    /// Keep the transitions of the version being collected.
+    fn refill(&mut self, b: &TransitionBatch) {
+        if b.behaviour_logp.is_empty() {
+            self.without_density += b.len() as u64;
+            tracing::warn!(
+                actor = b.actor,
+                "dropping {} transitions without behaviour log-densities",
+                b.len()
+            );
+            return;
+        }
+        let mut mine = TransitionBatch::new(b.actor, b.obs_dim, b.act_dim);
+        mine.seq = b.seq;
+        mine.env_steps = b.env_steps;
+        for i in 0..b.len() {
+            if b.policy_version[i] == self.version {
+                mine.push_from(b, i);
+            } else {
+                self.stale += 1;
+            }
+        }
+        self.kept += mine.len() as u64;
+        if !mine.is_empty() {
+            self.held.push(mine);
+        }
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.counter("rollout.stale", &mut self.stale)?;
+        v.counter("rollout.without_density", &mut self.without_density)
+    }
+
+    fn republish(&self) -> Result<()> {
+        self.ask()
     }
 }

@@ -11,6 +11,7 @@ use nalgebra::DMatrix;
 use saferl_core::config::{AgentConfig, ConfigError};
 use saferl_core::nn::{polyak, reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
 use saferl_wire::PolicyHead;
 use serde::{Deserialize, Serialize};
 
@@ -219,33 +220,12 @@ impl Agent for Td3 {
         Some([&self.critic.q[0], &self.critic.q[1]])
     }
 
-    fn nets(&self) -> Vec<(String, &Mlp)> {
-        vec![
-            ("actor".into(), &self.actor),
-            ("actor_target".into(), &self.actor_target),
-            ("q1".into(), &self.critic.q[0]),
-            ("q2".into(), &self.critic.q[1]),
-            ("q1_target".into(), &self.critic.target[0]),
-            ("q2_target".into(), &self.critic.target[1]),
-        ]
-    }
-
-    fn extra_state(&self) -> Vec<(String, Vec<f32>)> {
-        let (t, m, s) = self.actor_adam.state();
-        let mut v = vec![
-            ("actor.adam.m".to_string(), m.to_vec()),
-            ("actor.adam.v".to_string(), s.to_vec()),
-            (
-                "actor.adam.t".to_string(),
-                saferl_core::nn::counter_to_f32s(t),
-            ),
-            (
-                "updates".to_string(),
-                saferl_core::nn::counter_to_f32s(self.updates),
-            ),
-        ];
-        v.extend(self.critic.optimiser_state(""));
-        v
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net("actor", &mut self.actor)?;
+        v.net("actor_target", &mut self.actor_target)?;
+        self.actor_adam.visit("actor.adam", v)?;
+        self.critic.visit_state(v)?;
+        v.counter("updates", &mut self.updates)
     }
 
     fn flops_per_update(&self, batch: usize) -> f64 {
@@ -274,8 +254,9 @@ mod tests {
         let zeros = vec![0.0; td3.actor.num_params()];
         td3.actor_adam.restore(count, &zeros, &zeros);
         td3.updates = count + 2;
-        let extra: std::collections::BTreeMap<_, _> = td3.extra_state().into_iter().collect();
-        let counter = |name: &str| counter_from_f32s(&extra[name]);
+        let mut saved = saferl_core::state::StateSaver::default();
+        td3.visit_state(&mut saved).unwrap();
+        let counter = |name: &str| counter_from_f32s(&saved.tensors[name]);
         assert_eq!(counter("actor.adam.t"), Some(count));
         assert_eq!(counter("updates"), Some(count + 2));
     }

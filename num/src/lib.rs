@@ -10,3 +10,4 @@
 pub mod nn;
 pub mod rng;
 pub mod spec;
+pub mod state;

@@ -33,6 +33,31 @@ impl Rng {
         }
     }
 
+    /// The generator's whole state: its four words, whether a normal is
+    /// cached and the cached normal's bits.
+    pub fn state_words(&self) -> [u64; 6] {
+        let [a, b, c, d] = self.s;
+        let (has, bits) = self.spare_normal.map_or((0, 0), |z| (1, z.to_bits()));
+        [a, b, c, d, has, bits]
+    }
+
+    /// Set the state [`Self::state_words`] returned.
+    pub fn set_state_words(&mut self, w: [u64; 6]) {
+        self.s = [w[0], w[1], w[2], w[3]];
+        self.spare_normal = (w[4] != 0).then(|| f64::from_bits(w[5]));
+    }
+
+    /// A stream keyed by a seed and a tuple of counters (an episode, a
+    /// batch): what it draws depends on those counters alone, so a
+    /// component resumed at them draws the same.
+    pub fn keyed(seed: u64, parts: &[u64]) -> Self {
+        let mut sm = seed;
+        for &p in parts {
+            sm = splitmix64(&mut sm) ^ p.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+        Rng::new(splitmix64(&mut sm))
+    }
+
     /// An independent stream derived from this seed and a label, so that
     /// components (env i, actor j, learner) do not share or shift each other's streams.
     pub fn derive(seed: u64, stream: u64) -> Self {

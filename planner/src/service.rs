@@ -158,6 +158,17 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     } else {
         None
     };
+    // A learner that leaves takes its versions with it: its successor
+    // (restarted, or resumed from a checkpoint) is heard whatever they are.
+    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+    let _forget = (
+        model.forget_when_gone(&learner_alive)?,
+        actor.forget_when_gone(&learner_alive)?,
+        q1.forget_when_gone(&learner_alive)?,
+        q2.as_ref()
+            .map(|q| q.forget_when_gone(&learner_alive))
+            .transpose()?,
+    );
 
     // Queries: decoded and checked in zenoh's callback, queued for the planning thread.
     let capacity = 4 * cfg.max_batch;

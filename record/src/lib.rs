@@ -11,6 +11,10 @@
 //!
 //! Chunks are closed at least every `flush_every_s`, so a process that
 //! crashes leaves a file that reads up to its last complete chunk.
+//!
+//! A resumed run writes its recording in further segments beside the first
+//! (`recording-1.mcap`, ...); [`Recording::read_run`] reads them as one run
+//! (see [`segments`]).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -29,6 +33,12 @@ use saferl_bus::Rejects;
 use saferl_core::config::{Compression, RecordConfig};
 use saferl_wire::keys::Keys;
 use saferl_wire::{self as wire, AnyMessage, Control, Kind};
+
+pub mod segments;
+pub use segments::{
+    first_segment, next_segment_path, segment_paths, RunSegments, RECORDING_FILE, RESUMED_FROM,
+    SEGMENT,
+};
 
 pub const BINARY_ENCODING: &str = "saferl-bincode";
 pub const SCHEMA_ENCODING: &str = "saferl-serde";
@@ -564,24 +574,68 @@ pub fn run_recorder(
     })
 }
 
+/// Whether `topic` is under a run's `control/` keys (`saferl/<run>/control/...`:
+/// stop, acknowledgements, collection and evaluation requests).
+pub fn is_control_topic(topic: &str) -> bool {
+    let mut parts = topic.splitn(4, '/');
+    matches!(
+        (parts.next(), parts.next(), parts.next()),
+        (Some("saferl"), Some(_), Some("control"))
+    )
+}
+
+/// What a replay republishes: the recording's wire messages (not the JSON
+/// mirrors), in order, without control messages (those on `control/` keys,
+/// or of the control kind anywhere) unless `with_control`. Returns them and
+/// how many control messages were left out.
+pub fn replayed_messages(
+    recording: &Recording,
+    with_control: bool,
+) -> (Vec<&RecordedMessage>, u64) {
+    let mut dropped = 0;
+    let kept = recording
+        .messages
+        .iter()
+        .filter(|m| m.encoding == BINARY_ENCODING)
+        .filter(|m| {
+            let control = is_control_topic(&m.topic)
+                || matches!(wire::peek_kind(&m.data), Ok((Kind::Control, _)));
+            if control && !with_control {
+                dropped += 1;
+            }
+            with_control || !control
+        })
+        .collect();
+    (kept, dropped)
+}
+
+/// What [`replay`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct ReplayCounts {
+    /// Messages published.
+    pub sent: u64,
+    /// Control messages left out (replayed only with `with_control`).
+    pub control_dropped: u64,
+}
+
 /// Republish a recording's wire messages onto zenoh, at recorded pace scaled
 /// by `speed` (None: as fast as possible). `rename` maps the recorded run
-/// prefix to another (replay into a new run name). Returns messages sent.
+/// prefix to another (replay into a new run name). Control messages (stop,
+/// acknowledgements, collection and evaluation requests) are left out unless
+/// `with_control`, so that a replay never stops or steers a live run.
 pub fn replay(
     session: &Session,
     recording: &Recording,
     speed: Option<f64>,
     rename: Option<(String, String)>,
+    with_control: bool,
     stop: &AtomicBool,
-) -> Result<u64> {
+) -> Result<ReplayCounts> {
     let start = Instant::now();
     let first = recording.messages.first().map(|m| m.log_time).unwrap_or(0);
+    let (messages, control_dropped) = replayed_messages(recording, with_control);
     let mut sent = 0;
-    for m in recording
-        .messages
-        .iter()
-        .filter(|m| m.encoding == BINARY_ENCODING)
-    {
+    for m in messages {
         if stop.load(Ordering::Relaxed) {
             break;
         }
@@ -606,7 +660,10 @@ pub fn replay(
             .map_err(|e| anyhow!("replay put {topic}: {e}"))?;
         sent += 1;
     }
-    Ok(sent)
+    Ok(ReplayCounts {
+        sent,
+        control_dropped,
+    })
 }
 
 #[cfg(test)]
@@ -660,6 +717,75 @@ mod tests {
             }
         }
         r.finish().unwrap();
+    }
+
+    /// A replay leaves out every control message (stop, acknowledgements,
+    /// collection and evaluation requests) unless asked for them, and counts them.
+    #[test]
+    fn replay_leaves_control_messages_out_unless_asked() {
+        let dir = std::env::temp_dir().join(format!("saferl-ctl-{}", std::process::id()));
+        let path = dir.join("c.mcap");
+        let mut r = McapRecorder::create(&path, &RecordConfig::default(), BTreeMap::new()).unwrap();
+        let e = episode(0);
+        r.write(
+            "saferl/t/episode/0",
+            &wire::encode(&e),
+            &AnyMessage::Episode(e),
+            0,
+        )
+        .unwrap();
+        let controls = [
+            (
+                "saferl/t/control/stop",
+                Control::Stop {
+                    reason: "done".into(),
+                },
+            ),
+            (
+                "saferl/t/control/ack/0",
+                Control::Ack {
+                    actor: 0,
+                    consumed_steps: 50,
+                    weights_version: 1,
+                },
+            ),
+            (
+                "saferl/t/control/collect",
+                Control::Collect {
+                    weights_version: 1,
+                    steps: 100,
+                },
+            ),
+            // A control message off the control keys is still one.
+            (
+                "saferl/t/misc",
+                Control::Stop {
+                    reason: "odd".into(),
+                },
+            ),
+        ];
+        for (key, c) in controls {
+            r.write(key, &wire::encode(&c), &AnyMessage::Control(c), 1)
+                .unwrap();
+        }
+        r.finish().unwrap();
+        let rec = Recording::read(&path).unwrap();
+        let (kept, dropped) = replayed_messages(&rec, false);
+        assert_eq!(dropped, 4);
+        let topics: Vec<&str> = kept.iter().map(|m| m.topic.as_str()).collect();
+        assert_eq!(
+            topics,
+            ["saferl/t/episode/0"],
+            "JSON mirrors are not replayed"
+        );
+        let (all, none) = replayed_messages(&rec, true);
+        assert_eq!((all.len(), none), (5, 0));
+        assert!(is_control_topic("saferl/t/control/eval"));
+        assert!(is_control_topic("saferl/t/control"));
+        assert!(!is_control_topic("saferl/t/controls/x"));
+        assert!(!is_control_topic("saferl/control/exp/0"));
+        assert!(!is_control_topic("other/t/control/stop"));
+        std::fs::remove_dir_all(dir).ok();
     }
 
     /// With `weights_every = 3`, versions 1..=10 of a net keep 1, 4, 7, 10,

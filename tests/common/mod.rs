@@ -173,8 +173,9 @@ pub fn role(role: &str, cfg: &Path, out: &Path, rendezvous: &str, extra: &[&str]
 }
 
 /// Episode returns in recorded order, from a recording.
+/// Every episode's return in a run's recording (all its segments).
 pub fn episode_returns(path: &Path) -> Vec<f64> {
-    let rec = saferl_record::Recording::read(path).unwrap();
+    let rec = saferl_record::Recording::read_run(path).unwrap();
     rec.decoded()
         .filter_map(|(_, m)| match m {
             Ok(saferl_wire::AnyMessage::Episode(e)) => Some(e.ret),

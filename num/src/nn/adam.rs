@@ -163,8 +163,18 @@ impl Adam {
         (self.t, &self.m, &self.v)
     }
 
-    /// Set the state [`Self::state`] returned (no run restores a
-    /// checkpoint yet: resuming is not built).
+    /// Its moments and step count, for saving or restoring (`<name>.m`, `.v`, `.t`).
+    pub fn visit(
+        &mut self,
+        name: &str,
+        v: &mut dyn crate::state::StateVisitor,
+    ) -> Result<(), String> {
+        v.floats(&format!("{name}.m"), &mut self.m)?;
+        v.floats(&format!("{name}.v"), &mut self.v)?;
+        v.counter(&format!("{name}.t"), &mut self.t)
+    }
+
+    /// Set the state [`Self::state`] returned.
     pub fn restore(&mut self, t: u64, m: &[f32], v: &[f32]) {
         assert_eq!(m.len(), self.m.len());
         assert_eq!(v.len(), self.v.len());

@@ -992,6 +992,29 @@ impl Ensemble {
         }
     }
 
+    /// Its whole training state (members, standardisation, log-variance
+    /// bounds, elites, optimisers), for saving or restoring a checkpoint.
+    pub fn visit(
+        &mut self,
+        name: &str,
+        v: &mut dyn crate::state::StateVisitor,
+    ) -> Result<(), String> {
+        for (i, m) in self.members.iter_mut().enumerate() {
+            v.net(&format!("{name}.member{i}"), m)?;
+        }
+        v.floats(&format!("{name}.input_mean"), &mut self.input_mean)?;
+        v.floats(&format!("{name}.input_std"), &mut self.input_std)?;
+        v.floats(&format!("{name}.max_logvar"), &mut self.max_logvar)?;
+        v.floats(&format!("{name}.min_logvar"), &mut self.min_logvar)?;
+        v.vector(&format!("{name}.holdout_mse"), &mut self.holdout_mse)?;
+        v.index_list(&format!("{name}.elites"), &mut self.elites)?;
+        v.counter(&format!("{name}.fits"), &mut self.fits)?;
+        for (i, o) in self.opt.iter_mut().enumerate() {
+            o.visit(&format!("{name}.member{i}.adam"), v)?;
+        }
+        self.bound_opt.visit(&format!("{name}.bounds.adam"), v)
+    }
+
     /// The wire form (what the learner publishes on `weights/dynamics`).
     pub fn to_weights(&self, version: u64, trained_steps: u64) -> ModelWeights {
         ModelWeights {
