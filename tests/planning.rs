@@ -14,18 +14,6 @@ use saferl_bus::{any, Latest, NetOptions, Rejects};
 use saferl_record::Recording;
 use saferl_wire::{AnyMessage, Metrics};
 
-/// A small ensemble fitted briefly, and one evaluation episode: the end of
-/// every test config here.
-const TINY_MODEL: &str = r#"[dynamics]
-members = 3
-elites = 2
-hidden = [32, 32]
-weight_decay = [2.5e-5, 5e-5, 1e-4]
-max_epochs = 2
-[eval]
-episodes = 1
-"#;
-
 /// A tiny, fast LOOP-TD3 config on pendulum: small networks, a small
 /// ensemble refitted often, a small CEM-AG population.
 fn loop_config(dir: &Path, name: &str, steps: u64) -> PathBuf {
@@ -51,15 +39,7 @@ wait_timeout_s = 30
 model_train_every = 200
 plan_timeout_ms = 300
 augment = true
-[planner]
-horizon = 3
-population = 16
-actor_trajectories = 2
-elites = 4
-iterations = 2
-particles = 2
-propagation = "ts_inf"
-{TINY_MODEL}"#
+{TINY_PLANNER}{TINY_MODEL}"#
     );
     write_config(dir, name, &text)
 }

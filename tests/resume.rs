@@ -69,10 +69,10 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-/// Copy the finished run (its recording goes on past the checkpoint, as a
-/// crashed run's does), resume the copy from its periodic checkpoint and
-/// check it ends exactly where the uninterrupted run ended.
-fn resume_matches(dir: &Path, cfg: &Path, a: &Path, extra: &[&str]) -> serde_json::Value {
+/// Copy the finished run `a` (its recording goes on past the checkpoint, as
+/// a crashed run's does) and resume the copy from its first periodic
+/// checkpoint; the copy's folder and its summary.
+fn resume_a_copy(dir: &Path, cfg: &Path, a: &Path, extra: &[&str]) -> (PathBuf, serde_json::Value) {
     let ck = periodic_checkpoint(a);
     let meta = read_json(ck.join("checkpoint.json"));
     let point = &meta["resume"]["actors"]["0"];
@@ -81,18 +81,20 @@ fn resume_matches(dir: &Path, cfg: &Path, a: &Path, extra: &[&str]) -> serde_jso
     copy_dir(a, &b);
     let ck_b = b.join("checkpoints").join(ck.file_name().unwrap());
     let summary = dir.join("resumed.json");
-    let mut args = vec![
-        "run",
-        cfg.to_str().unwrap(),
-        "--lockstep",
-        "--quiet",
-        "--resume",
-        ck_b.to_str().unwrap(),
-        "--summary",
-        summary.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    run_ok(saferl().args(&args));
+    run_ok(
+        saferl()
+            .args(["run", cfg.to_str().unwrap(), "--lockstep", "--quiet"])
+            .args(["--resume", ck_b.to_str().unwrap()])
+            .args(["--summary", summary.to_str().unwrap()])
+            .args(extra),
+    );
+    (b, read_json(&summary))
+}
+
+/// Resume a copy of the finished run and check it ends exactly where the
+/// uninterrupted run ended.
+fn resume_matches(dir: &Path, cfg: &Path, a: &Path, extra: &[&str]) -> serde_json::Value {
+    let (b, s) = resume_a_copy(dir, cfg, a, extra);
     assert!(
         b.join("recording-1.mcap").exists(),
         "the resumed run writes a new segment"
@@ -110,7 +112,6 @@ fn resume_matches(dir: &Path, cfg: &Path, a: &Path, extra: &[&str]) -> serde_jso
         model(a) == model(&b),
         "the final checkpoints (networks, optimisers, streams) differ"
     );
-    let s = read_json(&summary);
     let ua = read_json(a.join("summary.json"));
     assert_eq!(
         s["env_steps"], ua["env_steps"],
@@ -136,7 +137,8 @@ fn sac_resumed_at_a_checkpoint_is_bit_identical_to_the_uninterrupted_run() {
 #[test]
 fn loop_td3_resumed_at_a_checkpoint_is_bit_identical_to_the_uninterrupted_run() {
     let dir = scratch("resume-loop");
-    let text = r#"
+    let text = format!(
+        r#"
 [run]
 name = "resume-loop"
 seed = 5
@@ -155,23 +157,8 @@ wait_timeout_s = 30
 model_train_every = 150
 plan_timeout_ms = 2000
 augment = false
-[planner]
-horizon = 3
-population = 16
-actor_trajectories = 2
-elites = 4
-iterations = 2
-particles = 2
-propagation = "ts_inf"
-[dynamics]
-members = 3
-elites = 2
-hidden = [32, 32]
-weight_decay = [2.5e-5, 5e-5, 1e-4]
-max_epochs = 2
-[eval]
-episodes = 1
-"#;
+{TINY_PLANNER}{TINY_MODEL}"#
+    );
     let cfg = dir.join("resume-loop.toml");
     std::fs::write(&cfg, text).unwrap();
     // The checkpoint after the second model fit: the resumed learner and
@@ -198,40 +185,19 @@ fn a_run_without_a_recording_resumes_from_the_data_in_its_checkpoint() {
         "checkpoint.store_buffer=true",
     ];
     let a = run_uninterrupted(&dir, &cfg, 800, &stored);
-    let ck = periodic_checkpoint(&a);
-    assert!(ck.join("data.bin").exists());
+    assert!(periodic_checkpoint(&a).join("data.bin").exists());
     assert!(!a.join("recording.mcap").exists());
-    let b = dir.join("resumed");
-    copy_dir(&a, &b);
-    let ck_b = b.join("checkpoints").join(ck.file_name().unwrap());
-    let mut args = vec![
-        "run",
-        cfg.to_str().unwrap(),
-        "--lockstep",
-        "--quiet",
-        "--resume",
-        ck_b.to_str().unwrap(),
-    ];
-    args.extend_from_slice(&stored);
-    run_ok(saferl().args(&args));
+    let (b, sb) = resume_a_copy(&dir, &cfg, &a, &stored);
     let model = |d: &Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
     assert!(model(&a) == model(&b), "the final checkpoints differ");
-    let (sa, sb) = (
-        read_json(a.join("summary.json")),
-        read_json(b.join("summary.json")),
-    );
+    let sa = read_json(a.join("summary.json"));
     assert_eq!(sa["eval_returns"], sb["eval_returns"]);
     assert_eq!(sa["updates"], sb["updates"]);
 
     // A config that changes what the run is refuses to resume, naming the key.
     let out = saferl()
         .args(["run", cfg.to_str().unwrap(), "--lockstep", "--quiet"])
-        .args([
-            "--resume",
-            ck_b.to_str().unwrap(),
-            "--set",
-            "agent.gamma=0.9",
-        ])
+        .args(["--resume", b.to_str().unwrap(), "--set", "agent.gamma=0.9"])
         .args(stored)
         .output()
         .unwrap();

@@ -31,4 +31,4 @@ pub use eval::{evaluate, EvalResult};
 pub use evaluator::{run_evaluator, EvaluatorOptions, EvaluatorReport};
 pub use expert::Expert;
 pub use replay::{Batch, ReplayBuffer};
-pub use role::{run_learner, save_checkpoint, LearnerOptions, LearnerReport};
+pub use role::{run_learner, LearnerOptions, LearnerReport};

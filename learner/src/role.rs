@@ -16,7 +16,7 @@
 //! goes on as if it had never stopped.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -774,22 +774,7 @@ impl Stats {
     }
 }
 
-/// Write an agent's networks and state as a checkpoint folder.
-pub fn save_checkpoint(
-    agent: &mut dyn Agent,
-    cfg: &Config,
-    env: &EnvSpec,
-    dir: &Path,
-    env_steps: u64,
-    updates: u64,
-    version: u64,
-) -> Result<PathBuf> {
-    let mut state = StateSaver::default();
-    agent.visit_state(&mut state).map_err(|e| anyhow!(e))?;
-    let (_, head) = agent.policy();
-    checkpoint_of(state, head, cfg, env, env_steps, updates, version).save(dir, &[])
-}
-
+/// A checkpoint of the saved state of an agent (and what else was saved beside it).
 fn checkpoint_of(
     state: StateSaver,
     head: PolicyHead,

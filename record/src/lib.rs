@@ -443,7 +443,8 @@ impl WeightsThinning {
     }
 
     /// Whether to record `msg` on `key`: everything but network weights, and
-    /// those at least `every` versions past the last one kept on the key.
+    /// those at least `every` versions past the last one kept on the key,
+    /// or below it (a restarted learner counts its versions anew).
     fn keep(&mut self, key: &str, msg: &AnyMessage) -> bool {
         let AnyMessage::Weights(w) = msg else {
             return true;
@@ -454,7 +455,7 @@ impl WeightsThinning {
         let due = self
             .last
             .get(key)
-            .is_none_or(|&v| w.version >= v.saturating_add(self.every));
+            .is_none_or(|&v| w.version >= v.saturating_add(self.every) || w.version < v);
         if due {
             self.last.insert(key.to_string(), w.version);
         }
@@ -813,6 +814,8 @@ mod tests {
         };
         assert_eq!(kept(&mut thin, "saferl/t/weights/actor"), vec![1, 4, 7, 10]);
         assert_eq!(kept(&mut thin, "saferl/t/weights/q1"), vec![1, 4, 7, 10]);
+        // A restarted learner's versions start again below: thinned anew.
+        assert_eq!(kept(&mut thin, "saferl/t/weights/actor"), vec![1, 4, 7, 10]);
         let episode = AnyMessage::Episode(EpisodeSummary {
             actor: 0,
             episode: 0,

@@ -190,3 +190,26 @@ pub fn read_json(path: impl AsRef<Path>) -> serde_json::Value {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
     serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
+
+/// A small CEM-AG planner table for LOOP test configs.
+pub const TINY_PLANNER: &str = r#"[planner]
+horizon = 3
+population = 16
+actor_trajectories = 2
+elites = 4
+iterations = 2
+particles = 2
+propagation = "ts_inf"
+"#;
+
+/// A small ensemble fitted briefly, and one evaluation episode: the end of
+/// every LOOP test config.
+pub const TINY_MODEL: &str = r#"[dynamics]
+members = 3
+elites = 2
+hidden = [32, 32]
+weight_decay = [2.5e-5, 5e-5, 1e-4]
+max_epochs = 2
+[eval]
+episodes = 1
+"#;
