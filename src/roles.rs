@@ -52,6 +52,14 @@ pub struct RoleContext {
 }
 
 impl RoleContext {
+    /// The run's recording (its first segment): `--path`, else the config's.
+    fn recording_file(&self) -> PathBuf {
+        self.recording
+            .clone()
+            .or_else(|| recording_path(&self.config, &self.run_dir))
+            .unwrap_or_else(|| self.run_dir.join(saferl_record::RECORDING_FILE))
+    }
+
     /// Tell the starter now (for roles that have nothing to subscribe to first).
     fn started(&mut self) {
         if let Some(r) = self.ready.take() {
@@ -172,31 +180,13 @@ pub fn row(role: Role) -> &'static RoleRow {
 }
 
 fn recorder(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
-    let mut path = ctx
-        .recording
-        .clone()
-        .or_else(|| recording_path(&ctx.config, &ctx.run_dir))
-        .unwrap_or_else(|| ctx.run_dir.join("recording.mcap"));
+    let mut path = ctx.recording_file();
     let mut metadata = recording_metadata(&ctx.config);
     // A resumed run records a new segment beside the old ones.
     if let Some(r) = &ctx.resume {
-        path = saferl_record::next_segment_path(&path);
-        let point = r.meta.resume.clone().unwrap_or_default();
-        let from: std::collections::BTreeMap<String, u64> = point
-            .actors
-            .iter()
-            .map(|(a, p)| (a.to_string(), p.env_steps))
-            .collect();
-        metadata.insert(
-            saferl_record::RESUMED_FROM.into(),
-            serde_json::to_string(&from)?,
-        );
-        let segment = path
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .and_then(|s| s.rsplit_once('-'))
-            .map_or("0".to_string(), |(_, k)| k.to_string());
-        metadata.insert(saferl_record::SEGMENT.into(), segment);
+        let from = r.meta.resume.iter().flat_map(|p| &p.actors);
+        let from = from.map(|(&a, p)| (a, p.env_steps)).collect();
+        path = saferl_record::resumed_segment(&path, &from, &mut metadata);
     }
     let r = run_recorder(
         session,
@@ -273,11 +263,7 @@ fn learner_resume(r: &ResumeFrom, ctx: &RoleContext) -> Result<LearnerResume> {
     let data = match &point.data_file {
         Some(file) => decode_data(&std::fs::read(r.dir.join(file))?)?,
         None => {
-            let path = ctx
-                .recording
-                .clone()
-                .or_else(|| recording_path(&ctx.config, &ctx.run_dir))
-                .unwrap_or_else(|| ctx.run_dir.join("recording.mcap"));
+            let path = ctx.recording_file();
             if !path.exists() {
                 return Err(anyhow!(
                     "--resume: the checkpoint holds no data and there is no recording at {} to refill the learner from (record the run, or set checkpoint.store_buffer = true)",

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::process::Command;
 
 use common::*;
-use saferl_record::{next_segment_path, McapRecorder, Recording, RESUMED_FROM, SEGMENT};
+use saferl_record::{resumed_segment, McapRecorder, Recording, RESUMED_FROM, SEGMENT};
 use saferl_wire::AnyMessage;
 use serde_json::Value;
 
@@ -100,13 +100,11 @@ fn reward_bits_in_rust(path: &Path) -> Vec<u64> {
 /// A second segment of the run, as a run resumed at `at` env steps would
 /// write it: the actor's transitions and episodes after `at`, again.
 fn write_resumed_segment(first: &Path, at: u64) -> std::path::PathBuf {
-    let path = next_segment_path(first);
+    let mut meta = BTreeMap::from([("run".to_string(), "export".to_string())]);
+    let path = resumed_segment(first, &BTreeMap::from([(0, at)]), &mut meta);
+    assert_eq!(meta[SEGMENT], "1");
+    assert_eq!(meta[RESUMED_FROM], format!("{{\"0\":{at}}}"));
     let original = Recording::read(first).unwrap();
-    let meta = BTreeMap::from([
-        ("run".to_string(), "export".to_string()),
-        (SEGMENT.to_string(), "1".to_string()),
-        (RESUMED_FROM.to_string(), format!("{{\"0\": {at}}}")),
-    ]);
     let mut rec = McapRecorder::create(&path, &Default::default(), meta).unwrap();
     for (m, msg) in original.decoded() {
         let msg = msg.unwrap();

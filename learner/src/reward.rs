@@ -147,9 +147,7 @@ impl RewardLearner {
             rewards: Vec::new(),
         })
     }
-}
 
-impl RewardLearner {
     fn publish(&self) -> Result<()> {
         let net = self.model.net();
         self.out.publish(&Weights {

@@ -15,7 +15,7 @@
 //! refills its buffers with the data it had consumed, in its order, and
 //! goes on as if it had never stopped.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -227,11 +227,6 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     };
 
     let start = Instant::now();
-    let mut consumed: BTreeMap<u32, u64> = point
-        .actors
-        .iter()
-        .map(|(&a, p)| (a, p.env_steps))
-        .collect();
     let mut stats = Stats {
         start,
         recent_returns: Default::default(),
@@ -256,7 +251,6 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         history,
     };
 
-    let total = |c: &BTreeMap<u32, u64>| c.values().sum::<u64>();
     loop {
         while let Some(ep) = episodes.try_recv() {
             stats.recent_returns.push_back(ep.msg.ret);
@@ -265,22 +259,22 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
             }
         }
         if t.stopping() {
-            tracing::info!("learner stopping early at {} env steps", total(&consumed));
+            tracing::info!("learner stopping early at {} env steps", point.env_steps());
             break;
         }
         let next = match offline.as_mut() {
             Some(batches) => match batches.pop_front() {
-                Some(b) if total(&consumed) < budget => Some(b),
+                Some(b) if point.env_steps() < budget => Some(b),
                 _ => break,
             },
             None => exp.recv_timeout(Duration::from_millis(50)).map(|r| r.msg),
         };
         let Some(b) = next else {
-            if total(&consumed) >= budget {
+            if point.env_steps() >= budget {
                 break;
             }
             if last_data.elapsed() > Duration::from_secs_f64(cfg.actor.wait_timeout_s * 2.0)
-                && !consumed.is_empty()
+                && !point.actors.is_empty()
             {
                 tracing::warn!("no transitions for a while; finishing with what arrived");
                 break;
@@ -288,11 +282,11 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
             continue;
         };
         last_data = Instant::now();
-        let c = consumed.entry(b.actor).or_default();
-        *c = (*c).max(b.env_steps);
-        let now_consumed = total(&consumed);
-        schedule.consume(&b, now_consumed, &mut t)?;
+        // Where each actor's data stands: what acks, evaluations and
+        // checkpoints count, and what a resume goes on from.
         point.consumed(&b);
+        let now_consumed = point.env_steps();
+        schedule.consume(&b, now_consumed, &mut t)?;
         if cfg.checkpoint.store_buffer {
             checkpoints.history.push(b.clone());
         }
@@ -349,7 +343,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     }
 
     // Finish: final weights, checkpoint, deterministic evaluation, stop.
-    let consumed_total = total(&consumed);
+    let consumed_total = point.env_steps();
     t.publish_if_moved(consumed_total)?;
     let last = if t.stopping() { "stopped" } else { "final" };
     let ck_dir = checkpoints.save(&mut t, schedule.as_mut(), &point, last)?;
@@ -596,17 +590,30 @@ impl Checkpoints {
         let env_steps = point.env_steps();
         let dir = opts.run_dir.join("checkpoints").join(name);
         let files: Vec<(&str, &[u8])> = data.iter().map(|d| (DATA_FILE, d.as_slice())).collect();
-        let (_, head) = t.learning.agent().policy();
-        let mut ck = checkpoint_of(
-            state,
-            head,
-            &opts.config,
-            &t.spec,
-            env_steps,
-            t.updates,
-            t.published.version,
-        );
-        ck.meta.resume = Some(point);
+        let (_, policy_head) = t.learning.agent().policy();
+        let cfg = &opts.config;
+        let mut ck = Checkpoint {
+            meta: CheckpointMeta {
+                saferl_version: env!("CARGO_PKG_VERSION").into(),
+                algo: cfg.agent.algo.clone(),
+                env: t.spec.clone(),
+                nets: state
+                    .nets
+                    .iter()
+                    .map(|(n, m)| (n.clone(), m.spec().clone()))
+                    .collect(),
+                policy_net: "actor".into(),
+                policy_head,
+                env_steps,
+                updates: t.updates,
+                weights_version: t.published.version,
+                config: cfg.to_toml(),
+                model_sha3_256: None,
+                resume: Some(point),
+            },
+            nets: state.nets,
+            extra: state.tensors,
+        };
         ck.save(&dir, &files)?;
         self.at = (env_steps, t.updates);
         tracing::info!("checkpoint {} at {env_steps} env steps", dir.display());
@@ -771,42 +778,5 @@ impl Stats {
         m.push("rejected", self.rejects.total() as f64);
         m.push("update_gflops", self.gflops(t));
         m
-    }
-}
-
-/// A checkpoint of the saved state of an agent (and what else was saved beside it).
-fn checkpoint_of(
-    state: StateSaver,
-    head: PolicyHead,
-    cfg: &Config,
-    env: &EnvSpec,
-    env_steps: u64,
-    updates: u64,
-    version: u64,
-) -> Checkpoint {
-    let StateSaver {
-        nets,
-        tensors: extra,
-    } = state;
-    Checkpoint {
-        meta: CheckpointMeta {
-            saferl_version: env!("CARGO_PKG_VERSION").into(),
-            algo: cfg.agent.algo.clone(),
-            env: env.clone(),
-            nets: nets
-                .iter()
-                .map(|(n, m)| (n.clone(), m.spec().clone()))
-                .collect(),
-            policy_net: "actor".into(),
-            policy_head: head,
-            env_steps,
-            updates,
-            weights_version: version,
-            config: cfg.to_toml(),
-            model_sha3_256: None,
-            resume: None,
-        },
-        nets,
-        extra,
     }
 }

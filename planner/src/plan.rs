@@ -270,7 +270,6 @@ fn grow(v: &mut Vec<f32>, n: usize) {
 
 impl Shard {
     fn new(cfg: &PlannerConfig, od: usize, ad: usize, id: usize, known: Known) -> Self {
-        let seed = Rng::derive(cfg.seed, 0x91A7 + id as u64).next_u64();
         Shard {
             id,
             cfg: cfg.clone(),
@@ -314,8 +313,9 @@ impl Shard {
             actor_member: Vec::new(),
             member_cols: Vec::new(),
             scratch: Scratch::default(),
-            rng: Rng::new(seed),
-            noise: NormalStream::new(seed ^ 0xA5A5),
+            // Keyed anew by every plan (`rekey`).
+            rng: Rng::new(0),
+            noise: NormalStream::new(0),
             normals: vec![0.0; 1024],
             normal_at: 1024,
             flops: 0.0,
@@ -885,7 +885,6 @@ impl Planner {
             .enumerate()
             .map(|(w, k)| Arc::new(Mutex::new(Shard::new(&cfg, obs_dim, act_dim, w, k))))
             .collect();
-        let seed = Rng::derive(cfg.seed, 0x9A77).next_u64();
         Ok(Planner {
             od: obs_dim,
             ad: act_dim,
@@ -903,7 +902,8 @@ impl Planner {
             s0buf: Vec::new(),
             scratch: Scratch::default(),
             warm: WarmStarts::default(),
-            rng: Rng::new(seed),
+            // Keyed anew by every plan (see `plan`).
+            rng: Rng::new(0),
             stats: PlannerStats::default(),
             observed_cost: observed_cost && cfg.cost == CostSource::Observed,
             cfg,

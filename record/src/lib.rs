@@ -36,8 +36,8 @@ use saferl_wire::{self as wire, AnyMessage, Control, Kind};
 
 pub mod segments;
 pub use segments::{
-    first_segment, next_segment_path, segment_paths, RunSegments, RECORDING_FILE, RESUMED_FROM,
-    SEGMENT,
+    first_segment, next_segment_path, resumed_segment, segment_paths, RunSegments, RECORDING_FILE,
+    RESUMED_FROM, SEGMENT,
 };
 
 pub const BINARY_ENCODING: &str = "saferl-bincode";

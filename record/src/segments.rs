@@ -122,8 +122,13 @@ pub fn segment_paths(first: &Path) -> Vec<PathBuf> {
 /// Where the next segment of that run goes: `first` itself while it does
 /// not exist, else `<stem>-<k>.<ext>` one past the last segment there.
 pub fn next_segment_path(first: &Path) -> PathBuf {
+    next_segment(first).0
+}
+
+/// [`next_segment_path`] and its number k (0: the first segment).
+fn next_segment(first: &Path) -> (PathBuf, u64) {
     if !first.exists() {
-        return first.to_path_buf();
+        return (first.to_path_buf(), 0);
     }
     let (stem, ext) = stem_and_ext(first);
     let last = segment_paths(first)
@@ -131,7 +136,29 @@ pub fn next_segment_path(first: &Path) -> PathBuf {
         .filter_map(|p| segment_number(p.file_name()?.to_str()?, &stem, ext.as_deref()))
         .max()
         .unwrap_or(0);
-    first.with_file_name(segment_name(&stem, ext.as_deref(), last + 1))
+    let k = last + 1;
+    (
+        first.with_file_name(segment_name(&stem, ext.as_deref(), k)),
+        k,
+    )
+}
+
+/// The segment a run resumed where the learner had consumed `resumed_from`
+/// (actor id -> env steps) records into, after those of the run whose first
+/// segment is `first`; its `segment` and `resumed_from` entries go into
+/// `metadata`.
+pub fn resumed_segment(
+    first: &Path,
+    resumed_from: &BTreeMap<u32, u64>,
+    metadata: &mut BTreeMap<String, String>,
+) -> PathBuf {
+    let (path, k) = next_segment(first);
+    metadata.insert(SEGMENT.into(), k.to_string());
+    metadata.insert(
+        RESUMED_FROM.into(),
+        serde_json::to_string(resumed_from).expect("a map of numbers is JSON"),
+    );
+    path
 }
 
 /// A segment's `resumed_from`: actor id -> env steps at the checkpoint
