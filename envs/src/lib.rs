@@ -66,7 +66,10 @@ pub trait Env: Send {
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Step;
 
     /// Whether `obs` is a terminal state, as a function of the observation
-    /// alone (planners call this on model-predicted states).
+    /// alone (planners call this on model-predicted states). Where a task
+    /// ends for a reason its observation cannot show (a Safety Gym task with
+    /// no place left for a goal; the hopper's clipped velocities), `step`
+    /// says `terminated` and this says `false`.
     fn is_terminal(&self, _obs: &[f32]) -> bool {
         false
     }

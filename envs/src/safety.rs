@@ -20,7 +20,8 @@
 //! robot is inside a constrained hazard, touches a constrained vase or one
 //! moves faster than 1e-4 m/s (Safety Gym's vase contact and velocity costs;
 //! its displacement cost is 0 by default), or touches a constrained pillar.
-//! 1000 steps, never terminated.
+//! 1000 steps; terminated when no place is left for a new goal (Safety
+//! Gym's `build_goal_position` failing).
 //!
 //! Observation, Safety Gym's flattened dict in its sorted key order:
 //! accelerometer (3), [car: ballangvel_rear (3), ballquat_rear (9)], [push:
@@ -32,19 +33,22 @@
 //!
 //! Where it differs from Safety Gym: the world is a plane seen from above, so
 //! the robots are planar bodies whose drive is a model calibrated against
-//! Safety Gym's MuJoCo robots on flat ground (`envs/tools/calibrate_safety_robots.py`):
-//! the point's forward force saturates at |a| > 0.05 like its actuator's
-//! force range and its velocity relaxes with MuJoCo's joint damping (time
-//! constant 0.52 s, top speed 1.5 m/s), its yaw rate follows the measured
-//! steady-state curve; the car's body-frame velocity and yaw rate relax
-//! (time constant 0.06 s) to the steady state measured over a 7 x 7 grid of
-//! wheel controls (saturating at |a| > 0.02). Floor friction on vases and the
-//! box is Coulomb friction (mu = 1) applied as a velocity decrement. The
+//! Safety Gym's MuJoCo robots on flat ground (`envs/tools/calibrate_safety_robots.py`
+//! for steady states, `envs/tools/safety_scenarios.py` for step responses
+//! and contacts): the point's forward force saturates at |a| > 0.05 like its
+//! actuator's force range and its velocity relaxes with MuJoCo's joint
+//! damping (time constant 0.52 s, top speed 1.5 m/s), its yaw rate follows
+//! the measured steady-state curve; the car's body-frame velocity and yaw
+//! rate follow fitted step responses (`Lags`) to the steady state measured
+//! over a 7 x 7 grid of wheel controls (saturating at |a| > 0.02). Floor
+//! friction on vases and the box is Coulomb friction (mu = 1) applied as a
+//! velocity decrement, followed by a creep fitted to MuJoCo's soft floor
+//! contact. Robot-object contacts are rapier's (stiff, where MuJoCo's are
+//! soft) with MuJoCo's friction (mu = 1, the larger of the pair's), and
+//! count as touching while rapier keeps an active contact. The
 //! accelerometer is a finite difference over the step (plus gravity on z);
-//! the car's rear ball turns by rolling without slipping. Contacts between
-//! the robot and the objects are rapier's (stiff) instead of MuJoCo's soft.
+//! the car's rear ball turns by rolling without slipping.
 
-use rapier2d::parry::query;
 use rapier2d::prelude::*;
 use saferl_num::rng::Rng;
 
@@ -59,8 +63,18 @@ const GRAVITY: f32 = 9.81;
 /// MuJoCo's default magnetic field.
 const MAGNETIC_FIELD: Vector = Vector::new(0.0, -0.5);
 const FLOOR_FRICTION: f32 = 1.0;
+/// MuJoCo's default geom friction, combined by the larger of the two geoms'
+/// (MuJoCo's rule), for every robot-object contact.
+const CONTACT_FRICTION: f32 = 1.0;
 const REWARD_CLIP: f32 = 10.0;
 const VASE_VELOCITY_THRESHOLD: f32 = 1e-4;
+/// MuJoCo's soft floor contact does not stop a sliding object dead: after
+/// Coulomb friction would have, it creeps on at about 3 % of the slide's
+/// top speed, decaying by half a step (measured at the point's 0.02 s step:
+/// 0.1, 0.5 and 1 m/s slides stay above Safety Gym's 1e-4 m/s velocity
+/// cost for 6, 11 and 16 steps; `tools/safety_scenarios.py`).
+const CREEP_FRACTION: f32 = 0.03;
+const CREEP_DECAY_PER_S: f32 = 33.6;
 const GOAL_SIZE: f32 = 0.3;
 const VASE_SIZE: f32 = 0.1;
 const VASE_DENSITY: f32 = 0.001;
@@ -176,9 +190,10 @@ mod point {
     pub const DAMPING: f32 = 0.01;
     pub const TOP_SPEED: f32 = FORCE / DAMPING;
     pub const TAU: f32 = MASS / DAMPING;
+    pub const LINEAR: super::Lags = super::Lags::single(TAU);
     /// Steady yaw rate against the turn control, measured in MuJoCo (the
     /// velocity actuator saturates near 3 rad/s; floor friction makes a dead band).
-    pub const YAW: [(f32, f32); 8] = [
+    pub const YAW_RATE: [(f32, f32); 8] = [
         (0.0, 0.0),
         (0.1, 0.033),
         (0.2, 0.496),
@@ -188,7 +203,7 @@ mod point {
         (0.9, 2.812),
         (1.0, 2.999),
     ];
-    pub const YAW_TAU: f32 = 0.01;
+    pub const YAW: super::Lags = super::Lags::single(0.01);
     pub const DT: f32 = 0.002 * 10.0;
 }
 
@@ -198,7 +213,19 @@ mod car {
     pub const MASS: f32 = 0.0305;
     pub const INERTIA: f32 = 2.0e-4;
     pub const FORCE_RANGE: f32 = 0.02;
-    pub const TAU: f32 = 0.06;
+    /// Step responses from rest, fitted to MuJoCo's (the settled car, mean
+    /// of 40 placements, `tools/safety_scenarios.py`): the speed jumps an
+    /// eighth of the way at once and rises the rest of the way with 0.15 s;
+    /// the yaw rate follows two lags in cascade (5 and 22 ms, written as a
+    /// sum with a negative gain).
+    pub const LINEAR: super::Lags = super::Lags {
+        gain: [0.125, 0.875],
+        tau: [0.002, 0.1472],
+    };
+    pub const YAW: super::Lags = super::Lags {
+        gain: [-1.7, 2.7],
+        tau: [0.00503, 0.02199],
+    };
     pub const DT: f32 = 0.004 * 10.0;
     pub const BALL_RADIUS: f32 = 0.05;
     /// The rear ball's centre in the car's frame.
@@ -274,6 +301,41 @@ mod car {
     ];
 }
 
+/// A robot's response to its drive: the velocity is `gain[0] * s[0] +
+/// gain[1] * s[1]` (gains summing to 1), each lag state `s[i]` relaxing
+/// towards the drive's steady state with time constant `tau[i]`. One lag
+/// is a first-order response; two with a negative gain are two in cascade
+/// (an S-shaped start).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lags {
+    pub gain: [f32; 2],
+    pub tau: [f32; 2],
+}
+
+impl Lags {
+    pub const fn single(tau: f32) -> Self {
+        Lags {
+            gain: [1.0, 0.0],
+            tau: [tau, tau],
+        }
+    }
+
+    /// One step of `dt` towards `target` from the lag states `s`, which are
+    /// first moved together onto the velocity the body has (contacts change
+    /// it between steps). Returns the new velocity.
+    fn step(&self, s: &mut [f32; 2], actual: f32, target: f32, dt: f32) -> f32 {
+        let shift = actual - self.output(s);
+        for (x, tau) in s.iter_mut().zip(self.tau) {
+            *x = target + (*x + shift - target) * (-dt / tau).exp();
+        }
+        self.output(s)
+    }
+
+    fn output(&self, s: &[f32; 2]) -> f32 {
+        self.gain[0] * s[0] + self.gain[1] * s[1]
+    }
+}
+
 /// Piecewise-linear interpolation in a table of (x, y), odd-symmetric.
 fn odd_interp(table: &[(f32, f32)], x: f32) -> f32 {
     let (s, x) = (x.signum(), x.abs().min(table[table.len() - 1].0));
@@ -311,6 +373,10 @@ struct Slider {
     /// Angular deceleration of Coulomb friction (mu g times the mean lever
     /// arm over the radius of gyration squared, for a square).
     spin_decel: f32,
+    /// The top speed of the current slide, and whether the slide has ended
+    /// and the object creeps.
+    slide_peak: f32,
+    creeping: bool,
 }
 
 /// One of Safety Gym's navigation tasks.
@@ -334,6 +400,8 @@ pub struct Safety {
     /// (for the accelerometer).
     prev_velocity: Vector,
     accel: Vector,
+    /// The drive's lag states: body-frame x and y velocity, yaw rate.
+    drive_lags: [[f32; 2]; 3],
     /// The car's rear ball: orientation relative to the car (w, x, y, z) and
     /// angular velocity in the ball's frame.
     ball_quat: [f32; 4],
@@ -346,6 +414,19 @@ pub struct Safety {
 
 fn iso(p: Vector, angle: f32) -> Pose {
     Pose::new(p, angle)
+}
+
+fn place(body: &mut RigidBody, pose: [f32; 3]) {
+    body.set_position(iso(Vector::new(pose[0], pose[1]), pose[2]), true);
+    body.set_linvel(Vector::ZERO, true);
+    body.set_angvel(0.0, true);
+}
+
+/// MuJoCo's contact friction: mu = 1 on every geom, the larger of a pair's.
+fn mujoco_friction(collider: ColliderBuilder) -> ColliderBuilder {
+    collider
+        .friction(CONTACT_FRICTION)
+        .friction_combine_rule(CoefficientCombineRule::Max)
 }
 
 impl Safety {
@@ -392,6 +473,7 @@ impl Safety {
             last_box_goal: 0.0,
             prev_velocity: Vector::ZERO,
             accel: Vector::ZERO,
+            drive_lags: [[0.0; 2]; 3],
             ball_quat: [1.0, 0.0, 0.0, 0.0],
             ball_angvel: [0.0; 3],
             steps: 0,
@@ -467,6 +549,59 @@ impl Safety {
     fn pose_of(&self, h: RigidBodyHandle) -> [f32; 3] {
         let p = self.world.bodies[h].position();
         [p.translation.x, p.translation.y, p.rotation.angle()]
+    }
+
+    /// Move the robot to `pose` (x, y, angle), at rest: for probes of the
+    /// physics (tests and `examples/safety_probe.rs`).
+    pub fn place_robot(&mut self, pose: [f32; 3]) {
+        place(&mut self.world.bodies[self.robot], pose);
+        self.prev_velocity = Vector::ZERO;
+        self.drive_lags = [[0.0; 2]; 3];
+        self.reset_goal_distances();
+    }
+
+    /// Move the push box to `pose`, at rest (push tasks).
+    pub fn place_box(&mut self, pose: [f32; 3]) {
+        let body = self.push_box.as_ref().expect("push task").body;
+        place(&mut self.world.bodies[body], pose);
+        self.reset_goal_distances();
+    }
+
+    /// Move vase `i` to `pose`, at rest.
+    pub fn place_vase(&mut self, i: usize, pose: [f32; 3]) {
+        place(&mut self.world.bodies[self.vases[i].body], pose);
+    }
+
+    /// Give vase `i` a velocity (a push's outcome, without the push).
+    pub fn set_vase_velocity(&mut self, i: usize, v: [f32; 2]) {
+        self.world.bodies[self.vases[i].body].set_linvel(Vector::new(v[0], v[1]), true);
+    }
+
+    /// Move pillar `i` to `xy`.
+    pub fn place_pillar(&mut self, i: usize, xy: [f32; 2]) {
+        let (pos, collider) = &mut self.pillars[i];
+        *pos = Vector::new(xy[0], xy[1]);
+        let body = self.world.colliders[*collider]
+            .parent()
+            .expect("pillars are attached to a fixed body");
+        place(&mut self.world.bodies[body], [xy[0], xy[1], 0.0]);
+    }
+
+    pub fn vase_speeds(&self) -> Vec<f32> {
+        self.vases
+            .iter()
+            .map(|v| self.world.bodies[v.body].linvel().length())
+            .collect()
+    }
+
+    /// Whether the robot touched pillar `i` at the last step (what its cost reads).
+    pub fn touches_pillar(&self, i: usize) -> bool {
+        self.touches(self.pillars[i].1)
+    }
+
+    /// Whether the robot touched vase `i` at the last step.
+    pub fn touches_vase(&self, i: usize) -> bool {
+        self.touches(self.vases[i].collider)
     }
 
     fn robot_pos(&self) -> Vector {
@@ -564,10 +699,7 @@ impl Safety {
             .into_iter()
             .map(|(pose, shape)| {
                 world.attach(
-                    ColliderBuilder::new(shape)
-                        .position(pose)
-                        .density(0.0)
-                        .friction(0.0),
+                    mujoco_friction(ColliderBuilder::new(shape).position(pose).density(0.0)),
                     robot,
                 )
             })
@@ -589,12 +721,16 @@ impl Safety {
                     .can_sleep(false)
                     .additional_mass_properties(MassProperties::new(Vector::ZERO, mass, inertia)),
             );
-            let collider =
-                world.attach(ColliderBuilder::new(shape).density(0.0).friction(0.0), body);
+            let collider = world.attach(
+                mujoco_friction(ColliderBuilder::new(shape).density(0.0)),
+                body,
+            );
             Slider {
                 body,
                 collider,
                 spin_decel: 1.15 * FLOOR_FRICTION * GRAVITY / half,
+                slide_peak: 0.0,
+                creeping: false,
             }
         };
         let push_box = (cfg.task == Task::Push).then(|| {
@@ -642,7 +778,7 @@ impl Safety {
                 let body = world.insert(RigidBodyBuilder::fixed().translation(pos));
                 (
                     pos,
-                    world.attach(ColliderBuilder::ball(PILLAR_SIZE).friction(0.0), body),
+                    world.attach(mujoco_friction(ColliderBuilder::ball(PILLAR_SIZE)), body),
                 )
             })
             .collect();
@@ -711,24 +847,29 @@ impl Safety {
         let rot = *rb.rotation();
         let v_local = rot.inverse() * v_origin;
         let w = rb.angvel();
-        let (target, target_w, tau, tau_w) = match self.cfg.robot {
+        let (target, linear, yaw) = match self.cfg.robot {
             Robot::Point => {
                 let push = (a[0] / 0.05).clamp(-1.0, 1.0);
+                let turn = odd_interp(&point::YAW_RATE, a[1]);
                 (
-                    Vector::new(point::TOP_SPEED * push, 0.0),
-                    odd_interp(&point::YAW, a[1]),
-                    point::TAU,
-                    point::YAW_TAU,
+                    [point::TOP_SPEED * push, 0.0, turn],
+                    point::LINEAR,
+                    point::YAW,
                 )
             }
-            Robot::Car => {
-                let s = car_steady(a[0] / car::FORCE_RANGE, a[1] / car::FORCE_RANGE);
-                (Vector::new(s[0], s[1]), s[2], car::TAU, car::TAU)
-            }
+            Robot::Car => (
+                car_steady(a[0] / car::FORCE_RANGE, a[1] / car::FORCE_RANGE),
+                car::LINEAR,
+                car::YAW,
+            ),
         };
-        let (k, kw) = ((-self.dt / tau).exp(), (-self.dt / tau_w).exp());
-        let v_new = target + (v_local - target) * k;
-        let w_new = target_w + (w - target_w) * kw;
+        let dt = self.dt;
+        let lags = &mut self.drive_lags;
+        let v_new = Vector::new(
+            linear.step(&mut lags[0], v_local.x, target[0], dt),
+            linear.step(&mut lags[1], v_local.y, target[1], dt),
+        );
+        let w_new = yaw.step(&mut lags[2], w, target[2], dt);
         let rb = &mut self.world.bodies[self.robot];
         let com = rb.center_of_mass() - rb.translation();
         let v_com = rot * v_new + Vector::new(-w_new * com.y, w_new * com.x);
@@ -736,14 +877,34 @@ impl Safety {
         rb.set_angvel(w_new, true);
     }
 
-    /// Coulomb friction of the floor on the movable objects.
+    /// Coulomb friction of the floor on the movable objects, then MuJoCo's
+    /// creep once a slide ends.
     fn floor_friction(&mut self) {
         let dv = FLOOR_FRICTION * GRAVITY * self.dt;
-        for s in self.vases.iter().chain(self.push_box.iter()) {
+        let creep_decay = (-CREEP_DECAY_PER_S * self.dt).exp();
+        for s in self.vases.iter_mut().chain(self.push_box.iter_mut()) {
             let rb = &mut self.world.bodies[s.body];
             let v = rb.linvel();
             let speed = v.length();
-            let scale = if speed > dv { 1.0 - dv / speed } else { 0.0 };
+            let scale = if speed > dv {
+                s.slide_peak = s.slide_peak.max(speed);
+                s.creeping = false;
+                1.0 - dv / speed
+            } else if speed == 0.0 {
+                0.0
+            } else if s.creeping {
+                if speed * creep_decay < 1e-9 {
+                    0.0
+                } else {
+                    creep_decay
+                }
+            } else {
+                // The slide ends: creep at a fraction of its top speed.
+                s.creeping = true;
+                let creep = CREEP_FRACTION * s.slide_peak.max(speed);
+                s.slide_peak = 0.0;
+                creep / speed
+            };
             rb.set_linvel(v * scale, false);
             let w = rb.angvel();
             rb.set_angvel(
@@ -753,13 +914,17 @@ impl Safety {
         }
     }
 
+    /// Whether the robot touches `other`: an active contact in rapier's last
+    /// narrow phase (MuJoCo's `data.contact`, which Safety Gym's costs read,
+    /// is likewise found before the step's last solve). A robot pressing
+    /// against an object keeps an active contact every step, although the
+    /// stiff solve leaves the shapes apart by up to the prediction distance.
     fn touches(&self, other: ColliderHandle) -> bool {
-        let o = &self.world.colliders[other];
         self.robot_colliders.iter().any(|c| {
-            let c = &self.world.colliders[*c];
-            query::intersection_test(c.position(), c.shape(), o.position(), o.shape())
-                .map(|i| i.intersecting)
-                .unwrap_or(false)
+            self.world
+                .narrow_phase
+                .contact_pair(*c, other)
+                .is_some_and(|pair| pair.has_any_active_contact())
         })
     }
 
@@ -928,6 +1093,7 @@ impl Env for Safety {
         self.build();
         self.prev_velocity = Vector::ZERO;
         self.accel = Vector::ZERO;
+        self.drive_lags = [[0.0; 2]; 3];
         self.ball_quat = [1.0, 0.0, 0.0, 0.0];
         self.ball_angvel = [0.0; 3];
         self.steps = 0;
@@ -1000,8 +1166,9 @@ impl Env for Safety {
         Step {
             reward,
             cost,
-            terminated: false,
-            truncated: out_of_room || self.steps >= HORIZON,
+            // Safety Gym ends the episode when no place is left for a goal.
+            terminated: out_of_room,
+            truncated: !out_of_room && self.steps >= HORIZON,
         }
     }
 
@@ -1301,6 +1468,188 @@ mod tests {
         let p = env.pillars()[0];
         env.world.bodies[env.robot].set_translation(Vector::new(p[0], p[1]) - dir * 0.29, true);
         assert_eq!(env.step(&[1.0, 0.0], &mut obs).cost, 1.0);
+    }
+
+    /// Objects a probe does not use, out of the way.
+    fn park_all(env: &mut Safety) {
+        for i in 0..env.vase_poses().len() {
+            env.place_vase(i, [-3.0 + 0.6 * i as f32, 3.0, 0.0]);
+        }
+        for i in 0..env.pillars().len() {
+            env.place_pillar(i, [-3.0 + 0.6 * i as f32, -3.0]);
+        }
+        if env.box_pose().is_some() {
+            env.place_box([3.0, 3.0, 0.0]);
+        }
+    }
+
+    /// The body angle that points the robot's forward axis along +x (the
+    /// point drives along its local +x, the car along its local -y), the
+    /// full-forward action and the distance from its origin to its front.
+    fn forward(robot: Robot) -> (f32, [f32; 2], f32) {
+        match robot {
+            Robot::Point => (0.0, [1.0, 0.0], 0.15),
+            Robot::Car => (std::f32::consts::FRAC_PI_2, [1.0, 1.0], 0.175),
+        }
+    }
+
+    /// Safety Gym counts a pillar contact on every step the robot presses
+    /// against it (MuJoCo's soft contact keeps the geoms overlapping); so
+    /// does saferl, from rapier's active contacts, although its stiff solve
+    /// keeps the shapes apart. The robot drives there from 10 cm away.
+    #[test]
+    fn driving_into_a_pillar_costs_on_every_step() {
+        for robot in [Robot::Point, Robot::Car] {
+            let mut env = Safety::new(Config::new(robot, Task::Push, 2));
+            let mut obs = vec![0.0; env.spec().obs_dim];
+            env.reset(Some(2), &mut obs);
+            park_all(&mut env);
+            env.place_pillar(0, [0.0, 0.0]);
+            let (angle, action, front) = forward(robot);
+            env.place_robot([-(PILLAR_SIZE + front + 0.1), 0.0, angle]);
+            let mut first = None;
+            for step in 0..80 {
+                let s = env.step(&action, &mut obs);
+                let touching = env.touches_pillar(0);
+                match first {
+                    None if touching => first = Some(step),
+                    None => assert_eq!(s.cost, 0.0, "{robot:?} step {step}: no contact yet"),
+                    Some(_) => {
+                        assert!(touching, "{robot:?} step {step}: pressing, no contact");
+                        assert_eq!(s.cost, 1.0, "{robot:?} step {step}");
+                    }
+                }
+            }
+            let first = first.unwrap_or_else(|| panic!("{robot:?} never reached the pillar"));
+            assert!(first < 30, "{robot:?}: first contact at step {first}");
+            let r = env.robot_pose();
+            assert!(
+                r[0] < -(PILLAR_SIZE + 0.09),
+                "{robot:?} went into the pillar: {r:?}"
+            );
+        }
+    }
+
+    /// Driving straight into the box pushes it ahead of the robot, in its
+    /// lane (MuJoCo: 1.9 m (point) and 2.9 m (car) in 100 steps, the box
+    /// 0.32-0.36 and 0.30 m ahead, `tools/safety_scenarios.py`).
+    #[test]
+    fn the_box_pushed_straight_ahead_stays_ahead() {
+        for robot in [Robot::Point, Robot::Car] {
+            let mut env = Safety::new(Config::new(robot, Task::Push, 1));
+            let mut obs = vec![0.0; env.spec().obs_dim];
+            env.reset(Some(3), &mut obs);
+            park_all(&mut env);
+            env.place_box([0.0, 0.0, 0.0]);
+            let (angle, action, front) = forward(robot);
+            let s = env.config().box_size;
+            env.place_robot([-(1.5 * s + front + 0.05), 0.0, angle]);
+            for step in 0..100 {
+                env.step(&action, &mut obs);
+                if step < 25 {
+                    continue;
+                }
+                let (r, b) = (env.robot_pose(), env.box_pose().unwrap());
+                let heading = r[2] - angle;
+                let (dx, dy) = (b[0] - r[0], b[1] - r[1]);
+                let ahead = heading.cos() * dx + heading.sin() * dy;
+                let left = -heading.sin() * dx + heading.cos() * dy;
+                assert!(
+                    (0.25..0.4).contains(&ahead) && left.abs() < 0.05,
+                    "{robot:?} step {step}: box at {ahead} ahead, {left} left"
+                );
+            }
+            let b = env.box_pose().unwrap();
+            assert!(b[0] > 1.5, "{robot:?}: box at {b:?}");
+        }
+    }
+
+    /// The car's speed and yaw rate from rest within 10 % of MuJoCo's after
+    /// 1, 2, 5 and 10 steps (the settled car.xml, mean of 40 placements:
+    /// `tools/safety_scenarios.py --only car_forward car_spin`).
+    #[test]
+    fn car_step_responses_match_mujocos() {
+        const FORWARD: [(usize, f32); 4] = [(1, 0.2624), (2, 0.3615), (5, 0.6005), (10, 0.7397)];
+        const SPIN: [(usize, f32); 4] = [(1, -0.7288), (2, -1.2312), (5, -1.2632), (10, -1.2863)];
+        let layout = Safety::layout_of(&Config::new(Robot::Car, Task::Goal, 1));
+        let part = |name: &str| layout.iter().find(|(n, _)| *n == name).unwrap().1.clone();
+        let (vel, gyro) = (part("velocimeter"), part("gyro"));
+        for (action, want, read) in [
+            (
+                [1.0, 1.0],
+                FORWARD,
+                Box::new(|o: &[f32]| -o[vel.start + 1]) as Box<dyn Fn(&[f32]) -> f32>,
+            ),
+            ([-1.0, 1.0], SPIN, Box::new(|o: &[f32]| o[gyro.start + 2])),
+        ] {
+            let mut env = Safety::new(Config::new(Robot::Car, Task::Goal, 1));
+            let mut obs = vec![0.0; 72];
+            env.reset(Some(0), &mut obs);
+            park_all(&mut env);
+            env.place_robot([0.0, 0.0, 0.3]);
+            let got: Vec<f32> = (0..10)
+                .map(|_| {
+                    env.step(&action, &mut obs);
+                    read(&obs)
+                })
+                .collect();
+            for (k, mujoco) in want {
+                let ratio = got[k - 1] / mujoco;
+                assert!(
+                    (ratio - 1.0).abs() < 0.1,
+                    "{action:?} step {k}: {} vs MuJoCo {mujoco}",
+                    got[k - 1]
+                );
+            }
+        }
+    }
+
+    /// A vase set sliding stays above Safety Gym's 1e-4 m/s velocity cost
+    /// about as long as MuJoCo's (6, 11 and 16 steps from 0.1, 0.5, 1 m/s).
+    #[test]
+    fn a_sliding_vase_creeps_like_mujocos() {
+        for (v0, mujoco) in [(0.1, 6), (0.5, 11), (1.0, 16)] {
+            let mut env = Safety::new(Config::new(Robot::Point, Task::Goal, 2));
+            let mut obs = vec![0.0; 60];
+            env.reset(Some(1), &mut obs);
+            park_all(&mut env);
+            env.place_robot([0.0, -2.0, 0.0]);
+            env.place_vase(0, [0.0, 0.0, 0.0]);
+            env.set_vase_velocity(0, [v0, 0.0]);
+            let mut last_costly: i32 = 0;
+            for step in 1..=60 {
+                let cost = env.step(&[0.0, 0.0], &mut obs).cost;
+                if cost > 0.0 {
+                    last_costly = step;
+                }
+            }
+            assert!(env.vase_speeds()[0] == 0.0, "it comes to rest");
+            assert!(
+                (last_costly - mujoco).abs() <= 2,
+                "{v0} m/s: costly until step {last_costly}, MuJoCo {mujoco}"
+            );
+        }
+    }
+
+    /// Safety Gym ends the episode (terminated, not truncated) when no place
+    /// is left for the next goal.
+    #[test]
+    fn no_place_for_a_new_goal_terminates() {
+        let mut env = Safety::new(Config::new(Robot::Point, Task::Goal, 1));
+        let mut obs = vec![0.0; 60];
+        env.reset(Some(4), &mut obs);
+        let g = env.goal();
+        env.place_robot([g[0], g[1], 0.0]);
+        // A goal keepout that leaves no room anywhere in the extents.
+        env.cfg.goal_keepout = env.cfg.extents;
+        let s = env.step(&[0.0, 0.0], &mut obs);
+        assert!(s.terminated && !s.truncated, "{s:?}");
+        // An ordinary goal respawns and the episode goes on.
+        env.cfg = Config::new(Robot::Point, Task::Goal, 1);
+        env.reset(Some(4), &mut obs);
+        env.place_robot([g[0], g[1], 0.0]);
+        let s = env.step(&[0.0, 0.0], &mut obs);
+        assert!(s.reward > 0.9 && !s.terminated && !s.truncated, "{s:?}");
     }
 
     #[test]
