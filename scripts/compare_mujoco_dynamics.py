@@ -308,13 +308,20 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--only", nargs="*", default=["first", "rollout", "onestep"])
     ap.add_argument("--dump-onestep", default=None)
+    ap.add_argument(
+        "--no-stiffness",
+        action="store_true",
+        help="zero every joint spring in both simulators (SAFERL_NO_STIFFNESS=1): isolates the springs",
+    )
     args = ap.parse_args()
 
     binary = args.bin or os.path.join(
         os.environ.get("CARGO_TARGET_DIR", "target"), "release", "examples", "dynamics"
     )
     mj = Mujoco(args.env)
-    rp = Rapier(args.env, binary)
+    rp = Rapier(args.env, binary, {"SAFERL_NO_STIFFNESS": "1"} if args.no_stiffness else None)
+    if args.no_stiffness:
+        mj.model.jnt_stiffness[:] = 0
     rng = np.random.default_rng(args.seed)
     names = dof_names(mj)
     report = {"env": args.env, "gym_id": GYM_IDS[args.env]}

@@ -10,7 +10,10 @@
 //! - `A ctrl...`: one environment step with these motor controls; prints
 //!   `qpos... qvel...` of the state reached, one line, full f32 precision.
 //!
-//! Lines starting with `#` and empty lines are ignored.
+//! Lines starting with `#` and empty lines are ignored. Environment
+//! overrides for tuning against MuJoCo: `SAFERL_CONTACT_SOFTNESS`,
+//! `SAFERL_LIMIT_SOFTNESS` ("hz,zeta" or "none"), `SAFERL_STEPS`
+//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs).
 
 use std::io::{BufRead, BufWriter, Write};
 
@@ -46,6 +49,25 @@ fn main() {
                 })),
             };
         }
+    }
+    // Without joint springs (`--no-stiffness` of the comparison script).
+    if std::env::var("SAFERL_NO_STIFFNESS").is_ok_and(|v| v == "1") {
+        for link in &mut model.links {
+            link.hinge.stiffness = 0.0;
+        }
+    }
+    // "reps,substeps": pipeline steps per env step and solver substeps per
+    // pipeline step (the half-cheetah's 5,1 against 1,5, say).
+    if let Some(text) = std::env::var("SAFERL_STEPS").ok().filter(|t| !t.is_empty()) {
+        let parsed = text
+            .split_once(',')
+            .and_then(|(r, s)| Some((r.trim().parse().ok()?, s.trim().parse().ok()?)));
+        let Some((reps, substeps)) = parsed else {
+            eprintln!("SAFERL_STEPS: want \"reps,substeps\", got {text:?}");
+            std::process::exit(2);
+        };
+        model.reps = reps;
+        model.substeps = substeps;
     }
     let mut body = PlanarBody::new(&model);
     let n = body.nq();

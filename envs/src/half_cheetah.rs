@@ -13,8 +13,8 @@
 //!
 //! Where it differs from MuJoCo: rapier's contacts and joint limits are
 //! stiff constraints where MuJoCo's are soft (solref 0.02); rapier steps
-//! symplectic Euler with [`SUBSTEPS`] substeps of 0.01 s (MuJoCo: Euler at
-//! 0.01 s), so the step size matches.
+//! symplectic Euler in [`REPS`] steps of 0.01 s (MuJoCo: Euler at 0.01 s),
+//! so the step size matches.
 
 use saferl_num::rng::Rng;
 
@@ -23,11 +23,16 @@ use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;
 /// Rapier pipeline steps per env step, and solver substeps per pipeline step:
-/// five substeps of 0.01 s reproduce MuJoCo's Euler steps (a free fall over
-/// one env step matches to 1e-5 m; four substeps are 20 % faster but fall
-/// 4 % further per step and flip the test gait).
-pub const REPS: usize = 1;
-pub const SUBSTEPS: usize = 5;
+/// five steps of 0.01 s reproduce MuJoCo's Euler steps (a free fall over one
+/// env step matches to 1e-5 m); each finds its contacts anew and evaluates
+/// the joint springs, explicit as MuJoCo's, as MuJoCo's steps do. Against
+/// one pipeline step of five substeps (contacts found once per 0.05 s; 1.6x
+/// faster) the one-step velocity error against MuJoCo falls from 19 % to
+/// 8 % of MuJoCo's velocity change with the feet on the floor
+/// (`scripts/compare_mujoco_dynamics.py`, `SAFERL_STEPS` of the `dynamics`
+/// example).
+pub const REPS: usize = 5;
+pub const SUBSTEPS: usize = 1;
 const HORIZON: usize = 1000;
 const CTRL_COST: f32 = 0.1;
 const RESET_NOISE: f64 = 0.1;
@@ -260,22 +265,58 @@ mod tests {
         assert!(v.iter().all(|x| x.abs() < 1e-2), "at rest: {v:?}");
     }
 
+    /// One step from the initial pose at rest (in the air) with one motor at
+    /// full control: the joint velocities MuJoCo's HalfCheetah-v5 reaches
+    /// (MuJoCo 4.1.0, `scripts/compare_mujoco_dynamics.py --only first`).
+    /// The joint springs carry most of the torque by the end of the step;
+    /// rapier's implicit spring fell 12-16 % short on the driven joint.
     #[test]
-    fn an_open_loop_gait_runs_forward_upright() {
+    fn one_driven_step_matches_mujoco() {
+        const MUJOCO: [(usize, [f32; 9]); 3] = [
+            (
+                0,
+                [
+                    0.60732, -0.52768, -0.79941, 7.45415, -1.3417, -0.51092, 0.94131, 0.6576,
+                    0.17947,
+                ],
+            ),
+            (
+                2,
+                [
+                    0.03397, -0.48084, -0.05551, -0.31141, -0.3051, 9.16577, 0.07158, 0.05301,
+                    0.01086,
+                ],
+            ),
+            (
+                5,
+                [
+                    0.00453, -0.4798, -0.06945, 0.03726, 0.03561, 0.00312, -0.285, -0.26327,
+                    7.71042,
+                ],
+            ),
+        ];
         let mut env = HalfCheetah::new();
         let mut obs = vec![0.0; 17];
-        env.reset(Some(2), &mut obs);
-        // Back and front legs out of phase by 3/4 pi at 10 rad/s, back foot
-        // reversed (found by a small search over frequencies, phases and signs).
-        let (ret, tilt) = rollout(&mut env, 200, |t| {
-            let s = (10.0 * t as f32 * DT).sin();
-            let c = (10.0 * t as f32 * DT + 0.75 * std::f32::consts::PI).sin();
-            [s, s, -s, c, c, c]
-        });
-        let mut q = vec![0.0; 9];
-        env.body().qpos(&mut q);
-        assert!(q[0] > 8.0, "x after 10 s: {q:?}");
-        assert!(ret > 150.0 && tilt < 0.6, "return {ret}, tilt {tilt}");
+        for (motor, want) in MUJOCO {
+            env.reset(Some(0), &mut obs);
+            env.set_state(&[0.0; 9], &[0.0; 9]);
+            let mut a = [0.0; 6];
+            a[motor] = 1.0;
+            env.step(&a, &mut obs);
+            let mut v = vec![0.0; 9];
+            env.body().qvel(&mut v);
+            let driven = 3 + motor;
+            assert!(
+                (v[driven] / want[driven] - 1.0).abs() < 0.02,
+                "motor {motor}: {v:?} vs {want:?}"
+            );
+            let worst = v
+                .iter()
+                .zip(want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(worst < 0.15, "motor {motor}: {v:?} vs {want:?}");
+        }
     }
 
     #[test]

@@ -12,8 +12,11 @@
 //! - masses and inertias come from the geoms as MuJoCo's `inertiafromgeom`
 //!   computes them (scaled to `settotalmass` where the model sets it);
 //! - hinge damping and armature are rapier's per-DoF multibody damping and
-//!   armature, stiffness its implicit joint spring (rest angle 0), motors are
-//!   generalized torques `gear * clip(ctrl, -1, 1)`;
+//!   armature; motors are generalized torques `gear * clip(ctrl, -1, 1)`;
+//!   joint springs (rest angle 0) are generalized torques `-stiffness * q`
+//!   from the angle at the start of each pipeline step, explicit as MuJoCo's
+//!   passive forces are (rapier's own joint spring is implicit, which held the
+//!   half-cheetah's joints 12-16 % short of MuJoCo's one-step response);
 //! - geoms collide with the floor only (MuJoCo's `contype`/`conaffinity`
 //!   leave these models without self-collision, hopper's non-adjacent links
 //!   aside), with MuJoCo's pair friction, the larger of the two geoms'.
@@ -165,6 +168,8 @@ pub struct PlanarBody {
     /// rapier angle = `signs[i] * MuJoCo angle` for hinge i.
     signs: Vec<f32>,
     gears: Vec<f32>,
+    /// Joint spring stiffness per hinge (0: none).
+    stiffness: Vec<f32>,
     rootz_ref: f32,
     /// Every geom with the index of its body, for rendering.
     geoms: Vec<(usize, Capsule)>,
@@ -316,10 +321,6 @@ impl PlanarBody {
                 let dof = link.assembly_id();
                 mb.damping_mut()[dof] = l.hinge.damping as f32;
                 mb.armature_mut()[dof] = l.hinge.armature as f32;
-                if l.hinge.stiffness != 0.0 {
-                    let link = mb.link_mut(link_ids[i + 1]).expect("link");
-                    link.joint.set_spring(2, l.hinge.stiffness as f32, 0.0);
-                }
             }
         }
 
@@ -334,6 +335,11 @@ impl PlanarBody {
             parents: model.links.iter().map(|l| l.parent).collect(),
             signs,
             gears,
+            stiffness: model
+                .links
+                .iter()
+                .map(|l| l.hinge.stiffness as f32)
+                .collect(),
             rootz_ref: model.rootz_ref as f32,
             geoms: all_geoms,
         }
@@ -415,19 +421,41 @@ impl PlanarBody {
 
     /// One environment step with motor controls `ctrl` (clipped to [-1, 1]).
     pub fn step(&mut self, ctrl: &[f32]) {
+        let springs = self.stiffness.iter().any(|k| *k != 0.0);
+        let mut angles = vec![0.0f32; if springs { self.signs.len() } else { 0 }];
+        for rep in 0..self.reps {
+            if rep == 0 || springs {
+                for a in angles.iter_mut().enumerate() {
+                    let (mb, _) = self
+                        .world
+                        .multibody_joints
+                        .get(self.root)
+                        .expect("multibody");
+                    *a.1 = mb
+                        .link(self.link_ids[a.0 + 1])
+                        .expect("link")
+                        .joint()
+                        .coords()[2];
+                }
+                self.apply_torques(ctrl, &angles);
+            }
+            self.world.step(&mut self.pipeline);
+        }
+    }
+
+    /// Motor torques and, where `angles` are given (rapier's sign), the
+    /// joint springs' torques, as generalized torques on the hinges: equal
+    /// and opposite torques on each child and its parent.
+    fn apply_torques(&mut self, ctrl: &[f32], angles: &[f32]) {
         for b in &self.bodies {
             self.world.bodies[*b].reset_forces(false);
             self.world.bodies[*b].reset_torques(false);
         }
         for (i, a) in ctrl.iter().enumerate() {
-            // A generalized torque on hinge i: equal and opposite torques on
-            // the child and its parent.
-            let tau = self.signs[i] * self.gears[i] * a.clamp(-1.0, 1.0);
+            let spring = angles.get(i).map_or(0.0, |q| -self.stiffness[i] * q);
+            let tau = self.signs[i] * self.gears[i] * a.clamp(-1.0, 1.0) + spring;
             self.world.bodies[self.bodies[i + 1]].add_torque(tau, false);
             self.world.bodies[self.bodies[self.parents[i]]].add_torque(-tau, false);
-        }
-        for _ in 0..self.reps {
-            self.world.step(&mut self.pipeline);
         }
     }
 
