@@ -1,0 +1,134 @@
+#!/usr/bin/env python3
+"""A saferl policy in the Gymnasium original of its task (sim-to-sim transfer).
+
+Reads a saferl checkpoint folder (its `model.safetensors` with numpy alone,
+no torch, and `checkpoint.json` for the network shapes, activations and the
+policy head), runs the policy deterministically (SAC: tanh of the mean; TD3,
+LBPO: the network's output) in the Gymnasium environment, and prints one
+JSON object: the episode returns, their mean and standard deviation.
+
+Usage: transfer.py CHECKPOINT GYM_ID [--episodes 10] [--seed 0] [--json OUT]
+
+e.g. `transfer.py runs/sac-half-cheetah-s0/checkpoints/final HalfCheetah-v5`
+(needs `pip install "gymnasium[mujoco]"`). saferl's locomotion tasks observe
+Gymnasium v5's vectors in the same order and take actions in [-1, 1] scaled
+to the same bounds, so the policy is fed the Gymnasium observation as it is.
+"""
+
+import argparse
+import json
+import os
+import struct
+import sys
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(var, "1")
+
+import numpy as np  # noqa: E402
+
+DTYPES = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "U8": np.uint8}
+ACTIVATIONS = {
+    "identity": lambda x: x,
+    "relu": lambda x: np.maximum(x, 0.0),
+    "tanh": np.tanh,
+    "silu": lambda x: x / (1.0 + np.exp(-x)),
+}
+
+
+def read_safetensors(path):
+    """The safetensors format: an 8-byte little-endian header length, a JSON
+    header of name -> dtype, shape, byte offsets, then the raw data."""
+    with open(path, "rb") as f:
+        data = f.read()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + n])
+    body = memoryview(data)[8 + n :]
+    tensors = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        start, end = info["data_offsets"]
+        dtype = DTYPES[info["dtype"]]
+        tensors[name] = np.frombuffer(body[start:end], dtype=dtype).reshape(info["shape"])
+    return tensors
+
+
+class Policy:
+    def __init__(self, checkpoint):
+        with open(os.path.join(checkpoint, "checkpoint.json")) as f:
+            self.meta = json.load(f)
+        tensors = read_safetensors(os.path.join(checkpoint, "model.safetensors"))
+        name = self.meta["policy_net"]
+        spec = self.meta["nets"][name]
+        self.hidden = ACTIVATIONS[spec["hidden"]]
+        self.output = ACTIVATIONS[spec["output"]]
+        self.layers = [
+            (tensors[f"{name}.{i}.weight"].astype(np.float64), tensors[f"{name}.{i}.bias"].astype(np.float64))
+            for i in range(len(spec["sizes"]) - 1)
+        ]
+        self.head = self.meta["policy_head"]
+        env = self.meta["env"]
+        self.low = np.array(env["act_low"], dtype=np.float64)
+        self.high = np.array(env["act_high"], dtype=np.float64)
+        self.obs_dim, self.act_dim = env["obs_dim"], env["act_dim"]
+
+    def __call__(self, obs):
+        x = np.asarray(obs, dtype=np.float64)
+        for i, (w, b) in enumerate(self.layers):
+            x = w @ x + b
+            x = self.output(x) if i == len(self.layers) - 1 else self.hidden(x)
+        if "SquashedGaussian" in self.head:
+            unit = np.tanh(x[: self.act_dim])
+        else:
+            unit = np.clip(x[: self.act_dim], -1.0, 1.0)
+        # saferl's scale_action: [-1, 1] onto the action bounds.
+        return self.low + 0.5 * (np.clip(unit, -1, 1) + 1.0) * (self.high - self.low)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoint")
+    ap.add_argument("gym_id")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json")
+    args = ap.parse_args()
+
+    import gymnasium as gym
+
+    policy = Policy(args.checkpoint)
+    env = gym.make(args.gym_id)
+    obs_dim = env.observation_space.shape[0]
+    if obs_dim != policy.obs_dim:
+        sys.exit(f"{args.gym_id} observes {obs_dim} numbers, the policy {policy.obs_dim}")
+    returns, lengths = [], []
+    for ep in range(args.episodes):
+        obs, _ = env.reset(seed=args.seed + ep)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(obs).astype(env.action_space.dtype))
+            total += float(reward)
+            steps += 1
+            done = terminated or truncated
+        returns.append(total)
+        lengths.append(steps)
+    out = {
+        "checkpoint": os.path.abspath(args.checkpoint),
+        "gym_id": args.gym_id,
+        "saferl_env": policy.meta["env"]["name"],
+        "env_steps": policy.meta["env_steps"],
+        "episodes": args.episodes,
+        "returns": returns,
+        "lengths": lengths,
+        "mean": float(np.mean(returns)),
+        "std": float(np.std(returns)),
+    }
+    text = json.dumps(out)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
