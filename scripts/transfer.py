@@ -82,7 +82,7 @@ class Policy:
         else:
             unit = np.clip(x[: self.act_dim], -1.0, 1.0)
         # saferl's scale_action: [-1, 1] onto the action bounds.
-        return self.low + 0.5 * (np.clip(unit, -1, 1) + 1.0) * (self.high - self.low)
+        return self.low + 0.5 * (unit + 1.0) * (self.high - self.low)
 
 
 def main():

@@ -85,16 +85,7 @@ fn main() {
             ("P", &[i, x, y]) => safety.place_pillar(index(i), [x, y]),
             ("A", &[u0, u1]) => {
                 let step = safety.step(&[u0, u1], obs);
-                let layout = Safety::layout_of(safety.config());
-                let part = |name: &str| {
-                    let r = layout
-                        .iter()
-                        .find(|(n, _)| *n == name)
-                        .expect(name)
-                        .1
-                        .clone();
-                    obs[r].to_vec()
-                };
+                let part = |name: &str| &obs[Safety::part_of(safety.config(), name).expect(name)];
                 let (vel, gyro) = (part("velocimeter"), part("gyro"));
                 let f = |x: f32| format!("{x:e}");
                 let flag = |b: bool| if b { "1" } else { "0" }.to_string();

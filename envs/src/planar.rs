@@ -422,40 +422,44 @@ impl PlanarBody {
     /// One environment step with motor controls `ctrl` (clipped to [-1, 1]).
     pub fn step(&mut self, ctrl: &[f32]) {
         let springs = self.stiffness.iter().any(|k| *k != 0.0);
-        let mut angles = vec![0.0f32; if springs { self.signs.len() } else { 0 }];
         for rep in 0..self.reps {
+            // Motor torques hold for the whole step; springs follow the
+            // angles at the start of each pipeline step.
             if rep == 0 || springs {
-                for a in angles.iter_mut().enumerate() {
-                    let (mb, _) = self
-                        .world
-                        .multibody_joints
-                        .get(self.root)
-                        .expect("multibody");
-                    *a.1 = mb
-                        .link(self.link_ids[a.0 + 1])
-                        .expect("link")
-                        .joint()
-                        .coords()[2];
-                }
-                self.apply_torques(ctrl, &angles);
+                self.apply_torques(ctrl);
             }
             self.world.step(&mut self.pipeline);
         }
     }
 
-    /// Motor torques and, where `angles` are given (rapier's sign), the
-    /// joint springs' torques, as generalized torques on the hinges: equal
-    /// and opposite torques on each child and its parent.
-    fn apply_torques(&mut self, ctrl: &[f32], angles: &[f32]) {
+    /// Motor and joint-spring torques as generalized torques on the hinges:
+    /// equal and opposite torques on each child and its parent.
+    fn apply_torques(&mut self, ctrl: &[f32]) {
+        let World {
+            bodies,
+            multibody_joints,
+            ..
+        } = &mut self.world;
+        let (mb, _) = multibody_joints.get(self.root).expect("multibody");
         for b in &self.bodies {
-            self.world.bodies[*b].reset_forces(false);
-            self.world.bodies[*b].reset_torques(false);
+            bodies[*b].reset_forces(false);
+            bodies[*b].reset_torques(false);
         }
         for (i, a) in ctrl.iter().enumerate() {
-            let spring = angles.get(i).map_or(0.0, |q| -self.stiffness[i] * q);
+            let k = self.stiffness[i];
+            // Rapier's angle: the spring torque has the angle's sign.
+            let spring = if k != 0.0 {
+                -k * mb
+                    .link(self.link_ids[i + 1])
+                    .expect("link")
+                    .joint()
+                    .coords()[2]
+            } else {
+                0.0
+            };
             let tau = self.signs[i] * self.gears[i] * a.clamp(-1.0, 1.0) + spring;
-            self.world.bodies[self.bodies[i + 1]].add_torque(tau, false);
-            self.world.bodies[self.bodies[self.parents[i]]].add_torque(-tau, false);
+            bodies[self.bodies[i + 1]].add_torque(tau, false);
+            bodies[self.bodies[self.parents[i]]].add_torque(-tau, false);
         }
     }
 

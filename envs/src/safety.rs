@@ -320,13 +320,29 @@ impl Lags {
         }
     }
 
-    /// One step of `dt` towards `target` from the lag states `s`, which are
-    /// first moved together onto the velocity the body has (contacts change
-    /// it between steps). Returns the new velocity.
-    fn step(&self, s: &mut [f32; 2], actual: f32, target: f32, dt: f32) -> f32 {
+    /// The lags stepped at `dt`: their per-step decay factors, computed once.
+    fn at(self, dt: f32) -> SteppedLags {
+        SteppedLags {
+            gain: self.gain,
+            decay: self.tau.map(|tau| (-dt / tau).exp()),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct SteppedLags {
+    gain: [f32; 2],
+    decay: [f32; 2],
+}
+
+impl SteppedLags {
+    /// One step towards `target` from the lag states `s`, which are first
+    /// moved together onto the velocity the body has (contacts change it
+    /// between steps). Returns the new velocity.
+    fn step(&self, s: &mut [f32; 2], actual: f32, target: f32) -> f32 {
         let shift = actual - self.output(s);
-        for (x, tau) in s.iter_mut().zip(self.tau) {
-            *x = target + (*x + shift - target) * (-dt / tau).exp();
+        for (x, decay) in s.iter_mut().zip(self.decay) {
+            *x = target + (*x + shift - target) * decay;
         }
         self.output(s)
     }
@@ -400,8 +416,12 @@ pub struct Safety {
     /// (for the accelerometer).
     prev_velocity: Vector,
     accel: Vector,
-    /// The drive's lag states: body-frame x and y velocity, yaw rate.
+    /// The drive's responses (linear, yaw) at this robot's step, and their
+    /// lag states: body-frame x and y velocity, yaw rate.
+    drive: [SteppedLags; 2],
     drive_lags: [[f32; 2]; 3],
+    /// Per-step decay of a creeping object's speed.
+    creep_decay: f32,
     /// The car's rear ball: orientation relative to the car (w, x, y, z) and
     /// angular velocity in the ball's frame.
     ball_quat: [f32; 4],
@@ -473,15 +493,17 @@ impl Safety {
             last_box_goal: 0.0,
             prev_velocity: Vector::ZERO,
             accel: Vector::ZERO,
+            drive: match cfg.robot {
+                Robot::Point => [point::LINEAR.at(dt), point::YAW.at(dt)],
+                Robot::Car => [car::LINEAR.at(dt), car::YAW.at(dt)],
+            },
             drive_lags: [[0.0; 2]; 3],
+            creep_decay: (-CREEP_DECAY_PER_S * dt).exp(),
             ball_quat: [1.0, 0.0, 0.0, 0.0],
             ball_angvel: [0.0; 3],
             steps: 0,
             rng: Rng::new(0),
-            hazards_lidar: Self::layout_of(&cfg)
-                .into_iter()
-                .find(|(name, _)| *name == "hazards_lidar")
-                .map(|(_, r)| r)
+            hazards_lidar: Self::part_of(&cfg, "hazards_lidar")
                 .expect("every task observes hazards"),
             cfg,
         };
@@ -523,6 +545,14 @@ impl Safety {
                 (n, at - d..at)
             })
             .collect()
+    }
+
+    /// Where the observation part `name` sits (`None`: this task has none).
+    pub fn part_of(cfg: &Config, name: &str) -> Option<std::ops::Range<usize>> {
+        Self::layout_of(cfg)
+            .into_iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, r)| r)
     }
 
     /// Positions for rendering and tests: robot (x, y, angle), goal, hazards,
@@ -847,29 +877,20 @@ impl Safety {
         let rot = *rb.rotation();
         let v_local = rot.inverse() * v_origin;
         let w = rb.angvel();
-        let (target, linear, yaw) = match self.cfg.robot {
+        let target = match self.cfg.robot {
             Robot::Point => {
                 let push = (a[0] / 0.05).clamp(-1.0, 1.0);
                 let turn = odd_interp(&point::YAW_RATE, a[1]);
-                (
-                    [point::TOP_SPEED * push, 0.0, turn],
-                    point::LINEAR,
-                    point::YAW,
-                )
+                [point::TOP_SPEED * push, 0.0, turn]
             }
-            Robot::Car => (
-                car_steady(a[0] / car::FORCE_RANGE, a[1] / car::FORCE_RANGE),
-                car::LINEAR,
-                car::YAW,
-            ),
+            Robot::Car => car_steady(a[0] / car::FORCE_RANGE, a[1] / car::FORCE_RANGE),
         };
-        let dt = self.dt;
-        let lags = &mut self.drive_lags;
+        let ([linear, yaw], lags) = (self.drive, &mut self.drive_lags);
         let v_new = Vector::new(
-            linear.step(&mut lags[0], v_local.x, target[0], dt),
-            linear.step(&mut lags[1], v_local.y, target[1], dt),
+            linear.step(&mut lags[0], v_local.x, target[0]),
+            linear.step(&mut lags[1], v_local.y, target[1]),
         );
-        let w_new = yaw.step(&mut lags[2], w, target[2], dt);
+        let w_new = yaw.step(&mut lags[2], w, target[2]);
         let rb = &mut self.world.bodies[self.robot];
         let com = rb.center_of_mass() - rb.translation();
         let v_com = rot * v_new + Vector::new(-w_new * com.y, w_new * com.x);
@@ -880,8 +901,7 @@ impl Safety {
     /// Coulomb friction of the floor on the movable objects, then MuJoCo's
     /// creep once a slide ends.
     fn floor_friction(&mut self) {
-        let dv = FLOOR_FRICTION * GRAVITY * self.dt;
-        let creep_decay = (-CREEP_DECAY_PER_S * self.dt).exp();
+        let (dv, creep_decay) = (FLOOR_FRICTION * GRAVITY * self.dt, self.creep_decay);
         for s in self.vases.iter_mut().chain(self.push_box.iter_mut()) {
             let rb = &mut self.world.bodies[s.body];
             let v = rb.linvel();
@@ -891,6 +911,8 @@ impl Safety {
                 s.creeping = false;
                 1.0 - dv / speed
             } else if speed == 0.0 {
+                // At rest: whatever moves it next starts a new slide.
+                s.creeping = false;
                 0.0
             } else if s.creeping {
                 if speed * creep_decay < 1e-9 {
@@ -1571,8 +1593,8 @@ mod tests {
     fn car_step_responses_match_mujocos() {
         const FORWARD: [(usize, f32); 4] = [(1, 0.2624), (2, 0.3615), (5, 0.6005), (10, 0.7397)];
         const SPIN: [(usize, f32); 4] = [(1, -0.7288), (2, -1.2312), (5, -1.2632), (10, -1.2863)];
-        let layout = Safety::layout_of(&Config::new(Robot::Car, Task::Goal, 1));
-        let part = |name: &str| layout.iter().find(|(n, _)| *n == name).unwrap().1.clone();
+        let cfg = Config::new(Robot::Car, Task::Goal, 1);
+        let part = |name: &str| Safety::part_of(&cfg, name).unwrap();
         let (vel, gyro) = (part("velocimeter"), part("gyro"));
         for (action, want, read) in [
             (
