@@ -211,18 +211,37 @@ fn bench_nn(seconds: f64) -> Value {
             out[format!("{}_17x6", a.name)] = bench_update(a.name, 17, 6, seconds, peak);
         }
         if a.schedule == saferl_learner::Schedule::OnPolicy {
-            out[a.name] = bench_improvement(a.name, 3, 1, seconds, peak);
-            out[format!("{}_17x6", a.name)] = bench_improvement(a.name, 17, 6, seconds, peak);
+            // PPO at SB3's sizes; the thesis's safe methods with their 3 x 256
+            // policies at Safety Gym's point-goal1 sizes (60-d observation).
+            let (hidden, sizes): (&[usize], &[(usize, usize)]) = match a.name {
+                "ppo" => (&[64, 64], &[(3, 1), (17, 6)]),
+                _ => (&[256, 256, 256], &[(60, 2)]),
+            };
+            for (i, &(od, ad)) in sizes.iter().enumerate() {
+                let key = match i {
+                    0 => a.name.to_string(),
+                    _ => format!("{}_{od}x{ad}", a.name),
+                };
+                out[key] = bench_improvement(a.name, hidden, od, ad, seconds, peak);
+            }
         }
     }
     out
 }
 
 /// One on-policy improvement on a rollout of the algorithm's default
-/// length drawn from its own policy (64x64 tanh networks, SB3's PPO sizes).
-fn bench_improvement(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
+/// length drawn from its own policy (tanh networks of `hidden`), in
+/// trajectories of 200 steps.
+fn bench_improvement(
+    algo: &str,
+    hidden: &[usize],
+    obs_dim: usize,
+    act_dim: usize,
+    seconds: f64,
+    peak: f64,
+) -> Value {
     let text = format!(
-        "[run]\nname = \"bench\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\nhidden = [64, 64]\nactivation = \"tanh\"\nwarmup_steps = 0\n"
+        "[run]\nname = \"bench\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\nhidden = {hidden:?}\nactivation = \"tanh\"\nwarmup_steps = 0\n"
     );
     let registered = Registered {
         envs: &[],
@@ -258,6 +277,8 @@ fn bench_improvement(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, p
     r.cost = vec![0.0; n];
     r.terminated = vec![0.0; n];
     r.segment_end = (0..n).map(|i| i % 200 == 199).collect();
+    r.episode_start = (0..n).map(|i| i % 200 == 0).collect();
+    r.episode_end = r.segment_end.clone();
     let (ips, best) = rates(seconds, 1, || {
         agent.update(&r, &mut rng);
     });
@@ -265,7 +286,7 @@ fn bench_improvement(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, p
     json!({
         "obs_dim": obs_dim,
         "act_dim": act_dim,
-        "hidden": [64, 64],
+        "hidden": hidden,
         "rollout_steps": n,
         "improvements_per_s": ips,
         "ms_per_improvement": 1e3 / ips,

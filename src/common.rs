@@ -73,6 +73,10 @@ pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
         let path = toml::Value::String(e.display().to_string());
         overrides.push(format!("expert.path={path}"));
     }
+    if let Some(i) = &exp.init {
+        let path = toml::Value::String(i.display().to_string());
+        overrides.push(format!("agent.init={path}"));
+    }
     let config =
         Config::load(&exp.config, &overrides, registered!()).map_err(|e| anyhow!("{e}"))?;
     saferl_learner::agent::check_run(&config).map_err(|e| anyhow!("{e}"))?;

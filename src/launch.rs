@@ -51,6 +51,9 @@ fn forward_args(exp: &ExperimentArgs, dir: &Path) -> Vec<String> {
     if let Some(r) = &exp.resume {
         a.extend(["--resume".into(), r.display().to_string()]);
     }
+    if let Some(i) = &exp.init {
+        a.extend(["--init".into(), i.display().to_string()]);
+    }
     a.extend(["--out".into(), dir.display().to_string()]);
     a
 }

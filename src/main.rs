@@ -60,6 +60,11 @@ pub struct ExperimentArgs {
     /// differ from the checkpoint's config.
     #[arg(long, value_name = "RUN_DIR|CHECKPOINT")]
     pub resume: Option<PathBuf>,
+    /// Start the policy from a checkpoint's (a run folder's newest, or a
+    /// checkpoint folder): the safe initial policy of the safe methods
+    /// (overrides agent.init).
+    #[arg(long, value_name = "RUN_DIR|CHECKPOINT")]
+    pub init: Option<PathBuf>,
 }
 
 /// How a process joins zenoh.

@@ -193,6 +193,13 @@ pub fn summary_json(
         "model_fit_s": learner.model_fit_s,
         "imagined_transitions": learner.imagined,
         "stale_transitions": learner.stale,
+        // Over training: the episodes the actors finished while it learnt.
+        "return_mean": learner.training.return_mean,
+        "cost_mean": learner.training.cost_mean,
+        "unsafe_fraction": learner.training.unsafe_fraction,
+        "cost_limit": learner.training.cost_limit,
+        "training_episodes": learner.training.episodes,
+        "training_iterations": learner.training.iterations,
         "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
             + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
     });

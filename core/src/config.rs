@@ -172,6 +172,25 @@ pub struct AgentConfig {
     /// learn the Q of a random policy (LOOP's ablation, thesis 2.4.4).
     #[serde(default = "yes")]
     pub train_actor: bool,
+    /// What the agent maximises: the task's reward, or the negated cost
+    /// (a safe initial policy for the safe methods, thesis 4.3). Episodes,
+    /// evaluations and recordings keep the task's reward either way.
+    #[serde(default)]
+    pub objective: Objective,
+    /// A checkpoint (folder) whose policy network the agent starts from
+    /// (`--init`): the same safe initial policy for every safe method.
+    #[serde(default)]
+    pub init: Option<String>,
+}
+
+/// `agent.objective`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Objective {
+    #[default]
+    Reward,
+    /// reward := -cost
+    MinimiseCost,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

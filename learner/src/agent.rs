@@ -14,7 +14,7 @@ use serde::{de::DeserializeOwned, Serialize};
 use crate::replay::Batch;
 use crate::reward::RewardModel;
 use crate::rollout::Rollout;
-use crate::{firl::Firl, ppo::Ppo, sac::Sac, td3::Td3};
+use crate::{firl::Firl, lbpo::Lbpo, ppo::Ppo, sac::Sac, td3::Td3};
 
 /// Every algorithm the learner runs, one row each.
 pub static ALGORITHMS: &[AlgoEntry] = &[
@@ -22,6 +22,7 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<Td3>(),
     entry::<Ppo>(),
     entry::<Firl>(),
+    entry::<Lbpo>(),
 ];
 
 /// Diagnostics of one gradient step.
@@ -36,6 +37,12 @@ pub struct UpdateStats {
     /// On-policy: the estimated KL(old || new) and the fraction of clipped ratios.
     pub approx_kl: Option<f32>,
     pub clip_fraction: Option<f32>,
+    /// Safe methods: the constraint budget of the update (LBPO's epsilon),
+    /// the rollout's mean episode cost, and how many times the line search
+    /// halved the step (the whole search when it found no step).
+    pub cost_budget: Option<f32>,
+    pub episode_cost: Option<f32>,
+    pub backtracks: Option<u32>,
 }
 
 /// What the learner publishes and checkpoints of any algorithm.
@@ -52,6 +59,11 @@ pub trait Agent: Send {
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
     /// Floating-point operations of one update at this batch size (GEMM work).
     fn flops_per_update(&self, batch: usize) -> f64;
+    /// The limit on the episode cost a constrained method keeps under (the
+    /// training summary counts unsafe iterations against it).
+    fn cost_limit(&self) -> Option<f32> {
+        None
+    }
 }
 
 /// Learns from minibatches sampled from a replay buffer.
@@ -66,6 +78,11 @@ pub trait OnPolicyAgent: Agent {
     fn rollout_steps(&self) -> u64;
     /// One policy improvement on a whole rollout of the current policy.
     fn update(&mut self, rollout: &Rollout, rng: &mut Rng) -> UpdateStats;
+    /// Whether its estimators need the behaviour log-densities of the
+    /// actions (likelihood ratios); transitions without them are then dropped.
+    fn needs_behaviour_density(&self) -> bool {
+        true
+    }
 }
 
 /// An agent, typed by how it learns.
@@ -111,6 +128,49 @@ impl Learning {
             }
             other => (other, None),
         }
+    }
+}
+
+/// Start an agent's policy network (its state named "actor") from `from`,
+/// leaving every other piece of its state as built: the safe methods all
+/// start from one safe initial policy (thesis 4.3).
+pub fn init_policy(agent: &mut dyn Agent, from: &Mlp) -> Result<(), String> {
+    struct Init<'a> {
+        from: &'a Mlp,
+        found: bool,
+    }
+    impl StateVisitor for Init<'_> {
+        fn net(&mut self, name: &str, net: &mut Mlp) -> Result<(), String> {
+            if name != "actor" {
+                return Ok(());
+            }
+            if net.spec() != self.from.spec() {
+                return Err(format!(
+                    "the initial policy's network {:?} is not this agent's {:?} (agent.hidden, \
+                     agent.activation and the policy head must match)",
+                    self.from.spec(),
+                    net.spec()
+                ));
+            }
+            net.params_mut().copy_from_slice(self.from.params());
+            self.found = true;
+            Ok(())
+        }
+        fn floats(&mut self, _: &str, _: &mut [f32]) -> Result<(), String> {
+            Ok(())
+        }
+        fn vector(&mut self, _: &str, _: &mut Vec<f32>) -> Result<(), String> {
+            Ok(())
+        }
+        fn counter(&mut self, _: &str, _: &mut u64) -> Result<(), String> {
+            Ok(())
+        }
+    }
+    let mut init = Init { from, found: false };
+    agent.visit_state(&mut init)?;
+    match init.found {
+        true => Ok(()),
+        false => Err("this agent has no policy network named \"actor\" to start".into()),
     }
 }
 

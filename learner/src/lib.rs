@@ -14,6 +14,7 @@ pub mod eval;
 pub mod evaluator;
 pub mod expert;
 pub mod firl;
+pub mod lbpo;
 pub mod ppo;
 pub mod replay;
 pub mod reward;
@@ -22,6 +23,7 @@ pub mod rollout;
 pub mod sac;
 pub mod schedule;
 pub mod td3;
+pub mod training;
 
 pub use agent::{
     algorithm, make_agent, Agent, AlgoEntry, Learning, OffPolicyAgent, OnPolicyAgent, Schedule,

@@ -399,6 +399,7 @@ impl OnPolicyAgent for Ppo {
             entropy: Some(entropy as f32),
             approx_kl: Some(kl),
             clip_fraction: Some(clip_frac),
+            ..Default::default()
         }
     }
 }

@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{rotate, Checkpoint, CheckpointMeta, ResumePoint};
-use saferl_core::config::Config;
+use saferl_core::config::{Config, Objective};
 use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
 use saferl_core::state::{StateRestorer, StateSaver, StateVisitor};
@@ -121,6 +121,23 @@ pub struct LearnerReport {
     pub imagined: u64,
     /// On-policy: transitions of an older policy version, dropped.
     pub stale: u64,
+    /// The episodes the actors finished while it learnt.
+    pub training: crate::training::TrainingSummary,
+}
+
+/// A batch as the agent learns from it: `agent.objective` may put the
+/// negated cost in the reward's place (the data recorded keeps both).
+fn learnt<'b>(cfg: &Config, b: &'b TransitionBatch) -> std::borrow::Cow<'b, TransitionBatch> {
+    match cfg.agent.objective {
+        Objective::Reward => std::borrow::Cow::Borrowed(b),
+        Objective::MinimiseCost => {
+            let mut mine = b.clone();
+            for (r, &c) in mine.reward.iter_mut().zip(&b.cost) {
+                *r = -c;
+            }
+            std::borrow::Cow::Owned(mine)
+        }
+    }
 }
 
 pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<LearnerReport> {
@@ -152,6 +169,20 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
             .map_err(|e| anyhow!("resume: {e}"))?;
         point = ck.meta.resume.clone().unwrap_or_default();
         restored = (ck.meta.updates, ck.meta.weights_version);
+    } else if let Some(init) = &cfg.agent.init {
+        let path = std::path::Path::new(init);
+        let newest = saferl_core::checkpoint::checkpoints_of(path)
+            .and_then(|found| {
+                found
+                    .into_iter()
+                    .next()
+                    .ok_or_else(|| anyhow!("no checkpoint under {}", path.display()))
+            })
+            .map_err(|e| anyhow!("agent.init: {e}"))?;
+        let ck = Checkpoint::load(&newest.0).map_err(|e| anyhow!("agent.init: {e}"))?;
+        crate::agent::init_policy(learning.agent_mut(), ck.policy())
+            .map_err(|e| anyhow!("agent.init {}: {e}", newest.0.display()))?;
+        tracing::info!("policy starts from {}", newest.0.display());
     }
 
     let rejects = Rejects::new();
@@ -196,7 +227,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     if let (Some(r), Some(data)) = (&opts.resume, resumed_data) {
         let data = point.replay_order(data)?;
         for b in &data {
-            schedule.refill(b);
+            schedule.refill(&learnt(cfg, b));
         }
         if cfg.checkpoint.store_buffer {
             history = data;
@@ -230,6 +261,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     let mut stats = Stats {
         start,
         recent_returns: Default::default(),
+        training: Default::default(),
         rejects: rejects.clone(),
         flops_per_update: t.agent().flops_per_update(cfg.agent.batch_size),
     };
@@ -253,6 +285,9 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
 
     loop {
         while let Some(ep) = episodes.try_recv() {
+            stats
+                .training
+                .add(ep.msg.policy_version, ep.msg.ret, ep.msg.cost);
             stats.recent_returns.push_back(ep.msg.ret);
             if stats.recent_returns.len() > 100 {
                 stats.recent_returns.pop_front();
@@ -286,7 +321,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         // checkpoints count, and what a resume goes on from.
         point.consumed(&b);
         let now_consumed = point.env_steps();
-        schedule.consume(&b, now_consumed, &mut t)?;
+        schedule.consume(&learnt(cfg, &b), now_consumed, &mut t)?;
         if cfg.checkpoint.store_buffer {
             checkpoints.history.push(b.clone());
         }
@@ -364,7 +399,14 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     stop_out.send(&Control::Stop {
         reason: "learner finished".into(),
     })?;
+    while let Some(ep) = episodes.try_recv() {
+        stats
+            .training
+            .add(ep.msg.policy_version, ep.msg.ret, ep.msg.cost);
+    }
+    let limit = t.agent().cost_limit().map(f64::from);
     let mut report = LearnerReport {
+        training: stats.training.summary(limit),
         env_steps: consumed_total,
         updates: t.updates,
         wall_s: start.elapsed().as_secs_f64(),
@@ -727,6 +769,7 @@ impl Evaluations<'_> {
 struct Stats {
     start: Instant,
     recent_returns: std::collections::VecDeque<f64>,
+    training: crate::training::TrainingEpisodes,
     rejects: Arc<Rejects>,
     flops_per_update: f64,
 }
@@ -770,6 +813,15 @@ impl Stats {
         }
         if let Some(c) = s.clip_fraction {
             m.push("clip_fraction", c as f64);
+        }
+        if let Some(b) = s.cost_budget {
+            m.push("cost_budget", b as f64);
+        }
+        if let Some(c) = s.episode_cost {
+            m.push("rollout_episode_cost", c as f64);
+        }
+        if let Some(b) = s.backtracks {
+            m.push("backtracks", b as f64);
         }
         if !self.recent_returns.is_empty() {
             let n = self.recent_returns.len() as f64;

@@ -1,7 +1,7 @@
 //! On-policy data: one rollout of one policy version, laid out trajectory
 //! by trajectory, and generalised advantage estimation over it.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use nalgebra::DMatrix;
 use saferl_core::nn::reshape;
@@ -20,9 +20,18 @@ pub struct Rollout {
     /// 1.0 where the MDP ended (no bootstrap), else 0.0.
     pub terminated: Vec<f32>,
     pub segment_end: Vec<bool>,
-    /// log pi_b(a|s) as the actor drew the action.
+    /// Where a segment's first transition is its episode's first (no
+    /// transition of that episode came before this rollout).
+    pub episode_start: Vec<bool>,
+    /// Where the episode ended (terminated or truncated).
+    pub episode_end: Vec<bool>,
+    /// log pi_b(a|s) as the actor drew the action (NaN where the actor's
+    /// policy has no density: LBPO's noisy deterministic one).
     pub behaviour_logp: Vec<f32>,
 }
+
+/// One whole episode of a rollout: the columns `start..end`.
+pub type EpisodeRange = std::ops::Range<usize>;
 
 impl Rollout {
     pub fn len(&self) -> usize {
@@ -32,11 +41,11 @@ impl Rollout {
         self.reward.is_empty()
     }
 
-    /// Lay out `batches` (each an actor's, with a behaviour density for
-    /// every row): sorted by actor and sequence number, then grouped by
-    /// episode, so the order never depends on how the actors' batches
-    /// interleaved on the way in.
-    pub fn assemble(&mut self, batches: &mut [TransitionBatch]) {
+    /// Lay out `batches` (each an actor's): sorted by actor and sequence
+    /// number, then grouped by episode, so the order never depends on how
+    /// the actors' batches interleaved on the way in. `earlier` holds the
+    /// (actor, episode) pairs that had transitions before these batches.
+    pub fn assemble(&mut self, batches: &mut [TransitionBatch], earlier: &BTreeSet<(u32, u64)>) {
         batches.sort_by_key(|b| (b.actor, b.seq));
         let mut rows: BTreeMap<(u32, u64), Vec<(usize, usize)>> = BTreeMap::new();
         for (bi, b) in batches.iter().enumerate() {
@@ -53,9 +62,11 @@ impl Rollout {
         self.cost.clear();
         self.terminated.clear();
         self.segment_end.clear();
+        self.episode_start.clear();
+        self.episode_end.clear();
         self.behaviour_logp.clear();
         let mut col = 0;
-        for segment in rows.values() {
+        for (key, segment) in &rows {
             for (k, &(bi, i)) in segment.iter().enumerate() {
                 let b = &batches[bi];
                 let copy = |dst: &mut DMatrix<f32>, src: &[f32], d: usize| {
@@ -69,10 +80,31 @@ impl Rollout {
                 self.cost.push(b.cost[i]);
                 self.terminated.push(b.terminated[i] as u8 as f32);
                 self.segment_end.push(k + 1 == segment.len());
-                self.behaviour_logp.push(b.behaviour_logp[i]);
+                self.episode_start.push(k == 0 && !earlier.contains(key));
+                self.episode_end.push(b.terminated[i] || b.truncated[i]);
+                let logp = b.behaviour_logp.get(i).copied().unwrap_or(f32::NAN);
+                self.behaviour_logp.push(logp);
                 col += 1;
             }
         }
+    }
+
+    /// The episodes that lie wholly inside this rollout, in column order.
+    pub fn whole_episodes(&self) -> Vec<EpisodeRange> {
+        let mut out = Vec::new();
+        let mut start = None;
+        for t in 0..self.len() {
+            if t == 0 || self.segment_end[t - 1] {
+                start = self.episode_start[t].then_some(t);
+            }
+            if self.segment_end[t] {
+                if let (Some(s), true) = (start, self.episode_end[t]) {
+                    out.push(s..t + 1);
+                }
+                start = None;
+            }
+        }
+        out
     }
 }
 
@@ -178,14 +210,43 @@ mod tests {
     }
 
     fn batch(actor: u32, seq: u64, episodes: &[u64], tag: f32) -> TransitionBatch {
+        ended(actor, seq, episodes, tag, &[])
+    }
+
+    /// A batch whose episodes in `ends` end (truncated) at their transition here.
+    fn ended(actor: u32, seq: u64, episodes: &[u64], tag: f32, ends: &[u64]) -> TransitionBatch {
         let mut b = TransitionBatch::new(actor, 1, 1);
         b.seq = seq;
         for (k, &e) in episodes.iter().enumerate() {
             let x = tag + k as f32;
-            b.push(&[x], &[0.0], x, 0.0, &[x + 0.5], false, false, e, 1);
+            let end = ends.contains(&e);
+            b.push(&[x], &[0.0], x, 0.0, &[x + 0.5], false, end, e, 1);
             b.behaviour_logp.push(-x);
         }
         b
+    }
+
+    #[test]
+    fn whole_episodes_start_and_end_inside_the_rollout() {
+        // Actor 0: episode 0 began before (earlier), ends in seq 1; episode
+        // 1 runs whole; episode 2 is cut by the rollout. Actor 1: episode 0
+        // whole, truncated at its third step.
+        let mut batches = vec![
+            ended(0, 0, &[0, 1], 0.0, &[]),
+            ended(0, 1, &[0, 1, 2], 10.0, &[0, 1]),
+            ended(1, 0, &[0, 0], 20.0, &[]),
+            ended(1, 1, &[0], 30.0, &[0]),
+        ];
+        let earlier = BTreeSet::from([(0u32, 0u64)]);
+        let mut r = Rollout::default();
+        r.assemble(&mut batches, &earlier);
+        // Columns: a0e0 [0, 10], a0e1 [1, 11], a0e2 [12], a1e0 [20, 21, 30].
+        assert_eq!(r.reward, [0.0, 10.0, 1.0, 11.0, 12.0, 20.0, 21.0, 30.0]);
+        assert_eq!(
+            r.episode_start,
+            [false, false, true, false, true, true, false, false]
+        );
+        assert_eq!(r.whole_episodes(), vec![2..4, 5..8]);
     }
 
     #[test]
@@ -199,7 +260,7 @@ mod tests {
             ]
         };
         let mut r = Rollout::default();
-        r.assemble(&mut make());
+        r.assemble(&mut make(), &BTreeSet::new());
         assert_eq!(r.reward, [10.0, 20.0, 11.0, 21.0, 100.0, 101.0]);
         assert_eq!(r.segment_end, [false, true, false, true, false, true]);
         assert_eq!(r.behaviour_logp[0], -10.0);
@@ -207,7 +268,7 @@ mod tests {
         let mut reversed = make();
         reversed.reverse();
         let mut r2 = Rollout::default();
-        r2.assemble(&mut reversed);
+        r2.assemble(&mut reversed, &BTreeSet::new());
         assert_eq!(r.reward, r2.reward);
         assert_eq!(r.obs, r2.obs);
     }

@@ -2,6 +2,7 @@
 //! role hands each arriving batch of transitions to its algorithm's
 //! schedule, which stores it and performs the updates it owes.
 
+use std::collections::BTreeSet;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -241,6 +242,14 @@ pub struct OnPolicy {
     kept: u64,
     stale: u64,
     without_density: u64,
+    /// Whether the agent's estimators need the actors' behaviour densities.
+    needs_density: bool,
+    /// Episodes with transitions before the rollout being collected (the
+    /// previous rollout's, and stale ones): a segment of these is no
+    /// episode's start.
+    earlier: BTreeSet<(u32, u64)>,
+    /// Episodes of the rollout being collected.
+    current: BTreeSet<(u32, u64)>,
     rollout: Rollout,
     requests: Board<Control>,
 }
@@ -258,6 +267,9 @@ impl OnPolicy {
             kept: 0,
             stale: 0,
             without_density: 0,
+            needs_density: agent.needs_behaviour_density(),
+            earlier: BTreeSet::new(),
+            current: BTreeSet::new(),
             rollout: Rollout::default(),
             requests: Board::new(session, keys.collect())?,
         };
@@ -280,10 +292,11 @@ impl DataSchedule for OnPolicy {
             return Ok(());
         }
         let start = Instant::now();
-        self.rollout.assemble(&mut self.held);
+        self.rollout.assemble(&mut self.held, &self.earlier);
         t.update_rollout(&self.rollout, consumed)?;
         t.update_time += start.elapsed();
         self.held.clear();
+        self.earlier = std::mem::take(&mut self.current);
         self.kept = 0;
         self.version = t.published.version;
         self.ask()
@@ -308,7 +321,7 @@ impl DataSchedule for OnPolicy {
 
     /// Keep the transitions of the version being collected.
     fn refill(&mut self, b: &TransitionBatch) {
-        if b.behaviour_logp.is_empty() {
+        if self.needs_density && b.behaviour_logp.is_empty() {
             self.without_density += b.len() as u64;
             tracing::warn!(
                 actor = b.actor,
@@ -321,10 +334,13 @@ impl DataSchedule for OnPolicy {
         mine.seq = b.seq;
         mine.env_steps = b.env_steps;
         for i in 0..b.len() {
+            let episode = (b.actor, b.episode[i]);
             if b.policy_version[i] == self.version {
                 mine.push_from(b, i);
+                self.current.insert(episode);
             } else {
                 self.stale += 1;
+                self.earlier.insert(episode);
             }
         }
         self.kept += mine.len() as u64;
