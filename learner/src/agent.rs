@@ -14,7 +14,7 @@ use serde::{de::DeserializeOwned, Serialize};
 use crate::replay::Batch;
 use crate::reward::RewardModel;
 use crate::rollout::Rollout;
-use crate::{firl::Firl, lbpo::Lbpo, ppo::Ppo, sac::Sac, td3::Td3};
+use crate::{firl::Firl, lbpo::Lbpo, ppo::Ppo, ppo_lagrangian::PpoLagrangian, sac::Sac, td3::Td3};
 
 /// Every algorithm the learner runs, one row each.
 pub static ALGORITHMS: &[AlgoEntry] = &[
@@ -23,6 +23,7 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<Ppo>(),
     entry::<Firl>(),
     entry::<Lbpo>(),
+    entry::<PpoLagrangian>(),
 ];
 
 /// Diagnostics of one gradient step.
@@ -43,6 +44,8 @@ pub struct UpdateStats {
     pub cost_budget: Option<f32>,
     pub episode_cost: Option<f32>,
     pub backtracks: Option<u32>,
+    /// Lagrangian methods: the multiplier on the cost.
+    pub multiplier: Option<f32>,
 }
 
 /// What the learner publishes and checkpoints of any algorithm.

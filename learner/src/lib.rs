@@ -16,6 +16,7 @@ pub mod expert;
 pub mod firl;
 pub mod lbpo;
 pub mod ppo;
+pub mod ppo_lagrangian;
 pub mod replay;
 pub mod reward;
 pub mod role;

@@ -65,36 +65,53 @@ impl Default for PpoConfig {
 
 impl Params for PpoConfig {
     fn check(&self) -> Result<(), ConfigError> {
-        positive("ppo.rollout_steps", self.rollout_steps as f64)?;
-        positive("ppo.epochs", self.epochs as f64)?;
-        positive("ppo.minibatch_size", self.minibatch_size as f64)?;
-        positive("ppo.clip", self.clip as f64)?;
-        positive("ppo.max_grad_norm", self.max_grad_norm as f64)?;
+        self.check_in("ppo")
+    }
+
+    fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
+        self.check_run_in("ppo", config)
+    }
+}
+
+impl PpoConfig {
+    /// The checks, naming keys under `table` (PPO's own, or the table of
+    /// an algorithm built on it).
+    pub fn check_in(&self, table: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{table}.{k}");
+        positive(&key("rollout_steps"), self.rollout_steps as f64)?;
+        positive(&key("epochs"), self.epochs as f64)?;
+        positive(&key("minibatch_size"), self.minibatch_size as f64)?;
+        positive(&key("clip"), self.clip as f64)?;
+        positive(&key("max_grad_norm"), self.max_grad_norm as f64)?;
         if !(0.0..=1.0).contains(&self.gae_lambda) {
             return Err(ConfigError(format!(
-                "config key `ppo.gae_lambda` = {}: must be in [0, 1]",
+                "config key `{}` = {}: must be in [0, 1]",
+                key("gae_lambda"),
                 self.gae_lambda
             )));
         }
         if self.log_std_min >= self.log_std_max {
-            return Err(ConfigError(
-                "config keys `ppo.log_std_min` and `ppo.log_std_max`: min must be below max".into(),
-            ));
+            return Err(ConfigError(format!(
+                "config keys `{}` and `{}`: min must be below max",
+                key("log_std_min"),
+                key("log_std_max")
+            )));
         }
         if !(self.log_std_min..=self.log_std_max).contains(&self.init_log_std) {
             return Err(ConfigError(format!(
-                "config key `ppo.init_log_std` = {}: must lie in [log_std_min, log_std_max]",
+                "config key `{}` = {}: must lie in [log_std_min, log_std_max]",
+                key("init_log_std"),
                 self.init_log_std
             )));
         }
         Ok(())
     }
 
-    fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
+    pub fn check_run_in(&self, table: &str, config: &Config) -> Result<(), ConfigError> {
         let per_step = config.run.actors as u64 * config.env.num_envs as u64;
         if !self.rollout_steps.is_multiple_of(per_step) {
             return Err(ConfigError(format!(
-                "config key `ppo.rollout_steps` = {}: must be a multiple of run.actors x \
+                "config key `{table}.rollout_steps` = {}: must be a multiple of run.actors x \
                  env.num_envs = {per_step}, so that every actor's share is whole steps",
                 self.rollout_steps
             )));
@@ -114,26 +131,105 @@ pub fn on_policy_warmup(config: &Config) -> Result<(), ConfigError> {
     }
 }
 
+/// A value function V(s) of one signal (the reward, or a cost), its
+/// GAE advantages over a rollout, and its regression toward their targets.
+pub struct ValueFn {
+    net: Mlp,
+    adam: Adam,
+    tape: Tape,
+    grad: Vec<f32>,
+    v: Vec<f32>,
+    v_next: Vec<f32>,
+    pub advantage: Vec<f32>,
+    pub target: Vec<f32>,
+    d_v: DMatrix<f32>,
+}
+
+impl ValueFn {
+    pub fn new(spec: MlpSpec, lr: f32, rng: &mut Rng) -> Self {
+        let net = Mlp::new(spec, rng);
+        let n = net.num_params();
+        ValueFn {
+            adam: Adam::new(n, AdamConfig::lr(lr)),
+            tape: net.new_tape(),
+            grad: vec![0.0; n],
+            net,
+            v: Vec::new(),
+            v_next: Vec::new(),
+            advantage: Vec::new(),
+            target: Vec::new(),
+            d_v: DMatrix::zeros(0, 0),
+        }
+    }
+
+    /// V(s) of every column of `obs` into `out`.
+    fn values_into(&mut self, obs: &DMatrix<f32>, next: bool) {
+        let n = obs.ncols();
+        let y = self.net.forward(&mut self.tape, obs).as_slice();
+        let out = if next { &mut self.v_next } else { &mut self.v };
+        out.clear();
+        out.extend_from_slice(&y[..n]);
+    }
+
+    /// V(s), V(s') and the GAE advantages and targets of `signal`; returns mean V(s).
+    pub fn estimate(&mut self, rollout: &Rollout, signal: &[f32], gamma: f32, lambda: f32) -> f32 {
+        self.values_into(&rollout.obs, false);
+        self.values_into(&rollout.next_obs, true);
+        gae(
+            signal,
+            &self.v,
+            &self.v_next,
+            &rollout.terminated,
+            &rollout.segment_end,
+            gamma,
+            lambda,
+            &mut self.advantage,
+            &mut self.target,
+        );
+        (self.v.iter().map(|&v| v as f64).sum::<f64>() / self.v.len().max(1) as f64) as f32
+    }
+
+    /// One Adam step of mean((V(s) - target)^2) / 2 on minibatch `idx`
+    /// (its observations in `obs`), the gradient clipped; returns the loss.
+    fn step(&mut self, obs: &DMatrix<f32>, idx: &[usize], max_grad_norm: f32) -> f32 {
+        let y = self.net.forward(&mut self.tape, obs).as_slice();
+        reshape(&mut self.d_v, 1, idx.len());
+        let inv = 1.0 / idx.len() as f32;
+        let mut loss = 0.0f64;
+        for (k, &j) in idx.iter().enumerate() {
+            let e = y[k] - self.target[j];
+            loss += 0.5 * (e * e) as f64;
+            self.d_v[(0, k)] = e * inv;
+        }
+        self.net
+            .backward(&mut self.tape, &self.d_v, Some(&mut self.grad), None);
+        clip_norm(&mut self.grad, max_grad_norm);
+        self.adam.step(self.net.params_mut(), &self.grad);
+        (loss * inv as f64) as f32
+    }
+
+    pub fn visit(&mut self, name: &str, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net(name, &mut self.net)?;
+        self.adam.visit(&format!("{name}_adam"), v)
+    }
+
+    pub fn spec(&self) -> &MlpSpec {
+        self.net.spec()
+    }
+}
+
 pub struct Ppo {
     policy: Mlp,
-    value: Mlp,
+    pub(crate) value: ValueFn,
     policy_adam: Adam,
-    value_adam: Adam,
-    cfg: PpoConfig,
-    gamma: f32,
+    pub(crate) cfg: PpoConfig,
+    pub(crate) gamma: f32,
     act_dim: usize,
     // Scratch, reused every update.
     policy_tape: Tape,
-    value_tape: Tape,
     policy_grad: Vec<f32>,
-    value_grad: Vec<f32>,
-    v: Vec<f32>,
-    v_next: Vec<f32>,
-    advantage: Vec<f32>,
-    target: Vec<f32>,
     order: Vec<usize>,
     d_out: DMatrix<f32>,
-    d_v: DMatrix<f32>,
 }
 
 impl Algorithm for Ppo {
@@ -164,27 +260,19 @@ impl Algorithm for Ppo {
             p[b + i] *= 0.01;
             p[b + act_dim + i] = cfg.init_log_std;
         }
-        let value = Mlp::new(spec(1, Activation::Identity), rng);
-        let (np, nv) = (policy.num_params(), value.num_params());
+        let value = ValueFn::new(spec(1, Activation::Identity), agent.critic_lr, rng);
+        let np = policy.num_params();
         Ppo {
             policy_adam: Adam::new(np, AdamConfig::lr(agent.actor_lr)),
-            value_adam: Adam::new(nv, AdamConfig::lr(agent.critic_lr)),
             policy_tape: policy.new_tape(),
-            value_tape: value.new_tape(),
             policy_grad: vec![0.0; np],
-            value_grad: vec![0.0; nv],
             policy,
             value,
             cfg: cfg.clone(),
             gamma: agent.gamma as f32,
             act_dim,
-            v: Vec::new(),
-            v_next: Vec::new(),
-            advantage: Vec::new(),
-            target: Vec::new(),
             order: Vec::new(),
             d_out: DMatrix::zeros(0, 0),
-            d_v: DMatrix::zeros(0, 0),
         }
     }
     fn learning(self) -> Learning {
@@ -231,19 +319,6 @@ fn clip_norm(g: &mut [f32], max: f32) {
 }
 
 impl Ppo {
-    /// V(s) of every column of `obs` into `out`.
-    fn values(&mut self, obs: &DMatrix<f32>, out_is_next: bool) {
-        let n = obs.ncols();
-        let y = self.value.forward(&mut self.value_tape, obs).as_slice();
-        let out = if out_is_next {
-            &mut self.v_next
-        } else {
-            &mut self.v
-        };
-        out.clear();
-        out.extend_from_slice(&y[..n]);
-    }
-
     /// The clipped-surrogate loss and its gradient on the policy outputs
     /// for minibatch `idx` (advantages already normalised): returns
     /// (loss, approximate KL, clipped fraction).
@@ -311,23 +386,32 @@ impl OnPolicyAgent for Ppo {
     }
 
     fn update(&mut self, rollout: &Rollout, rng: &mut Rng) -> UpdateStats {
-        let n = rollout.len();
         // 1. Advantages and value targets under the rollout's policy.
-        self.values(&rollout.obs, false);
-        self.values(&rollout.next_obs, true);
-        gae(
-            &rollout.reward,
-            &self.v,
-            &self.v_next,
-            &rollout.terminated,
-            &rollout.segment_end,
-            self.gamma,
-            self.cfg.gae_lambda,
-            &mut self.advantage,
-            &mut self.target,
-        );
-        let v_mean = self.v.iter().map(|&v| v as f64).sum::<f64>() / n.max(1) as f64;
-        // 2. Epochs of shuffled minibatches.
+        let v_mean = self
+            .value
+            .estimate(rollout, &rollout.reward, self.gamma, self.cfg.gae_lambda);
+        let advantage = std::mem::take(&mut self.value.advantage);
+        let normalize = self.cfg.normalize_advantage;
+        let mut stats = self.improve(rollout, &advantage, normalize, &mut [], rng);
+        self.value.advantage = advantage;
+        stats.q_mean = v_mean;
+        stats
+    }
+}
+
+impl Ppo {
+    /// Step 2 on the advantages `advantage` (normalised per minibatch when
+    /// `normalize`): the policy, the value function and `others` (further
+    /// value functions, targets already estimated) step on every minibatch.
+    pub fn improve(
+        &mut self,
+        rollout: &Rollout,
+        advantage: &[f32],
+        normalize: bool,
+        others: &mut [&mut ValueFn],
+        rng: &mut Rng,
+    ) -> UpdateStats {
+        let n = rollout.len();
         let mb = self.cfg.minibatch_size.min(n.max(1));
         let (mut policy_loss, mut value_loss, mut kl, mut clip_frac) = (0.0, 0.0, 0.0, 0.0);
         let mut adv = Vec::with_capacity(mb);
@@ -339,8 +423,8 @@ impl OnPolicyAgent for Ppo {
             for idx in order.chunks(mb) {
                 // a. Advantages of the minibatch, normalised.
                 adv.clear();
-                adv.extend(idx.iter().map(|&j| self.advantage[j]));
-                if self.cfg.normalize_advantage && adv.len() > 1 {
+                adv.extend(idx.iter().map(|&j| advantage[j]));
+                if normalize && adv.len() > 1 {
                     let m = adv.iter().sum::<f32>() / adv.len() as f32;
                     let var =
                         adv.iter().map(|a| (a - m) * (a - m)).sum::<f32>() / (adv.len() - 1) as f32;
@@ -359,29 +443,12 @@ impl OnPolicyAgent for Ppo {
                 clip_norm(&mut self.policy_grad, self.cfg.max_grad_norm);
                 self.policy_adam
                     .step(self.policy.params_mut(), &self.policy_grad);
-                // c. Value, on the observations the policy step gathered.
-                let y = self
-                    .value
-                    .forward(&mut self.value_tape, self.policy_tape.input())
-                    .as_slice();
-                reshape(&mut self.d_v, 1, idx.len());
-                let inv = 1.0 / idx.len() as f32;
-                let mut vl = 0.0f64;
-                for (k, &j) in idx.iter().enumerate() {
-                    let e = y[k] - self.target[j];
-                    vl += 0.5 * (e * e) as f64;
-                    self.d_v[(0, k)] = e * inv;
+                // c. Values, on the observations the policy step gathered.
+                let obs = self.policy_tape.input();
+                value_loss = self.value.step(obs, idx, self.cfg.max_grad_norm);
+                for o in others.iter_mut() {
+                    o.step(obs, idx, self.cfg.max_grad_norm);
                 }
-                value_loss = (vl * inv as f64) as f32;
-                self.value.backward(
-                    &mut self.value_tape,
-                    &self.d_v,
-                    Some(&mut self.value_grad),
-                    None,
-                );
-                clip_norm(&mut self.value_grad, self.cfg.max_grad_norm);
-                self.value_adam
-                    .step(self.value.params_mut(), &self.value_grad);
             }
             self.order = order;
         }
@@ -394,8 +461,6 @@ impl OnPolicyAgent for Ppo {
         UpdateStats {
             critic_loss: value_loss,
             actor_loss: Some(policy_loss),
-            q_mean: v_mean as f32,
-            alpha: None,
             entropy: Some(entropy as f32),
             approx_kl: Some(kl),
             clip_fraction: Some(clip_frac),
@@ -417,9 +482,8 @@ impl Agent for Ppo {
 
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
         v.net("actor", &mut self.policy)?;
-        v.net("value", &mut self.value)?;
-        self.policy_adam.visit("policy_adam", v)?;
-        self.value_adam.visit("value_adam", v)
+        self.value.visit("value", v)?;
+        self.policy_adam.visit("policy_adam", v)
     }
 
     fn flops_per_update(&self, _batch: usize) -> f64 {
@@ -522,27 +586,16 @@ mod tests {
         let (mut ppo, mut rng) = tiny(32);
         let r = rollout_of(&ppo, 32, &mut rng);
         // The advantages and targets the update starts from, normalised once.
-        ppo.values(&r.obs, false);
-        ppo.values(&r.next_obs, true);
-        let (mut adv, mut target) = (Vec::new(), Vec::new());
-        gae(
-            &r.reward,
-            &ppo.v,
-            &ppo.v_next,
-            &r.terminated,
-            &r.segment_end,
-            0.99,
-            0.95,
-            &mut adv,
-            &mut target,
-        );
+        ppo.value.estimate(&r, &r.reward, 0.99, 0.95);
+        let (adv, target) = (ppo.value.advantage.clone(), ppo.value.target.clone());
         let m = adv.iter().sum::<f32>() / 32.0;
         let s = (adv.iter().map(|a| (a - m) * (a - m)).sum::<f32>() / 31.0).sqrt();
         let norm: Vec<f32> = adv.iter().map(|a| (a - m) / s).collect();
         let idx: Vec<usize> = (0..32).collect();
         let value_error = |ppo: &mut Ppo| {
-            ppo.values(&r.obs, false);
-            ppo.v
+            ppo.value.values_into(&r.obs, false);
+            ppo.value
+                .v
                 .iter()
                 .zip(&target)
                 .map(|(v, y)| (v - y) * (v - y))

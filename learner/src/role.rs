@@ -823,6 +823,9 @@ impl Stats {
         if let Some(b) = s.backtracks {
             m.push("backtracks", b as f64);
         }
+        if let Some(l) = s.multiplier {
+            m.push("lagrange_multiplier", l as f64);
+        }
         if !self.recent_returns.is_empty() {
             let n = self.recent_returns.len() as f64;
             m.push("recent_return", self.recent_returns.iter().sum::<f64>() / n);
