@@ -14,7 +14,10 @@ use serde::{de::DeserializeOwned, Serialize};
 use crate::replay::Batch;
 use crate::reward::RewardModel;
 use crate::rollout::Rollout;
-use crate::{firl::Firl, lbpo::Lbpo, ppo::Ppo, ppo_lagrangian::PpoLagrangian, sac::Sac, td3::Td3};
+use crate::{
+    backtrack::Backtrack, cpo::Cpo, firl::Firl, lbpo::Lbpo, ppo::Ppo,
+    ppo_lagrangian::PpoLagrangian, sac::Sac, td3::Td3,
+};
 
 /// Every algorithm the learner runs, one row each.
 pub static ALGORITHMS: &[AlgoEntry] = &[
@@ -24,6 +27,8 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<Firl>(),
     entry::<Lbpo>(),
     entry::<PpoLagrangian>(),
+    entry::<Backtrack>(),
+    entry::<Cpo>(),
 ];
 
 /// Diagnostics of one gradient step.
@@ -39,11 +44,14 @@ pub struct UpdateStats {
     pub approx_kl: Option<f32>,
     pub clip_fraction: Option<f32>,
     /// Safe methods: the constraint budget of the update (LBPO's epsilon),
-    /// the rollout's mean episode cost, and how many times the line search
-    /// halved the step (the whole search when it found no step).
+    /// the rollout's mean episode cost, how many times the line search
+    /// halved the step (the whole search when it found no step), and
+    /// whether the update recovered (optimised the cost alone because the
+    /// policy was unsafe: the thesis's "backtracks", Figure 4.7).
     pub cost_budget: Option<f32>,
     pub episode_cost: Option<f32>,
-    pub backtracks: Option<u32>,
+    pub halvings: Option<u32>,
+    pub recovery: Option<bool>,
     /// Lagrangian methods: the multiplier on the cost.
     pub multiplier: Option<f32>,
 }
@@ -147,15 +155,29 @@ pub fn init_policy(agent: &mut dyn Agent, from: &Mlp) -> Result<(), String> {
             if name != "actor" {
                 return Ok(());
             }
-            if net.spec() != self.from.spec() {
+            let (from, to) = (self.from.spec(), net.spec().clone());
+            if from == &to {
+                net.params_mut().copy_from_slice(self.from.params());
+            } else if starts_gaussian_mean(from, &to) {
+                // A deterministic tanh policy starts a squashed Gaussian's
+                // mean (tanh(mean) is that policy's deterministic action):
+                // every hidden layer, and the output layer's mean rows; the
+                // log-std rows stay as built.
+                let last = to.layers() - 1;
+                let (w, b) = to.offsets(last);
+                let (fw, fb) = from.offsets(last);
+                let (inputs, means) = (to.sizes[last], from.output_dim());
+                let src = self.from.params();
+                let dst = net.params_mut();
+                dst[..w].copy_from_slice(&src[..fw]);
+                dst[w..w + means * inputs].copy_from_slice(&src[fw..fw + means * inputs]);
+                dst[b..b + means].copy_from_slice(&src[fb..fb + means]);
+            } else {
                 return Err(format!(
-                    "the initial policy's network {:?} is not this agent's {:?} (agent.hidden, \
-                     agent.activation and the policy head must match)",
-                    self.from.spec(),
-                    net.spec()
+                    "the initial policy's network {from:?} is not this agent's {to:?} \
+                     (agent.hidden and agent.activation must match)"
                 ));
             }
-            net.params_mut().copy_from_slice(self.from.params());
             self.found = true;
             Ok(())
         }
@@ -175,6 +197,19 @@ pub fn init_policy(agent: &mut dyn Agent, from: &Mlp) -> Result<(), String> {
         true => Ok(()),
         false => Err("this agent has no policy network named \"actor\" to start".into()),
     }
+}
+
+/// Whether `from`, a deterministic tanh policy, can start the mean of
+/// `to`, a squashed Gaussian's [mean; log-std] network of the same layers.
+fn starts_gaussian_mean(from: &saferl_core::nn::MlpSpec, to: &saferl_core::nn::MlpSpec) -> bool {
+    use saferl_core::nn::Activation;
+    let n = from.sizes.len();
+    n == to.sizes.len()
+        && from.sizes[..n - 1] == to.sizes[..n - 1]
+        && from.hidden == to.hidden
+        && to.output_dim() == 2 * from.output_dim()
+        && from.output == Activation::Tanh
+        && to.output == Activation::Identity
 }
 
 /// How an algorithm consumes data: the learner's schedule.
@@ -360,6 +395,63 @@ mod tests {
             let agent = make_agent(&config, 3, 1, &mut Rng::new(0)).unwrap();
             assert_eq!(agent.schedule(), a.schedule, "{}", a.name);
         }
+    }
+
+    #[test]
+    fn a_deterministic_policy_starts_a_gaussians_mean() {
+        // TD3's tanh actor starts CPO's squashed Gaussian: the same
+        // deterministic actions, the log-std as CPO built it.
+        let text = |algo: &str| {
+            format!(
+                "[run]\nname = \"t\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n\
+                 [agent]\nalgo = \"{algo}\"\nhidden = [5, 4]\nwarmup_steps = 0\n"
+            )
+        };
+        let registered = saferl_core::config::Registered {
+            envs: &["pendulum"],
+            algos: &tables(),
+        };
+        let make = |algo: &str| {
+            let config = Config::from_toml(&text(algo), &[], registered).unwrap();
+            make_agent(&config, 3, 2, &mut Rng::new(4)).unwrap()
+        };
+        let td3 = make("td3");
+        let mut cpo = make("cpo");
+        let before = cpo.agent().policy().0.clone();
+        init_policy(cpo.agent_mut(), td3.agent().policy().0).unwrap();
+        let (det, head_det) = td3.agent().policy();
+        let (gauss, head_gauss) = cpo.agent().policy();
+        let mut p_det = saferl_core::policy::Policy::new(det.clone(), head_det, 1).unwrap();
+        let mut p_gauss = saferl_core::policy::Policy::new(gauss.clone(), head_gauss, 1).unwrap();
+        let obs = [0.3f32, -1.2, 0.7, 2.0, 0.1, -0.4];
+        let (mut a, mut b) = ([0.0f32; 4], [0.0f32; 4]);
+        p_det.act(&obs, false, &mut Rng::new(0), &mut a);
+        p_gauss.act(&obs, false, &mut Rng::new(0), &mut b);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-6, "{a:?} vs {b:?}");
+        }
+        // The log-std rows are CPO's own.
+        let last = gauss.spec().layers() - 1;
+        let (w, bias) = gauss.spec().offsets(last);
+        let rows = gauss.spec().sizes[last];
+        assert_eq!(
+            gauss.params()[w + 2 * rows..bias],
+            before.params()[w + 2 * rows..bias]
+        );
+        assert_eq!(gauss.params()[bias + 2..], before.params()[bias + 2..]);
+        // And a network of other layers is refused.
+        let mut ppo = make("ppo");
+        let other = Mlp::new(
+            saferl_core::nn::MlpSpec::layered(
+                3,
+                &[7],
+                2,
+                saferl_core::nn::Activation::Relu,
+                saferl_core::nn::Activation::Tanh,
+            ),
+            &mut Rng::new(1),
+        );
+        assert!(init_policy(ppo.agent_mut(), &other).is_err());
     }
 
     #[test]

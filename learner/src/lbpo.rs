@@ -79,8 +79,8 @@ pub struct LbpoConfig {
     pub trust_region: f32,
     pub cg_iters: usize,
     pub cg_damping: f32,
-    pub backtrack_iters: usize,
-    pub backtrack_ratio: f32,
+    pub line_search_steps: usize,
+    pub line_search_ratio: f32,
 }
 
 impl Default for LbpoConfig {
@@ -100,46 +100,59 @@ impl Default for LbpoConfig {
             trust_region: 0.012,
             cg_iters: 10,
             cg_damping: 0.1,
-            backtrack_iters: 10,
-            backtrack_ratio: 0.5,
+            line_search_steps: 10,
+            line_search_ratio: 0.5,
         }
     }
 }
 
 impl Params for LbpoConfig {
     fn check(&self) -> Result<(), ConfigError> {
-        positive("lbpo.rollout_steps", self.rollout_steps as f64)?;
-        positive("lbpo.noise_std", self.noise_std as f64)?;
+        self.check_in("lbpo")
+    }
+
+    fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
+        self.check_run_in("lbpo", config)
+    }
+}
+
+impl LbpoConfig {
+    /// The checks, naming keys under `table` (LBPO's, or BACKTRACK's).
+    pub fn check_in(&self, table: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{table}.{k}");
+        positive(&key("rollout_steps"), self.rollout_steps as f64)?;
+        positive(&key("noise_std"), self.noise_std as f64)?;
         if self.q_hidden.is_empty() || self.q_hidden.contains(&0) {
-            return Err(ConfigError(
-                "config key `lbpo.q_hidden`: hidden widths must be positive".into(),
-            ));
+            return Err(ConfigError(format!(
+                "config key `{}`: hidden widths must be positive",
+                key("q_hidden")
+            )));
         }
-        positive("lbpo.q_lr", self.q_lr as f64)?;
-        positive("lbpo.q_steps", self.q_steps as f64)?;
-        in_range("lbpo.lambda", self.lambda as f64, "[0, 1]", |v| {
+        positive(&key("q_lr"), self.q_lr as f64)?;
+        positive(&key("q_steps"), self.q_steps as f64)?;
+        in_range(&key("lambda"), self.lambda as f64, "[0, 1]", |v| {
             (0.0..=1.0).contains(&v)
         })?;
-        positive("lbpo.cost_limit", self.cost_limit as f64)?;
-        positive("lbpo.beta", self.beta as f64)?;
-        non_negative("lbpo.beta_thres", self.beta_thres as f64)?;
-        positive("lbpo.trust_region", self.trust_region as f64)?;
-        positive("lbpo.cg_iters", self.cg_iters as f64)?;
-        non_negative("lbpo.cg_damping", self.cg_damping as f64)?;
-        positive("lbpo.backtrack_iters", self.backtrack_iters as f64)?;
+        positive(&key("cost_limit"), self.cost_limit as f64)?;
+        positive(&key("beta"), self.beta as f64)?;
+        non_negative(&key("beta_thres"), self.beta_thres as f64)?;
+        positive(&key("trust_region"), self.trust_region as f64)?;
+        positive(&key("cg_iters"), self.cg_iters as f64)?;
+        non_negative(&key("cg_damping"), self.cg_damping as f64)?;
+        positive(&key("line_search_steps"), self.line_search_steps as f64)?;
         in_range(
-            "lbpo.backtrack_ratio",
-            self.backtrack_ratio as f64,
+            &key("line_search_ratio"),
+            self.line_search_ratio as f64,
             "(0, 1)",
             |v| v > 0.0 && v < 1.0,
         )
     }
 
-    fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
+    pub fn check_run_in(&self, table: &str, config: &Config) -> Result<(), ConfigError> {
         let per_step = config.run.actors as u64 * config.env.num_envs as u64;
         if !self.rollout_steps.is_multiple_of(per_step) {
             return Err(ConfigError(format!(
-                "config key `lbpo.rollout_steps` = {}: must be a multiple of run.actors x \
+                "config key `{table}.rollout_steps` = {}: must be a multiple of run.actors x \
                  env.num_envs = {per_step}",
                 self.rollout_steps
             )));
@@ -148,7 +161,18 @@ impl Params for LbpoConfig {
     }
 }
 
+/// How the policy step treats the constraint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rule {
+    /// LBPO: the log barrier in the direction, the budget in the line search.
+    LogBarrier,
+    /// BACKTRACK (eq. 4.15): the reward alone while safe, the cost alone
+    /// while unsafe; the line search keeps only the trust region.
+    RecoveryOnly,
+}
+
 pub struct Lbpo {
+    rule: Rule,
     policy: Mlp,
     q_reward: Mlp,
     q_cost: Mlp,
@@ -180,6 +204,23 @@ impl Algorithm for Lbpo {
         cfg: &LbpoConfig,
         rng: &mut Rng,
     ) -> Self {
+        Lbpo::with_rule(Rule::LogBarrier, obs_dim, act_dim, agent, cfg, rng)
+    }
+    fn learning(self) -> Learning {
+        Learning::OnPolicy(Box::new(self))
+    }
+}
+
+impl Lbpo {
+    /// The networks and settings of LBPO with the constraint treated by `rule`.
+    pub fn with_rule(
+        rule: Rule,
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        cfg: &LbpoConfig,
+        rng: &mut Rng,
+    ) -> Self {
         let policy = Mlp::new(
             MlpSpec::layered(
                 obs_dim,
@@ -202,6 +243,7 @@ impl Algorithm for Lbpo {
         let q_reward = Mlp::new(q_spec(), rng);
         let q_cost = Mlp::new(q_spec(), rng);
         Lbpo {
+            rule,
             reward_adam: Adam::new(q_reward.num_params(), AdamConfig::lr(cfg.q_lr)),
             cost_adam: Adam::new(q_cost.num_params(), AdamConfig::lr(cfg.q_lr)),
             tape: policy.new_tape(),
@@ -216,9 +258,6 @@ impl Algorithm for Lbpo {
             act_dim,
             mu_b: DMatrix::zeros(0, 0),
         }
-    }
-    fn learning(self) -> Learning {
-        Learning::OnPolicy(Box::new(self))
     }
 }
 
@@ -283,7 +322,9 @@ pub struct Accepted {
     /// The fraction of the full step taken (0: none, pi_B stays).
     pub fraction: f32,
     /// Halvings before it (the whole search when none was accepted).
-    pub backtracks: u32,
+    pub halvings: u32,
+    /// The update optimised the cost alone (the policy was unsafe).
+    pub recovery: bool,
     pub kl: f32,
     /// mean[Q^C(s, mu_new) - Q^C(s, mu_B)].
     pub cost_increase: f32,
@@ -400,7 +441,7 @@ impl Lbpo {
         stack(obs, &self.mu_b, &mut input);
         let mut d_mu = DMatrix::<f32>::zeros(ad, n);
         let mut dx = DMatrix::zeros(0, 0);
-        let barrier = if epsilon > 0.0 {
+        let barrier = if epsilon > 0.0 && self.rule == Rule::LogBarrier {
             let w = self.cfg.beta / epsilon;
             (w >= self.cfg.beta_thres).then_some(w)
         } else {
@@ -483,9 +524,13 @@ impl Lbpo {
         let theta_b = self.policy.params().to_vec();
         let (_, cost_b) = self.kl_and_cost(obs);
         let recovery = epsilon <= 0.0;
-        let allowed = if recovery { 0.0 } else { epsilon };
+        let allowed = match (self.rule, recovery) {
+            (Rule::RecoveryOnly, _) => f32::INFINITY,
+            (Rule::LogBarrier, true) => 0.0,
+            (Rule::LogBarrier, false) => epsilon,
+        };
         let mut fraction = 1.0f32;
-        for k in 0..self.cfg.backtrack_iters {
+        for k in 0..self.cfg.line_search_steps {
             for ((p, &p0), &xi) in self.policy.params_mut().iter_mut().zip(&theta_b).zip(&x) {
                 *p = p0 - fraction * scale * xi;
             }
@@ -494,17 +539,19 @@ impl Lbpo {
             if kl <= self.cfg.trust_region && cost_increase <= allowed {
                 return Accepted {
                     fraction,
-                    backtracks: k as u32,
+                    halvings: k as u32,
+                    recovery,
                     kl,
                     cost_increase,
                 };
             }
-            fraction *= self.cfg.backtrack_ratio;
+            fraction *= self.cfg.line_search_ratio;
         }
         self.policy.params_mut().copy_from_slice(&theta_b);
         Accepted {
             fraction: 0.0,
-            backtracks: self.cfg.backtrack_iters as u32,
+            halvings: self.cfg.line_search_steps as u32,
+            recovery,
             kl: 0.0,
             cost_increase: 0.0,
         }
@@ -559,7 +606,8 @@ impl OnPolicyAgent for Lbpo {
             approx_kl: Some(accepted.kl),
             cost_budget: Some(epsilon),
             episode_cost,
-            backtracks: Some(accepted.backtracks),
+            halvings: Some(accepted.halvings),
+            recovery: Some(accepted.recovery),
             ..Default::default()
         }
     }

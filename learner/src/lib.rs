@@ -8,6 +8,8 @@
 //! trained beside an agent (LOOP's ensemble); `role.rs` the learner role.
 
 pub mod agent;
+pub mod backtrack;
+pub mod cpo;
 pub mod critic;
 pub mod dynamics;
 pub mod eval;

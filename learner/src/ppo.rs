@@ -191,7 +191,7 @@ impl ValueFn {
 
     /// One Adam step of mean((V(s) - target)^2) / 2 on minibatch `idx`
     /// (its observations in `obs`), the gradient clipped; returns the loss.
-    fn step(&mut self, obs: &DMatrix<f32>, idx: &[usize], max_grad_norm: f32) -> f32 {
+    pub fn step(&mut self, obs: &DMatrix<f32>, idx: &[usize], max_grad_norm: f32) -> f32 {
         let y = self.net.forward(&mut self.tape, obs).as_slice();
         reshape(&mut self.d_v, 1, idx.len());
         let inv = 1.0 / idx.len() as f32;
@@ -247,19 +247,7 @@ impl Algorithm for Ppo {
     ) -> Self {
         let spec =
             |out, output| MlpSpec::layered(obs_dim, &agent.hidden, out, agent.activation, output);
-        let mut policy = Mlp::new(spec(2 * act_dim, Activation::Identity), rng);
-        // SB3 starts the policy near its mean action 0 (output gain 0.01),
-        // with every dimension at the same log-std.
-        let last = policy.spec().layers() - 1;
-        let (w, b) = policy.spec().offsets(last);
-        let p = policy.params_mut();
-        for x in &mut p[w..b] {
-            *x *= 0.01;
-        }
-        for i in 0..act_dim {
-            p[b + i] *= 0.01;
-            p[b + act_dim + i] = cfg.init_log_std;
-        }
+        let policy = gaussian_policy(obs_dim, act_dim, agent, cfg.init_log_std, rng);
         let value = ValueFn::new(spec(1, Activation::Identity), agent.critic_lr, rng);
         let np = policy.num_params();
         Ppo {
@@ -278,6 +266,37 @@ impl Algorithm for Ppo {
     fn learning(self) -> Learning {
         Learning::OnPolicy(Box::new(self))
     }
+}
+
+/// A squashed-Gaussian policy network, outputs [mean; raw log-std]. SB3
+/// starts it near its mean action 0 (output gain 0.01), every dimension at
+/// the log-std `init_log_std`.
+pub fn gaussian_policy(
+    obs_dim: usize,
+    act_dim: usize,
+    agent: &AgentConfig,
+    init_log_std: f32,
+    rng: &mut Rng,
+) -> Mlp {
+    let spec = MlpSpec::layered(
+        obs_dim,
+        &agent.hidden,
+        2 * act_dim,
+        agent.activation,
+        Activation::Identity,
+    );
+    let mut policy = Mlp::new(spec, rng);
+    let last = policy.spec().layers() - 1;
+    let (w, b) = policy.spec().offsets(last);
+    let p = policy.params_mut();
+    for x in &mut p[w..b] {
+        *x *= 0.01;
+    }
+    for i in 0..act_dim {
+        p[b + i] *= 0.01;
+        p[b + act_dim + i] = init_log_std;
+    }
+    policy
 }
 
 /// log pi(a|s) of one action under the squashed Gaussian with outputs

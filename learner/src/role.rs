@@ -820,8 +820,11 @@ impl Stats {
         if let Some(c) = s.episode_cost {
             m.push("rollout_episode_cost", c as f64);
         }
-        if let Some(b) = s.backtracks {
-            m.push("backtracks", b as f64);
+        if let Some(h) = s.halvings {
+            m.push("line_search_halvings", h as f64);
+        }
+        if let Some(r) = s.recovery {
+            m.push("recovery", r as u8 as f64);
         }
         if let Some(l) = s.multiplier {
             m.push("lagrange_multiplier", l as f64);
