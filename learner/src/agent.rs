@@ -16,7 +16,7 @@ use crate::reward::RewardModel;
 use crate::rollout::Rollout;
 use crate::{
     backtrack::Backtrack, cpo::Cpo, firl::Firl, lbpo::Lbpo, ppo::Ppo,
-    ppo_lagrangian::PpoLagrangian, sac::Sac, td3::Td3,
+    ppo_lagrangian::PpoLagrangian, sac::Sac, sddpg::Sddpg, td3::Td3,
 };
 
 /// Every algorithm the learner runs, one row each.
@@ -29,6 +29,7 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<PpoLagrangian>(),
     entry::<Backtrack>(),
     entry::<Cpo>(),
+    entry::<Sddpg>(),
 ];
 
 /// Diagnostics of one gradient step.

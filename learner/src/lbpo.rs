@@ -568,7 +568,43 @@ impl OnPolicyAgent for Lbpo {
     }
 
     fn update(&mut self, rollout: &Rollout, _rng: &mut Rng) -> UpdateStats {
-        // 1. Q evaluation of pi_B.
+        let e = self.evaluate(rollout);
+        // 3-4. Direction, trust region, line search.
+        let accepted = self.improve(&rollout.obs, e.epsilon);
+        e.stats(&accepted)
+    }
+}
+
+/// What steps 1 and 2 found.
+#[derive(Clone, Copy, Debug)]
+pub struct Evaluation {
+    pub critic_loss: f32,
+    /// mean Q^R(s, mu_B(s)) over the rollout.
+    pub q_mean: f32,
+    /// The budget; 0 (recover) without a whole episode.
+    pub epsilon: f32,
+    pub episode_cost: Option<f32>,
+}
+
+impl Evaluation {
+    pub fn stats(&self, accepted: &Accepted) -> UpdateStats {
+        UpdateStats {
+            critic_loss: self.critic_loss,
+            actor_loss: Some(-self.q_mean),
+            q_mean: self.q_mean,
+            approx_kl: Some(accepted.kl),
+            cost_budget: Some(self.epsilon),
+            episode_cost: self.episode_cost,
+            halvings: Some(accepted.halvings),
+            recovery: Some(accepted.recovery),
+            ..Default::default()
+        }
+    }
+}
+
+impl Lbpo {
+    /// Steps 1 and 2: Q^R and Q^C of pi_B fitted on the rollout, and the budget.
+    pub fn evaluate(&mut self, rollout: &Rollout) -> Evaluation {
         let next_mu = self
             .policy
             .forward(&mut self.search_tape, &rollout.next_obs)
@@ -586,30 +622,56 @@ impl OnPolicyAgent for Lbpo {
         let cost_target = self.targets(Signal::Cost, rollout, &at_b, &next_at_b);
         let reward_loss = self.fit(Signal::Reward, &behaviour, &reward_target);
         let cost_loss = self.fit(Signal::Cost, &behaviour, &cost_target);
-        // 2. Budget. A rollout without a whole episode says nothing of D(s0):
-        // the policy then only recovers (it cannot show it is safe).
+        // A rollout without a whole episode says nothing of D(s0): the
+        // policy then only recovers (it cannot show it is safe).
         let (epsilon, episode_cost) = match self.budget(rollout) {
             Some((e, c)) => (e, Some(c)),
             None => {
-                tracing::warn!("LBPO: no whole episode in the rollout; recovering");
+                tracing::warn!("no whole episode in the rollout; recovering");
                 (0.0, None)
             }
         };
-        // 3-4. Direction, trust region, line search.
-        let q_mean = self.q_values(Signal::Reward, &at_b);
-        let q_mean = q_mean.iter().sum::<f32>() / q_mean.len().max(1) as f32;
-        let accepted = self.improve(&rollout.obs, epsilon);
-        UpdateStats {
+        let q = self.q_values(Signal::Reward, &at_b);
+        Evaluation {
             critic_loss: reward_loss + cost_loss,
-            actor_loss: Some(-q_mean),
-            q_mean,
-            approx_kl: Some(accepted.kl),
-            cost_budget: Some(epsilon),
+            q_mean: q.iter().sum::<f32>() / q.len().max(1) as f32,
+            epsilon,
             episode_cost,
-            halvings: Some(accepted.halvings),
-            recovery: Some(accepted.recovery),
-            ..Default::default()
         }
+    }
+
+    /// The policy network (SDDPG steps it its own way).
+    pub fn policy_net_mut(&mut self) -> &mut Mlp {
+        &mut self.policy
+    }
+
+    /// mu(s) of every column of `obs` at the current parameters.
+    pub fn means(&mut self, obs: &DMatrix<f32>) -> DMatrix<f32> {
+        self.policy.forward(&mut self.search_tape, obs).clone()
+    }
+
+    /// mean Q(s, a) over the columns, and the action gradient of Q(s, a)
+    /// of each column (act, n), of the reward's Q (`cost` false) or the cost's.
+    pub fn q_and_action_gradient(
+        &mut self,
+        cost: bool,
+        obs: &DMatrix<f32>,
+        act: &DMatrix<f32>,
+    ) -> (f32, DMatrix<f32>) {
+        let (od, ad, n) = (self.obs_dim, self.act_dim, obs.ncols());
+        let mut input = DMatrix::zeros(0, 0);
+        stack(obs, act, &mut input);
+        let q = if cost { &self.q_cost } else { &self.q_reward };
+        let mean = q.forward(&mut self.q_tape, &input).iter().sum::<f32>() / n.max(1) as f32;
+        let mut dx = DMatrix::zeros(0, 0);
+        q.backward(
+            &mut self.q_tape,
+            &DMatrix::from_element(1, n, 1.0),
+            None,
+            Some(&mut dx),
+        );
+        let grad = DMatrix::from_fn(ad, n, |i, j| dx[(od + i, j)]);
+        (mean, grad)
     }
 }
 

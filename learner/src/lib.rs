@@ -25,6 +25,7 @@ pub mod role;
 pub mod rollout;
 pub mod sac;
 pub mod schedule;
+pub mod sddpg;
 pub mod td3;
 pub mod training;
 
