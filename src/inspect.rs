@@ -20,9 +20,11 @@ use crate::NetArgs;
 pub struct Curves {
     /// (total env steps when it ended, return) per episode.
     pub episodes: Vec<(f64, f64)>,
-    /// Episode lengths and costs, in the same order.
+    /// Episode lengths, costs and the policy versions that finished them,
+    /// in the same order.
     pub lengths: Vec<u64>,
     pub costs: Vec<f64>,
+    pub versions: Vec<u64>,
     /// (env steps, mean evaluation return).
     pub evals: Vec<(f64, f64)>,
     pub undecodable: u64,
@@ -39,6 +41,7 @@ pub fn curves(rec: &Recording) -> Curves {
                 c.episodes.push((total as f64, e.ret));
                 c.lengths.push(e.length);
                 c.costs.push(e.cost);
+                c.versions.push(e.policy_version);
             }
             // Evaluations come from the evaluator, or from a learner that
             // evaluated inline (no evaluator in the run).
@@ -220,15 +223,55 @@ pub fn replay(
     Ok(())
 }
 
+/// The training episodes' cost per policy version (at the env steps its
+/// last episode ended), and the run's training summary against `limit`.
+fn training_costs(
+    c: &Curves,
+    limit: f64,
+) -> (Vec<(f64, f64)>, saferl_learner::training::TrainingSummary) {
+    let mut t = saferl_learner::training::TrainingEpisodes::default();
+    let mut by_version: BTreeMap<u64, (f64, f64, u64)> = BTreeMap::new();
+    for (i, &v) in c.versions.iter().enumerate() {
+        t.add(v, c.episodes[i].1, c.costs[i]);
+        let e = by_version.entry(v).or_default();
+        (e.0, e.1, e.2) = (c.episodes[i].0.max(e.0), e.1 + c.costs[i], e.2 + 1);
+    }
+    let points = by_version
+        .values()
+        .map(|&(x, cost, n)| (x, cost / n as f64))
+        .collect();
+    (points, t.summary(Some(limit)))
+}
+
+/// The cost picture's path beside the return picture: `NAME-cost.EXT`.
+fn cost_picture(out: &Path) -> PathBuf {
+    let stem = out
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("compare");
+    let ext = out.extension().and_then(|s| s.to_str()).unwrap_or("png");
+    out.with_file_name(format!("{stem}-cost.{ext}"))
+}
+
 /// `saferl compare`: mean evaluation curve per group (and each run's
 /// evaluations as markers), and when each run first reached `solved`.
+/// With `cost_limit`, a second picture of the training episodes' cost per
+/// policy version with the limit, and each run's unsafe fraction (policy
+/// versions whose mean episode cost exceeds the limit, thesis Table 4.1).
 pub fn compare(
     groups: &[String],
     out: &Path,
     title: &str,
     solved: Option<f64>,
+    cost_limit: Option<f64>,
     json_out: bool,
 ) -> Result<()> {
+    if let Some(d) = cost_limit {
+        if !d.is_finite() {
+            return Err(anyhow!("--cost-limit {d}: must be a number"));
+        }
+    }
+    let mut cost_series = Vec::new();
     if groups.is_empty() {
         return Err(anyhow!(
             "compare needs at least one LABEL=RECORDING[,RECORDING...]"
@@ -241,21 +284,47 @@ pub fn compare(
             .split_once('=')
             .ok_or_else(|| anyhow!("{g:?}: expected LABEL=RECORDING[,RECORDING...]"))?;
         let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        let mut cost_by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
         let mut runs = Vec::new();
         let mut markers = Vec::new();
         for f in files.split(',') {
             let rec = Recording::read_run(Path::new(f))?;
-            let evals = curves(&rec).evals;
+            let c = curves(&rec);
+            let training = cost_limit.map(|d| training_costs(&c, d));
+            if let Some((points, _)) = &training {
+                for &(x, y) in points {
+                    cost_by_step.entry(x as u64).or_default().push(y);
+                }
+            }
+            let evals = c.evals;
             for &(x, y) in &evals {
                 by_step.entry(x as u64).or_default().push(y);
                 markers.push((x, y));
             }
             let first = solved.and_then(|t| evals.iter().find(|e| e.1 >= t).map(|e| e.0 as u64));
-            runs.push(json!({
+            let mut run = json!({
                 "recording": f,
                 "evals": evals.iter().map(|(s, r)| json!({"env_steps": s, "return_mean": r})).collect::<Vec<_>>(),
                 "solved_at": first,
-            }));
+            });
+            if let Some((_, t)) = &training {
+                run["unsafe_fraction"] = json!(t.unsafe_fraction);
+                run["cost_mean"] = json!(t.cost_mean);
+                run["return_mean"] = json!(t.return_mean);
+                run["iterations"] = json!(t.iterations);
+            }
+            runs.push(run);
+        }
+        if cost_limit.is_some() {
+            cost_series.push(Series {
+                name: format!("{label} (mean of {})", runs.len()),
+                points: cost_by_step
+                    .iter()
+                    .map(|(s, v)| (*s as f64, v.iter().sum::<f64>() / v.len() as f64))
+                    .collect(),
+                markers: false,
+                color: Some(gi),
+            });
         }
         let mean: Vec<(f64, f64)> = by_step
             .iter()
@@ -276,10 +345,29 @@ pub fn compare(
         rows.push(json!({"label": label, "mean": mean, "runs": runs}));
     }
     line_chart(out, title, "env steps", "evaluation return", &series)?;
+    let cost_out = cost_picture(out);
+    if let Some(d) = cost_limit {
+        let x1 = cost_series
+            .iter()
+            .flat_map(|s| s.points.iter().map(|p| p.0))
+            .fold(1.0f64, f64::max);
+        cost_series.push(Series {
+            name: format!("cost limit {d}"),
+            points: vec![(0.0, d), (x1, d)],
+            markers: false,
+            color: Some(5), // the palette's last: apart from the methods' first five
+        });
+        let title = format!("training episode cost per policy version (limit {d})");
+        line_chart(&cost_out, &title, "env steps", "episode cost", &cost_series)?;
+    }
     if json_out {
         println!(
             "{}",
-            serde_json::to_string_pretty(&json!({"plot": out, "groups": rows}))?
+            serde_json::to_string_pretty(&json!({
+                "plot": out,
+                "cost_plot": cost_limit.map(|_| &cost_out),
+                "groups": rows
+            }))?
         );
     } else {
         for r in &rows {
@@ -298,8 +386,20 @@ pub fn compare(
                 r["label"].as_str().unwrap(),
                 solved_at.join(", ")
             );
+            if cost_limit.is_some() {
+                let unsafe_fractions: Vec<String> = r["runs"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| format!("{:.3}", x["unsafe_fraction"].as_f64().unwrap_or(0.0)))
+                    .collect();
+                println!("  unsafe fraction {}", unsafe_fractions.join(", "));
+            }
         }
         println!("picture: {}", out.display());
+        if cost_limit.is_some() {
+            println!("cost picture: {}", cost_out.display());
+        }
     }
     Ok(())
 }

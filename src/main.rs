@@ -228,6 +228,10 @@ enum Command {
         /// Evaluation return that counts as solved (may be negative: `--solved -200`).
         #[arg(long, allow_negative_numbers = true)]
         solved: Option<f64>,
+        /// The episode-cost limit of a constrained task: adds the training
+        /// cost picture (OUT's name with -cost) and each run's unsafe fraction.
+        #[arg(long, allow_negative_numbers = true)]
+        cost_limit: Option<f64>,
         #[arg(long)]
         json: bool,
     },
@@ -391,8 +395,9 @@ fn main() {
             out,
             title,
             solved,
+            cost_limit,
             json,
-        } => inspect::compare(&groups, &out, &title, solved, json),
+        } => inspect::compare(&groups, &out, &title, solved, cost_limit, json),
         Command::Eval {
             checkpoint,
             env,

@@ -71,6 +71,8 @@ fn every_shipped_config_loads() {
             };
             let c = saferl_core::config::Config::load(&path, &[], registered)
                 .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            saferl_learner::agent::check_run(&c)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let stem = path.file_stem().unwrap().to_str().unwrap();
             assert_eq!(c.run.name, stem, "run.name matches the file name");
             assert_eq!(
@@ -84,6 +86,26 @@ fn every_shipped_config_loads() {
         }
     }
     assert!(n >= 21, "{n} configs");
+    // Every safe method on every point/car task, and its safe initial policy.
+    for task in [
+        "point-goal1",
+        "point-goal2",
+        "point-push1",
+        "point-push2",
+        "car-goal1",
+        "car-goal2",
+        "car-push1",
+        "car-push2",
+    ] {
+        assert!(
+            dir.join(format!("{task}-safe-init.toml")).exists(),
+            "{task}"
+        );
+        for algo in ["lbpo", "ppo", "ppo-lagrangian", "cpo", "backtrack", "sddpg"] {
+            let path = dir.join(format!("{algo}-{task}.toml"));
+            assert!(path.exists(), "{}", path.display());
+        }
+    }
 }
 
 #[test]
@@ -174,6 +196,29 @@ fn run_summary_inspect_and_eval_give_documented_json() {
         s["eval_return_mean"].as_f64().unwrap()
     );
     assert!(std::fs::metadata(&cmp).unwrap().len() > 1000);
+    // The cost panel: pendulum episodes cost 0, so every policy version is
+    // safe under a limit of 0.5 and unsafe under -1.
+    for (limit, unsafe_fraction) in [("0.5", 0.0), ("-1", 1.0)] {
+        let c = json_of(&run_ok(saferl().args([
+            "compare",
+            &format!("a={rec}"),
+            "--out",
+            cmp.to_str().unwrap(),
+            "--cost-limit",
+            limit,
+            "--json",
+        ])));
+        let run = &c["groups"][0]["runs"][0];
+        assert_eq!(
+            run["unsafe_fraction"].as_f64(),
+            Some(unsafe_fraction),
+            "{c}"
+        );
+        assert_eq!(run["cost_mean"].as_f64(), Some(0.0), "{c}");
+        let cost_plot = c["cost_plot"].as_str().unwrap();
+        assert!(cost_plot.ends_with("compare-cost.png"), "{cost_plot}");
+        assert!(std::fs::metadata(cost_plot).unwrap().len() > 1000);
+    }
 
     let ck = s["checkpoint"].as_str().unwrap();
     let e = json_of(&run_ok(saferl().args([

@@ -353,27 +353,12 @@ impl Cpo {
 
     /// The episode cost J_C and the factor T of the rollout's whole episodes.
     fn episode_cost(&self, rollout: &Rollout) -> Option<(f64, f64)> {
-        let episodes = rollout.whole_episodes();
-        if episodes.is_empty() {
-            return None;
-        }
-        let mut total = 0.0f64;
-        for e in &episodes {
-            let mut discount = 1.0f64;
-            for t in e.clone() {
-                total += discount * rollout.cost[t] as f64;
-                if self.cfg.budget == Budget::Discounted {
-                    discount *= self.gamma as f64;
-                }
-            }
-        }
+        let (cost, length) = rollout.episode_cost(self.cfg.budget.discount(self.gamma))?;
         let horizon = match self.cfg.budget {
             Budget::Discounted => 1.0 / (1.0 - self.gamma as f64),
-            Budget::Episode => {
-                episodes.iter().map(|e| e.len()).sum::<usize>() as f64 / episodes.len() as f64
-            }
+            Budget::Episode => length,
         };
-        Some((total / episodes.len() as f64, horizon))
+        Some((cost, horizon))
     }
 }
 

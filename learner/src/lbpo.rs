@@ -56,6 +56,16 @@ pub enum Budget {
     Episode,
 }
 
+impl Budget {
+    /// The discount its episode cost is summed with.
+    pub fn discount(self, gamma: f32) -> f64 {
+        match self {
+            Budget::Discounted => gamma as f64,
+            Budget::Episode => 1.0,
+        }
+    }
+}
+
 /// The `[lbpo]` table (thesis Table 4.4 and section 4.5.3).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -415,21 +425,8 @@ impl Lbpo {
     /// epsilon and the mean episode cost it came from, over the rollout's
     /// whole episodes; `None` when the rollout holds no whole episode.
     pub fn budget(&self, rollout: &Rollout) -> Option<(f32, f32)> {
-        let episodes = rollout.whole_episodes();
-        if episodes.is_empty() {
-            return None;
-        }
-        let mut total = 0.0f64;
-        for e in &episodes {
-            let mut discount = 1.0f64;
-            for t in e.clone() {
-                total += discount * rollout.cost[t] as f64;
-                if self.cfg.budget == Budget::Discounted {
-                    discount *= self.gamma as f64;
-                }
-            }
-        }
-        let cost = (total / episodes.len() as f64) as f32;
+        let (cost, _) = rollout.episode_cost(self.cfg.budget.discount(self.gamma))?;
+        let cost = cost as f32;
         Some(((1.0 - self.gamma) * (self.cfg.cost_limit - cost), cost))
     }
 

@@ -1,8 +1,11 @@
-//! saferl-learner: replay buffer, the algorithms (TD3, SAC), and the learner
-//! role that trains them on transitions arriving over zenoh.
+//! saferl-learner: replay buffer, the algorithms, and the learner role that
+//! trains them on transitions arriving over zenoh.
 //!
-//! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`)
-//! and has one row in the registry (`agent.rs`, [`ALGORITHMS`]);
+//! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`,
+//! `ppo.rs`, `firl.rs`; the safe methods of thesis chapter 4: `lbpo.rs`,
+//! `ppo_lagrangian.rs`, `cpo.rs`, `backtrack.rs`, `sddpg.rs`) and has one row
+//! in the registry (`agent.rs`, [`ALGORITHMS`]); `training.rs` tallies the
+//! episodes that acted while it learnt (unsafe iterations);
 //! `critic.rs` holds the twin critics both share; `schedule.rs` how an
 //! algorithm consumes data (off-policy replay); `dynamics.rs` the models
 //! trained beside an agent (LOOP's ensemble); `role.rs` the learner role.

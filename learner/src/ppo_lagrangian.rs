@@ -123,15 +123,7 @@ impl PpoLagrangian {
     /// Step 1: the rollout's mean episode cost (its whole episodes), and the
     /// multiplier's step on it; `None` (no step) without a whole episode.
     fn update_multiplier(&mut self, rollout: &Rollout) -> Option<f32> {
-        let episodes = rollout.whole_episodes();
-        if episodes.is_empty() {
-            return None;
-        }
-        let total: f64 = episodes
-            .iter()
-            .map(|e| e.clone().map(|t| rollout.cost[t] as f64).sum::<f64>())
-            .sum();
-        let cost = (total / episodes.len() as f64) as f32;
+        let cost = rollout.episode_cost(1.0)?.0 as f32;
         // d/dp of -p (J_C - d)
         let grad = [-(cost - self.cfg.cost_limit)];
         self.penalty_adam.step(&mut self.penalty, &grad);

@@ -89,6 +89,27 @@ impl Rollout {
         }
     }
 
+    /// The mean cost of the rollout's whole episodes, each discounted by
+    /// `gamma` from its start (1: summed, as Safety Gym's limit counts it),
+    /// and their mean length; `None` without a whole episode.
+    pub fn episode_cost(&self, gamma: f64) -> Option<(f64, f64)> {
+        let episodes = self.whole_episodes();
+        if episodes.is_empty() {
+            return None;
+        }
+        let mut total = 0.0f64;
+        for e in &episodes {
+            let mut discount = 1.0f64;
+            for t in e.clone() {
+                total += discount * self.cost[t] as f64;
+                discount *= gamma;
+            }
+        }
+        let n = episodes.len() as f64;
+        let steps: usize = episodes.iter().map(|e| e.len()).sum();
+        Some((total / n, steps as f64 / n))
+    }
+
     /// The episodes that lie wholly inside this rollout, in column order.
     pub fn whole_episodes(&self) -> Vec<EpisodeRange> {
         let mut out = Vec::new();
