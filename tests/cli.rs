@@ -71,7 +71,12 @@ fn every_shipped_config_loads() {
             };
             let c = saferl_core::config::Config::load(&path, &[], registered)
                 .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            saferl_learner::agent::check_run(&c)
+            // What the algorithm asks of the rest of the config (with the
+            // expert recording a reward learner is handed at run time).
+            let handed = ["expert.path=\"expert.mcap\"".to_string()];
+            let with_expert = saferl_core::config::Config::load(&path, &handed, registered)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            saferl_learner::agent::check_run(&with_expert)
                 .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let stem = path.file_stem().unwrap().to_str().unwrap();
             assert_eq!(c.run.name, stem, "run.name matches the file name");
