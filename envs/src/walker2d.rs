@@ -14,9 +14,9 @@
 //! episode terminates when unhealthy (no healthy bonus on that step) and is
 //! truncated at 1000 steps. Reset: qpos and qvel + U(-5e-3, 5e-3).
 //!
-//! Where it differs from MuJoCo: rapier's contacts are stiff constraints
-//! where MuJoCo's are soft, its joint limits are compliant springs
-//! ([`LIMIT_SOFTNESS`]) fitted to MuJoCo's soft ones; rapier steps symplectic Euler
+//! Where it differs from MuJoCo: rapier's contacts and joint limits are stiff
+//! constraints where MuJoCo's are soft (why the limits stay rigid: the
+//! comment under [`SUBSTEPS`]); rapier steps symplectic Euler
 //! ([`SUBSTEPS`] substeps of 2 ms) where MuJoCo steps RK4 at 2 ms.
 
 use saferl_num::rng::Rng;
@@ -26,13 +26,14 @@ use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.002 * 4.0;
 pub const SUBSTEPS: usize = 4;
-/// Compliant joint limits (rapier spring coefficients: 20 Hz, damping ratio
-/// 2) for MuJoCo's soft ones, as the hopper has: measured by
-/// `scripts/tune_planar_softness.py --env walker2d --what limit --n 400`
-/// (states MuJoCo visits, lifted 1 m), the mean relative one-step velocity
-/// error against MuJoCo falls from 0.445 with rigid limits to 0.203 (the
-/// hopper's 20 Hz, 1: 0.228).
-const LIMIT_SOFTNESS: [f32; 2] = [20.0, 2.0];
+// The walker keeps rapier's rigid joint limits, decided by two SAC runs
+// (issue 12; seed 0, 200k steps, AMD EPYC): compliant limits of 20 Hz and
+// damping ratio 2 (`Softness::limit`, as the hopper's) cut the one-step
+// velocity error against MuJoCo from 0.63 / 0.70 / 0.62 to 0.31 / 0.26 /
+// 0.23 (floor contact / none / lifted; `scripts/compare_mujoco_dynamics.py
+// --env walker2d --only onestep --n 500`), but the policy learnt on them
+// scored 1310 on rapier and 281 in MuJoCo's Walker2d-v5, against 2281 and
+// 620 with these rigid limits (`results/transfer/walker2d-*.json`).
 const HORIZON: usize = 1000;
 const CTRL_COST: f32 = 1e-3;
 const HEALTHY_REWARD: f32 = 1.0;
@@ -104,10 +105,7 @@ pub fn model() -> Model {
         dt: DT,
         reps: 1,
         substeps: SUBSTEPS,
-        softness: Softness {
-            contact: None,
-            limit: Some(LIMIT_SOFTNESS),
-        },
+        softness: Softness::default(),
     }
 }
 
