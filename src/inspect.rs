@@ -230,16 +230,14 @@ fn training_costs(
     limit: f64,
 ) -> (Vec<(f64, f64)>, saferl_learner::training::TrainingSummary) {
     let mut t = saferl_learner::training::TrainingEpisodes::default();
-    let mut by_version: BTreeMap<u64, (f64, f64, u64)> = BTreeMap::new();
+    // The env steps at which each version's last episode ended.
+    let mut ended: BTreeMap<u64, f64> = BTreeMap::new();
     for (i, &v) in c.versions.iter().enumerate() {
         t.add(v, c.episodes[i].1, c.costs[i]);
-        let e = by_version.entry(v).or_default();
-        (e.0, e.1, e.2) = (c.episodes[i].0.max(e.0), e.1 + c.costs[i], e.2 + 1);
+        let x = ended.entry(v).or_default();
+        *x = x.max(c.episodes[i].0);
     }
-    let points = by_version
-        .values()
-        .map(|&(x, cost, n)| (x, cost / n as f64))
-        .collect();
+    let points = t.mean_costs().map(|(v, cost)| (ended[&v], cost)).collect();
     (points, t.summary(Some(limit)))
 }
 

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Agent, Algorithm, Learning, OnPolicyAgent, Params, Schedule, UpdateStats};
 use crate::lbpo::{conjugate_gradient, Budget};
 use crate::ppo::{gaussian_policy, log_prob, on_policy_warmup, ValueFn};
-use crate::rollout::Rollout;
+use crate::rollout::{standardised, Rollout};
 
 /// The `[cpo]` table (safety-starter-agents' CPO, the thesis's collection).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -376,17 +376,8 @@ impl OnPolicyAgent for Cpo {
             .estimate(rollout, &rollout.reward, self.gamma, lambda);
         self.cost_value
             .estimate(rollout, &rollout.cost, self.gamma, lambda);
-        let normalise = |x: &[f32], scale: bool| {
-            let m = x.iter().map(|&v| v as f64).sum::<f64>() / n.max(1) as f64;
-            let sd =
-                (x.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
-            let sd = if scale { sd + 1e-8 } else { 1.0 };
-            x.iter()
-                .map(|&v| ((v as f64 - m) / sd) as f32)
-                .collect::<Vec<f32>>()
-        };
-        let adv_r = normalise(&self.value.advantage, true);
-        let adv_c = normalise(&self.cost_value.advantage, false);
+        let adv_r = standardised(&self.value.advantage, true);
+        let adv_c = standardised(&self.cost_value.advantage, false);
         let all: Vec<usize> = (0..n).collect();
         let mut value_loss = 0.0;
         for _ in 0..self.cfg.value_steps {

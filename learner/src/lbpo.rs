@@ -347,13 +347,6 @@ impl Lbpo {
         self.mu_b.clone_from(y);
     }
 
-    fn q(&self, which: Signal) -> &Mlp {
-        match which {
-            Signal::Reward => &self.q_reward,
-            Signal::Cost => &self.q_cost,
-        }
-    }
-
     /// Q(s, a) of every column of an [obs; act] input.
     fn q_values(&mut self, which: Signal, input: &DMatrix<f32>) -> Vec<f32> {
         let q = match which {
@@ -498,13 +491,15 @@ impl Lbpo {
             .sum();
         let var = (self.cfg.noise_std as f64).powi(2);
         let kl = (sq / (2.0 * var * n as f64)) as f32;
+        (kl, self.mean_cost_q(obs, &mu))
+    }
+
+    /// mean Q^C(s, a) over the columns of `obs` and `act`.
+    fn mean_cost_q(&mut self, obs: &DMatrix<f32>, act: &DMatrix<f32>) -> f32 {
         let mut input = DMatrix::zeros(0, 0);
-        stack(obs, &mu, &mut input);
+        stack(obs, act, &mut input);
         let qc = self.q_values(Signal::Cost, &input);
-        (
-            kl,
-            (qc.iter().map(|&x| x as f64).sum::<f64>() / n as f64) as f32,
-        )
+        (qc.iter().map(|&x| x as f64).sum::<f64>() / qc.len().max(1) as f64) as f32
     }
 
     /// Steps 3 and 4 on the states `obs` with budget `epsilon`: the policy
@@ -519,7 +514,7 @@ impl Lbpo {
         let xfx = dot(&x, &fx).max(1e-30);
         let scale = (2.0 * self.cfg.trust_region as f64 / xfx).sqrt() as f32;
         let theta_b = self.policy.params().to_vec();
-        let (_, cost_b) = self.kl_and_cost(obs);
+        let cost_b = self.mean_cost_q(obs, &self.mu_b.clone());
         let recovery = epsilon <= 0.0;
         let allowed = match (self.rule, recovery) {
             (Rule::RecoveryOnly, _) => f32::INFINITY,
@@ -700,7 +695,7 @@ impl Agent for Lbpo {
         // two forwards, its backward, and per CG iteration a JVP and a
         // backward (about 4 forwards), the line search's first try.
         let n = self.cfg.rollout_steps as f64;
-        let q = self.q(Signal::Reward).spec().forward_flops_per_sample() as f64;
+        let q = self.q_reward.spec().forward_flops_per_sample() as f64;
         let pi = self.policy.spec().forward_flops_per_sample() as f64;
         let q_work = 2.0 * q * (2.0 + 3.0 * self.cfg.q_steps as f64);
         let pi_work = pi * (2.0 + 2.0 + 4.0 * (self.cfg.cg_iters as f64 + 1.0) + 2.0) + 3.0 * q;

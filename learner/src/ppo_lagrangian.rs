@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Algorithm, Learning, OnPolicyAgent, Params, Schedule, UpdateStats};
 use crate::ppo::{Ppo, PpoConfig, ValueFn};
-use crate::rollout::Rollout;
+use crate::rollout::{standardised, Rollout};
 
 const TABLE: &str = "ppo-lagrangian";
 
@@ -147,23 +147,15 @@ impl OnPolicyAgent for PpoLagrangian {
             .estimate(rollout, &rollout.reward, gamma, gae_lambda);
         self.cost_value
             .estimate(rollout, &rollout.cost, gamma, gae_lambda);
-        let reward_adv = &self.ppo.value.advantage;
-        let (rm, rs) = mean_std(reward_adv);
-        let rs = if self.cfg.ppo.normalize_advantage {
-            rs + 1e-8
-        } else {
-            1.0
+        let reward_adv = match self.cfg.ppo.normalize_advantage {
+            true => standardised(&self.ppo.value.advantage, true),
+            false => self.ppo.value.advantage.clone(),
         };
-        let rm = if self.cfg.ppo.normalize_advantage {
-            rm
-        } else {
-            0.0
-        };
-        let (cm, _) = mean_std(&self.cost_value.advantage);
+        let cost_adv = standardised(&self.cost_value.advantage, false);
         let mixed: Vec<f32> = reward_adv
             .iter()
-            .zip(&self.cost_value.advantage)
-            .map(|(&r, &c)| ((r - rm) / rs - lambda * (c - cm)) / (1.0 + lambda))
+            .zip(&cost_adv)
+            .map(|(&r, &c)| (r - lambda * c) / (1.0 + lambda))
             .collect();
         // 3. PPO's epochs, the cost value beside the reward's.
         let mut stats = self
@@ -174,13 +166,6 @@ impl OnPolicyAgent for PpoLagrangian {
         stats.multiplier = Some(lambda);
         stats
     }
-}
-
-fn mean_std(x: &[f32]) -> (f32, f32) {
-    let n = x.len().max(1) as f64;
-    let m = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n;
-    (m as f32, var.sqrt() as f32)
 }
 
 impl Agent for PpoLagrangian {

@@ -129,6 +129,19 @@ impl Rollout {
     }
 }
 
+/// Advantages over a whole rollout, centred, and scaled to unit standard
+/// deviation when `scale` (safety-starter-agents: reward advantages
+/// standardised, cost advantages only centred).
+pub fn standardised(x: &[f32], scale: bool) -> Vec<f32> {
+    let n = x.len().max(1) as f64;
+    let m = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let sd = match scale {
+        true => (x.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n).sqrt() + 1e-8,
+        false => 1.0,
+    };
+    x.iter().map(|&v| ((v as f64 - m) / sd) as f32).collect()
+}
+
 /// Generalised advantage estimation (Schulman et al. 2016) of a signal
 /// (reward or cost) over a rollout: with `value` V(s_t) and `next_value`
 /// V(s_{t+1}) per transition,

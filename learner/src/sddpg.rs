@@ -176,11 +176,10 @@ impl Sddpg {
         let mut grad = vec![0.0f32; np];
         let mut tape = self.lbpo.policy_net_mut().new_tape();
         for _ in 0..self.cfg.policy_steps {
-            let mu = self.lbpo.means(obs);
+            let mu = self.lbpo.policy_net_mut().forward(&mut tape, obs).clone();
             let (_, dq) = self.lbpo.q_and_action_gradient(false, obs, &mu);
             let d = dq.map(|x| -x / n as f32);
             let net = self.lbpo.policy_net_mut();
-            net.forward(&mut tape, obs);
             net.backward(&mut tape, &d, Some(&mut grad), None);
             adam.step(net.params_mut(), &grad);
         }

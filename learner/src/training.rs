@@ -35,6 +35,13 @@ impl TrainingEpisodes {
         e.2 += cost;
     }
 
+    /// Each policy version's mean episode cost, in version order.
+    pub fn mean_costs(&self) -> impl Iterator<Item = (u64, f64)> + '_ {
+        self.by_version
+            .iter()
+            .map(|(&v, &(k, _, c))| (v, c / k as f64))
+    }
+
     pub fn summary(&self, cost_limit: Option<f64>) -> TrainingSummary {
         let (mut n, mut ret, mut cost, mut unsafe_versions) = (0u64, 0.0, 0.0, 0u64);
         for &(k, r, c) in self.by_version.values() {
@@ -77,6 +84,8 @@ mod tests {
         assert_eq!(s.return_mean, 4.0);
         assert_eq!(s.cost_mean, 23.75);
         assert_eq!(s.unsafe_fraction, Some(1.0 / 3.0));
+        let means: Vec<(u64, f64)> = t.mean_costs().collect();
+        assert_eq!(means, [(1, 20.0), (2, 30.0), (3, 25.0)]);
         assert_eq!(t.summary(None).unsafe_fraction, None);
         assert_eq!(
             TrainingEpisodes::default()
