@@ -236,10 +236,8 @@ pub fn resume_from(
     let Some(path) = &exp.resume else {
         return Ok(None);
     };
-    let (dir, meta) = saferl_core::checkpoint::checkpoints_of(path)?
-        .into_iter()
-        .next()
-        .ok_or_else(|| anyhow!("--resume {}: no checkpoint there", path.display()))?;
+    let (dir, meta) = saferl_core::checkpoint::newest_checkpoint(path)
+        .map_err(|e| anyhow!("--resume {}: {e}", path.display()))?;
     if meta.resume.is_none() {
         bail!(
             "--resume {}: the checkpoint holds no resume point (written by an older saferl)",

@@ -370,6 +370,14 @@ pub fn checkpoints_of(path: &Path) -> Result<Vec<(PathBuf, CheckpointMeta)>> {
     Ok(found)
 }
 
+/// The newest checkpoint of a run folder, or the checkpoint folder itself.
+pub fn newest_checkpoint(path: &Path) -> Result<(PathBuf, CheckpointMeta)> {
+    checkpoints_of(path)?
+        .into_iter()
+        .next()
+        .ok_or_else(|| anyhow!("no checkpoint under {}", path.display()))
+}
+
 /// Keep the newest `keep` periodic checkpoints (folders named
 /// `<prefix><n>`) under `root`; 0 keeps all.
 pub fn rotate(root: &Path, prefix: &str, keep: usize) -> Result<()> {

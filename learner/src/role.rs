@@ -170,14 +170,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         point = ck.meta.resume.clone().unwrap_or_default();
         restored = (ck.meta.updates, ck.meta.weights_version);
     } else if let Some(init) = &cfg.agent.init {
-        let path = std::path::Path::new(init);
-        let newest = saferl_core::checkpoint::checkpoints_of(path)
-            .and_then(|found| {
-                found
-                    .into_iter()
-                    .next()
-                    .ok_or_else(|| anyhow!("no checkpoint under {}", path.display()))
-            })
+        let newest = saferl_core::checkpoint::newest_checkpoint(std::path::Path::new(init))
             .map_err(|e| anyhow!("agent.init: {e}"))?;
         let ck = Checkpoint::load(&newest.0).map_err(|e| anyhow!("agent.init: {e}"))?;
         crate::agent::init_policy(learning.agent_mut(), ck.policy())
@@ -285,13 +278,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
 
     loop {
         while let Some(ep) = episodes.try_recv() {
-            stats
-                .training
-                .add(ep.msg.policy_version, ep.msg.ret, ep.msg.cost);
-            stats.recent_returns.push_back(ep.msg.ret);
-            if stats.recent_returns.len() > 100 {
-                stats.recent_returns.pop_front();
-            }
+            stats.episode(&ep.msg);
         }
         if t.stopping() {
             tracing::info!("learner stopping early at {} env steps", point.env_steps());
@@ -400,9 +387,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         reason: "learner finished".into(),
     })?;
     while let Some(ep) = episodes.try_recv() {
-        stats
-            .training
-            .add(ep.msg.policy_version, ep.msg.ret, ep.msg.cost);
+        stats.episode(&ep.msg);
     }
     let limit = t.agent().cost_limit().map(f64::from);
     let mut report = LearnerReport {
@@ -775,6 +760,15 @@ struct Stats {
 }
 
 impl Stats {
+    /// An actor finished an episode.
+    fn episode(&mut self, e: &EpisodeSummary) {
+        self.training.add(e.policy_version, e.ret, e.cost);
+        self.recent_returns.push_back(e.ret);
+        if self.recent_returns.len() > 100 {
+            self.recent_returns.pop_front();
+        }
+    }
+
     fn gflops(&self, t: &Trainee) -> f64 {
         if t.update_time.is_zero() {
             0.0
