@@ -1,4 +1,4 @@
-//! `saferl bench nn|codec|env NAME`: the figures BENCHMARKS.md quotes.
+//! `saferl bench nn [ALGO]|codec|env NAME`: the figures BENCHMARKS.md quotes.
 //!
 //! Every measurement runs on the calling thread (one core) for about
 //! `--seconds` after a short warm-up.
@@ -50,7 +50,7 @@ pub fn bench(
     seconds: f64,
 ) -> Result<()> {
     let value = match what {
-        "nn" => bench_nn(seconds),
+        "nn" => bench_nn(name, seconds)?,
         "codec" => bench_codec(seconds),
         "planner" => saferl_planner::bench::bench_planner(seconds),
         "env" => {
@@ -172,7 +172,18 @@ fn bench_update(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
     })
 }
 
-fn bench_nn(seconds: f64) -> Value {
+/// sgemm, acting latency and every algorithm's update; `only` names one
+/// algorithm to time alone (after the sgemm rate its fractions are quoted against).
+fn bench_nn(only: Option<&str>, seconds: f64) -> Result<Value> {
+    if let Some(name) = only {
+        if !saferl_learner::ALGORITHMS.iter().any(|a| a.name == name) {
+            let names: Vec<&str> = saferl_learner::ALGORITHMS.iter().map(|a| a.name).collect();
+            return Err(anyhow!(
+                "bench nn {name:?}: allowed values are {}",
+                names.join(", ")
+            ));
+        }
+    }
     let shapes = [
         (256, 256, 256),
         (256, 4, 256),
@@ -206,6 +217,9 @@ fn bench_nn(seconds: f64) -> Value {
     });
     // Every off-policy algorithm's update, at Pendulum's and HalfCheetah's sizes.
     for a in saferl_learner::ALGORITHMS {
+        if only.is_some_and(|name| name != a.name) {
+            continue;
+        }
         if a.schedule == saferl_learner::Schedule::OffPolicy {
             out[a.name] = bench_update(a.name, 3, 1, seconds, peak);
             out[format!("{}_17x6", a.name)] = bench_update(a.name, 17, 6, seconds, peak);
@@ -226,7 +240,7 @@ fn bench_nn(seconds: f64) -> Value {
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// One on-policy improvement on a rollout of the algorithm's default

@@ -290,11 +290,11 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Benchmarks: `nn` (sgemm, SAC/TD3 updates), `codec`, `env NAME`, `planner`.
+    /// Benchmarks: `nn [ALGO]` (sgemm, every algorithm's update or one), `codec`, `env NAME`, `planner`.
     Bench {
         /// nn, codec, env or planner.
         what: String,
-        /// Environment name for `env`.
+        /// Environment name for `env`; for `nn`, one algorithm to time alone.
         name: Option<String>,
         #[arg(long)]
         json: bool,

@@ -97,10 +97,22 @@ pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
 }
 
-/// tanh(x) = 2 sigmoid(2x) - 1 (absolute error below 2e-7).
+/// tanh within 1e-6 relative (and 2e-7 absolute) for every x: 1 - 2 / (e^2|x| + 1)
+/// with the sign put back, and below |x| = 1/4, where that subtraction
+/// cancels, its odd Taylor series to x^9 (next term 0.009 x^11: 2e-9 relative).
+/// Both branches are computed and one selected, so loops of it vectorise.
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
-    2.0 * sigmoid(2.0 * x) - 1.0
+    let a = x.abs();
+    let far = 1.0 - 2.0 / (exp(2.0 * a) + 1.0);
+    let a2 = a * a;
+    let mut p = 62.0 / 2835.0;
+    p = a2.mul_add(p, -17.0 / 315.0);
+    p = a2.mul_add(p, 2.0 / 15.0);
+    p = a2.mul_add(p, -1.0 / 3.0);
+    let near = a.mul_add(a2 * p, a);
+    let t = if a < 0.25 { near } else { far };
+    t.copysign(x)
 }
 
 #[cfg(test)]
@@ -144,8 +156,24 @@ mod tests {
             );
             let sg = 1.0 / (1.0 + (-xd).exp());
             assert!((sigmoid(x) as f64 - sg).abs() < 3e-7, "sigmoid({x})");
-            assert!((tanh(x) as f64 - xd.tanh()).abs() < 5e-7, "tanh({x})");
+            assert!((tanh(x) as f64 - xd.tanh()).abs() < 2e-7, "tanh({x})");
             x += 0.0071;
         }
+        // Relative accuracy near zero too, where activations of small nets live.
+        let mut x = 1e-30f32;
+        while x < 20.0 {
+            for x in [x, -x] {
+                let want = (x as f64).tanh();
+                assert!(
+                    rel(tanh(x), want) < 1e-6,
+                    "tanh({x}) = {} not {want}",
+                    tanh(x)
+                );
+            }
+            x *= 1.013;
+        }
+        assert_eq!(tanh(1e4), 1.0);
+        assert_eq!(tanh(-1e4), -1.0);
+        assert_eq!(tanh(0.0), 0.0);
     }
 }

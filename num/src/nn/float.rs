@@ -61,7 +61,7 @@ pub trait Float:
 }
 
 macro_rules! impl_float {
-    ($t:ty, $gemm:path) => {
+    ($t:ty, $gemm:path, $tanh:path) => {
         impl Float for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -83,7 +83,7 @@ macro_rules! impl_float {
             }
             #[inline]
             fn tanh(self) -> Self {
-                <$t>::tanh(self)
+                $tanh(self)
             }
             #[inline]
             fn sqrt(self) -> Self {
@@ -124,8 +124,11 @@ macro_rules! impl_float {
     };
 }
 
-impl_float!(f32, matrixmultiply::sgemm);
-impl_float!(f64, matrixmultiply::dgemm);
+// f32's tanh is the branch-free one, which vectorises inside the activation
+// loops (libm's tanhf, one call per unit, cost more than a 64-wide layer's
+// GEMM); f64, the finite-difference reference, keeps the standard library's.
+impl_float!(f32, matrixmultiply::sgemm, super::fastmath::tanh);
+impl_float!(f64, matrixmultiply::dgemm, f64::tanh);
 
 /// A strided view of a matrix in a slice: element (i, j) is at `i*rs + j*cs`.
 #[derive(Clone, Copy, Debug)]
