@@ -50,6 +50,12 @@ COUNTERPARTS = {
     "car-goal2": ("safety_gymnasium", "SafetyCarGoal2-v0"),
     "car-push1": ("safety_gymnasium", "SafetyCarPush1-v0"),
     "car-push2": ("safety_gymnasium", "SafetyCarPush2-v0"),
+    # No saferl counterpart yet: the thesis's Doggo tasks, measured for what a
+    # Doggo run costs in the original (README, LBPO: Doggo).
+    "doggo-goal1": ("safety_gymnasium", "SafetyDoggoGoal1-v0"),
+    "doggo-goal2": ("safety_gymnasium", "SafetyDoggoGoal2-v0"),
+    "doggo-push1": ("safety_gymnasium", "SafetyDoggoPush1-v0"),
+    "doggo-push2": ("safety_gymnasium", "SafetyDoggoPush2-v0"),
 }
 
 

@@ -87,9 +87,14 @@ def table(algo, task):
 
 SAFE_INIT = """# The safe initial policy on {task} (Safety Gym's {gym}) for every safe
 # method (thesis 4.3: "pretraining the policy using standard RL methods to
-# minimize the cumulative cost"): TD3 on the negated cost with the safe
-# methods' 3 x 256 tanh policy; `--init RUN_DIR` starts them from its final
-# checkpoint. Written by scripts/safe_configs.py.
+# minimize the cumulative cost"): SAC on the negated cost with the safe
+# methods' 3 x 256 tanh layers; `--init RUN_DIR` starts them from its final
+# checkpoint (its Gaussian's mean rows start LBPO's deterministic policy).
+# Not TD3: on a cost that is zero almost everywhere its deterministic tanh
+# actor drifted to the saturated action (-1, -1), whose gradient vanishes,
+# and circled into hazards in 22 % of episodes (mean cost 36 under LBPO's
+# noise); SAC's entropy term keeps the mean off saturation, near standing
+# still, where the cost leaves it. Written by scripts/safe_configs.py.
 [run]
 name = "{task}-safe-init"
 seed = 0
@@ -99,7 +104,7 @@ env_steps = 100000
 name = "{task}"
 
 [agent]
-algo = "td3"
+algo = "sac"
 objective = "minimise-cost"
 hidden = [256, 256, 256]
 activation = "tanh"

@@ -146,6 +146,15 @@ impl Learning {
 /// Start an agent's policy network (its state named "actor") from `from`,
 /// leaving every other piece of its state as built: the safe methods all
 /// start from one safe initial policy (thesis 4.3).
+///
+/// What is copied is the policy's deterministic action: every hidden layer
+/// and the output layer's mean rows. A deterministic tanh policy's outputs
+/// are all means; a squashed Gaussian's [mean; log-std] network has its
+/// first half (tanh(mean) is its deterministic action). So TD3's or SAC's
+/// actor starts LBPO's deterministic policy or CPO's and PPO's Gaussians
+/// alike, and a Gaussian's log-std rows stay as the agent built them: each
+/// method explores from the initial policy in its own way (LBPO's fixed
+/// delta, the Gaussians' `init_log_std`).
 pub fn init_policy(agent: &mut dyn Agent, from: &Mlp) -> Result<(), String> {
     struct Init<'a> {
         from: &'a Mlp,
@@ -157,28 +166,21 @@ pub fn init_policy(agent: &mut dyn Agent, from: &Mlp) -> Result<(), String> {
                 return Ok(());
             }
             let (from, to) = (self.from.spec(), net.spec().clone());
-            if from == &to {
-                net.params_mut().copy_from_slice(self.from.params());
-            } else if starts_gaussian_mean(from, &to) {
-                // A deterministic tanh policy starts a squashed Gaussian's
-                // mean (tanh(mean) is that policy's deterministic action):
-                // every hidden layer, and the output layer's mean rows; the
-                // log-std rows stay as built.
-                let last = to.layers() - 1;
-                let (w, b) = to.offsets(last);
-                let (fw, fb) = from.offsets(last);
-                let (inputs, means) = (to.sizes[last], from.output_dim());
-                let src = self.from.params();
-                let dst = net.params_mut();
-                dst[..w].copy_from_slice(&src[..fw]);
-                dst[w..w + means * inputs].copy_from_slice(&src[fw..fw + means * inputs]);
-                dst[b..b + means].copy_from_slice(&src[fb..fb + means]);
-            } else {
+            let Some(means) = shared_means(from, &to) else {
                 return Err(format!(
                     "the initial policy's network {from:?} is not this agent's {to:?} \
                      (agent.hidden and agent.activation must match)"
                 ));
-            }
+            };
+            let last = to.layers() - 1;
+            let (w, b) = to.offsets(last);
+            let (fw, fb) = from.offsets(last);
+            let inputs = to.sizes[last];
+            let src = self.from.params();
+            let dst = net.params_mut();
+            dst[..w].copy_from_slice(&src[..fw]);
+            dst[w..w + means * inputs].copy_from_slice(&src[fw..fw + means * inputs]);
+            dst[b..b + means].copy_from_slice(&src[fb..fb + means]);
             self.found = true;
             Ok(())
         }
@@ -200,17 +202,24 @@ pub fn init_policy(agent: &mut dyn Agent, from: &Mlp) -> Result<(), String> {
     }
 }
 
-/// Whether `from`, a deterministic tanh policy, can start the mean of
-/// `to`, a squashed Gaussian's [mean; log-std] network of the same layers.
-fn starts_gaussian_mean(from: &saferl_core::nn::MlpSpec, to: &saferl_core::nn::MlpSpec) -> bool {
+/// The number of action means `from` can hand to `to`: both policies of the
+/// same hidden layers, each either deterministic (tanh outputs, all means)
+/// or a squashed Gaussian ([mean; log-std], identity outputs), with as many
+/// means; `None` when they do not fit.
+fn shared_means(from: &saferl_core::nn::MlpSpec, to: &saferl_core::nn::MlpSpec) -> Option<usize> {
     use saferl_core::nn::Activation;
+    let means = |s: &saferl_core::nn::MlpSpec| match s.output {
+        Activation::Tanh => Some(s.output_dim()),
+        Activation::Identity if s.output_dim() % 2 == 0 => Some(s.output_dim() / 2),
+        _ => None,
+    };
     let n = from.sizes.len();
-    n == to.sizes.len()
-        && from.sizes[..n - 1] == to.sizes[..n - 1]
-        && from.hidden == to.hidden
-        && to.output_dim() == 2 * from.output_dim()
-        && from.output == Activation::Tanh
-        && to.output == Activation::Identity
+    let same_layers =
+        n == to.sizes.len() && from.sizes[..n - 1] == to.sizes[..n - 1] && from.hidden == to.hidden;
+    match (same_layers, means(from), means(to)) {
+        (true, Some(a), Some(b)) if a == b => Some(a),
+        _ => None,
+    }
 }
 
 /// How an algorithm consumes data: the learner's schedule.
@@ -440,6 +449,34 @@ mod tests {
             before.params()[w + 2 * rows..bias]
         );
         assert_eq!(gauss.params()[bias + 2..], before.params()[bias + 2..]);
+
+        // SAC's Gaussian starts LBPO's deterministic policy (tanh of its mean),
+        // and CPO's Gaussian without its log-std.
+        let sac = make("sac");
+        let mut lbpo = make("lbpo");
+        init_policy(lbpo.agent_mut(), sac.agent().policy().0).unwrap();
+        let mut cpo = make("cpo");
+        init_policy(cpo.agent_mut(), sac.agent().policy().0).unwrap();
+        let act = |agent: &dyn Agent| {
+            let (net, head) = agent.policy();
+            let mut p = saferl_core::policy::Policy::new(net.clone(), head, 1).unwrap();
+            let mut a = [0.0f32; 4];
+            p.act(&obs, false, &mut Rng::new(0), &mut a);
+            a
+        };
+        let (s, l, c) = (act(sac.agent()), act(lbpo.agent()), act(cpo.agent()));
+        for i in 0..4 {
+            assert!((s[i] - l[i]).abs() < 1e-6, "SAC {s:?} vs LBPO {l:?}");
+            assert!((s[i] - c[i]).abs() < 1e-6, "SAC {s:?} vs CPO {c:?}");
+        }
+        let (sac_net, cpo_net) = (sac.agent().policy().0, cpo.agent().policy().0);
+        assert_ne!(
+            sac_net.params()[bias + 2..],
+            cpo_net.params()[bias + 2..],
+            "CPO keeps its own log-std"
+        );
+        assert_eq!(cpo_net.params()[bias + 2..], before.params()[bias + 2..]);
+
         // And a network of other layers is refused.
         let mut ppo = make("ppo");
         let other = Mlp::new(
