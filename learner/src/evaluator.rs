@@ -194,10 +194,11 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
         m.push("weights_version", req.weights.version as f64);
         metrics_out.send(&m)?;
         tracing::info!(
-            "evaluation at {} env steps (weights v{}): return {:.1}",
+            "evaluation at {} env steps (weights v{}): return {:.1}, cost {:.1}",
             req.env_steps,
             req.weights.version,
-            evals.main.return_mean()
+            evals.main.return_mean(),
+            evals.main.cost_mean()
         );
     }
     report.rejected = rejects.total();
