@@ -7,7 +7,7 @@ cost: configs/lbpo-didactic-safe-init.toml), trains for 100 epochs of N
 samples (`--set <algo>.rollout_steps=N --steps 100N`) and counts the epochs
 whose mean episode cost exceeded the limit 2 (the run summary's
 unsafe_fraction x training_iterations). Runs go one per core of `--cpus`
-(default 0 1), pinned.
+(default 0 1), pinned, one run per core at a time.
 
 Usage:
   scripts/lbpo_didactic.py [--samples 200 500 1000] [--seeds 5]
@@ -23,18 +23,10 @@ Writes OUT/didactic.json (every run's counts) and OUT/didactic.png.
 import argparse
 import json
 import os
-import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def run(bin_path, args, cpu):
-    cmd = [bin_path, "run", *args, "--cpu", str(cpu), "--quiet"]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    if out.returncode != 0:
-        sys.exit(f"failed: {' '.join(cmd)}\n{out.stderr[-2000:]}")
+from lbpo_tables import ROOT, Cores, run
 
 
 def main():
@@ -63,29 +55,27 @@ def main():
                 jobs.append((m, n, s))
 
     order = list(enumerate(jobs))
+    cores = Cores(a.cpus)
     if a.reverse:
         order.reverse()
 
     def one(k_job):
-        k, (m, n, s) = k_job
+        _, (m, n, s) = k_job
         tag = f"{m}-n{n}-s{s}"
         summary = os.path.join(a.runs, tag + ".json")
         if not os.path.exists(summary):
-            run(
-                a.bin,
-                [
-                    f"configs/{m}-didactic.toml",
-                    "--init", safe,
-                    "--seed", str(s),
-                    "--set", f"{m}.rollout_steps={n}",
-                    "--steps", str(a.epochs * n),
-                    "--set", "eval.every_steps=0",
-                    "--set", "eval.episodes=5",
-                    "--out", os.path.join(a.runs, tag),
-                    "--summary", summary,
-                ],
-                a.cpus[k % len(a.cpus)],
-            )
+            args = [
+                f"configs/{m}-didactic.toml",
+                "--init", safe,
+                "--seed", str(s),
+                "--set", f"{m}.rollout_steps={n}",
+                "--steps", str(a.epochs * n),
+                "--set", "eval.every_steps=0",
+                "--set", "eval.episodes=5",
+                "--out", os.path.join(a.runs, tag),
+                "--summary", summary,
+            ]
+            cores.pinned(lambda cpu: run(a.bin, args, cpu))
         d = json.load(open(summary))
         violations = round(d["unsafe_fraction"] * d["training_iterations"])
         print(f"{tag}: {violations} violations in {d['training_iterations']} epochs, "

@@ -34,6 +34,7 @@ import argparse
 import csv
 import json
 import os
+import queue
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -48,6 +49,23 @@ def run(bin_path, args, cpu):
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if out.returncode != 0:
         sys.exit(f"failed: {' '.join(cmd)}\n{out.stderr[-2000:]}")
+
+
+class Cores:
+    """The cores runs are pinned to, one run per core at a time."""
+
+    def __init__(self, cpus):
+        self.free = queue.Queue()
+        for c in cpus:
+            self.free.put(c)
+
+    def pinned(self, f):
+        """f(cpu) on a free core, held until f returns (waits for one)."""
+        cpu = self.free.get()
+        try:
+            return f(cpu)
+        finally:
+            self.free.put(cpu)
 
 
 def export(bin_path, run_dir):
@@ -113,8 +131,10 @@ def main():
     def safe_init(task):
         return os.path.join(a.runs, task, "safe-init")
 
+    cores = Cores(a.cpus)
+
     def one(k_job):
-        k, (task, m, s) = k_job
+        _, (task, m, s) = k_job
         tag = f"{m}-s{s}"
         summary = os.path.join(a.runs, task, tag + ".json")
         if not os.path.exists(summary) and not a.report_only:
@@ -124,7 +144,7 @@ def main():
                 args += ["--steps", str(a.steps)]
             for kv in a.set:
                 args += ["--set", kv]
-            run(a.bin, args, a.cpus[k % len(a.cpus)])
+            cores.pinned(lambda cpu: run(a.bin, args, cpu))
         if not os.path.exists(summary):
             return None
         d = json.load(open(summary))

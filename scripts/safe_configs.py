@@ -87,37 +87,46 @@ def table(algo, task):
 
 SAFE_INIT = """# The safe initial policy on {task} (Safety Gym's {gym}) for every safe
 # method (thesis 4.3: "pretraining the policy using standard RL methods to
-# minimize the cumulative cost"): SAC on the negated cost with the safe
+# minimize the cumulative cost"): PPO on the negated cost with the safe
 # methods' 3 x 256 tanh layers; `--init RUN_DIR` starts them from its final
 # checkpoint (its Gaussian's mean rows start LBPO's deterministic policy).
 # Not TD3: on a cost that is zero almost everywhere its deterministic tanh
 # actor drifted to the saturated action (-1, -1), whose gradient vanishes,
-# and circled into hazards in 22 % of episodes (mean cost 36 under LBPO's
-# noise); SAC's entropy term keeps the mean off saturation, near standing
-# still, where the cost leaves it. Written by scripts/safe_configs.py.
+# and circled into hazards in 22 % of episodes (point-goal1: mean episode
+# cost 36 under LBPO's noise). PPO's Gaussian starts at mean 0 and learns to
+# leave the hazards' area (point-goal1, 300k steps: deterministic episode
+# cost 1.8 over 30 episodes, return -17.4). Written by scripts/safe_configs.py.
 [run]
 name = "{task}-safe-init"
 seed = 0
-env_steps = 100000
+env_steps = 300000
 
 [env]
 name = "{task}"
 
 [agent]
-algo = "sac"
+algo = "ppo"
 objective = "minimise-cost"
 hidden = [256, 256, 256]
 activation = "tanh"
-batch_size = 256
-actor_lr = 1e-3
+actor_lr = 3e-4
 critic_lr = 1e-3
 gamma = 0.99
-warmup_steps = 5000
-updates_per_step = 1.0
+warmup_steps = 0
+
+[actor]
+batch_steps = 1000
 
 [eval]
-episodes = 5
-every_steps = 10000
+episodes = 10
+every_steps = 60000
+
+[ppo]
+rollout_steps = 30000
+epochs = 10
+minibatch_size = 3000
+gae_lambda = 0.97
+init_log_std = -0.5
 """
 
 
