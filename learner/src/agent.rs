@@ -210,7 +210,7 @@ fn shared_means(from: &saferl_core::nn::MlpSpec, to: &saferl_core::nn::MlpSpec) 
     use saferl_core::nn::Activation;
     let means = |s: &saferl_core::nn::MlpSpec| match s.output {
         Activation::Tanh => Some(s.output_dim()),
-        Activation::Identity if s.output_dim() % 2 == 0 => Some(s.output_dim() / 2),
+        Activation::Identity if s.output_dim().is_multiple_of(2) => Some(s.output_dim() / 2),
         _ => None,
     };
     let n = from.sizes.len();
