@@ -72,7 +72,7 @@ def export(bin_path, run_dir):
     """episodes.csv and metrics.csv of a run, exported once."""
     out = os.path.join(run_dir, "export")
     if not os.path.exists(os.path.join(out, "metrics.csv")):
-        subprocess.run([bin_path, "export", run_dir, "--out", out],
+        subprocess.run([bin_path, "export", run_dir, "--out", out, "--format", "none"],
                        cwd=ROOT, check=True, capture_output=True)
     with open(os.path.join(out, "episodes.csv")) as f:
         episodes = list(csv.DictReader(f))

@@ -28,6 +28,9 @@ pub enum Format {
     Npz,
     /// `transitions.csv`, beside `episodes.csv` and `metrics.csv`.
     Csv,
+    /// `episodes.csv` and `metrics.csv` alone (a long run's transitions are
+    /// gigabytes; its tables are what a results script reads).
+    None,
 }
 
 /// Every transition of a run as columns.
@@ -287,15 +290,20 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
         Ok(AnyMessage::Spec(s)) => Some((s.env.obs_dim, s.env.act_dim)),
         _ => None,
     });
-    let batches = rec.transition_batches();
+    let batches = match format {
+        Format::None => Vec::new(),
+        _ => rec.transition_batches(),
+    };
     let t = Transitions::gather(&batches, dims)?;
     let transitions = match format {
-        Format::Npz => out.join("transitions.npz"),
-        Format::Csv => out.join("transitions.csv"),
+        Format::Npz => Some(out.join("transitions.npz")),
+        Format::Csv => Some(out.join("transitions.csv")),
+        Format::None => None,
     };
-    match format {
-        Format::Npz => write_npz(&transitions, &t)?,
-        Format::Csv => write_transitions_csv(&transitions, &t)?,
+    match (&transitions, format) {
+        (Some(path), Format::Npz) => write_npz(path, &t)?,
+        (Some(path), _) => write_transitions_csv(path, &t)?,
+        (None, _) => {}
     }
     let (episodes, metrics) = (out.join("episodes.csv"), out.join("metrics.csv"));
     let tables = write_tables(&rec, &episodes, &metrics)?;
@@ -314,20 +322,22 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
         if segments.paths.len() == 1 { "" } else { "s" },
         out.display()
     );
-    println!(
-        "  {}: {} transitions from {} actor{} (obs {}, action {}{})",
-        transitions.display(),
-        t.len(),
-        actors.len(),
-        if actors.len() == 1 { "" } else { "s" },
-        t.obs_dim,
-        t.act_dim,
-        if t.env_steps.is_some() {
-            ", env_steps"
-        } else {
-            "; env_steps not derivable, left out"
-        }
-    );
+    if let Some(path) = &transitions {
+        println!(
+            "  {}: {} transitions from {} actor{} (obs {}, action {}{})",
+            path.display(),
+            t.len(),
+            actors.len(),
+            if actors.len() == 1 { "" } else { "s" },
+            t.obs_dim,
+            t.act_dim,
+            if t.env_steps.is_some() {
+                ", env_steps"
+            } else {
+                "; env_steps not derivable, left out"
+            }
+        );
+    }
     println!("  {}: {} episodes", episodes.display(), tables.episodes);
     println!(
         "  {}: {} values of {} metrics messages",

@@ -200,7 +200,7 @@ enum Command {
         /// Folder to write into (created).
         #[arg(long)]
         out: PathBuf,
-        /// Transitions as transitions.npz (numpy) or transitions.csv.
+        /// Transitions as transitions.npz (numpy) or transitions.csv, or none (the tables alone).
         #[arg(long, value_enum, default_value_t = export::Format::Npz)]
         format: export::Format,
     },

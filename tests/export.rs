@@ -146,6 +146,18 @@ fn export_gives_numpy_the_transitions_inspect_counts() {
     let said = export(&run_dir, &npz, "npz");
     assert!(said.contains("400 transitions"), "{said}");
     export(&first, &csv, "csv");
+    // The tables alone: the same episodes and metrics, no transitions.
+    let tables = dir.join("tables");
+    let said = export(&run_dir, &tables, "none");
+    assert!(!said.contains("transitions"), "{said}");
+    assert!(!tables.join("transitions.npz").exists() && !tables.join("transitions.csv").exists());
+    for t in ["episodes.csv", "metrics.csv"] {
+        assert_eq!(
+            std::fs::read(tables.join(t)).unwrap(),
+            std::fs::read(npz.join(t)).unwrap(),
+            "{t}"
+        );
+    }
     let c = numpy_check(&npz, &csv);
     let arrays = c["arrays"].as_object().unwrap();
     let shape = |k: &str| arrays[k]["shape"].clone();
