@@ -12,13 +12,30 @@ use saferl_core::config::Config;
 
 use crate::{ExperimentArgs, NetArgs};
 
+/// stderr that drops what it cannot write: tracing's own fallback on a
+/// failed write is `eprintln!`, which panics once the reader of stderr (the
+/// script that started the run) has gone, and a run must still finish its
+/// recording, checkpoint and summary then.
+struct LossyStderr;
+
+impl std::io::Write for LossyStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let _ = std::io::stderr().write_all(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stderr().flush();
+        Ok(())
+    }
+}
+
 pub fn init_tracing() {
     use tracing_subscriber::EnvFilter;
     let filter = EnvFilter::try_from_env("SAFERL_LOG")
         .unwrap_or_else(|_| EnvFilter::new("warn,saferl=info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(|| LossyStderr)
         .with_target(false)
         .try_init();
 }
@@ -171,10 +188,10 @@ pub fn stop_flag() -> Arc<AtomicBool> {
         let f = flag.clone();
         let _ = ctrlc::set_handler(move || {
             if f.swap(true, Ordering::SeqCst) {
-                eprintln!("saferl: second interrupt, exiting now");
+                say_err!("saferl: second interrupt, exiting now");
                 std::process::exit(130);
             }
-            eprintln!("saferl: stopping (finishing the checkpoint and the recording)...");
+            say_err!("saferl: stopping (finishing the checkpoint and the recording)...");
         });
         flag
     })

@@ -132,7 +132,7 @@ pub fn launch(
     if print_only {
         for (_, args) in &plan {
             let quoted: Vec<String> = args.iter().map(|a| shell_quote(a)).collect();
-            println!(
+            say!(
                 "{} {}",
                 shell_quote(&exe.display().to_string()),
                 quoted.join(" ")
@@ -146,7 +146,7 @@ pub fn launch(
             .args(&args)
             .spawn()
             .with_context(|| format!("start {name}"))?;
-        eprintln!("launch: {name} (pid {})", child.id());
+        say_err!("launch: {name} (pid {})", child.id());
         procs.push(Proc {
             name,
             child,
@@ -160,7 +160,7 @@ pub fn launch(
         for p in procs.iter_mut().filter(|p| p.status.is_none()) {
             if let Some(s) = p.child.try_wait()? {
                 if !s.success() {
-                    eprintln!("launch: {} exited with {s}", p.name);
+                    say_err!("launch: {} exited with {s}", p.name);
                 }
                 p.status = Some(s);
             }
@@ -178,7 +178,7 @@ pub fn launch(
         }
         if interrupted_at.is_some_and(|t| t.elapsed() > Duration::from_secs(60)) {
             for p in procs.iter_mut().filter(|p| p.status.is_none()) {
-                eprintln!("launch: {} did not stop; killing it", p.name);
+                say_err!("launch: {} did not stop; killing it", p.name);
                 let _ = p.child.kill();
             }
         }
@@ -208,7 +208,7 @@ pub fn launch(
         }
     }
     if let Some(r) = &recording {
-        println!("recording: {}", r.display());
+        say!("recording: {}", r.display());
     }
     if failed.is_empty() {
         Ok(())

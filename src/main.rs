@@ -1,5 +1,23 @@
 //! `saferl`: run, launch, record, replay, inspect, evaluate and benchmark.
 
+/// `println!` for a run's progress and end lines, which a closed pipe
+/// (the launching script gone) must not stop before its recording and
+/// summary are finished: write errors are ignored.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
+/// `eprintln!`, ignoring write errors as [`say!`] does.
+macro_rules! say_err {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 mod bench;
 mod common;
 mod export;
@@ -235,7 +253,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Evaluate a checkpoint with deterministic actions.
+    /// Evaluate a checkpoint with deterministic actions (or, with
+    /// `--explore`, as its actors acted).
     Eval {
         checkpoint: PathBuf,
         /// Environment (default: the checkpoint's).
@@ -245,6 +264,10 @@ enum Command {
         episodes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Act as the behaviour policy: the head's exploration (a
+        /// deterministic policy's action noise, a Gaussian's samples), seeded.
+        #[arg(long)]
+        explore: bool,
         #[arg(long)]
         json: bool,
     },
@@ -403,8 +426,9 @@ fn main() {
             env,
             episodes,
             seed,
+            explore,
             json,
-        } => tools::eval(&checkpoint, env.as_deref(), episodes, seed, json),
+        } => tools::eval(&checkpoint, env.as_deref(), episodes, seed, explore, json),
         Command::Render {
             env,
             policy,

@@ -364,7 +364,7 @@ pub fn alone(role: Role, exp: &ExperimentArgs, net: &NetArgs, args: AloneArgs) -
         offline: args.from,
     };
     let report = (row(role).start)(&session, ctx)?;
-    println!("{}", report.line(args.id));
+    say!("{}", report.line(args.id));
     if let (RoleReport::Learner(l), Some(path)) = (&report, &args.summary) {
         let reports = Reports {
             learner: l,

@@ -223,36 +223,7 @@ pub fn report(
     summary: Option<&Path>,
 ) -> Result<()> {
     let (learner, recorder, planner) = (reports.learner, reports.recorder, reports.planner);
-    let eval = &learner.eval;
-    println!(
-        "evaluation: return {:.1} ± {:.1} over {} episodes, cost {:.2}",
-        eval.return_mean(),
-        eval.return_std(),
-        eval.returns.len(),
-        eval.cost_mean()
-    );
-    println!(
-        "{} env steps, {} updates in {:.1} s ({:.0} updates/s, {:.1} GFLOP/s in updates)",
-        learner.env_steps,
-        learner.updates,
-        wall_s,
-        learner.updates as f64 / wall_s,
-        learner.update_gflops
-    );
-    println!("checkpoint: {}", learner.checkpoint.display());
-    if let Some(r) = recorder {
-        println!("recording: {} ({} messages)", r.path.display(), r.messages);
-    }
-    let (planned, fallbacks) = plan_counts(reports.actors);
-    if let Some(p) = planner {
-        println!(
-            "planner: {} plans in {} batches ({:.2} ms per plan, {:.1} GFLOP/s); actors planned {planned} steps, fell back on {fallbacks}",
-            p.replies,
-            p.batches,
-            1e3 * p.plan_s / p.replies.max(1) as f64,
-            p.gflops
-        );
-    }
+    // The summary first: the lines below may go to a reader that has gone.
     let value = summary_json(
         config,
         dir,
@@ -263,6 +234,36 @@ pub fn report(
     write_json(&dir.join("summary.json"), &value)?;
     if let Some(p) = summary {
         write_json(p, &value)?;
+    }
+    let eval = &learner.eval;
+    say!(
+        "evaluation: return {:.1} ± {:.1} over {} episodes, cost {:.2}",
+        eval.return_mean(),
+        eval.return_std(),
+        eval.returns.len(),
+        eval.cost_mean()
+    );
+    say!(
+        "{} env steps, {} updates in {:.1} s ({:.0} updates/s, {:.1} GFLOP/s in updates)",
+        learner.env_steps,
+        learner.updates,
+        wall_s,
+        learner.updates as f64 / wall_s,
+        learner.update_gflops
+    );
+    say!("checkpoint: {}", learner.checkpoint.display());
+    if let Some(r) = recorder {
+        say!("recording: {} ({} messages)", r.path.display(), r.messages);
+    }
+    let (planned, fallbacks) = plan_counts(reports.actors);
+    if let Some(p) = planner {
+        say!(
+            "planner: {} plans in {} batches ({:.2} ms per plan, {:.1} GFLOP/s); actors planned {planned} steps, fell back on {fallbacks}",
+            p.replies,
+            p.batches,
+            1e3 * p.plan_s / p.replies.max(1) as f64,
+            p.gflops
+        );
     }
     Ok(())
 }
@@ -389,7 +390,7 @@ impl Monitor {
                         }
                         None if last_line.elapsed() > Duration::from_secs(10) => {
                             last_line = Instant::now();
-                            eprintln!("{steps}/{total} env steps {msg}");
+                            say_err!("{steps}/{total} env steps {msg}");
                         }
                         None => {}
                     }

@@ -4,7 +4,9 @@ use std::path::Path;
 
 use anyhow::{anyhow, Context, Result};
 use saferl_core::checkpoint::Checkpoint;
+use saferl_core::planning::Act;
 use saferl_core::policy::Policy;
+use saferl_core::rng::Rng;
 use saferl_learner::evaluate;
 use serde_json::json;
 
@@ -91,11 +93,27 @@ pub fn render(
     Ok(())
 }
 
+/// The exploration noise of `saferl eval --explore` draws from this stream.
+const EXPLORE_STREAM: u64 = 0xE8B1;
+
+/// A policy acting as its actors do: with its head's exploration.
+struct Exploring {
+    policy: Policy,
+    rng: Rng,
+}
+
+impl Act for Exploring {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) {
+        self.policy.act(obs, true, &mut self.rng, out);
+    }
+}
+
 pub fn eval(
     checkpoint: &Path,
     env: Option<&str>,
     episodes: usize,
     seed: u64,
+    explore: bool,
     json_out: bool,
 ) -> Result<()> {
     let meta = Checkpoint::load(checkpoint)
@@ -104,14 +122,24 @@ pub fn eval(
     let name = env.map_or(meta.env.name.clone(), str::to_string);
     let repeat = trained_action_repeat(&meta);
     let mut env = saferl_envs::make_repeated(&name, repeat).map_err(|e| anyhow!(e))?;
-    let mut policy = checkpoint_policy(checkpoint, env.spec())?;
-    let r = evaluate(env.as_mut(), &mut policy, episodes, seed);
+    let policy = checkpoint_policy(checkpoint, env.spec())?;
+    let r = if explore {
+        let mut behaviour = Exploring {
+            policy,
+            rng: Rng::derive(seed, EXPLORE_STREAM),
+        };
+        evaluate(env.as_mut(), &mut behaviour, episodes, seed)
+    } else {
+        let mut policy = policy;
+        evaluate(env.as_mut(), &mut policy, episodes, seed)
+    };
     if json_out {
         println!(
             "{}",
             serde_json::to_string_pretty(&json!({
                 "env": name,
                 "episodes": episodes,
+                "explore": explore,
                 "return_mean": r.return_mean(),
                 "return_std": r.return_std(),
                 "cost_mean": r.cost_mean(),
@@ -122,9 +150,14 @@ pub fn eval(
         );
     } else {
         println!(
-            "{name}: return {:.1} ± {:.1} over {episodes} episodes, cost {:.2}",
+            "{name}: return {:.1} ± {:.1} over {episodes} {} episodes, cost {:.2}",
             r.return_mean(),
             r.return_std(),
+            if explore {
+                "exploring"
+            } else {
+                "deterministic"
+            },
             r.cost_mean()
         );
     }

@@ -247,10 +247,64 @@ fn run_summary_inspect_and_eval_give_documented_json() {
         "--json",
     ])));
     assert_eq!(e["returns"], e2["returns"]);
+    // As the actors acted (TD3's action noise): seeded, and not the mean actions.
+    let explore = |seed: &str| {
+        json_of(&run_ok(saferl().args([
+            "eval",
+            ck,
+            "--episodes",
+            "3",
+            "--seed",
+            seed,
+            "--explore",
+            "--json",
+        ])))
+    };
+    let (x, x2) = (explore("0"), explore("0"));
+    assert_eq!(x["explore"], true);
+    assert_eq!(x["returns"], x2["returns"]);
+    assert_ne!(x["returns"], e["returns"]);
+    assert_ne!(explore("1")["returns"], x["returns"]);
     fails_with(
         &["eval", ck, "--env", "inverted-pendulum"],
         &["observations"],
     );
+}
+
+#[test]
+fn a_run_whose_output_pipe_closes_still_finishes_its_summary_and_recording() {
+    // A script that started the run and then went away: every line the run
+    // prints meets a closed pipe (EPIPE), and the run must still end well.
+    let dir = scratch("cli-epipe");
+    let cfg = small_config(&dir, "cli-epipe", "td3", 300);
+    let summary = dir.join("summary.json");
+    let mut child = saferl()
+        .args([
+            "run",
+            cfg.to_str().unwrap(),
+            "--steps",
+            "400",
+            "--out",
+            dir.join("run").to_str().unwrap(),
+            "--summary",
+            summary.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    drop(child.stderr.take());
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let s: Value = read_json(&summary);
+    assert_eq!(s["env_steps"], 400);
+    let i = json_of(&run_ok(saferl().args([
+        "inspect",
+        s["recording"].as_str().unwrap(),
+        "--json",
+    ])));
+    assert_eq!(i["episode_returns"].as_array().unwrap().len(), 2, "{i}");
 }
 
 #[test]
