@@ -53,6 +53,10 @@ pub struct UpdateStats {
     pub episode_cost: Option<f32>,
     pub halvings: Option<u32>,
     pub recovery: Option<bool>,
+    /// Q-function methods: the accepted step's predicted cost change,
+    /// mean[Q^C(s, pi_new) - Q^C(s, pi_B)] (the line search holds it under
+    /// the budget; set it beside the next rollout's cost to see Q^C's error).
+    pub cost_increase: Option<f32>,
     /// Lagrangian methods: the multiplier on the cost.
     pub multiplier: Option<f32>,
 }

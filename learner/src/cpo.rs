@@ -356,7 +356,8 @@ impl Cpo {
         let (cost, length) = rollout.episode_cost(self.cfg.budget.discount(self.gamma))?;
         let horizon = match self.cfg.budget {
             Budget::Discounted => 1.0 / (1.0 - self.gamma as f64),
-            Budget::Episode => length,
+            // CPO's constraint is per step already: the episode's T.
+            Budget::Episode | Budget::Rate => length,
         };
         Some((cost, horizon))
     }

@@ -9,7 +9,9 @@
 //!    bootstrapped with Q(s', mu_B(s')) where the rollout cut a trajectory.
 //! 2. Budget (eq. 4.6): epsilon = (1 - gamma)(d - D(s0)), D the mean cost of
 //!    the rollout's whole episodes, discounted (`budget = "discounted"`, the
-//!    thesis) or summed (`"episode"`, the authors' code).
+//!    thesis) or summed (`"episode"`, the authors' code); or `"rate"`,
+//!    epsilon = (d - D(s0))/T with T the episodes' length, the per-step
+//!    budget a T-step limit leaves (see [`Budget::Rate`]).
 //! 3. Direction (eq. 4.12-4.14): g, the gradient at mu_B of
 //!    mean[-Q^R(s, mu(s)) + psi(Q^C(s, mu(s)))], where the log barrier
 //!    psi = -beta log(epsilon - (Q^C(s, mu) - Q^C(s, mu_B))) has the gradient
@@ -54,6 +56,13 @@ pub enum Budget {
     Discounted,
     /// The summed episode cost, as Safety Gym's limit counts it (authors' code).
     Episode,
+    /// The summed episode cost with the budget per step the limit leaves,
+    /// epsilon = (d - J)/T over episodes of T steps. Where T exceeds the
+    /// discounted horizon 1/(1 - gamma) (1000 against 100 on the safety
+    /// tasks), `episode`'s (1 - gamma)(d - J) lets a step that raises every
+    /// state's Q^C by epsilon raise the T-step episode cost by
+    /// T(1 - gamma)(d - J), ten times the slack; this one by d - J at most.
+    Rate,
 }
 
 impl Budget {
@@ -61,7 +70,16 @@ impl Budget {
     pub fn discount(self, gamma: f32) -> f64 {
         match self {
             Budget::Discounted => gamma as f64,
-            Budget::Episode => 1.0,
+            Budget::Episode | Budget::Rate => 1.0,
+        }
+    }
+
+    /// epsilon of an episode cost `cost` (summed with [`discount`](Self::discount))
+    /// against the limit `limit`, over episodes of `length` steps.
+    pub fn epsilon(self, gamma: f32, limit: f64, cost: f64, length: f64) -> f64 {
+        match self {
+            Budget::Discounted | Budget::Episode => (1.0 - gamma as f64) * (limit - cost),
+            Budget::Rate => (limit - cost) / length.max(1.0),
         }
     }
 }
@@ -418,9 +436,10 @@ impl Lbpo {
     /// epsilon and the mean episode cost it came from, over the rollout's
     /// whole episodes; `None` when the rollout holds no whole episode.
     pub fn budget(&self, rollout: &Rollout) -> Option<(f32, f32)> {
-        let (cost, _) = rollout.episode_cost(self.cfg.budget.discount(self.gamma))?;
-        let cost = cost as f32;
-        Some(((1.0 - self.gamma) * (self.cfg.cost_limit - cost), cost))
+        let b = self.cfg.budget;
+        let (cost, length) = rollout.episode_cost(b.discount(self.gamma))?;
+        let epsilon = b.epsilon(self.gamma, self.cfg.cost_limit as f64, cost, length);
+        Some((epsilon as f32, cost as f32))
     }
 
     /// g (module docs, step 3) at pi_B for the states of the last
@@ -589,6 +608,7 @@ impl Evaluation {
             episode_cost: self.episode_cost,
             halvings: Some(accepted.halvings),
             recovery: Some(accepted.recovery),
+            cost_increase: Some(accepted.cost_increase),
             ..Default::default()
         }
     }
@@ -939,6 +959,15 @@ mod tests {
         let (eps, cost) = lbpo.budget(&r).unwrap();
         assert_eq!(cost, 2.0);
         assert!(eps.abs() < 1e-7);
+        // Per step: the slack over the mean length, (2.5 - 2) / 2.5.
+        let (lbpo, _) = tiny(LbpoConfig {
+            cost_limit: 2.5,
+            budget: Budget::Rate,
+            ..Default::default()
+        });
+        let (eps, cost) = lbpo.budget(&r).unwrap();
+        assert_eq!(cost, 2.0);
+        assert!((eps - 0.2).abs() < 1e-6, "{eps}");
         let cut = Rollout {
             episode_start: vec![false; 6],
             ..r

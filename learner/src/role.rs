@@ -820,6 +820,9 @@ impl Stats {
         if let Some(r) = s.recovery {
             m.push("recovery", r as u8 as f64);
         }
+        if let Some(c) = s.cost_increase {
+            m.push("predicted_cost_increase", c as f64);
+        }
         if let Some(l) = s.multiplier {
             m.push("lagrange_multiplier", l as f64);
         }
