@@ -97,6 +97,34 @@ def by_version(episodes):
     return [(v, s / k, r / k, c / k) for v, (k, s, r, c) in sorted(acc.items())]
 
 
+def summary_from_recording(bin_path, run_dir):
+    """A finished run's summary numbers, read off its recording, for a run
+    whose summary.json is missing (a run stopped between its final
+    checkpoint and its summary); `None` unless its final checkpoint exists."""
+    if not os.path.exists(os.path.join(run_dir, "checkpoints", "final")):
+        return None
+    import tomllib
+    config = tomllib.load(open(os.path.join(run_dir, "config.toml"), "rb"))
+    limits = [t["cost_limit"] for t in config.values()
+              if isinstance(t, dict) and "cost_limit" in t]
+    limit = limits[0] if limits else None
+    episodes, _ = export(bin_path, run_dir)
+    versions = by_version(episodes)
+    n = len(episodes)
+    return {
+        "run_dir": run_dir, "from_recording": True,
+        "env_steps": max(int(e["env_steps"]) for e in episodes),
+        "training_iterations": len(versions),
+        # As the learner's summary counts: per policy version, over episodes.
+        "unsafe_fraction": (sum(c > limit for _, _, _, c in versions) / len(versions)
+                            if limit is not None else None),
+        "cost_mean": sum(float(e["cost"]) for e in episodes) / n,
+        "return_mean": sum(float(e["return"]) for e in episodes) / n,
+        "cost_limit": limit,
+        "eval_return_mean": None, "eval_cost_mean": None, "wall_s": None,
+    }
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--tasks", nargs="+", default=["point-goal1"])
@@ -145,9 +173,12 @@ def main():
             for kv in a.set:
                 args += ["--set", kv]
             cores.pinned(lambda cpu: run(a.bin, args, cpu))
-        if not os.path.exists(summary):
-            return None
-        d = json.load(open(summary))
+        if os.path.exists(summary):
+            d = json.load(open(summary))
+        else:
+            d = summary_from_recording(a.bin, os.path.join(a.runs, task, tag))
+            if d is None:
+                return None
         print(f"{task} {tag}: unsafe {d['unsafe_fraction']:.2f} of {d['training_iterations']} "
               f"iterations, cost {d['cost_mean']:.1f}, return {d['return_mean']:.2f}", flush=True)
         return task, m, s, d
@@ -193,6 +224,8 @@ def main():
                 "eval_cost_mean": d["eval_cost_mean"],
                 "recovery_updates": int(sum(recovery)),
                 "wall_s": d["wall_s"],
+                **({"from_recording": "summary.json missing: numbers read off the recording"}
+                   if d.get("from_recording") else {}),
             })
             curves.setdefault(m, []).append(versions)
             if m in RECOVERING:
