@@ -66,7 +66,7 @@ pub fn bench(
         }
     };
     if json_out {
-        println!("{}", serde_json::to_string_pretty(&value)?);
+        say!("{}", serde_json::to_string_pretty(&value)?);
     } else {
         print_flat("", &value);
     }
@@ -91,10 +91,10 @@ fn print_flat(prefix: &str, v: &Value) {
             }
         }
         Value::Number(n) => match n.as_f64() {
-            Some(f) if f.fract() != 0.0 => println!("{prefix}: {f:.3}"),
-            _ => println!("{prefix}: {n}"),
+            Some(f) if f.fract() != 0.0 => say!("{prefix}: {f:.3}"),
+            _ => say!("{prefix}: {n}"),
         },
-        other => println!("{prefix}: {other}"),
+        other => say!("{prefix}: {other}"),
     }
 }
 

@@ -283,7 +283,7 @@ fn write_tables(rec: &Recording, episodes: &Path, metrics: &Path) -> Result<Tabl
 pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
     let (rec, segments) = Recording::read_run_segments(file)?;
     if let Some(t) = &rec.truncated {
-        eprintln!("export: the recording ends early ({t}); exporting what it holds");
+        say_err!("export: the recording ends early ({t}); exporting what it holds");
     }
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
     let dims = rec.decoded().find_map(|(_, m)| match m {
@@ -315,7 +315,7 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
     } else {
         String::new()
     };
-    println!(
+    say!(
         "exported {} ({} segment{}{superseded}) to {}",
         file.display(),
         segments.paths.len(),
@@ -323,7 +323,7 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
         out.display()
     );
     if let Some(path) = &transitions {
-        println!(
+        say!(
             "  {}: {} transitions from {} actor{} (obs {}, action {}{})",
             path.display(),
             t.len(),
@@ -338,8 +338,8 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
             }
         );
     }
-    println!("  {}: {} episodes", episodes.display(), tables.episodes);
-    println!(
+    say!("  {}: {} episodes", episodes.display(), tables.episodes);
+    say!(
         "  {}: {} values of {} metrics messages",
         metrics.display(),
         tables.metric_values,

@@ -128,12 +128,12 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
             "undecodable": c.undecodable,
             "plot": plot_path,
         });
-        println!("{}", serde_json::to_string_pretty(&value)?);
+        say!("{}", serde_json::to_string_pretty(&value)?);
         return Ok(());
     }
-    println!("{}", file.display());
+    say!("{}", file.display());
     if segments.paths.len() > 1 {
-        println!(
+        say!(
             "  segments: {} ({}); {} superseded messages dropped",
             segments.paths.len(),
             segments
@@ -146,20 +146,20 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
         );
     }
     if let Some(t) = &rec.truncated {
-        println!("  note: the file ends early ({t}); read up to its last complete chunk");
+        say!("  note: the file ends early ({t}); read up to its last complete chunk");
     }
     for (k, v) in rec.metadata.iter().filter(|(k, _)| *k != "config") {
-        println!("  {k}: {v}");
+        say!("  {k}: {v}");
     }
-    println!("  {:<48} {:>9}  encoding / schema", "channel", "messages");
+    say!("  {:<48} {:>9}  encoding / schema", "channel", "messages");
     for (k, n) in &channels {
         let (e, s) = encodings.get(k.as_str()).copied().unwrap_or(("", ""));
-        println!("  {k:<48} {n:>9}  {e} / {s}");
+        say!("  {k:<48} {n:>9}  {e} / {s}");
     }
-    println!("  transitions: {transitions}");
+    say!("  transitions: {transitions}");
     if !returns.is_empty() {
         let last: Vec<f64> = returns[returns.len().saturating_sub(10)..].to_vec();
-        println!(
+        say!(
             "  episodes: {} (returns: first {:.1}, best {:.1}, mean of last {} {:.1})",
             returns.len(),
             returns[0],
@@ -169,9 +169,9 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
         );
     }
     for (s, r) in &c.evals {
-        println!("  evaluation at {s:.0} env steps: {r:.1}");
+        say!("  evaluation at {s:.0} env steps: {r:.1}");
     }
-    println!("  learning curve: {}", plot_path.display());
+    say!("  learning curve: {}", plot_path.display());
     Ok(())
 }
 
@@ -189,7 +189,7 @@ pub fn replay(
     }
     let rec = Recording::read_run(file)?;
     if let Some(t) = &rec.truncated {
-        eprintln!("replay: the file ends early ({t}); replaying what it holds");
+        say_err!("replay: the file ends early ({t}); replaying what it holds");
     }
     let rename = match run {
         Some(new) => {
@@ -214,7 +214,7 @@ pub fn replay(
             counts.control_dropped
         )
     };
-    println!(
+    say!(
         "replayed {} messages from {}; {control}",
         counts.sent,
         file.display()
@@ -359,7 +359,7 @@ pub fn compare(
         line_chart(&cost_out, &title, "env steps", "episode cost", &cost_series)?;
     }
     if json_out {
-        println!(
+        say!(
             "{}",
             serde_json::to_string_pretty(&json!({
                 "plot": out,
@@ -379,7 +379,7 @@ pub fn compare(
                         .map_or("-".into(), |s| s.to_string())
                 })
                 .collect();
-            println!(
+            say!(
                 "{}: solved at {}",
                 r["label"].as_str().unwrap(),
                 solved_at.join(", ")
@@ -391,12 +391,12 @@ pub fn compare(
                     .iter()
                     .map(|x| format!("{:.3}", x["unsafe_fraction"].as_f64().unwrap_or(0.0)))
                     .collect();
-                println!("  unsafe fraction {}", unsafe_fractions.join(", "));
+                say!("  unsafe fraction {}", unsafe_fractions.join(", "));
             }
         }
-        println!("picture: {}", out.display());
+        say!("picture: {}", out.display());
         if cost_limit.is_some() {
-            println!("cost picture: {}", cost_out.display());
+            say!("cost picture: {}", cost_out.display());
         }
     }
     Ok(())

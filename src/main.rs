@@ -1,8 +1,8 @@
 //! `saferl`: run, launch, record, replay, inspect, evaluate and benchmark.
 
-/// `println!` for a run's progress and end lines, which a closed pipe
-/// (the launching script gone) must not stop before its recording and
-/// summary are finished: write errors are ignored.
+/// `println!` that ignores write errors: a closed pipe (the launching
+/// script gone, `saferl inspect --json | head`) must neither stop a run
+/// before its recording and summary are finished nor panic a command.
 macro_rules! say {
     ($($arg:tt)*) => {{
         use std::io::Write as _;
@@ -454,7 +454,7 @@ fn main() {
         } => bench::bench(&what, name.as_deref(), json, vec, seconds),
     };
     if let Err(e) = result {
-        eprintln!("saferl: error: {e:#}");
+        say_err!("saferl: error: {e:#}");
         std::process::exit(1);
     }
 }

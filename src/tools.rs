@@ -77,7 +77,7 @@ pub fn render(
         }
     }
     .map_err(|e| anyhow!(e))?;
-    println!(
+    say!(
         "{}: {} steps, {} frames, return {:.1}, cost {:.1}{}",
         out.display(),
         report.steps,
@@ -134,7 +134,7 @@ pub fn eval(
         evaluate(env.as_mut(), &mut policy, episodes, seed)
     };
     if json_out {
-        println!(
+        say!(
             "{}",
             serde_json::to_string_pretty(&json!({
                 "env": name,
@@ -149,7 +149,7 @@ pub fn eval(
             }))?
         );
     } else {
-        println!(
+        say!(
             "{name}: return {:.1} ± {:.1} over {episodes} {} episodes, cost {:.2}",
             r.return_mean(),
             r.return_std(),
@@ -179,15 +179,15 @@ pub fn algos(json_out: bool) -> Result<()> {
                 })
             })
             .collect();
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        say!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
     for a in algos {
-        println!("{:<8} {:<11} {}", a.name, a.schedule.name(), a.doc);
+        say!("{:<8} {:<11} {}", a.name, a.schedule.name(), a.doc);
         let table = toml::to_string(&(a.defaults)())?;
-        println!("  [{}]", a.name);
+        say!("  [{}]", a.name);
         for line in table.lines() {
-            println!("  {line}");
+            say!("  {line}");
         }
     }
     Ok(())
@@ -210,16 +210,16 @@ pub fn envs(json_out: bool) -> Result<()> {
         })
         .collect();
     if json_out {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        say!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        println!(
+        say!(
             "{:<22} {:>4} {:>4} {:>8} {:>5}  summary",
             "name", "obs", "act", "horizon", "cost"
         );
         for info in saferl_envs::REGISTRY {
             let env = (info.make)();
             let s = env.spec();
-            println!(
+            say!(
                 "{:<22} {:>4} {:>4} {:>8} {:>5}  {}",
                 info.name,
                 s.obs_dim,
@@ -340,7 +340,7 @@ pub fn expert(
     }
     rec.finish()?;
     let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
-    println!(
+    say!(
         "{}: {episodes} {} episodes of {} ({steps} steps), return {mean:.1}",
         out.display(),
         if stochastic {
