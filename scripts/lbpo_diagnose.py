@@ -70,7 +70,10 @@ def main():
         w = min(5, len(rows))
         realised = (cost - cost[:w].mean()) * to_q
         near = safe & (pred * 10 >= budget)
-        name = os.path.basename(os.path.normpath(run_dir))
+        # The run folder and its parent's parent tell runs apart
+        # (lbpo-tables/point-goal1/lbpo-s1, lbpo-beta/.../beta-0.01/point-goal1/lbpo-s0).
+        parts = os.path.normpath(os.path.abspath(run_dir)).split(os.sep)
+        name = "/".join(p for p in (parts[-3], parts[-1]))
         report.append({
             "run": run_dir, "updates": len(rows),
             "safe_updates": int(safe.sum()),

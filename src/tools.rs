@@ -214,7 +214,11 @@ pub fn envs(json_out: bool) -> Result<()> {
     } else {
         say!(
             "{:<22} {:>4} {:>4} {:>8} {:>5}  summary",
-            "name", "obs", "act", "horizon", "cost"
+            "name",
+            "obs",
+            "act",
+            "horizon",
+            "cost"
         );
         for info in saferl_envs::REGISTRY {
             let env = (info.make)();
