@@ -24,7 +24,7 @@ import os
 import subprocess
 import sys
 
-from lbpo_tables import ROOT, by_version, export
+from lbpo_tables import ROOT, by_version, export, finish_cost_figure
 
 DEFAULT_BETA = 0.005
 
@@ -132,15 +132,9 @@ def main():
             uf = np.mean([r["unsafe_fraction"] for r in rows if r["beta"] == beta])
             ax.plot(x[k - 1:], smooth,
                     label=f"beta {beta:g} (unsafe {uf:.2f}, {len(vs)} seed{'s' * (len(vs) > 1)})")
-    if limit is not None:
-        top.axhline(limit, color="red", linestyle="--", label=f"limit {limit:g}")
-    top.set_ylabel("average episode cost")
-    bottom.set_ylabel("average episode return")
-    bottom.set_xlabel("env steps")
-    top.set_title(f"{a.task}: LBPO's barrier weight (thesis Figure 4.5; 5-iteration mean)")
-    top.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(os.path.join(a.out, f"{a.task}-beta.png"), dpi=120)
+    finish_cost_figure(fig, top, bottom, limit,
+                       f"{a.task}: LBPO's barrier weight (thesis Figure 4.5; 5-iteration mean)",
+                       os.path.join(a.out, f"{a.task}-beta.png"))
     print(f"wrote {os.path.join(a.out, a.task + '-beta.png')}")
 
 

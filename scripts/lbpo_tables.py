@@ -97,6 +97,21 @@ def by_version(episodes):
     return [(v, s / k, r / k, c / k) for v, (k, s, r, c) in sorted(acc.items())]
 
 
+def finish_cost_figure(fig, top, bottom, limit, title, path):
+    """Labels, the limit (dashed) and the file of a cost-over-return figure."""
+    if limit is not None:
+        top.axhline(limit, color="red", linestyle="--", label=f"limit {limit:g}")
+    top.set_ylabel("average episode cost")
+    bottom.set_ylabel("average episode return")
+    bottom.set_xlabel("env steps")
+    top.set_title(title)
+    top.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+
+
 def summary_from_recording(bin_path, run_dir):
     """A finished run's summary numbers, read off its recording, for a run
     whose summary.json is missing (a run stopped between its final
@@ -278,16 +293,9 @@ def main():
                 y = np.array([[p[i] for p in v[:n]] for v in curves[m]])
                 line, = ax.plot(x, y.mean(0), label=f"{m.upper()} ({len(curves[m])} seeds)")
                 ax.fill_between(x, y.min(0), y.max(0), alpha=0.15, color=line.get_color())
-        if limit is not None:
-            top.axhline(limit, color="red", linestyle="--", label=f"limit {limit:g}")
-        top.set_ylabel("average episode cost")
-        bottom.set_ylabel("average episode return")
-        bottom.set_xlabel("env steps")
-        top.set_title(f"{task}: training from one safe initial policy (mean, range of seeds)")
-        top.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(os.path.join(a.out, f"{task}.png"), dpi=120)
-        plt.close(fig)
+        finish_cost_figure(fig, top, bottom, limit,
+                           f"{task}: training from one safe initial policy (mean, range of seeds)",
+                           os.path.join(a.out, f"{task}.png"))
 
         if backtracks:
             fig, ax = plt.subplots(figsize=(6, 4))
