@@ -21,10 +21,10 @@ version, the limit dashed).
 import argparse
 import json
 import os
-import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
-from lbpo_tables import ROOT, by_version, export, finish_cost_figure
+from lbpo_tables import ROOT, Cores, by_version, export, finish_cost_figure, run
 
 DEFAULT_BETA = 0.005
 
@@ -65,8 +65,6 @@ def main():
         # a core whenever a beta has fewer runs left than there are cores.
         jobs = [(b, s) for b in a.betas for s in range(a.seeds)
                 if not os.path.exists(os.path.join(dirs[b], a.task, f"lbpo-s{s}.json"))]
-        from concurrent.futures import ThreadPoolExecutor
-        from lbpo_tables import Cores, run
         cores = Cores(a.cpus)
 
         def one(job):

@@ -296,15 +296,18 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
     };
     let t = Transitions::gather(&batches, dims)?;
     let transitions = match format {
-        Format::Npz => Some(out.join("transitions.npz")),
-        Format::Csv => Some(out.join("transitions.csv")),
+        Format::Npz => {
+            let path = out.join("transitions.npz");
+            write_npz(&path, &t)?;
+            Some(path)
+        }
+        Format::Csv => {
+            let path = out.join("transitions.csv");
+            write_transitions_csv(&path, &t)?;
+            Some(path)
+        }
         Format::None => None,
     };
-    match (&transitions, format) {
-        (Some(path), Format::Npz) => write_npz(path, &t)?,
-        (Some(path), _) => write_transitions_csv(path, &t)?,
-        (None, _) => {}
-    }
     let (episodes, metrics) = (out.join("episodes.csv"), out.join("metrics.csv"));
     let tables = write_tables(&rec, &episodes, &metrics)?;
     let mut actors: Vec<u32> = t.actor.clone();

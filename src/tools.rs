@@ -96,15 +96,17 @@ pub fn render(
 /// The exploration noise of `saferl eval --explore` draws from this stream.
 const EXPLORE_STREAM: u64 = 0xE8B1;
 
-/// A policy acting as its actors do: with its head's exploration.
-struct Exploring {
+/// A policy acting by its mean action, or as its actors do (its head's
+/// exploration, seeded).
+struct Acting {
     policy: Policy,
+    explore: bool,
     rng: Rng,
 }
 
-impl Act for Exploring {
+impl Act for Acting {
     fn act(&mut self, obs: &[f32], out: &mut [f32]) {
-        self.policy.act(obs, true, &mut self.rng, out);
+        self.policy.act(obs, self.explore, &mut self.rng, out);
     }
 }
 
@@ -122,17 +124,12 @@ pub fn eval(
     let name = env.map_or(meta.env.name.clone(), str::to_string);
     let repeat = trained_action_repeat(&meta);
     let mut env = saferl_envs::make_repeated(&name, repeat).map_err(|e| anyhow!(e))?;
-    let policy = checkpoint_policy(checkpoint, env.spec())?;
-    let r = if explore {
-        let mut behaviour = Exploring {
-            policy,
-            rng: Rng::derive(seed, EXPLORE_STREAM),
-        };
-        evaluate(env.as_mut(), &mut behaviour, episodes, seed)
-    } else {
-        let mut policy = policy;
-        evaluate(env.as_mut(), &mut policy, episodes, seed)
+    let mut policy = Acting {
+        policy: checkpoint_policy(checkpoint, env.spec())?,
+        explore,
+        rng: Rng::derive(seed, EXPLORE_STREAM),
     };
+    let r = evaluate(env.as_mut(), &mut policy, episodes, seed);
     if json_out {
         say!(
             "{}",
