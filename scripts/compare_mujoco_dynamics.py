@@ -258,6 +258,22 @@ def one_step(mj, rp, states, rng, lift=0.0):
     return before, ctrls, after_mj, after_rp, contact
 
 
+LIMIT_MARGIN = 0.05
+
+
+def clear_of_limits(mj, states):
+    """Rows whose limited hinges all sit LIMIT_MARGIN inside their ranges."""
+    m = mj.model
+    ok = np.ones(len(states), dtype=bool)
+    for j in range(m.njnt):
+        if not m.jnt_limited[j]:
+            continue
+        q = states[:, m.jnt_qposadr[j]]
+        lo, hi = m.jnt_range[j]
+        ok &= (q > lo + LIMIT_MARGIN) & (q < hi - LIMIT_MARGIN)
+    return ok
+
+
 def summarise(before, after_mj, after_rp, mask, nq, names):
     if mask.sum() == 0:
         return None
@@ -361,6 +377,13 @@ def main():
         lb, _, la_mj, la_rp, lcontact = one_step(mj, rp, states, rng, lift=1.0)
         report["onestep_lifted"] = summarise(lb, la_mj, la_rp, ~lcontact, nq, names)
         print_summary("lifted 1 m (in the air)", report["onestep_lifted"])
+        # In the air with every hinge clear of its range (before and after
+        # MuJoCo's step): no constraint at all, so what is left is mass,
+        # inertia, gear, damping, armature, springs and the integrator.
+        clear = ~lcontact & clear_of_limits(mj, lb) & clear_of_limits(mj, la_mj)
+        report["onestep_lifted_clear"] = summarise(lb, la_mj, la_rp, clear, nq, names)
+        print_summary(f"lifted, every hinge {LIMIT_MARGIN} rad clear of its range",
+                      report["onestep_lifted_clear"])
         if args.dump_onestep:
             with open(args.dump_onestep, "w") as f:
                 json.dump(
