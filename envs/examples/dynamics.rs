@@ -13,7 +13,8 @@
 //! Lines starting with `#` and empty lines are ignored. Environment
 //! overrides for tuning against MuJoCo: `SAFERL_CONTACT_SOFTNESS`,
 //! `SAFERL_LIMIT_SOFTNESS` ("hz,zeta" or "none"), `SAFERL_STEPS`
-//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs).
+//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs), `SAFERL_MUJOCO_LIMITS=1`
+//! (MuJoCo's soft limits as joint motors).
 
 use std::io::{BufRead, BufWriter, Write};
 
@@ -49,6 +50,10 @@ fn main() {
                 })),
             };
         }
+    }
+    // MuJoCo's own soft limits (`MujocoLimit`, its default solref/solimp).
+    if std::env::var("SAFERL_MUJOCO_LIMITS").is_ok_and(|v| v == "1") {
+        model.softness.mujoco_limit = Some(Default::default());
     }
     // Without joint springs (`--no-stiffness` of the comparison script).
     if std::env::var("SAFERL_NO_STIFFNESS").is_ok_and(|v| v == "1") {

@@ -110,6 +110,7 @@ pub fn model() -> Model {
         softness: Softness {
             contact: None,
             limit: Some(LIMIT_SOFTNESS),
+            mujoco_limit: None,
         },
     }
 }

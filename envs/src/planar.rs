@@ -131,6 +131,94 @@ pub struct Model {
 pub struct Softness {
     pub contact: Option<[f32; 2]>,
     pub limit: Option<[f32; 2]>,
+    /// Joint limits as MuJoCo solves them (overrides `limit`): see
+    /// [`MujocoLimit`].
+    pub mujoco_limit: Option<MujocoLimit>,
+}
+
+/// MuJoCo's soft joint limit (`solref` = (timeconst, dampratio), `solimp` =
+/// (dmin, dmax, width, mid, power)). For one active limit MuJoCo's solver
+/// gives the constrained acceleration `(1 - d) a_free + d a_ref`, with
+/// `a_ref = -b v - k d r` (r the signed distance past the limit, v its rate,
+/// `b = 2 / (dmax timeconst)`, `k = 1 / (dmax timeconst dampratio)^2`) and the
+/// impedance d(|r|) rising from dmin to dmax over `width`. A rapier spring
+/// cannot say this: its softness mixes the free *velocity* with the target,
+/// so it either lets through MuJoCo's 5 % of the free acceleration or keeps
+/// MuJoCo's 80 % of the velocity per 2 ms step, never both. A joint motor
+/// can: its target velocity `v + h a_ref` and a mixing weight d (an
+/// acceleration-based motor of damping `d / ((1 - d) h)`) are set before
+/// every pipeline step while the joint is past its limit (one-sided only in
+/// that it acts only there).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MujocoLimit {
+    pub timeconst: f32,
+    pub dampratio: f32,
+    pub solimp: [f32; 5],
+}
+
+impl Default for MujocoLimit {
+    /// MuJoCo's defaults, which walker2d_v5.xml and hopper_v5.xml keep.
+    fn default() -> Self {
+        MujocoLimit {
+            timeconst: 0.02,
+            dampratio: 1.0,
+            solimp: [0.9, 0.95, 0.001, 0.5, 2.0],
+        }
+    }
+}
+
+impl MujocoLimit {
+    /// The impedance d at distance `depth` (>= 0) past the limit.
+    pub fn impedance(&self, depth: f32) -> f32 {
+        let [dmin, dmax, width, mid, power] = self.solimp;
+        let x = depth / width;
+        if x >= 1.0 || width <= 0.0 {
+            return dmax;
+        }
+        let y = if x <= mid {
+            x.powf(power) / mid.powf(power - 1.0)
+        } else {
+            1.0 - (1.0 - x).powf(power) / (1.0 - mid).powf(power - 1.0)
+        };
+        dmin + y * (dmax - dmin)
+    }
+
+    /// The limit's motor for one step of `h` seconds, `None` where MuJoCo's
+    /// limit exerts no force: a joint at `q` moving at `v` past `limit`
+    /// (`upper`: past the top of its range), whose free acceleration is
+    /// about `a_free` and whose inverse inertia at `qpos0` is `invweight0`
+    /// (MuJoCo's `dof_invweight0`, which scales its regulariser
+    /// R = (1 - d) / d invweight0). Returns (target velocity `v + h a_ref`,
+    /// the force-based motor damping 1 / (h R)): rapier then mixes the free
+    /// velocity and the target as A / (A + R), MuJoCo's weights.
+    pub fn motor(
+        &self,
+        [q, v]: [f32; 2],
+        a_free: f32,
+        limit: f32,
+        upper: bool,
+        invweight0: f32,
+        h: f32,
+    ) -> Option<(f32, f32)> {
+        // The constraint coordinate grows into the range.
+        let n = if upper { -1.0 } else { 1.0 };
+        let r = n * (q - limit);
+        if r >= 0.0 {
+            return None;
+        }
+        let d = self.impedance(-r);
+        let dmax = self.solimp[1];
+        let b = 2.0 / (dmax * self.timeconst);
+        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let a_ref = -b * (n * v) - k * d * r;
+        // A limit only pushes: none where the joint already heads into its
+        // range faster than the reference asks.
+        if n * a_free >= a_ref {
+            return None;
+        }
+        let regulariser = (1.0 - d) / d * invweight0;
+        Some((v + n * h * a_ref, 1.0 / (h * regulariser)))
+    }
 }
 
 impl Softness {
@@ -173,6 +261,14 @@ pub struct PlanarBody {
     rootz_ref: f32,
     /// Every geom with the index of its body, for rendering.
     geoms: Vec<(usize, Capsule)>,
+    mujoco_limit: Option<MujocoLimit>,
+    /// Each hinge's range in rapier's angle.
+    ranges: Vec<[f32; 2]>,
+    /// diag(M^-1) of each hinge at qpos0 (with `mujoco_limit` only).
+    invweight0: Vec<f32>,
+    damping: Vec<f32>,
+    /// The solver's step (a motor's target holds for one pipeline step).
+    pipeline_dt: f32,
 }
 
 fn v(p: [f64; 2]) -> Vector {
@@ -279,6 +375,7 @@ impl PlanarBody {
             .expect("root joint");
         let mut signs = Vec::new();
         let mut gears = Vec::new();
+        let mut ranges = Vec::new();
         for (i, l) in model.links.iter().enumerate() {
             let h = &l.hinge;
             // Rotation about MuJoCo's +y is rotation about rapier's -z.
@@ -291,8 +388,14 @@ impl PlanarBody {
             ];
             let mut hinge = RevoluteJointBuilder::new()
                 .local_anchor1(v(anchor))
-                .local_anchor2(v(h.pos))
-                .limits([a.min(b), a.max(b)]);
+                .local_anchor2(v(h.pos));
+            ranges.push([a.min(b), a.max(b)]);
+            if model.softness.mujoco_limit.is_some() {
+                // The limit is the motor that `step` sets.
+                hinge = hinge.motor_model(MotorModel::ForceBased);
+            } else {
+                hinge = hinge.limits([a.min(b), a.max(b)]);
+            }
             if let Some([f, z]) = model.softness.limit {
                 // A multibody hinge has no locked DoF: this softens its limits only.
                 hinge = hinge.softness(SpringCoefficients::new(f, z));
@@ -309,6 +412,7 @@ impl PlanarBody {
             .iter()
             .map(|b| world.multibody_joints.rigid_body_link(*b).expect("link").id)
             .collect();
+        let mut invweight0 = Vec::new();
         {
             let (mb, _) = world.multibody_joints.get_mut(root).expect("multibody");
             // The multibody assumes a free root until it sees the fixed floor.
@@ -321,6 +425,21 @@ impl PlanarBody {
                 let dof = link.assembly_id();
                 mb.damping_mut()[dof] = l.hinge.damping as f32;
                 mb.armature_mut()[dof] = l.hinge.armature as f32;
+            }
+            if model.softness.mujoco_limit.is_some() {
+                // At qpos0 (every coordinate 0), as MuJoCo's dof_invweight0;
+                // the links' masses come from their colliders, which rapier
+                // otherwise folds in at the first step (a scratch copy keeps
+                // the world as built).
+                let mut scratch = world.bodies.clone();
+                for b in &bodies {
+                    scratch[*b].recompute_mass_properties_from_colliders(&world.colliders);
+                }
+                let diag = mb.dof_inverse_inertia(&scratch);
+                for i in 0..model.links.len() {
+                    let dof = mb.link(link_ids[i + 1]).expect("link").assembly_id();
+                    invweight0.push(diag[dof]);
+                }
             }
         }
 
@@ -342,6 +461,11 @@ impl PlanarBody {
                 .collect(),
             rootz_ref: model.rootz_ref as f32,
             geoms: all_geoms,
+            mujoco_limit: model.softness.mujoco_limit,
+            ranges,
+            invweight0,
+            damping: model.links.iter().map(|l| l.hinge.damping as f32).collect(),
+            pipeline_dt: model.dt / (model.reps * model.substeps) as f32,
         }
     }
 
@@ -428,7 +552,50 @@ impl PlanarBody {
             if rep == 0 || springs {
                 self.apply_torques(ctrl);
             }
+            if self.mujoco_limit.is_some() {
+                self.set_limit_motors(ctrl);
+            }
             self.world.step(&mut self.pipeline);
+        }
+    }
+
+    /// MuJoCo's soft limit ([`MujocoLimit`]) as each hinge's motor for the
+    /// next pipeline step: on past a limit, off inside the range.
+    fn set_limit_motors(&mut self, ctrl: &[f32]) {
+        let Some(limit) = self.mujoco_limit else {
+            return;
+        };
+        let h = self.pipeline_dt;
+        let ctrl_of = |i: usize| ctrl.get(i).copied().unwrap_or(0.0).clamp(-1.0, 1.0);
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get_mut(self.root)
+            .expect("multibody");
+        for (i, &[lo, hi]) in self.ranges.iter().enumerate() {
+            let id = self.link_ids[i + 1];
+            let dof = mb.link(id).expect("link").assembly_id();
+            let v = mb.generalized_velocity()[dof];
+            let joint = &mut mb.link_mut(id).expect("link").joint;
+            let q = joint.coords()[2];
+            let data = &mut joint.data;
+            // The free acceleration, from this hinge's own torques and its
+            // qpos0 inertia (gravity and the other joints left out): enough
+            // to tell a joint driven out of its limit from one pressed in.
+            let torque = self.signs[i] * self.gears[i] * ctrl_of(i)
+                - self.stiffness[i] * q
+                - self.damping[i] * v;
+            let a_free = self.invweight0[i] * torque;
+            let w = self.invweight0[i];
+            let motor = limit
+                .motor([q, v], a_free, hi, true, w, h)
+                .or_else(|| limit.motor([q, v], a_free, lo, false, w, h));
+            match motor {
+                Some((target, damping)) => {
+                    data.set_motor(JointAxis::AngX, 0.0, target, 0.0, damping);
+                }
+                None => data.motor_axes.remove(JointAxesMask::ANG_X),
+            }
         }
     }
 
@@ -514,6 +681,53 @@ impl PlanarBody {
 mod tests {
     use super::*;
 
+    /// The walker lifted clear of the floor, its right thigh (range [-150, 0]
+    /// deg) set past its upper stop at (angle, rate, control): its rate after
+    /// one env step against MuJoCo 4.1.0's Walker2d-v5 from the same state
+    /// (the other hinges clear of their limits but the right leg's and the
+    /// left thigh's and leg's at -0.5 rad).
+    #[test]
+    fn mujoco_limits_give_mujocos_one_step_response_at_a_stop() {
+        let model = crate::walker2d::model();
+        assert!(model.softness.mujoco_limit.is_some());
+        let mut body = PlanarBody::new(&model);
+        // MuJoCo's dof_invweight0 of the thigh, leg and foot.
+        for (w, want) in body.invweight0.iter().zip([12.106, 9.595, 18.211]) {
+            assert!((w - want).abs() < 1e-2, "{:?}", body.invweight0);
+        }
+        let n = body.nq();
+        // (angle, rate, control on the thigh) -> MuJoCo's rate after one step.
+        let cases = [
+            (0.01, 0.0, 0.0, -0.133),
+            (0.01, 0.0, 1.0, 0.190),
+            (0.0005, 0.0, 1.0, 0.343),
+            (0.01, 2.0, 0.0, 0.676),
+            (0.01, -2.0, 0.0, -2.021),
+            (0.05, 0.0, 1.0, -0.344),
+        ];
+        for (q0, v0, u, mujoco) in cases {
+            let mut q = vec![0.0f32; n];
+            q[1] = 2.25;
+            q[3] = q0;
+            for i in [4, 6, 7] {
+                q[i] = -0.5;
+            }
+            let mut v = vec![0.0f32; n];
+            v[3] = v0;
+            body.set_state(&q, &v);
+            let mut ctrl = vec![0.0f32; n - 3];
+            ctrl[0] = u;
+            body.step(&ctrl);
+            body.qvel(&mut v);
+            let change = (mujoco - v0) as f32;
+            assert!(
+                (v[3] - mujoco as f32).abs() <= 0.1 * change.abs() + 0.01,
+                "from ({q0}, {v0}, {u}): {} where MuJoCo reaches {mujoco}",
+                v[3]
+            );
+        }
+    }
+
     /// The hopper lifted clear of the floor, its leg hinge (range [-150, 0]
     /// deg) swinging into the upper stop at 5 rad/s: where the hinge is after
     /// one step and how fast it still moves.
@@ -538,8 +752,8 @@ mod tests {
     fn limit_softness_lets_a_hinge_overshoot_its_stop() {
         let (rigid_q, rigid_v) = leg_after_hitting_its_stop(Softness::default());
         let (soft_q, soft_v) = leg_after_hitting_its_stop(Softness {
-            contact: None,
             limit: Some([8.0, 1.0]),
+            ..Softness::default()
         });
         // Rigid: stopped at the limit within the step.
         assert!(

@@ -14,26 +14,30 @@
 //! episode terminates when unhealthy (no healthy bonus on that step) and is
 //! truncated at 1000 steps. Reset: qpos and qvel + U(-5e-3, 5e-3).
 //!
-//! Where it differs from MuJoCo: rapier's contacts and joint limits are stiff
-//! constraints where MuJoCo's are soft (why the limits stay rigid: the
-//! comment under [`SUBSTEPS`]); rapier steps symplectic Euler
-//! ([`SUBSTEPS`] substeps of 2 ms) where MuJoCo steps RK4 at 2 ms.
+//! Where it differs from MuJoCo: rapier's contacts are stiff constraints
+//! where MuJoCo's are soft; the joint limits are MuJoCo's soft ones
+//! ([`crate::planar::MujocoLimit`], the comment under [`REPS`]); rapier steps
+//! symplectic Euler ([`REPS`] pipeline steps of 2 ms) where MuJoCo steps RK4
+//! at 2 ms.
 
 use saferl_num::rng::Rng;
 
-use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
+use crate::planar::{Capsule, Hinge, Link, Model, MujocoLimit, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.002 * 4.0;
-pub const SUBSTEPS: usize = 4;
-// The walker keeps rapier's rigid joint limits, decided by two SAC runs
-// (issue 12; seed 0, 200k steps, AMD EPYC): compliant limits of 20 Hz and
-// damping ratio 2 (`Softness::limit`, as the hopper's) cut the one-step
-// velocity error against MuJoCo from 0.63 / 0.70 / 0.62 to 0.31 / 0.26 /
-// 0.23 (floor contact / none / lifted; `scripts/compare_mujoco_dynamics.py
-// --env walker2d --only onestep --n 500`), but the policy learnt on them
-// scored 1310 on rapier and 281 in MuJoCo's Walker2d-v5, against 2281 and
-// 620 with these rigid limits (`results/transfer/walker2d-*.json`).
+/// Pipeline steps of 2 ms per env step (one solver substep each): the limit
+/// motors are set from the state at every 2 ms, as MuJoCo's solver sees it.
+pub const REPS: usize = 4;
+// In 96 % of the states the walker visits some hinge is within 0.05 rad of
+// the end of its range (thigh and leg rest at 0, their upper limit), so its
+// limits are most of its dynamics. Measured with `scripts/compare_mujoco_dynamics.py
+// --env walker2d --only onestep --n 500` (issue 12, mean relative one-step
+// velocity error against MuJoCo, floor contact / none / lifted 1 m): rapier's
+// rigid limits 0.63 / 0.70 / 0.62; compliant ones (20 Hz, damping ratio 2,
+// as the hopper's) 0.31 / 0.26 / 0.23; MuJoCo's own soft limits
+// (`MujocoLimit`) 0.27 / 0.21 / 0.12. Lifted with every hinge clear of its
+// range the error is 0.011: mass, inertia, gear, damping and armature agree.
 const HORIZON: usize = 1000;
 const CTRL_COST: f32 = 1e-3;
 const HEALTHY_REWARD: f32 = 1.0;
@@ -103,9 +107,12 @@ pub fn model() -> Model {
         density: crate::mjcf::DENSITY,
         total_mass: None,
         dt: DT,
-        reps: 1,
-        substeps: SUBSTEPS,
-        softness: Softness::default(),
+        reps: REPS,
+        substeps: 1,
+        softness: Softness {
+            mujoco_limit: Some(MujocoLimit::default()),
+            ..Softness::default()
+        },
     }
 }
 
