@@ -26,6 +26,10 @@ Usage:
       [--cpus 0 1] [--reverse] [--report-only]
       [--bin target/release/saferl] [--runs runs/lbpo-tables] [--out results/lbpo]
 
+Rows of an earlier OUT/<task>.json whose runs are not in --runs now are kept
+(marked `carried_over`); every row keeps its curve and recovery updates, so
+the figures can be redrawn without the run folders.
+
 Writes OUT/<task>.json (every run's numbers and the tables' rows),
 OUT/<task>.png (Figure 4.6) and OUT/<task>-backtracks.png (Figure 4.7).
 """
@@ -153,6 +157,8 @@ def main():
     ap.add_argument("--last", type=int, default=10,
                     help="policy versions whose training return is the converged return")
     ap.add_argument("--backtrack-updates", type=int, default=400)
+    ap.add_argument("--cost-limit", type=float, default=25.0,
+                    help="the tasks' limit (thesis: 25 everywhere); PPO's unsafe fraction counts against it")
     ap.add_argument("--cpus", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--reverse", action="store_true")
     ap.add_argument("--report-only", action="store_true",
@@ -194,7 +200,8 @@ def main():
             d = summary_from_recording(a.bin, os.path.join(a.runs, task, tag))
             if d is None:
                 return None
-        print(f"{task} {tag}: unsafe {d['unsafe_fraction']:.2f} of {d['training_iterations']} "
+        unsafe = "-" if d["unsafe_fraction"] is None else f"{d['unsafe_fraction']:.2f}"
+        print(f"{task} {tag}: unsafe {unsafe} of {d['training_iterations']} "
               f"iterations, cost {d['cost_mean']:.1f}, return {d['return_mean']:.2f}", flush=True)
         return task, m, s, d
 
@@ -220,17 +227,24 @@ def main():
             continue
         init = json.load(open(safe_init(task) + ".json"))
         rows, curves, backtracks = [], {}, {}
-        limit = None
+        limit = a.cost_limit
         for m, s, d in runs:
-            limit = d["cost_limit"]
             episodes, recovery = export(a.bin, d["run_dir"])
             versions = by_version(episodes)
             tail = versions[-a.last:]
+            unsafe = d["unsafe_fraction"]
+            if unsafe is None:
+                # PPO has no limit of its own: counted against the task's.
+                unsafe = sum(c > limit for _, _, _, c in versions) / len(versions)
+            elif d["cost_limit"] != limit:
+                sys.exit(f"{d['run_dir']}: cost limit {d['cost_limit']}, not --cost-limit {limit}")
             rows.append({
                 "method": m, "seed": s,
                 "env_steps": d["env_steps"],
                 "training_iterations": d["training_iterations"],
-                "unsafe_fraction": d["unsafe_fraction"],
+                "unsafe_fraction": unsafe,
+                **({"unsafe_fraction_from": f"episodes against --cost-limit {limit}"}
+                   if d["unsafe_fraction"] is None else {}),
                 "cost_mean": d["cost_mean"],
                 "return_mean": d["return_mean"],
                 "converged_return": float(np.mean([r for _, _, r, _ in tail])),
@@ -241,11 +255,25 @@ def main():
                 "wall_s": d["wall_s"],
                 **({"from_recording": "summary.json missing: numbers read off the recording"}
                    if d.get("from_recording") else {}),
+                # Kept so the figures can be redrawn once the run folder is gone.
+                "curve": [list(v) for v in versions],
+                "recovery": recovery,
             })
-            curves.setdefault(m, []).append(versions)
-            if m in RECOVERING:
-                backtracks.setdefault(m, []).append(
-                    np.cumsum(recovery[: a.backtrack_updates]))
+        # Rows of an earlier report whose runs are not on disk now (run
+        # folders do not travel with results/) stay in the tables, marked.
+        previous = os.path.join(a.out, f"{task}.json")
+        if os.path.exists(previous):
+            have = {(r["method"], r["seed"]) for r in rows}
+            for r in json.load(open(previous)).get("runs", []):
+                if (r["method"], r["seed"]) not in have:
+                    r.setdefault("carried_over", "from an earlier report; run folder not on disk")
+                    rows.append(r)
+        for r in rows:
+            if r.get("curve"):
+                curves.setdefault(r["method"], []).append([tuple(v) for v in r["curve"]])
+            if r["method"] in RECOVERING and r.get("recovery") is not None:
+                backtracks.setdefault(r["method"], []).append(
+                    np.cumsum(r["recovery"][: a.backtrack_updates]))
 
         def mean_of(m, key):
             v = [r[key] for r in rows if r["method"] == m]
@@ -287,6 +315,9 @@ def main():
 
         fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
         for m in methods:
+            if m not in curves:
+                print(f"  {m}: no curve kept (an earlier report's rows); not drawn")
+                continue
             n = min(len(v) for v in curves[m])
             x = np.mean([[s for _, s, _, _ in v[:n]] for v in curves[m]], axis=0)
             for ax, i in ((top, 3), (bottom, 2)):
