@@ -719,9 +719,9 @@ mod tests {
             ctrl[0] = u;
             body.step(&ctrl);
             body.qvel(&mut v);
-            let change = (mujoco - v0) as f32;
+            let change: f32 = mujoco - v0;
             assert!(
-                (v[3] - mujoco as f32).abs() <= 0.1 * change.abs() + 0.01,
+                (v[3] - mujoco).abs() <= 0.1 * change.abs() + 0.01,
                 "from ({q0}, {v0}, {u}): {} where MuJoCo reaches {mujoco}",
                 v[3]
             );
