@@ -80,13 +80,14 @@ def export(bin_path, run_dir):
                        cwd=ROOT, check=True, capture_output=True)
     with open(os.path.join(out, "episodes.csv")) as f:
         episodes = list(csv.DictReader(f))
-    recovery = []
+    # One value per update: the learner republishes its last update's
+    # metrics between updates, so rows repeat an update number.
+    recovery = {}
     with open(os.path.join(out, "metrics.csv")) as f:
         for row in csv.DictReader(f):
             if row["role"] == "learner" and row["name"] == "recovery":
-                recovery.append((int(row["updates"]), float(row["value"])))
-    recovery.sort()
-    return episodes, [v for _, v in recovery]
+                recovery.setdefault(int(row["updates"]), float(row["value"]))
+    return episodes, [recovery[u] for u in sorted(recovery)]
 
 
 def by_version(episodes):
