@@ -38,6 +38,9 @@ pub const REPS: usize = 4;
 // as the hopper's) 0.31 / 0.26 / 0.23; MuJoCo's own soft limits
 // (`MujocoLimit`) 0.27 / 0.21 / 0.12. Lifted with every hinge clear of its
 // range the error is 0.011: mass, inertia, gear, damping and armature agree.
+// SAC (seed 0, 200k steps) on rapier / in MuJoCo's Walker2d-v5: 782 / 424
+// with these limits, 2281 / 620 rigid, 1310 / 281 compliant: the transfer
+// ratio doubles (results/transfer/walker2d-*.json).
 const HORIZON: usize = 1000;
 const CTRL_COST: f32 = 1e-3;
 const HEALTHY_REWARD: f32 = 1.0;
