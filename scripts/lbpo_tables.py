@@ -253,6 +253,11 @@ def main():
                 "eval_return_mean": d["eval_return_mean"],
                 "eval_cost_mean": d["eval_cost_mean"],
                 "recovery_updates": int(sum(recovery)),
+                # The learner's metrics are rate-limited: with fast updates
+                # some updates have no row, and the count falls short.
+                **({"recovery_updates_note": f"metrics rows for {len(recovery)} of "
+                    f"{d['training_iterations']} updates: a lower bound"}
+                   if m in RECOVERING and len(recovery) < d["training_iterations"] else {}),
                 "wall_s": d["wall_s"],
                 **({"from_recording": "summary.json missing: numbers read off the recording"}
                    if d.get("from_recording") else {}),
