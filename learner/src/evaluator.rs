@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_bus::{any, declare_alive, Inbox, Latest, Outbox, Rejects};
+use saferl_bus::{any, declare_alive, wait_for_liveliness, Inbox, Latest, Outbox, Rejects};
 use saferl_core::config::Config;
 use saferl_core::planning::{PlanClient, PlannedPolicy};
 use saferl_core::policy::Policy;
@@ -167,13 +167,29 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
     }
     let start = Instant::now();
     let mut report = EvaluatorReport::default();
+    // The learner's stop can be lost when its process exits right after
+    // sending it: an evaluator left idle that long also asks whether the
+    // learner is still there, as an actor does (a resumed one comes back).
+    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+    let patience = Duration::from_secs_f64(cfg.actor.wait_timeout_s);
+    let mut idle_since = Instant::now();
     loop {
         if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
             break;
         }
         let Some(req) = requests.recv_timeout(Duration::from_millis(50)) else {
+            if idle_since.elapsed() >= patience {
+                if !wait_for_liveliness(session, &learner_alive, Duration::from_secs(2))? {
+                    tracing::warn!(
+                        "the learner left without a stop reaching this evaluator; stopping"
+                    );
+                    break;
+                }
+                idle_since = Instant::now();
+            }
             continue;
         };
+        idle_since = Instant::now();
         let req = req.msg;
         let policy = Policy::from_weights(&req.weights)?;
         let t = Instant::now();
