@@ -95,7 +95,7 @@ def main():
                 continue
             summary = json.load(open(path))
             limit = summary["cost_limit"]
-            episodes, recovery = export(a.bin, summary["run_dir"])
+            episodes, recovery, _ = export(a.bin, summary["run_dir"])
             versions = by_version(episodes)
             rows.append({
                 "beta": beta, "seed": s, "env_steps": summary["env_steps"],
@@ -104,7 +104,7 @@ def main():
                 "cost_mean": summary["cost_mean"], "return_mean": summary["return_mean"],
                 "converged_return": float(np.mean([r for _, _, r, _ in versions[-10:]])),
                 "converged_cost": float(np.mean([c for _, _, _, c in versions[-10:]])),
-                "recovery_updates": int(sum(recovery)),
+                "recovery_updates": int(recovery[-1][1]) if recovery else 0,
             })
             curves.setdefault(beta, []).append(versions)
             print(f"beta {beta:g} seed {s}: unsafe {summary['unsafe_fraction']:.2f} of "

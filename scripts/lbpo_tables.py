@@ -43,6 +43,8 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ["ppo", "ppo-lagrangian", "cpo", "sddpg", "backtrack", "lbpo"]
 RECOVERING = ["cpo", "sddpg", "backtrack"]
@@ -80,14 +82,32 @@ def export(bin_path, run_dir):
                        cwd=ROOT, check=True, capture_output=True)
     with open(os.path.join(out, "episodes.csv")) as f:
         episodes = list(csv.DictReader(f))
-    # One value per update: the learner republishes its last update's
-    # metrics between updates, so rows repeat an update number.
-    recovery = {}
+    # The learner's metrics are rate-limited (about one row a second), so
+    # updates may have no row: `recovery_updates` counts every update
+    # (cumulative), the older per-update `recovery` flag only the sampled.
+    cumulative, flags = {}, {}
     with open(os.path.join(out, "metrics.csv")) as f:
         for row in csv.DictReader(f):
-            if row["role"] == "learner" and row["name"] == "recovery":
-                recovery.setdefault(int(row["updates"]), float(row["value"]))
-    return episodes, [recovery[u] for u in sorted(recovery)]
+            if row["role"] != "learner":
+                continue
+            if row["name"] == "recovery_updates":
+                cumulative[int(row["updates"])] = float(row["value"])
+            elif row["name"] == "recovery":
+                flags.setdefault(int(row["updates"]), float(row["value"]))
+    if cumulative:
+        return episodes, sorted(cumulative.items()), True
+    counted = np.cumsum([flags[u] for u in sorted(flags)])
+    return episodes, list(zip(sorted(flags), counted.tolist())), False
+
+
+def cumulative_at(points, updates):
+    """A cumulative count, given at some update numbers, at every one of
+    `updates` (the last count at or before it)."""
+    if not points:
+        return np.zeros(len(updates))
+    at, count = np.array(points, dtype=float).T
+    i = np.searchsorted(at, updates, side="right") - 1
+    return np.where(i >= 0, count[np.maximum(i, 0)], 0.0)
 
 
 def by_version(episodes):
@@ -128,7 +148,7 @@ def summary_from_recording(bin_path, run_dir):
     limits = [t["cost_limit"] for t in config.values()
               if isinstance(t, dict) and "cost_limit" in t]
     limit = limits[0] if limits else None
-    episodes, _ = export(bin_path, run_dir)
+    episodes, _, _ = export(bin_path, run_dir)
     versions = by_version(episodes)
     n = len(episodes)
     return {
@@ -220,7 +240,7 @@ def main():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
+
 
     for task in a.tasks:
         runs = [(m, s, d) for t, m, s, d in done if t == task]
@@ -230,7 +250,7 @@ def main():
         rows, curves, backtracks = [], {}, {}
         limit = a.cost_limit
         for m, s, d in runs:
-            episodes, recovery = export(a.bin, d["run_dir"])
+            episodes, recovery, exact = export(a.bin, d["run_dir"])
             versions = by_version(episodes)
             tail = versions[-a.last:]
             unsafe = d["unsafe_fraction"]
@@ -252,18 +272,20 @@ def main():
                 "converged_cost": float(np.mean([c for _, _, _, c in tail])),
                 "eval_return_mean": d["eval_return_mean"],
                 "eval_cost_mean": d["eval_cost_mean"],
-                "recovery_updates": int(sum(recovery)),
-                # The learner's metrics are rate-limited: with fast updates
-                # some updates have no row, and the count falls short.
-                **({"recovery_updates_note": f"metrics rows for {len(recovery)} of "
-                    f"{d['training_iterations']} updates: a lower bound"}
-                   if m in RECOVERING and len(recovery) < d["training_iterations"] else {}),
+                "recovery_updates": (d.get("recovery_updates")
+                                     or int(recovery[-1][1] if recovery else 0)),
+                **({"recovery_updates_note": "counted off the rate-limited per-update flag "
+                    f"(rows for {len(recovery)} of {d['training_iterations']} updates): "
+                    "a lower bound"}
+                   if m in RECOVERING and not exact
+                   and len(recovery) < d["training_iterations"] else {}),
                 "wall_s": d["wall_s"],
                 **({"from_recording": "summary.json missing: numbers read off the recording"}
                    if d.get("from_recording") else {}),
                 # Kept so the figures can be redrawn once the run folder is gone.
                 "curve": [list(v) for v in versions],
-                "recovery": recovery,
+                # (update, cumulative recovery updates) pairs.
+                "recovery_cumulative": [[u, c] for u, c in recovery],
             })
         # Rows of an earlier report whose runs are not on disk now (run
         # folders do not travel with results/) stay in the tables, marked.
@@ -277,9 +299,13 @@ def main():
         for r in rows:
             if r.get("curve"):
                 curves.setdefault(r["method"], []).append([tuple(v) for v in r["curve"]])
-            if r["method"] in RECOVERING and r.get("recovery") is not None:
-                backtracks.setdefault(r["method"], []).append(
-                    np.cumsum(r["recovery"][: a.backtrack_updates]))
+            if r["method"] in RECOVERING:
+                if r.get("recovery_cumulative") is not None:
+                    backtracks.setdefault(r["method"], []).append(r["recovery_cumulative"])
+                elif r.get("recovery") is not None:  # reports before the counter
+                    counted = np.cumsum(r["recovery"]).tolist()
+                    backtracks.setdefault(r["method"], []).append(
+                        [[k + 1, c] for k, c in enumerate(counted)])
 
         def mean_of(m, key):
             v = [r[key] for r in rows if r["method"] == m]
@@ -337,11 +363,11 @@ def main():
         if backtracks:
             fig, ax = plt.subplots(figsize=(6, 4))
             for m, bs in backtracks.items():
-                n = min(len(b) for b in bs)
-                y = np.array([b[:n] for b in bs])
-                line, = ax.plot(np.arange(1, n + 1), y.mean(0), label=f"{m.upper()} ({len(bs)} seeds)")
-                ax.fill_between(np.arange(1, n + 1), y.min(0), y.max(0), alpha=0.15,
-                                color=line.get_color())
+                n = min(a.backtrack_updates, min(int(b[-1][0]) for b in bs if b))
+                x = np.arange(1, n + 1)
+                y = np.array([cumulative_at(b, x) for b in bs])
+                line, = ax.plot(x, y.mean(0), label=f"{m.upper()} ({len(bs)} seeds)")
+                ax.fill_between(x, y.min(0), y.max(0), alpha=0.15, color=line.get_color())
             ax.set_xlabel("policy updates")
             ax.set_ylabel("cumulative recovery updates")
             ax.set_title(f"{task}: backtracks (thesis Figure 4.7)")

@@ -200,6 +200,7 @@ pub fn summary_json(
         "cost_limit": learner.training.cost_limit,
         "training_episodes": learner.training.episodes,
         "training_iterations": learner.training.iterations,
+        "recovery_updates": learner.recovery_updates,
         "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
             + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
     });

@@ -9,15 +9,33 @@ use common::*;
 use std::path::Path;
 
 fn config() -> String {
-    format!("{}/configs/lbpo-didactic.toml", env!("CARGO_MANIFEST_DIR"))
+    config_of("lbpo")
+}
+
+fn config_of(algo: &str) -> String {
+    format!(
+        "{}/configs/{algo}-didactic.toml",
+        env!("CARGO_MANIFEST_DIR")
+    )
 }
 
 /// Run `lbpo-didactic.toml` (seed 0, no evaluations on the way) into `dir/tag`.
 fn lbpo(dir: &Path, tag: &str, steps: u64, extra: &[&str]) -> serde_json::Value {
+    run_didactic("lbpo", dir, tag, steps, extra)
+}
+
+/// Run `<algo>-didactic.toml` (seed 0, no evaluations on the way) into `dir/tag`.
+fn run_didactic(
+    algo: &str,
+    dir: &Path,
+    tag: &str,
+    steps: u64,
+    extra: &[&str],
+) -> serde_json::Value {
     let summary = dir.join(format!("{tag}.json"));
     run_ok(
         saferl()
-            .args(["run", &config(), "--seed", "0", "--quiet"])
+            .args(["run", &config_of(algo), "--seed", "0", "--quiet"])
             .args(["--steps", &steps.to_string()])
             .args(["--set", "eval.every_steps=0"])
             .args(["--out", dir.join(tag).to_str().unwrap()])
@@ -131,4 +149,33 @@ fn init_starts_the_policy_from_a_checkpoint() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("agent.init"), "{err}");
+}
+
+/// The learner counts every update that only lowered the cost (the thesis's
+/// backtracks, Figure 4.7), not just the ones its rate-limited metrics
+/// sample: BACKTRACK with a limit far below the random policy's cost (about
+/// 2.7) recovers on all 10 updates, with the limit out of reach on none; the
+/// summary and the final checkpoint (for `--resume`) say the same.
+#[test]
+fn recovery_updates_are_counted_on_every_update() {
+    let dir = scratch("safe-recovery-count");
+    for (tag, limit, expected) in [("over", "0.1", 10), ("under", "100.0", 0)] {
+        let s = run_didactic(
+            "backtrack",
+            &dir,
+            tag,
+            10_000,
+            &["--set", &format!("backtrack.cost_limit={limit}")],
+        );
+        assert_eq!(s["updates"], 10, "{s}");
+        assert_eq!(s["recovery_updates"], expected, "{tag}: {s}");
+        let meta = read_json(&dir.join(tag).join("checkpoints/final/checkpoint.json"));
+        assert_eq!(
+            meta["resume"]["recovery_updates"], expected,
+            "{tag}: {meta}"
+        );
+    }
+    // Agents without recovery report none.
+    let s = run_didactic("ppo-lagrangian", &dir, "no-recovery", 2_000, &[]);
+    assert!(s["recovery_updates"].is_null(), "{s}");
 }

@@ -59,6 +59,10 @@ pub struct ResumePoint {
     /// The file in the checkpoint folder holding the learner's data
     /// (`checkpoint.store_buffer`); else the run's recording refills it.
     pub data_file: Option<String>,
+    /// Updates so far that only lowered the cost (a safe agent's recovery
+    /// steps, the thesis's "backtracks"); absent in old checkpoints.
+    #[serde(default)]
+    pub recovery_updates: u64,
 }
 
 /// How far the learner had consumed one actor's data.

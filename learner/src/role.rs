@@ -123,6 +123,9 @@ pub struct LearnerReport {
     pub stale: u64,
     /// The episodes the actors finished while it learnt.
     pub training: crate::training::TrainingSummary,
+    /// A safe agent's updates that only lowered the cost (`None` for
+    /// agents without recovery).
+    pub recovery_updates: Option<u64>,
 }
 
 /// A batch as the agent learns from it: `agent.objective` may put the
@@ -201,6 +204,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
     let mut t = Trainee::new(session, &opts, &spec, learning, rng, restored)?;
+    t.recovery_updates = point.recovery_updates;
     let mut schedule = schedule_for(
         kind,
         &t,
@@ -402,6 +406,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         update_gflops: stats.gflops(&t),
         eval_actor: evals.actor_only,
         eval_fallbacks: evals.fallbacks,
+        recovery_updates: t.last.recovery.map(|_| t.recovery_updates),
         ..Default::default()
     };
     schedule.report(&mut report);
@@ -416,6 +421,9 @@ pub struct Trainee<'a> {
     /// The learner's stream: minibatches, then the agent's own noise.
     pub rng: Rng,
     pub updates: u64,
+    /// Of those, the updates whose stats say `recovery` (counted on every
+    /// update; the metrics that carry it are rate-limited).
+    pub recovery_updates: u64,
     pub last: UpdateStats,
     pub update_time: Duration,
     /// The last published actor weights: their version is the one acks name.
@@ -458,6 +466,7 @@ impl<'a> Trainee<'a> {
             learning,
             rng,
             updates,
+            recovery_updates: 0,
             last: UpdateStats::default(),
             update_time: Duration::ZERO,
             actor_out: Board::new(session, keys.weights("actor"))?,
@@ -495,7 +504,7 @@ impl<'a> Trainee<'a> {
             return Err(anyhow!("a minibatch update needs an off-policy agent"));
         };
         self.last = agent.update(batch, &mut self.rng);
-        self.updates += 1;
+        self.count_update();
         if self
             .updates
             .is_multiple_of(self.opts.config.agent.publish_every)
@@ -512,8 +521,15 @@ impl<'a> Trainee<'a> {
             return Err(anyhow!("a rollout update needs an on-policy agent"));
         };
         self.last = agent.update(rollout, &mut self.rng);
-        self.updates += 1;
+        self.count_update();
         self.publish(consumed)
+    }
+
+    fn count_update(&mut self) {
+        self.updates += 1;
+        if self.last.recovery == Some(true) {
+            self.recovery_updates += 1;
+        }
     }
 
     fn publish(&mut self, consumed: u64) -> Result<()> {
@@ -613,6 +629,7 @@ impl Checkpoints {
             .store_buffer
             .then(|| encode_data(&self.history));
         let mut point = point.clone();
+        point.recovery_updates = t.recovery_updates;
         point.data_file = data.as_ref().map(|_| DATA_FILE.to_string());
         let env_steps = point.env_steps();
         let dir = opts.run_dir.join("checkpoints").join(name);
@@ -819,6 +836,7 @@ impl Stats {
         }
         if let Some(r) = s.recovery {
             m.push("recovery", r as u8 as f64);
+            m.push("recovery_updates", t.recovery_updates as f64);
         }
         if let Some(c) = s.cost_increase {
             m.push("predicted_cost_increase", c as f64);
