@@ -15,11 +15,14 @@ with the same states and controls and compares the states they reach:
   compared per DoF: error RMS relative to MuJoCo's own velocity change,
   signed bias, split by whether MuJoCo has a floor contact; the same for
   states lifted 1 m into the air (no contact: mass, inertia, gear, damping,
-  armature and the integrator alone).
+  armature and the integrator alone);
+- impact: the initial pose dropped onto the floor (its lowest point 1 mm
+  above it, falling at 0.5, 1 and 2 m/s, zero control), rootz's velocity
+  over the next steps: how fast each simulator's contact stops a landing.
 
 Usage:
   compare_mujoco_dynamics.py [--env hopper] [--bin PATH] [--n 2000]
-      [--seed 0] [--json OUT] [--only first rollout onestep]
+      [--seed 0] [--json OUT] [--only first rollout onestep impact]
       [--dump-onestep FILE]
 
 PATH defaults to $CARGO_TARGET_DIR/release/examples/dynamics (build it with
@@ -161,6 +164,37 @@ def first_step(mj, rp):
             }
         )
     return rows
+
+
+def touchdown_height(mj):
+    """How far the initial pose can be lowered before a geom touches the
+    floor (bisection on MuJoCo's contacts, to 0.1 mm)."""
+    lo, hi = -2.0, 2.0  # rootz offsets: lo touches, hi does not
+    q, v = mj.init_qpos.copy(), np.zeros(mj.model.nv)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        q[1] = mj.init_qpos[1] + mid
+        mj.set_state(q, v)
+        lo, hi = (lo, mid) if mj.data.ncon == 0 else (mid, hi)
+    return hi
+
+
+def impacts(mj, rp, speeds=(0.5, 1.0, 2.0), steps=6):
+    """rootz velocity after each of `steps` zero-control steps, dropped at
+    each speed from 1 mm above the floor."""
+    offset = touchdown_height(mj) + 1e-3
+    q, zero = mj.init_qpos.copy(), np.zeros(mj.nu)
+    q[1] += offset
+    out = {}
+    for speed in speeds:
+        v = np.zeros(mj.model.nv)
+        v[1] = -speed
+        mj.set_state(q, v)
+        mujoco = [float(mj.step(zero)[mj.nq + 1]) for _ in range(steps)]
+        cmds = [f"S {fmt(q)} {fmt(v)}"] + [f"A {fmt(zero)}"] * steps
+        rapier = rp.run(cmds)[:, mj.nq + 1].tolist()
+        out[f"{speed:g}"] = {"mujoco_vz": mujoco, "rapier_vz": rapier}
+    return {"rootz_offset": float(offset), "by_speed": out}
 
 
 def rollouts(mj, rp, steps, rng):
@@ -397,6 +431,13 @@ def main():
                     },
                     f,
                 )
+
+    if "impact" in args.only:
+        report["impact"] = impacts(mj, rp)
+        print(f"{args.env}: dropped onto the floor, rootz velocity after each step")
+        for speed, r in report["impact"]["by_speed"].items():
+            print(f"  {speed} m/s  mujoco {np.round(r['mujoco_vz'], 3).tolist()}")
+            print(f"  {' ' * len(speed)}      rapier {np.round(r['rapier_vz'], 3).tolist()}")
 
     if args.json:
         with open(args.json, "w") as f:
