@@ -13,7 +13,7 @@
 //! Lines starting with `#` and empty lines are ignored. Environment
 //! overrides for tuning against MuJoCo: `SAFERL_CONTACT_SOFTNESS`,
 //! `SAFERL_LIMIT_SOFTNESS` ("hz,zeta" or "none"), `SAFERL_STEPS`
-//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs), `SAFERL_MUJOCO_LIMITS=1`
+//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs), `SAFERL_MUJOCO_LIMITS=1`, `SAFERL_MUJOCO_CONTACTS=1`
 //! (MuJoCo's soft limits as joint motors).
 
 use std::io::{BufRead, BufWriter, Write};
@@ -51,9 +51,35 @@ fn main() {
             };
         }
     }
-    // MuJoCo's own soft limits (`MujocoLimit`, its default solref/solimp).
-    if std::env::var("SAFERL_MUJOCO_LIMITS").is_ok_and(|v| v == "1") {
-        model.softness.mujoco_limit = Some(Default::default());
+    // MuJoCo's own soft limits (`MujocoSoft`, its default solref/solimp).
+    // ("0": rapier's own, the `SAFERL_LIMIT_SOFTNESS` ones.)
+    match std::env::var("SAFERL_MUJOCO_LIMITS").as_deref() {
+        Ok("1") => model.softness.mujoco_limit = Some(Default::default()),
+        Ok("0") => model.softness.mujoco_limit = None,
+        _ => {}
+    }
+    // MuJoCo's soft floor contacts (`MujocoSoft::contact_dist`): "1" for
+    // MuJoCo's defaults, "dmin,dmax,width,margin" (solref 0.02 1), or "0"
+    // for rapier's rigid ones.
+    if let Ok(text) = std::env::var("SAFERL_MUJOCO_CONTACTS") {
+        model.softness.mujoco_contact = match text.trim() {
+            "0" => None,
+            "1" => Some(Default::default()),
+            list => {
+                let v: Vec<f32> = list
+                    .split(',')
+                    .filter_map(|x| x.trim().parse().ok())
+                    .collect();
+                let [dmin, dmax, width, margin] = v[..] else {
+                    eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin");
+                    std::process::exit(2);
+                };
+                let mut contact = saferl_envs::planar::MujocoContact::default();
+                contact.soft.solimp[..3].copy_from_slice(&[dmin, dmax, width]);
+                contact.margin = margin;
+                Some(contact)
+            }
+        };
     }
     // Without joint springs (`--no-stiffness` of the comparison script).
     if std::env::var("SAFERL_NO_STIFFNESS").is_ok_and(|v| v == "1") {

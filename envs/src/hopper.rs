@@ -15,37 +15,43 @@
 //! healthy bonus on that step) and is truncated at 1000 steps. Reset: qpos
 //! and qvel + U(-5e-3, 5e-3).
 //!
-//! Where it differs from MuJoCo: rapier's contacts are stiff where MuJoCo's
-//! are soft, and its compliant joint limits ([`LIMIT_SOFTNESS`]) are a
-//! spring that gives more under a steady load than MuJoCo's (the hopper
-//! toppling from rest takes 227 steps instead of 141); rapier steps symplectic Euler
-//! ([`SUBSTEPS`] substeps of 2 ms) where MuJoCo steps RK4 at 2 ms; the
+//! Joint limits and floor contacts are MuJoCo's soft constraints
+//! ([`crate::planar::MujocoSoft`]: limits with MuJoCo's default solref and
+//! solimp, contacts with hopper.xml's solimp .8 .8 .01 and margin 0.001),
+//! emulated on rapier's rigid ones (see [`model`]). Where it differs from
+//! MuJoCo: rapier's friction is rigid Coulomb where MuJoCo's is soft too,
+//! and a contact's push back out after a landing is rapier's penetration
+//! correction, without MuJoCo's rebound velocity; rapier steps symplectic
+//! Euler ([`REPS`] pipeline steps of 2 ms) where MuJoCo steps RK4 at 2 ms; the
 //! hopper's geoms do not collide with each other (MuJoCo's non-adjacent
 //! self-contacts, e.g. foot against thigh, are absent). [`Env::is_terminal`]
 //! sees clipped velocities, so it cannot apply the |v| < 100 part.
 
 use saferl_num::rng::Rng;
 
-use crate::planar::{Capsule, Hinge, Link, Model, PlanarBody, Softness};
+use crate::planar::{Capsule, Hinge, Link, Model, MujocoContact, MujocoSoft, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.002 * 4.0;
-pub const SUBSTEPS: usize = 4;
+/// Pipeline steps of 2 ms per env step (one solver substep each): the
+/// limits' motors and the contacts' targets are set from the state every
+/// 2 ms, as MuJoCo's solver sees it.
+pub const REPS: usize = 4;
 const HORIZON: usize = 1000;
 const CTRL_COST: f32 = 1e-3;
 const HEALTHY_REWARD: f32 = 1.0;
 const RESET_NOISE: f64 = 5e-3;
 const VEL_CLIP: f32 = 10.0;
-/// Compliant joint limits, rapier spring coefficients of 20 Hz and damping
-/// ratio 1, in place of rapier's nearly rigid ones, for MuJoCo's soft limits
-/// (default solref 0.02 1, solimp 0.9 0.95). Measured against MuJoCo
-/// (`scripts/compare_mujoco_dynamics.py`, `tune_planar_softness.py`): in the
-/// air, clear of its limits, the hopper's one-step velocity change agrees to
-/// 0.3 %; with a joint at a limit (65 % of the states that random and
-/// periodic actions visit) it was off by 50 % with rigid limits and is 21 %
-/// off with these. SAC on the rigid hopper stays near 300; on this one it
-/// passes 1000 by 60,000 steps (README).
-const LIMIT_SOFTNESS: [f32; 2] = [20.0, 1.0];
+// What the soft constraints were measured to do (issue 12;
+// `scripts/compare_mujoco_dynamics.py --env hopper --only onestep impact
+// --n 300`, mean relative one-step velocity errors with a floor contact /
+// none / lifted 1 m): rigid limits 0.5 with a joint at a limit; compliant
+// limits (a 20 Hz / damping ratio 1 spring, the hopper's before) 0.54 /
+// 0.46 / 0.17; MuJoCo's limits 0.47 / 0.38 / 0.04; with MuJoCo's contacts
+// too 0.38 / 0.09 / 0.04. Dropped onto the floor at 1 m/s, MuJoCo's hopper
+// slows to -0.71, -0.43, -0.22, -0.07 m/s over four 8 ms steps; rapier's
+// rigid contact stopped it within the first, its soft contacts give -0.63,
+// -0.35, -0.14, 0.0.
 
 /// The MJCF of `hopper.xml` (Hopper-v5).
 pub fn model() -> Model {
@@ -105,12 +111,18 @@ pub fn model() -> Model {
         density: crate::mjcf::DENSITY,
         total_mass: None,
         dt: DT,
-        reps: 1,
-        substeps: SUBSTEPS,
+        reps: REPS,
+        substeps: 1,
         softness: Softness {
-            contact: None,
-            limit: Some(LIMIT_SOFTNESS),
-            mujoco_limit: None,
+            mujoco_limit: Some(MujocoSoft::default()),
+            mujoco_contact: Some(MujocoContact {
+                soft: MujocoSoft {
+                    solimp: [0.8, 0.8, 0.01, 0.5, 2.0],
+                    ..MujocoSoft::default()
+                },
+                margin: 0.001,
+            }),
+            ..Softness::default()
         },
     }
 }

@@ -132,12 +132,34 @@ pub struct Softness {
     pub contact: Option<[f32; 2]>,
     pub limit: Option<[f32; 2]>,
     /// Joint limits as MuJoCo solves them (overrides `limit`): see
-    /// [`MujocoLimit`].
-    pub mujoco_limit: Option<MujocoLimit>,
+    /// [`MujocoSoft`].
+    pub mujoco_limit: Option<MujocoSoft>,
+    /// Floor contacts' normal response as MuJoCo's soft contact (overrides
+    /// `contact`): see [`MujocoSoft::contact_dist`].
+    pub mujoco_contact: Option<MujocoContact>,
 }
 
-/// MuJoCo's soft joint limit (`solref` = (timeconst, dampratio), `solimp` =
-/// (dmin, dmax, width, mid, power)). For one active limit MuJoCo's solver
+/// A MuJoCo floor contact: the pair's solref/solimp and margin (MuJoCo's
+/// contact acts from `margin` apart, its distance counted from there).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MujocoContact {
+    pub soft: MujocoSoft,
+    pub margin: f32,
+}
+
+impl Default for MujocoContact {
+    /// MuJoCo's defaults (walker2d_v5.xml keeps them).
+    fn default() -> Self {
+        MujocoContact {
+            soft: MujocoSoft::default(),
+            margin: 0.0,
+        }
+    }
+}
+
+/// MuJoCo's soft constraint (`solref` = (timeconst, dampratio), `solimp` =
+/// (dmin, dmax, width, mid, power)), as joint limits ([`Self::motor`]) and
+/// floor contacts ([`Self::contact_dist`]) use it. For one active limit MuJoCo's solver
 /// gives the constrained acceleration `(1 - d) a_free + d a_ref`, with
 /// `a_ref = -b v - k d r` (r the signed distance past the limit, v its rate,
 /// `b = 2 / (dmax timeconst)`, `k = 1 / (dmax timeconst dampratio)^2`) and the
@@ -150,16 +172,17 @@ pub struct Softness {
 /// every pipeline step while the joint is past its limit (one-sided only in
 /// that it acts only there).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MujocoLimit {
+pub struct MujocoSoft {
     pub timeconst: f32,
     pub dampratio: f32,
     pub solimp: [f32; 5],
 }
 
-impl Default for MujocoLimit {
-    /// MuJoCo's defaults, which walker2d_v5.xml and hopper_v5.xml keep.
+impl Default for MujocoSoft {
+    /// MuJoCo's defaults, which walker2d_v5.xml and hopper_v5.xml keep for
+    /// their joint limits.
     fn default() -> Self {
-        MujocoLimit {
+        MujocoSoft {
             timeconst: 0.02,
             dampratio: 1.0,
             solimp: [0.9, 0.95, 0.001, 0.5, 2.0],
@@ -167,7 +190,7 @@ impl Default for MujocoLimit {
     }
 }
 
-impl MujocoLimit {
+impl MujocoSoft {
     /// The impedance d at distance `depth` (>= 0) past the limit.
     pub fn impedance(&self, depth: f32) -> f32 {
         let [dmin, dmax, width, mid, power] = self.solimp;
@@ -219,6 +242,73 @@ impl MujocoLimit {
         let regulariser = (1.0 - d) / d * invweight0;
         Some((v + n * h * a_ref, 1.0 / (h * regulariser)))
     }
+
+    /// MuJoCo's soft floor contact through rapier's rigid one: the
+    /// separation to hand rapier's solver for a contact point `dist` apart
+    /// (negative: penetrating) approaching at normal velocity `vn` (< 0:
+    /// closing), whose free normal acceleration is about `a_free` (gravity),
+    /// for one step of `h` seconds. Rapier's contact lets a point close at
+    /// most `dist / h` and stops it there within the step, rigidly; MuJoCo's
+    /// accelerates it by (1 - d) a_free + d a_ref, a_ref = -b vn - k d dist,
+    /// spreading a landing over its time constant (about 4 steps of 8 ms for
+    /// the hopper at 1 m/s). So: no contact before the point touches
+    /// (MuJoCo's margin is 0), then the separation that makes rapier's
+    /// bound MuJoCo's velocity `vn + h a` (a negative separation, where
+    /// MuJoCo pushes out, is corrected as rapier corrects penetration).
+    pub fn contact_dist(&self, dist: f32, vn: f32, a_free: f32, h: f32) -> f32 {
+        /// Far enough that the constraint does not bind within a step.
+        const FREE: f32 = 1.0;
+        if dist >= 0.0 {
+            return dist + FREE;
+        }
+        let d = self.impedance(-dist);
+        let dmax = self.solimp[1];
+        let b = 2.0 / (dmax * self.timeconst);
+        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let a_ref = -b * vn - k * d * dist;
+        // A contact only pushes.
+        if a_ref <= a_free {
+            return FREE;
+        }
+        let target = vn + h * (d * a_ref + (1.0 - d) * a_free);
+        -h * target
+    }
+}
+
+/// [`MujocoSoft::contact_dist`] on every floor contact of the robot's
+/// geoms, before each pipeline step's solve.
+struct SoftFloor {
+    contact: MujocoContact,
+    floor: RigidBodyHandle,
+    /// The pipeline step.
+    h: f32,
+    gravity: f32,
+}
+
+impl PhysicsHooks for SoftFloor {
+    fn modify_solver_contacts(&self, ctx: &mut ContactModificationContext) {
+        let bodies = ctx.bodies;
+        let (robot, robot_second) = match (ctx.rigid_body1, ctx.rigid_body2) {
+            (Some(a), Some(b)) if a == self.floor => (b, true),
+            (Some(a), _) => (a, false),
+            _ => return,
+        };
+        let body = &bodies[robot];
+        let Some(m) = ctx.rigid_mut() else { return };
+        for c in m.solver_contacts.iter_mut() {
+            let point = if robot_second { c.anchor2 } else { c.anchor1 };
+            // The floor is the plane y = 0, its normal +y.
+            let vn = body.velocity_at_point(point).y;
+            let MujocoContact { soft, margin } = self.contact;
+            // (rapier's allowance is counted from the surface, MuJoCo's
+            // distance from the margin.)
+            // The free acceleration is taken as gravity's: MuJoCo weighs it
+            // by 1 - d (0.05-0.2), and the previous pipeline step's free
+            // acceleration in its place changed the hopper's one-step error
+            // by under 1 %.
+            c.dist = soft.contact_dist(c.dist - margin, vn, self.gravity, self.h);
+        }
+    }
 }
 
 impl Softness {
@@ -236,6 +326,8 @@ impl Softness {
         }
     }
 }
+
+const GRAVITY: f32 = -9.81;
 
 /// Floor and robot collision groups: robot geoms touch the floor only.
 const ROBOT: Group = Group::GROUP_1;
@@ -261,7 +353,7 @@ pub struct PlanarBody {
     rootz_ref: f32,
     /// Every geom with the index of its body, for rendering.
     geoms: Vec<(usize, Capsule)>,
-    mujoco_limit: Option<MujocoLimit>,
+    mujoco_limit: Option<MujocoSoft>,
     /// Each hinge's range in rapier's angle.
     ranges: Vec<[f32; 2]>,
     /// diag(M^-1) of each hinge at qpos0 (with `mujoco_limit` only).
@@ -269,6 +361,8 @@ pub struct PlanarBody {
     damping: Vec<f32>,
     /// The solver's step (a motor's target holds for one pipeline step).
     pipeline_dt: f32,
+    /// With `Softness::mujoco_contact`: MuJoCo's soft floor.
+    soft_floor: Option<SoftFloor>,
 }
 
 fn v(p: [f64; 2]) -> Vector {
@@ -278,7 +372,7 @@ fn v(p: [f64; 2]) -> Vector {
 impl PlanarBody {
     pub fn new(model: &Model) -> Self {
         let mut world = World::new(
-            Vector::new(0.0, -9.81),
+            Vector::new(0.0, GRAVITY),
             model.dt / model.reps as f32,
             model.substeps,
         );
@@ -350,6 +444,11 @@ impl PlanarBody {
                         .friction(g.friction)
                         .friction_combine_rule(CoefficientCombineRule::Max)
                         .restitution(0.0)
+                        .active_hooks(if model.softness.mujoco_contact.is_some() {
+                            ActiveHooks::MODIFY_SOLVER_CONTACTS
+                        } else {
+                            ActiveHooks::empty()
+                        })
                         .collision_groups(InteractionGroups::new(
                             ROBOT,
                             FLOOR,
@@ -466,6 +565,12 @@ impl PlanarBody {
             invweight0,
             damping: model.links.iter().map(|l| l.hinge.damping as f32).collect(),
             pipeline_dt: model.dt / (model.reps * model.substeps) as f32,
+            soft_floor: model.softness.mujoco_contact.map(|contact| SoftFloor {
+                contact,
+                floor,
+                h: model.dt / model.reps as f32,
+                gravity: GRAVITY,
+            }),
         }
     }
 
@@ -555,11 +660,14 @@ impl PlanarBody {
             if self.mujoco_limit.is_some() {
                 self.set_limit_motors(ctrl);
             }
-            self.world.step(&mut self.pipeline);
+            match &self.soft_floor {
+                Some(hooks) => self.world.step_with_hooks(&mut self.pipeline, hooks),
+                None => self.world.step(&mut self.pipeline),
+            }
         }
     }
 
-    /// MuJoCo's soft limit ([`MujocoLimit`]) as each hinge's motor for the
+    /// MuJoCo's soft limit ([`MujocoSoft`]) as each hinge's motor for the
     /// next pipeline step: on past a limit, off inside the range.
     fn set_limit_motors(&mut self, ctrl: &[f32]) {
         let Some(limit) = self.mujoco_limit else {
@@ -725,6 +833,57 @@ mod tests {
                 "from ({q0}, {v0}, {u}): {} where MuJoCo reaches {mujoco}",
                 v[3]
             );
+        }
+    }
+
+    /// The initial pose lowered to 1 mm above the floor (MuJoCo's touchdown
+    /// offset: hopper 3.8 cm, walker 4.0 cm) and dropped at 1 m/s with zero
+    /// control: rootz's velocity after each of four 8 ms steps against
+    /// MuJoCo 4.1.0's (`compare_mujoco_dynamics.py --only impact`). MuJoCo's
+    /// soft contact spreads the landing over its time constant; rapier's
+    /// rigid one stops it within the first step.
+    #[test]
+    fn mujoco_contacts_spread_a_landing_as_mujocos_do() {
+        let landing = |model: &Model, offset: f32| {
+            let mut body = PlanarBody::new(model);
+            let n = body.nq();
+            let mut q = vec![0.0f32; n];
+            q[1] = 1.25 + offset;
+            let mut v = vec![0.0f32; n];
+            v[1] = -1.0;
+            body.set_state(&q, &v);
+            let ctrl = vec![0.0f32; n - 3];
+            [0; 4].map(|_| {
+                body.step(&ctrl);
+                body.qvel(&mut v);
+                v[1]
+            })
+        };
+        let cases = [
+            (
+                crate::hopper::model(),
+                -0.037,
+                [-0.706, -0.429, -0.219, -0.067],
+            ),
+            (
+                crate::walker2d::model(),
+                -0.039,
+                [-0.636, -0.318, -0.104, 0.030],
+            ),
+        ];
+        for (model, offset, mujoco) in cases {
+            assert!(model.softness.mujoco_contact.is_some());
+            let soft = landing(&model, offset);
+            for (s, m) in soft.iter().zip(mujoco) {
+                assert!(
+                    (s - m).abs() < 0.1,
+                    "{soft:?} where MuJoCo gives {mujoco:?}"
+                );
+            }
+            let mut rigid = model.clone();
+            rigid.softness.mujoco_contact = None;
+            let stopped = landing(&rigid, offset);
+            assert!(stopped[0].abs() < 0.05, "rigid: {stopped:?}");
         }
     }
 

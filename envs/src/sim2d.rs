@@ -47,6 +47,12 @@ impl World {
     }
 
     pub fn step(&mut self, pipeline: &mut PhysicsPipeline) {
+        self.step_with_hooks(pipeline, &());
+    }
+
+    /// One pipeline step whose contacts `hooks` may modify (colliders opt
+    /// in with `ActiveHooks`).
+    pub fn step_with_hooks(&mut self, pipeline: &mut PhysicsPipeline, hooks: &dyn PhysicsHooks) {
         pipeline.step(
             self.gravity,
             &self.params,
@@ -59,7 +65,7 @@ impl World {
             &mut self.multibody_joints,
             &mut self.soft_bodies,
             &mut self.ccd,
-            &(),
+            hooks,
             &(),
         );
     }

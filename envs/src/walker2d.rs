@@ -14,15 +14,18 @@
 //! episode terminates when unhealthy (no healthy bonus on that step) and is
 //! truncated at 1000 steps. Reset: qpos and qvel + U(-5e-3, 5e-3).
 //!
-//! Where it differs from MuJoCo: rapier's contacts are stiff constraints
-//! where MuJoCo's are soft; the joint limits are MuJoCo's soft ones
-//! ([`crate::planar::MujocoLimit`], the comment under [`REPS`]); rapier steps
+//! Joint limits and floor contacts are MuJoCo's soft constraints with its
+//! default solref and solimp ([`crate::planar::MujocoSoft`], the comment
+//! under [`REPS`]). Where it differs from MuJoCo: rapier's friction is
+//! rigid Coulomb where MuJoCo's is soft too, and a contact's push back out
+//! after a landing is rapier's penetration correction, without MuJoCo's
+//! rebound velocity; rapier steps
 //! symplectic Euler ([`REPS`] pipeline steps of 2 ms) where MuJoCo steps RK4
 //! at 2 ms.
 
 use saferl_num::rng::Rng;
 
-use crate::planar::{Capsule, Hinge, Link, Model, MujocoLimit, PlanarBody, Softness};
+use crate::planar::{Capsule, Hinge, Link, Model, MujocoContact, MujocoSoft, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.002 * 4.0;
@@ -36,7 +39,7 @@ pub const REPS: usize = 4;
 // velocity error against MuJoCo, floor contact / none / lifted 1 m): rapier's
 // rigid limits 0.63 / 0.70 / 0.62; compliant ones (20 Hz, damping ratio 2,
 // as the hopper's) 0.31 / 0.26 / 0.23; MuJoCo's own soft limits
-// (`MujocoLimit`) 0.27 / 0.21 / 0.12. Lifted with every hinge clear of its
+// (`MujocoSoft`) 0.27 / 0.21 / 0.12. Lifted with every hinge clear of its
 // range the error is 0.011: mass, inertia, gear, damping and armature agree.
 // SAC (seed 0, 200k steps) on rapier / in MuJoCo's Walker2d-v5: 782 / 424
 // with these limits, 2281 / 620 rigid, 1310 / 281 compliant: the transfer
@@ -113,7 +116,8 @@ pub fn model() -> Model {
         reps: REPS,
         substeps: 1,
         softness: Softness {
-            mujoco_limit: Some(MujocoLimit::default()),
+            mujoco_limit: Some(MujocoSoft::default()),
+            mujoco_contact: Some(MujocoContact::default()),
             ..Softness::default()
         },
     }
