@@ -16,6 +16,9 @@ with the same states and controls and compares the states they reach:
   signed bias, split by whether MuJoCo has a floor contact; the same for
   states lifted 1 m into the air (no contact: mass, inertia, gear, damping,
   armature and the integrator alone);
+- with `--policy CHECKPOINT`, onestep samples the states MuJoCo visits
+  under a saferl policy instead, each stepped with the policy's action: the
+  errors a transferred policy meets;
 - impact: the initial pose dropped onto the floor (its lowest point 1 mm
   above it, falling at 0.5, 1 and 2 m/s, zero control), rootz's velocity
   over the next steps: how fast each simulator's contact stops a landing.
@@ -23,7 +26,7 @@ with the same states and controls and compares the states they reach:
 Usage:
   compare_mujoco_dynamics.py [--env hopper] [--bin PATH] [--n 2000]
       [--seed 0] [--json OUT] [--only first rollout onestep impact]
-      [--dump-onestep FILE]
+      [--dump-onestep FILE] [--policy CHECKPOINT]
 
 PATH defaults to $CARGO_TARGET_DIR/release/examples/dynamics (build it with
 `cargo build --release -p saferl-envs --example dynamics`). `--dump-onestep`
@@ -60,6 +63,7 @@ class Mujoco:
         self.name = name
         env = gym.make(GYM_IDS[name], reset_noise_scale=0.0).unwrapped
         env.reset(seed=0)
+        self.env = env
         self.model, self.data = env.model, env.data
         self.frame_skip = env.frame_skip
         self.init_qpos = env.init_qpos.copy()
@@ -273,9 +277,31 @@ def fallen(name, z, angle):
     return z < 0.6 or abs(angle) > 1.2
 
 
-def one_step(mj, rp, states, rng, lift=0.0):
+def policy_states(mj, policy, n, rng, max_len=1000):
+    """States MuJoCo visits under a saferl policy (deterministic, v5's reset
+    noise of 5e-3), with the action it takes in each: the distribution a
+    transferred policy meets."""
+    states, actions = [], []
+    while len(states) < n:
+        q = mj.init_qpos + rng.uniform(-5e-3, 5e-3, mj.nq)
+        v = mj.init_qvel + rng.uniform(-5e-3, 5e-3, mj.nq)
+        mj.set_state(q, v)
+        for _ in range(max_len):
+            a = np.clip(policy(mj.env._get_obs()), -1, 1)
+            s = mj.state()
+            if rng.random() < 0.25:
+                states.append(s)
+                actions.append(a)
+            s = mj.step(a)
+            if fallen(mj.name, s[1], s[2]) or not getattr(mj.env, "is_healthy", True):
+                break
+    return np.array(states[:n]), np.array(actions[:n])
+
+
+def one_step(mj, rp, states, rng, lift=0.0, ctrls=None):
     nq = mj.nq
-    ctrls = rng.uniform(-1, 1, (len(states), mj.nu))
+    if ctrls is None:
+        ctrls = rng.uniform(-1, 1, (len(states), mj.nu))
     before, after_mj, contact = [], [], []
     cmds = []
     for s, c in zip(states, ctrls):
@@ -359,6 +385,11 @@ def main():
     ap.add_argument("--only", nargs="*", default=["first", "rollout", "onestep"])
     ap.add_argument("--dump-onestep", default=None)
     ap.add_argument(
+        "--policy",
+        default=None,
+        help="a saferl checkpoint: onestep samples the states MuJoCo visits under it, with its actions",
+    )
+    ap.add_argument(
         "--no-stiffness",
         action="store_true",
         help="zero every joint spring in both simulators (SAFERL_NO_STIFFNESS=1): isolates the springs",
@@ -398,8 +429,15 @@ def main():
                 print(f"    step {k:>3}: mujoco {c['mujoco_qpos'][:3]} rapier {c['rapier_qpos'][:3]}")
 
     if "onestep" in args.only:
-        states = sample_states(mj, args.n, rng)
-        before, ctrls, a_mj, a_rp, contact = one_step(mj, rp, states, rng)
+        if args.policy:
+            sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+            from transfer import Policy
+
+            states, actions = policy_states(mj, Policy(args.policy), args.n, rng)
+            report["policy"] = os.path.abspath(args.policy)
+        else:
+            states, actions = sample_states(mj, args.n, rng), None
+        before, ctrls, a_mj, a_rp, contact = one_step(mj, rp, states, rng, ctrls=actions)
         nq = mj.nq
         report["onestep"] = {
             "contact": summarise(before, a_mj, a_rp, contact, nq, names),
