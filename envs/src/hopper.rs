@@ -17,7 +17,7 @@
 //!
 //! Joint limits and floor contacts are MuJoCo's soft constraints
 //! ([`crate::planar::MujocoSoft`]: limits with MuJoCo's default solref and
-//! solimp, contacts with hopper.xml's solimp .8 .8 .01 and margin 0.001),
+//! solimp, contacts with hopper.xml's solimp .8 .8 .01 and the pair margin 0.002),
 //! emulated on rapier's rigid ones (see [`model`]). Where it differs from
 //! MuJoCo: rapier's friction is rigid Coulomb where MuJoCo's is soft too,
 //! and a contact's push back out after a landing is rapier's penetration
@@ -120,7 +120,9 @@ pub fn model() -> Model {
                     solimp: [0.8, 0.8, 0.01, 0.5, 2.0],
                     ..MujocoSoft::default()
                 },
-                margin: 0.001,
+                // MuJoCo's pair margin: the sum of the floor's and the
+                // geom's 0.001 (its contacts' `includemargin` reads 0.002).
+                margin: 0.002,
             }),
             ..Softness::default()
         },
