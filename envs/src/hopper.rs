@@ -288,8 +288,9 @@ mod tests {
         }
         eprintln!("hopper toppled after {steps} steps: {obs:?}");
         // MuJoCo (Hopper-v5, no noise) terminates at step 141 with the torso
-        // tilted past 0.2 rad; here the compliant limits let the folded
-        // joints give under the steady load, which slows the fall (227).
+        // tilted past 0.2 rad; here at 217 (227 with the compliant limits
+        // the hopper had before MuJoCo's, 180 with rigid ones): falling out
+        // of an unstable balance takes a different number of steps.
         assert!((100..=250).contains(&steps), "{steps}");
         assert!(obs[1].abs() >= 0.2 || obs[0] <= 0.7);
         assert!(env.is_terminal(&obs));
