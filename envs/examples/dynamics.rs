@@ -74,10 +74,10 @@ fn main() {
                     eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin");
                     std::process::exit(2);
                 };
-                let mut contact = saferl_envs::planar::MujocoContact::default();
-                contact.soft.solimp[..3].copy_from_slice(&[dmin, dmax, width]);
-                contact.margin = margin;
-                Some(contact)
+                Some(saferl_envs::planar::MujocoContact::new(
+                    [dmin, dmax, width],
+                    margin,
+                ))
             }
         };
     }

@@ -18,7 +18,7 @@
 
 use saferl_num::rng::Rng;
 
-use crate::planar::{Capsule, Hinge, Link, Model, MujocoContact, MujocoSoft, PlanarBody, Softness};
+use crate::planar::{Capsule, Hinge, Link, Model, MujocoContact, PlanarBody, Softness};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;
@@ -117,13 +117,7 @@ pub fn model() -> Model {
         substeps: SUBSTEPS,
         // half_cheetah.xml's geoms: solimp 0 .8 .01, solref .02 1, margin 0.
         softness: Softness {
-            mujoco_contact: Some(MujocoContact {
-                soft: MujocoSoft {
-                    solimp: [0.0, 0.8, 0.01, 0.5, 2.0],
-                    ..MujocoSoft::default()
-                },
-                margin: 0.0,
-            }),
+            mujoco_contact: Some(MujocoContact::new([0.0, 0.8, 0.01], 0.0)),
             ..Softness::default()
         },
     }

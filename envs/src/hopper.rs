@@ -115,15 +115,10 @@ pub fn model() -> Model {
         substeps: 1,
         softness: Softness {
             mujoco_limit: Some(MujocoSoft::default()),
-            mujoco_contact: Some(MujocoContact {
-                soft: MujocoSoft {
-                    solimp: [0.8, 0.8, 0.01, 0.5, 2.0],
-                    ..MujocoSoft::default()
-                },
-                // MuJoCo's pair margin: the sum of the floor's and the
-                // geom's 0.001 (its contacts' `includemargin` reads 0.002).
-                margin: 0.002,
-            }),
+            // hopper.xml's solimp; MuJoCo's pair margin: the sum of the
+            // floor's and the geom's 0.001 (its contacts' `includemargin`
+            // reads 0.002).
+            mujoco_contact: Some(MujocoContact::new([0.8, 0.8, 0.01], 0.002)),
             ..Softness::default()
         },
     }

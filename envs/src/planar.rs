@@ -147,6 +147,16 @@ pub struct MujocoContact {
     pub margin: f32,
 }
 
+impl MujocoContact {
+    /// solimp's (dmin, dmax, width) and the margin; solref and solimp's
+    /// mid and power MuJoCo's defaults.
+    pub fn new([dmin, dmax, width]: [f32; 3], margin: f32) -> Self {
+        let mut soft = MujocoSoft::default();
+        soft.solimp[..3].copy_from_slice(&[dmin, dmax, width]);
+        MujocoContact { soft, margin }
+    }
+}
+
 impl Default for MujocoContact {
     /// MuJoCo's defaults (walker2d_v5.xml keeps them).
     fn default() -> Self {
