@@ -169,7 +169,7 @@ fn recovery_updates_are_counted_on_every_update() {
         );
         assert_eq!(s["updates"], 10, "{s}");
         assert_eq!(s["recovery_updates"], expected, "{tag}: {s}");
-        let meta = read_json(&dir.join(tag).join("checkpoints/final/checkpoint.json"));
+        let meta = read_json(dir.join(tag).join("checkpoints/final/checkpoint.json"));
         assert_eq!(
             meta["resume"]["recovery_updates"], expected,
             "{tag}: {meta}"
