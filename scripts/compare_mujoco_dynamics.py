@@ -19,8 +19,9 @@ with the same states and controls and compares the states they reach:
 - with `--policy CHECKPOINT`, onestep samples the states MuJoCo visits
   under a saferl policy instead, each stepped with the policy's action: the
   errors a transferred policy meets;
-- impact: the initial pose dropped onto the floor (its lowest point 1 mm
-  above it, falling at 0.5, 1 and 2 m/s, zero control), rootz's velocity
+- impact: the initial pose dropped onto the floor (from 1 mm short of
+  MuJoCo's first contact, i.e. of the pair margin, falling at 0.5, 1 and
+  2 m/s, zero control), rootz's velocity
   over the next steps: how fast each simulator's contact stops a landing.
 
 Usage:
@@ -171,8 +172,8 @@ def first_step(mj, rp):
 
 
 def touchdown_height(mj):
-    """How far the initial pose can be lowered before a geom touches the
-    floor (bisection on MuJoCo's contacts, to 0.1 mm)."""
+    """How far the initial pose can be lowered before MuJoCo reports a floor
+    contact (within the pair's margin; bisection on its contacts)."""
     lo, hi = -2.0, 2.0  # rootz offsets: lo touches, hi does not
     q, v = mj.init_qpos.copy(), np.zeros(mj.model.nv)
     for _ in range(40):
@@ -185,7 +186,7 @@ def touchdown_height(mj):
 
 def impacts(mj, rp, speeds=(0.5, 1.0, 2.0), steps=6):
     """rootz velocity after each of `steps` zero-control steps, dropped at
-    each speed from 1 mm above the floor."""
+    each speed from 1 mm short of MuJoCo's first contact."""
     offset = touchdown_height(mj) + 1e-3
     q, zero = mj.init_qpos.copy(), np.zeros(mj.nu)
     q[1] += offset

@@ -96,8 +96,14 @@ def export(bin_path, run_dir):
                 flags.setdefault(int(row["updates"]), float(row["value"]))
     if cumulative:
         return episodes, sorted(cumulative.items()), True
-    counted = np.cumsum([flags[u] for u in sorted(flags)])
-    return episodes, list(zip(sorted(flags), counted.tolist())), False
+    updates = sorted(flags)
+    return episodes, counted_from_flags(updates, [flags[u] for u in updates]), False
+
+
+def counted_from_flags(updates, flags):
+    """(update, cumulative count) pairs from per-update 0/1 recovery flags
+    (what reports and recordings before the learner's counter hold)."""
+    return [[u, c] for u, c in zip(updates, np.cumsum(flags).tolist())]
 
 
 def cumulative_at(points, updates):
@@ -241,7 +247,6 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-
     for task in a.tasks:
         runs = [(m, s, d) for t, m, s, d in done if t == task]
         if not runs:
@@ -272,8 +277,9 @@ def main():
                 "converged_cost": float(np.mean([c for _, _, _, c in tail])),
                 "eval_return_mean": d["eval_return_mean"],
                 "eval_cost_mean": d["eval_cost_mean"],
-                "recovery_updates": (d.get("recovery_updates")
-                                     or int(recovery[-1][1] if recovery else 0)),
+                "recovery_updates": (d["recovery_updates"]
+                                     if d.get("recovery_updates") is not None
+                                     else int(recovery[-1][1]) if recovery else 0),
                 **({"recovery_updates_note": "counted off the rate-limited per-update flag "
                     f"(rows for {len(recovery)} of {d['training_iterations']} updates): "
                     "a lower bound"}
@@ -303,9 +309,9 @@ def main():
                 if r.get("recovery_cumulative") is not None:
                     backtracks.setdefault(r["method"], []).append(r["recovery_cumulative"])
                 elif r.get("recovery") is not None:  # reports before the counter
-                    counted = np.cumsum(r["recovery"]).tolist()
+                    n = len(r["recovery"])
                     backtracks.setdefault(r["method"], []).append(
-                        [[k + 1, c] for k, c in enumerate(counted)])
+                        counted_from_flags(range(1, n + 1), r["recovery"]))
 
         def mean_of(m, key):
             v = [r[key] for r in rows if r["method"] == m]

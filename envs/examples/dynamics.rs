@@ -13,8 +13,10 @@
 //! Lines starting with `#` and empty lines are ignored. Environment
 //! overrides for tuning against MuJoCo: `SAFERL_CONTACT_SOFTNESS`,
 //! `SAFERL_LIMIT_SOFTNESS` ("hz,zeta" or "none"), `SAFERL_STEPS`
-//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs), `SAFERL_MUJOCO_LIMITS=1`, `SAFERL_MUJOCO_CONTACTS=1`
-//! (MuJoCo's soft limits as joint motors).
+//! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs),
+//! `SAFERL_MUJOCO_LIMITS=1` or `0` (MuJoCo's soft limits as joint motors, or
+//! rapier's), `SAFERL_MUJOCO_CONTACTS=1`, `0` or `dmin,dmax,width,margin`
+//! (MuJoCo's soft floor contacts, or rapier's rigid ones).
 
 use std::io::{BufRead, BufWriter, Write};
 

@@ -44,14 +44,14 @@ const RESET_NOISE: f64 = 5e-3;
 const VEL_CLIP: f32 = 10.0;
 // What the soft constraints were measured to do (issue 12;
 // `scripts/compare_mujoco_dynamics.py --env hopper --only onestep impact
-// --n 300`, mean relative one-step velocity errors with a floor contact /
+// --n 500`, mean relative one-step velocity errors with a floor contact /
 // none / lifted 1 m): rigid limits 0.5 with a joint at a limit; compliant
-// limits (a 20 Hz / damping ratio 1 spring, the hopper's before) 0.54 /
-// 0.46 / 0.17; MuJoCo's limits 0.47 / 0.38 / 0.04; with MuJoCo's contacts
-// too 0.38 / 0.09 / 0.04. Dropped onto the floor at 1 m/s, MuJoCo's hopper
-// slows to -0.71, -0.43, -0.22, -0.07 m/s over four 8 ms steps; rapier's
-// rigid contact stopped it within the first, its soft contacts give -0.63,
-// -0.35, -0.14, 0.0.
+// limits (a 20 Hz / damping ratio 1 spring, the hopper's before; 300
+// states) 0.54 / 0.46 / 0.17; MuJoCo's limits 0.43 / 0.43 / 0.05; with
+// MuJoCo's contacts too 0.36 / 0.10 / 0.05. Dropped onto the floor at 1 m/s,
+// MuJoCo's hopper slows to -0.71, -0.43, -0.22, -0.07 m/s over four 8 ms
+// steps; rapier's rigid contact stopped it within the first, these soft
+// contacts give -0.62, -0.33, -0.12, 0.0.
 
 /// The MJCF of `hopper.xml` (Hopper-v5).
 pub fn model() -> Model {

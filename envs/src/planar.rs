@@ -254,15 +254,15 @@ impl MujocoSoft {
     }
 
     /// MuJoCo's soft floor contact through rapier's rigid one: the
-    /// separation to hand rapier's solver for a contact point `dist` apart
-    /// (negative: penetrating) approaching at normal velocity `vn` (< 0:
+    /// separation to hand rapier's solver for a contact point `dist` past
+    /// MuJoCo's margin (negative: inside it) approaching at normal velocity `vn` (< 0:
     /// closing), whose free normal acceleration is about `a_free` (gravity),
     /// for one step of `h` seconds. Rapier's contact lets a point close at
     /// most `dist / h` and stops it there within the step, rigidly; MuJoCo's
     /// accelerates it by (1 - d) a_free + d a_ref, a_ref = -b vn - k d dist,
     /// spreading a landing over its time constant (about 4 steps of 8 ms for
-    /// the hopper at 1 m/s). So: no contact before the point touches
-    /// (MuJoCo's margin is 0), then the separation that makes rapier's
+    /// the hopper at 1 m/s). So: no contact before the point is within the
+    /// margin, then the separation that makes rapier's
     /// bound MuJoCo's velocity `vn + h a` (a negative separation, where
     /// MuJoCo pushes out, is corrected as rapier corrects penetration).
     pub fn contact_dist(&self, dist: f32, vn: f32, a_free: f32, h: f32) -> f32 {
@@ -292,7 +292,6 @@ struct SoftFloor {
     floor: RigidBodyHandle,
     /// The pipeline step.
     h: f32,
-    gravity: f32,
 }
 
 impl PhysicsHooks for SoftFloor {
@@ -304,19 +303,17 @@ impl PhysicsHooks for SoftFloor {
             _ => return,
         };
         let body = &bodies[robot];
+        let MujocoContact { soft, margin } = self.contact;
         let Some(m) = ctx.rigid_mut() else { return };
         for c in m.solver_contacts.iter_mut() {
             let point = if robot_second { c.anchor2 } else { c.anchor1 };
             // The floor is the plane y = 0, its normal +y.
             let vn = body.velocity_at_point(point).y;
-            let MujocoContact { soft, margin } = self.contact;
-            // (rapier's allowance is counted from the surface, MuJoCo's
-            // distance from the margin.)
-            // The free acceleration is taken as gravity's: MuJoCo weighs it
-            // by 1 - d (0.05-0.2), and the previous pipeline step's free
-            // acceleration in its place changed the hopper's one-step error
-            // by under 1 %.
-            c.dist = soft.contact_dist(c.dist - margin, vn, self.gravity, self.h);
+            // MuJoCo counts the distance from the margin. The free
+            // acceleration is taken as gravity's: MuJoCo weighs it by 1 - d
+            // (0.05-0.2), and the previous pipeline step's free acceleration
+            // in its place changed the hopper's one-step error by under 1 %.
+            c.dist = soft.contact_dist(c.dist - margin, vn, GRAVITY, self.h);
         }
     }
 }
@@ -579,7 +576,6 @@ impl PlanarBody {
                 contact,
                 floor,
                 h: model.dt / model.reps as f32,
-                gravity: GRAVITY,
             }),
         }
     }
@@ -846,8 +842,9 @@ mod tests {
         }
     }
 
-    /// The initial pose lowered to 1 mm above the floor (MuJoCo's touchdown
-    /// offset: hopper 3.8 cm, walker 4.0 cm) and dropped at 1 m/s with zero
+    /// The initial pose lowered to 1 mm short of MuJoCo's first contact
+    /// (rootz -3.7 cm for the hopper, whose pair margin is 2 mm; -3.9 cm for
+    /// the walker, margin 0) and dropped at 1 m/s with zero
     /// control: rootz's velocity after each of four 8 ms steps against
     /// MuJoCo 4.1.0's (`compare_mujoco_dynamics.py --only impact`). MuJoCo's
     /// soft contact spreads the landing over its time constant; rapier's
