@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Dynamics fidelity of saferl's rapier planar bodies against MuJoCo.
+"""Dynamics fidelity of saferl's rapier locomotion bodies against MuJoCo.
 
 Drives Gymnasium's MuJoCo model (Hopper-v5, Walker2d-v5, HalfCheetah-v5,
-no reset noise) and saferl's `dynamics` example (envs/examples/dynamics.rs)
+Ant-v5; no reset noise) and saferl's `dynamics` example (envs/examples/dynamics.rs)
 with the same states and controls and compares the states they reach:
 
 - first: one step from the initial pose at rest, zero and full controls per
@@ -21,7 +21,7 @@ with the same states and controls and compares the states they reach:
   errors a transferred policy meets;
 - impact: the initial pose dropped onto the floor (from 1 mm short of
   MuJoCo's first contact, i.e. of the pair margin, falling at 0.5, 1 and
-  2 m/s, zero control), rootz's velocity
+  2 m/s, zero control), the root's vertical velocity
   over the next steps: how fast each simulator's contact stops a landing.
 
 Usage:
@@ -50,7 +50,10 @@ GYM_IDS = {
     "hopper": "Hopper-v5",
     "walker2d": "Walker2d-v5",
     "half-cheetah": "HalfCheetah-v5",
+    "ant": "Ant-v5",
 }
+# gymnasium.make keywords: saferl's ant observes the 27 numbers without contact forces.
+MAKE = {"ant": {"include_cfrc_ext_in_observation": False}}
 
 
 class Mujoco:
@@ -62,15 +65,18 @@ class Mujoco:
 
         self.mujoco = mujoco
         self.name = name
-        env = gym.make(GYM_IDS[name], reset_noise_scale=0.0).unwrapped
+        env = gym.make(GYM_IDS[name], reset_noise_scale=0.0, **MAKE.get(name, {})).unwrapped
         env.reset(seed=0)
         self.env = env
         self.model, self.data = env.model, env.data
         self.frame_skip = env.frame_skip
         self.init_qpos = env.init_qpos.copy()
         self.init_qvel = env.init_qvel.copy()
-        self.nq, self.nu = self.model.nq, self.model.nu
+        self.nq, self.nv, self.nu = self.model.nq, self.model.nv, self.model.nu
         self.floor = 0  # geom 0 is the floor in these models
+        # The root's height in qpos and its vertical velocity in qvel: the
+        # planar bodies' rootz slide (index 1), the ant's free joint (z, 2).
+        self.zq = self.zv = 2 if name == "ant" else 1
 
     def set_state(self, qpos, qvel):
         m = self.mujoco
@@ -175,10 +181,10 @@ def touchdown_height(mj):
     """How far the initial pose can be lowered before MuJoCo reports a floor
     contact (within the pair's margin; bisection on its contacts)."""
     lo, hi = -2.0, 2.0  # rootz offsets: lo touches, hi does not
-    q, v = mj.init_qpos.copy(), np.zeros(mj.model.nv)
+    q, v = mj.init_qpos.copy(), np.zeros(mj.nv)
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        q[1] = mj.init_qpos[1] + mid
+        q[mj.zq] = mj.init_qpos[mj.zq] + mid
         mj.set_state(q, v)
         lo, hi = (lo, mid) if mj.data.ncon == 0 else (mid, hi)
     return hi
@@ -189,15 +195,15 @@ def impacts(mj, rp, speeds=(0.5, 1.0, 2.0), steps=6):
     each speed from 1 mm short of MuJoCo's first contact."""
     offset = touchdown_height(mj) + 1e-3
     q, zero = mj.init_qpos.copy(), np.zeros(mj.nu)
-    q[1] += offset
+    q[mj.zq] += offset
     out = {}
     for speed in speeds:
-        v = np.zeros(mj.model.nv)
-        v[1] = -speed
+        v = np.zeros(mj.nv)
+        v[mj.zv] = -speed
         mj.set_state(q, v)
-        mujoco = [float(mj.step(zero)[mj.nq + 1]) for _ in range(steps)]
+        mujoco = [float(mj.step(zero)[mj.nq + mj.zv]) for _ in range(steps)]
         cmds = [f"S {fmt(q)} {fmt(v)}"] + [f"A {fmt(zero)}"] * steps
-        rapier = rp.run(cmds)[:, mj.nq + 1].tolist()
+        rapier = rp.run(cmds)[:, mj.nq + mj.zv].tolist()
         out[f"{speed:g}"] = {"mujoco_vz": mujoco, "rapier_vz": rapier}
     return {"rootz_offset": float(offset), "by_speed": out}
 
@@ -247,7 +253,7 @@ def sample_states(mj, n, rng, max_len=300):
     episode = 0
     while len(states) < n:
         q = mj.init_qpos + rng.uniform(-0.05, 0.05, mj.nq)
-        v = mj.init_qvel + rng.uniform(-0.5, 0.5, mj.nq)
+        v = mj.init_qvel + rng.uniform(-0.5, 0.5, mj.nv)
         mj.set_state(q, v)
         kind = episode % 3
         hz = rng.uniform(0.5, 4.0)
@@ -264,16 +270,19 @@ def sample_states(mj, n, rng, max_len=300):
             # Keep roughly one state in four to decorrelate.
             if rng.random() < 0.25:
                 states.append(s)
-            z, angle = s[1], s[2]
-            if fallen(mj.name, z, angle):
+            if fallen(mj, s):
                 break
         episode += 1
     return np.array(states[:n])
 
 
-def fallen(name, z, angle):
-    """Lying on the floor (hopper, walker) or on its back (cheetah)."""
-    if name == "half-cheetah":
+def fallen(mj, s):
+    """Lying on the floor (hopper, walker), on its back (cheetah), or out of
+    Ant-v5's healthy height range."""
+    if mj.name == "ant":
+        return not 0.2 <= s[2] <= 1.0
+    z, angle = s[1], s[2]
+    if mj.name == "half-cheetah":
         return abs(angle) > 2.5
     return z < 0.6 or abs(angle) > 1.2
 
@@ -285,7 +294,7 @@ def policy_states(mj, policy, n, rng, max_len=1000):
     states, actions = [], []
     while len(states) < n:
         q = mj.init_qpos + rng.uniform(-5e-3, 5e-3, mj.nq)
-        v = mj.init_qvel + rng.uniform(-5e-3, 5e-3, mj.nq)
+        v = mj.init_qvel + rng.uniform(-5e-3, 5e-3, mj.nv)
         mj.set_state(q, v)
         for _ in range(max_len):
             a = np.clip(policy(mj.env._get_obs()), -1, 1)
@@ -294,7 +303,7 @@ def policy_states(mj, policy, n, rng, max_len=1000):
                 states.append(s)
                 actions.append(a)
             s = mj.step(a)
-            if fallen(mj.name, s[1], s[2]) or not getattr(mj.env, "is_healthy", True):
+            if fallen(mj, s) or not getattr(mj.env, "is_healthy", True):
                 break
     return np.array(states[:n]), np.array(actions[:n])
 
@@ -307,7 +316,7 @@ def one_step(mj, rp, states, rng, lift=0.0, ctrls=None):
     cmds = []
     for s, c in zip(states, ctrls):
         q, v = s[:nq].copy(), s[nq:].copy()
-        q[1] += lift
+        q[mj.zq] += lift
         mj.set_state(q, v)
         contact.append(mj.in_contact())
         after_mj.append(mj.step(c))
@@ -335,12 +344,17 @@ def clear_of_limits(mj, states):
     return ok
 
 
-def summarise(before, after_mj, after_rp, mask, nq, names):
+def summarise(before, after_mj, after_rp, mask, nq, names, dof_qpos=None):
+    """Per DoF: MuJoCo's velocity change, rapier's error and its bias; the
+    position error where a DoF has one coordinate (`dof_qpos[i]`, its qpos
+    index, None for a free joint's rotation; default: the same index)."""
     if mask.sum() == 0:
         return None
     dv_mj = after_mj[mask, nq:] - before[mask, nq:]
     err_v = after_rp[mask, nq:] - after_mj[mask, nq:]
     err_q = after_rp[mask, :nq] - after_mj[mask, :nq]
+    if dof_qpos is None:
+        dof_qpos = list(range(len(names)))
     rms = lambda x: np.sqrt((x**2).mean(axis=0))  # noqa: E731
     out = {"n": int(mask.sum()), "dof": {}}
     for i, name in enumerate(names):
@@ -349,7 +363,7 @@ def summarise(before, after_mj, after_rp, mask, nq, names):
             "qvel_err_rms": round(float(rms(err_v)[i]), 4),
             "qvel_err_rel": round(float(rms(err_v)[i] / max(rms(dv_mj)[i], 1e-9)), 3),
             "qvel_err_bias": round(float(err_v[:, i].mean()), 4),
-            "qpos_err_rms": round(float(rms(err_q)[i]), 5),
+            "qpos_err_rms": None if dof_qpos[i] is None else round(float(rms(err_q)[dof_qpos[i]]), 5),
         }
     out["qvel_err_rel_mean"] = round(
         float(np.mean([d["qvel_err_rel"] for d in out["dof"].values()])), 3
@@ -358,8 +372,19 @@ def summarise(before, after_mj, after_rp, mask, nq, names):
 
 
 def dof_names(mj):
+    """One name per velocity DoF and its qpos index (None for rotations of a
+    free joint, whose position is a quaternion)."""
     m = mj.model
-    return [m.joint(i).name for i in range(m.njnt)]
+    names, qpos = [], []
+    for j in range(m.njnt):
+        name, adr = m.joint(j).name or "root", int(m.jnt_qposadr[j])
+        if m.jnt_type[j] == 0:  # free: x y z, then angular velocity
+            names += [f"{name}_{a}" for a in ("x", "y", "z", "wx", "wy", "wz")]
+            qpos += [adr, adr + 1, adr + 2, None, None, None]
+        else:
+            names.append(name)
+            qpos.append(adr)
+    return names, qpos
 
 
 def print_summary(title, s):
@@ -371,7 +396,8 @@ def print_summary(title, s):
     for name, d in s["dof"].items():
         print(
             f"    {name:<18}{d['dv_rms_mujoco']:>9.4f}{d['qvel_err_rms']:>9.4f}"
-            f"{d['qvel_err_rel']:>7.3f}{d['qvel_err_bias']:>9.4f}{d['qpos_err_rms']:>10.5f}"
+            f"{d['qvel_err_rel']:>7.3f}{d['qvel_err_bias']:>9.4f}"
+            + ("" if d["qpos_err_rms"] is None else f"{d['qpos_err_rms']:>10.5f}")
         )
 
 
@@ -395,6 +421,12 @@ def main():
         action="store_true",
         help="zero every joint spring in both simulators (SAFERL_NO_STIFFNESS=1): isolates the springs",
     )
+    ap.add_argument(
+        "--mujoco-integrator",
+        choices=["euler", "rk4", "implicit", "implicitfast"],
+        help="step MuJoCo with this integrator instead of the model's (ant.xml: RK4): how much of a "
+        "difference is the integrator's",
+    )
     args = ap.parse_args()
 
     binary = args.bin or os.path.join(
@@ -404,9 +436,11 @@ def main():
     rp = Rapier(args.env, binary, {"SAFERL_NO_STIFFNESS": "1"} if args.no_stiffness else None)
     if args.no_stiffness:
         mj.model.jnt_stiffness[:] = 0
+    if args.mujoco_integrator:
+        mj.model.opt.integrator = ["euler", "rk4", "implicit", "implicitfast"].index(args.mujoco_integrator)
     rng = np.random.default_rng(args.seed)
-    names = dof_names(mj)
-    report = {"env": args.env, "gym_id": GYM_IDS[args.env]}
+    names, dof_qpos = dof_names(mj)
+    report = {"env": args.env, "gym_id": GYM_IDS[args.env], "mujoco_integrator": int(mj.model.opt.integrator)}
 
     if "first" in args.only:
         rows = first_step(mj, rp)
@@ -441,20 +475,20 @@ def main():
         before, ctrls, a_mj, a_rp, contact = one_step(mj, rp, states, rng, ctrls=actions)
         nq = mj.nq
         report["onestep"] = {
-            "contact": summarise(before, a_mj, a_rp, contact, nq, names),
-            "no_contact": summarise(before, a_mj, a_rp, ~contact, nq, names),
+            "contact": summarise(before, a_mj, a_rp, contact, nq, names, dof_qpos),
+            "no_contact": summarise(before, a_mj, a_rp, ~contact, nq, names, dof_qpos),
         }
         print(f"{args.env}: one step from {len(states)} visited states, random controls")
         print_summary("floor contact", report["onestep"]["contact"])
         print_summary("no floor contact", report["onestep"]["no_contact"])
         lb, _, la_mj, la_rp, lcontact = one_step(mj, rp, states, rng, lift=1.0)
-        report["onestep_lifted"] = summarise(lb, la_mj, la_rp, ~lcontact, nq, names)
+        report["onestep_lifted"] = summarise(lb, la_mj, la_rp, ~lcontact, nq, names, dof_qpos)
         print_summary("lifted 1 m (in the air)", report["onestep_lifted"])
         # In the air with every hinge clear of its range (before and after
         # MuJoCo's step): no constraint at all, so what is left is mass,
         # inertia, gear, damping, armature, springs and the integrator.
         clear = ~lcontact & clear_of_limits(mj, lb) & clear_of_limits(mj, la_mj)
-        report["onestep_lifted_clear"] = summarise(lb, la_mj, la_rp, clear, nq, names)
+        report["onestep_lifted_clear"] = summarise(lb, la_mj, la_rp, clear, nq, names, dof_qpos)
         print_summary(f"lifted, every hinge {LIMIT_MARGIN} rad clear of its range",
                       report["onestep_lifted_clear"])
         if args.dump_onestep:

@@ -1,12 +1,12 @@
-//! The rapier side of `scripts/compare_mujoco_dynamics.py`: steps a planar
-//! MuJoCo body (`hopper`, `walker2d`, `half-cheetah`) from states and
-//! controls read on stdin and prints the states it reaches, so the script can
-//! compare them with MuJoCo's.
+//! The rapier side of `scripts/compare_mujoco_dynamics.py`: steps a MuJoCo
+//! body (the planar `hopper`, `walker2d`, `half-cheetah`, or the `ant`) from
+//! states and controls read on stdin and prints the states it reaches, so the
+//! script can compare them with MuJoCo's.
 //!
 //! Usage: `dynamics NAME < commands`. One command per line, numbers separated
 //! by spaces:
 //! - `S qpos... qvel...`: restore the freshly built world and set MuJoCo's
-//!   `qpos`/`qvel` (nq values each; nothing is printed);
+//!   `qpos`/`qvel` (nq and nv values; nothing is printed);
 //! - `A ctrl...`: one environment step with these motor controls; prints
 //!   `qpos... qvel...` of the state reached, one line, full f32 precision.
 //!
@@ -16,18 +16,129 @@
 //! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs),
 //! `SAFERL_MUJOCO_LIMITS=1` or `0` (MuJoCo's soft limits as joint motors, or
 //! rapier's), `SAFERL_MUJOCO_CONTACTS=1`, `0` or `dmin,dmax,width,margin`
-//! (MuJoCo's soft floor contacts, or rapier's rigid ones).
+//! (MuJoCo's soft floor contacts, or rapier's rigid ones). The ant takes
+//! the last two ("1": its own defaults, MuJoCo's with margin 0.02).
 
 use std::io::{BufRead, BufWriter, Write};
 
+use saferl_envs::ant::AntSoftness;
+use saferl_envs::planar::MujocoContact;
 use saferl_envs::planar::{PlanarBody, Softness};
+use saferl_envs::{Ant, Env};
+
+/// A body that takes MuJoCo's `qpos`/`qvel` and steps one control.
+trait Body {
+    fn nq(&self) -> usize;
+    fn nv(&self) -> usize;
+    fn nu(&self) -> usize;
+    fn set_state(&mut self, qpos: &[f32], qvel: &[f32]);
+    /// One environment step; returns `qpos` then `qvel`.
+    fn step(&mut self, ctrl: &[f32]) -> Vec<f32>;
+}
+
+impl Body for PlanarBody {
+    fn nq(&self) -> usize {
+        PlanarBody::nq(self)
+    }
+    fn nv(&self) -> usize {
+        PlanarBody::nq(self)
+    }
+    fn nu(&self) -> usize {
+        PlanarBody::nq(self) - 3
+    }
+    fn set_state(&mut self, qpos: &[f32], qvel: &[f32]) {
+        PlanarBody::set_state(self, qpos, qvel);
+    }
+    fn step(&mut self, ctrl: &[f32]) -> Vec<f32> {
+        PlanarBody::step(self, ctrl);
+        let n = PlanarBody::nq(self);
+        let mut q = vec![0.0f32; 2 * n];
+        let (qpos, qvel) = q.split_at_mut(n);
+        self.qpos(qpos);
+        self.qvel(qvel);
+        q
+    }
+}
+
+/// The ant's actions are MuJoCo's controls (ctrlrange -1..1, gear 150).
+impl Body for Ant {
+    fn nq(&self) -> usize {
+        15
+    }
+    fn nv(&self) -> usize {
+        14
+    }
+    fn nu(&self) -> usize {
+        8
+    }
+    fn set_state(&mut self, qpos: &[f32], qvel: &[f32]) {
+        Ant::set_state(
+            self,
+            qpos.try_into().expect("15 qpos"),
+            qvel.try_into().expect("14 qvel"),
+        );
+    }
+    fn step(&mut self, ctrl: &[f32]) -> Vec<f32> {
+        let mut obs = vec![0.0f32; 27];
+        Env::step(self, ctrl, &mut obs);
+        self.qpos().iter().chain(&self.qvel()).copied().collect()
+    }
+}
 
 fn main() {
     let name = std::env::args().nth(1).unwrap_or_else(|| {
-        eprintln!("usage: dynamics hopper|walker2d|half-cheetah < commands");
+        eprintln!("usage: dynamics hopper|walker2d|half-cheetah|ant < commands");
         std::process::exit(2);
     });
-    let model = match name.as_str() {
+    let mut body: Box<dyn Body> = if name == "ant" {
+        let mut softness = AntSoftness::default();
+        match std::env::var("SAFERL_MUJOCO_LIMITS").as_deref() {
+            Ok("1") => softness.limits = Some(Default::default()),
+            Ok("0") => softness.limits = None,
+            _ => {}
+        }
+        if let Some(contact) = mujoco_contacts_override(softness.contacts.unwrap_or_default()) {
+            softness.contacts = contact;
+        }
+        Box::new(Ant::with_softness(false, softness))
+    } else {
+        Box::new(planar(&name))
+    };
+    let (nq, nv, nu) = (body.nq(), body.nv(), body.nu());
+    let stdin = std::io::stdin();
+    let mut out = BufWriter::new(std::io::stdout().lock());
+    for (lineno, line) in stdin.lock().lines().enumerate() {
+        let line = line.expect("stdin");
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let mut words = line.split_whitespace();
+        let cmd = words.next().expect("command");
+        let nums: Vec<f32> = words
+            .map(|w| {
+                w.parse()
+                    .unwrap_or_else(|_| panic!("line {}: bad number {w:?}", lineno + 1))
+            })
+            .collect();
+        match cmd {
+            "S" => {
+                assert_eq!(nums.len(), nq + nv, "line {}: S takes nq + nv", lineno + 1);
+                body.set_state(&nums[..nq], &nums[nq..]);
+            }
+            "A" => {
+                assert_eq!(nums.len(), nu, "line {}: A takes nu", lineno + 1);
+                let text: Vec<String> = body.step(&nums).iter().map(|x| x.to_string()).collect();
+                writeln!(out, "{}", text.join(" ")).expect("stdout");
+            }
+            other => panic!("line {}: unknown command {other:?}", lineno + 1),
+        }
+    }
+}
+
+/// A planar body with the tuning overrides of the environment variables.
+fn planar(name: &str) -> PlanarBody {
+    let model = match name {
         "hopper" => saferl_envs::hopper::model(),
         "walker2d" => saferl_envs::walker2d::model(),
         "half-cheetah" => saferl_envs::half_cheetah::model(),
@@ -60,28 +171,8 @@ fn main() {
         Ok("0") => model.softness.mujoco_limit = None,
         _ => {}
     }
-    // MuJoCo's soft floor contacts (`MujocoSoft::contact_dist`): "1" for
-    // MuJoCo's defaults, "dmin,dmax,width,margin" (solref 0.02 1), or "0"
-    // for rapier's rigid ones.
-    if let Ok(text) = std::env::var("SAFERL_MUJOCO_CONTACTS") {
-        model.softness.mujoco_contact = match text.trim() {
-            "0" => None,
-            "1" => Some(Default::default()),
-            list => {
-                let v: Vec<f32> = list
-                    .split(',')
-                    .filter_map(|x| x.trim().parse().ok())
-                    .collect();
-                let [dmin, dmax, width, margin] = v[..] else {
-                    eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin");
-                    std::process::exit(2);
-                };
-                Some(saferl_envs::planar::MujocoContact::new(
-                    [dmin, dmax, width],
-                    margin,
-                ))
-            }
-        };
+    if let Some(contact) = mujoco_contacts_override(Default::default()) {
+        model.softness.mujoco_contact = contact;
     }
     // Without joint springs (`--no-stiffness` of the comparison script).
     if std::env::var("SAFERL_NO_STIFFNESS").is_ok_and(|v| v == "1") {
@@ -102,39 +193,28 @@ fn main() {
         model.reps = reps;
         model.substeps = substeps;
     }
-    let mut body = PlanarBody::new(&model);
-    let n = body.nq();
-    let (mut qpos, mut qvel) = (vec![0.0f32; n], vec![0.0f32; n]);
-    let stdin = std::io::stdin();
-    let mut out = BufWriter::new(std::io::stdout().lock());
-    for (lineno, line) in stdin.lock().lines().enumerate() {
-        let line = line.expect("stdin");
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
+    PlanarBody::new(&model)
+}
+
+/// `SAFERL_MUJOCO_CONTACTS`: MuJoCo's soft floor contacts
+/// (`MujocoSoft::contact_dist`) with the body's own parameters (`default`)
+/// for "1", "dmin,dmax,width,margin" (solref 0.02 1), or rapier's rigid ones
+/// for "0"; `None` when unset.
+fn mujoco_contacts_override(default: MujocoContact) -> Option<Option<MujocoContact>> {
+    let text = std::env::var("SAFERL_MUJOCO_CONTACTS").ok()?;
+    Some(match text.trim() {
+        "0" => None,
+        "1" => Some(default),
+        list => {
+            let v: Vec<f32> = list
+                .split(',')
+                .filter_map(|x| x.trim().parse().ok())
+                .collect();
+            let [dmin, dmax, width, margin] = v[..] else {
+                eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin");
+                std::process::exit(2);
+            };
+            Some(MujocoContact::new([dmin, dmax, width], margin))
         }
-        let mut words = line.split_whitespace();
-        let cmd = words.next().expect("command");
-        let nums: Vec<f32> = words
-            .map(|w| {
-                w.parse()
-                    .unwrap_or_else(|_| panic!("line {}: bad number {w:?}", lineno + 1))
-            })
-            .collect();
-        match cmd {
-            "S" => {
-                assert_eq!(nums.len(), 2 * n, "line {}: S takes 2 nq", lineno + 1);
-                body.set_state(&nums[..n], &nums[n..]);
-            }
-            "A" => {
-                assert_eq!(nums.len(), n - 3, "line {}: A takes nu", lineno + 1);
-                body.step(&nums);
-                body.qpos(&mut qpos);
-                body.qvel(&mut qvel);
-                let text: Vec<String> = qpos.iter().chain(&qvel).map(|x| x.to_string()).collect();
-                writeln!(out, "{}", text.join(" ")).expect("stdout");
-            }
-            other => panic!("line {}: unknown command {other:?}", lineno + 1),
-        }
-    }
+    })
 }

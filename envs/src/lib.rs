@@ -26,6 +26,7 @@ pub mod repeat;
 pub mod safety;
 pub mod scene;
 pub mod sim2d;
+pub mod soft;
 mod vec_env;
 pub mod walker2d;
 

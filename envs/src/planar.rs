@@ -29,6 +29,7 @@ use rapier2d::prelude::*;
 use crate::mjcf::Planar;
 use crate::scene::{Color, Scene};
 use crate::sim2d::World;
+pub use crate::soft::{MujocoContact, MujocoSoft};
 
 /// A capsule geom in its body's frame, in MuJoCo's (x, z) coordinates.
 #[derive(Clone, Copy, Debug)]
@@ -137,152 +138,6 @@ pub struct Softness {
     /// Floor contacts' normal response as MuJoCo's soft contact (overrides
     /// `contact`): see [`MujocoSoft::contact_dist`].
     pub mujoco_contact: Option<MujocoContact>,
-}
-
-/// A MuJoCo floor contact: the pair's solref/solimp and margin (MuJoCo's
-/// contact acts from `margin` apart, its distance counted from there).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MujocoContact {
-    pub soft: MujocoSoft,
-    pub margin: f32,
-}
-
-impl MujocoContact {
-    /// solimp's (dmin, dmax, width) and the margin; solref and solimp's
-    /// mid and power MuJoCo's defaults.
-    pub fn new([dmin, dmax, width]: [f32; 3], margin: f32) -> Self {
-        let mut soft = MujocoSoft::default();
-        soft.solimp[..3].copy_from_slice(&[dmin, dmax, width]);
-        MujocoContact { soft, margin }
-    }
-}
-
-impl Default for MujocoContact {
-    /// MuJoCo's defaults (walker2d_v5.xml keeps them).
-    fn default() -> Self {
-        MujocoContact {
-            soft: MujocoSoft::default(),
-            margin: 0.0,
-        }
-    }
-}
-
-/// MuJoCo's soft constraint (`solref` = (timeconst, dampratio), `solimp` =
-/// (dmin, dmax, width, mid, power)), as joint limits ([`Self::motor`]) and
-/// floor contacts ([`Self::contact_dist`]) use it. For one active limit MuJoCo's solver
-/// gives the constrained acceleration `(1 - d) a_free + d a_ref`, with
-/// `a_ref = -b v - k d r` (r the signed distance past the limit, v its rate,
-/// `b = 2 / (dmax timeconst)`, `k = 1 / (dmax timeconst dampratio)^2`) and the
-/// impedance d(|r|) rising from dmin to dmax over `width`. A rapier spring
-/// cannot say this: its softness mixes the free *velocity* with the target,
-/// so it either lets through MuJoCo's 5 % of the free acceleration or keeps
-/// MuJoCo's 80 % of the velocity per 2 ms step, never both. A joint motor
-/// can: its target velocity `v + h a_ref` and a mixing weight d (an
-/// acceleration-based motor of damping `d / ((1 - d) h)`) are set before
-/// every pipeline step while the joint is past its limit (one-sided only in
-/// that it acts only there).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MujocoSoft {
-    pub timeconst: f32,
-    pub dampratio: f32,
-    pub solimp: [f32; 5],
-}
-
-impl Default for MujocoSoft {
-    /// MuJoCo's defaults, which walker2d_v5.xml and hopper_v5.xml keep for
-    /// their joint limits.
-    fn default() -> Self {
-        MujocoSoft {
-            timeconst: 0.02,
-            dampratio: 1.0,
-            solimp: [0.9, 0.95, 0.001, 0.5, 2.0],
-        }
-    }
-}
-
-impl MujocoSoft {
-    /// The impedance d at distance `depth` (>= 0) past the limit.
-    pub fn impedance(&self, depth: f32) -> f32 {
-        let [dmin, dmax, width, mid, power] = self.solimp;
-        let x = depth / width;
-        if x >= 1.0 || width <= 0.0 {
-            return dmax;
-        }
-        let y = if x <= mid {
-            x.powf(power) / mid.powf(power - 1.0)
-        } else {
-            1.0 - (1.0 - x).powf(power) / (1.0 - mid).powf(power - 1.0)
-        };
-        dmin + y * (dmax - dmin)
-    }
-
-    /// The limit's motor for one step of `h` seconds, `None` where MuJoCo's
-    /// limit exerts no force: a joint at `q` moving at `v` past `limit`
-    /// (`upper`: past the top of its range), whose free acceleration is
-    /// about `a_free` and whose inverse inertia at `qpos0` is `invweight0`
-    /// (MuJoCo's `dof_invweight0`, which scales its regulariser
-    /// R = (1 - d) / d invweight0). Returns (target velocity `v + h a_ref`,
-    /// the force-based motor damping 1 / (h R)): rapier then mixes the free
-    /// velocity and the target as A / (A + R), MuJoCo's weights.
-    pub fn motor(
-        &self,
-        [q, v]: [f32; 2],
-        a_free: f32,
-        limit: f32,
-        upper: bool,
-        invweight0: f32,
-        h: f32,
-    ) -> Option<(f32, f32)> {
-        // The constraint coordinate grows into the range.
-        let n = if upper { -1.0 } else { 1.0 };
-        let r = n * (q - limit);
-        if r >= 0.0 {
-            return None;
-        }
-        let d = self.impedance(-r);
-        let dmax = self.solimp[1];
-        let b = 2.0 / (dmax * self.timeconst);
-        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
-        let a_ref = -b * (n * v) - k * d * r;
-        // A limit only pushes: none where the joint already heads into its
-        // range faster than the reference asks.
-        if n * a_free >= a_ref {
-            return None;
-        }
-        let regulariser = (1.0 - d) / d * invweight0;
-        Some((v + n * h * a_ref, 1.0 / (h * regulariser)))
-    }
-
-    /// MuJoCo's soft floor contact through rapier's rigid one: the
-    /// separation to hand rapier's solver for a contact point `dist` past
-    /// MuJoCo's margin (negative: inside it) approaching at normal velocity `vn` (< 0:
-    /// closing), whose free normal acceleration is about `a_free` (gravity),
-    /// for one step of `h` seconds. Rapier's contact lets a point close at
-    /// most `dist / h` and stops it there within the step, rigidly; MuJoCo's
-    /// accelerates it by (1 - d) a_free + d a_ref, a_ref = -b vn - k d dist,
-    /// spreading a landing over its time constant (about 4 steps of 8 ms for
-    /// the hopper at 1 m/s). So: no contact before the point is within the
-    /// margin, then the separation that makes rapier's
-    /// bound MuJoCo's velocity `vn + h a` (a negative separation, where
-    /// MuJoCo pushes out, is corrected as rapier corrects penetration).
-    pub fn contact_dist(&self, dist: f32, vn: f32, a_free: f32, h: f32) -> f32 {
-        /// Far enough that the constraint does not bind within a step.
-        const FREE: f32 = 1.0;
-        if dist >= 0.0 {
-            return dist + FREE;
-        }
-        let d = self.impedance(-dist);
-        let dmax = self.solimp[1];
-        let b = 2.0 / (dmax * self.timeconst);
-        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
-        let a_ref = -b * vn - k * d * dist;
-        // A contact only pushes.
-        if a_ref <= a_free {
-            return FREE;
-        }
-        let target = vn + h * (d * a_ref + (1.0 - d) * a_free);
-        -h * target
-    }
 }
 
 /// [`MujocoSoft::contact_dist`] on every floor contact of the robot's
@@ -866,6 +721,8 @@ mod tests {
                 v[1]
             })
         };
+        // MuJoCo's measured velocities (0.318 is not 1/pi).
+        #[allow(clippy::approx_constant)]
         let cases = [
             (
                 crate::hopper::model(),

@@ -1,0 +1,279 @@
+//! MuJoCo's soft constraints (`solref`, `solimp`, contact margins) as the
+//! targets and motor settings rapier's rigid solver takes: the math alone,
+//! shared by the planar bodies (rapier2d) and the ant (rapier3d), each of
+//! which applies it through its own joint motors and contact hook.
+
+/// A contact separation far enough that rapier's rigid contact does not bind
+/// within a step.
+const CONTACT_FREE: f32 = 1.0;
+
+/// A MuJoCo floor contact: the pair's solref/solimp and margin (MuJoCo's
+/// contact acts from `margin` apart, its distance counted from there).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MujocoContact {
+    pub soft: MujocoSoft,
+    pub margin: f32,
+}
+
+impl MujocoContact {
+    /// solimp's (dmin, dmax, width) and the margin; solref and solimp's
+    /// mid and power MuJoCo's defaults.
+    pub fn new([dmin, dmax, width]: [f32; 3], margin: f32) -> Self {
+        let mut soft = MujocoSoft::default();
+        soft.solimp[..3].copy_from_slice(&[dmin, dmax, width]);
+        MujocoContact { soft, margin }
+    }
+}
+
+impl Default for MujocoContact {
+    /// MuJoCo's defaults (walker2d_v5.xml keeps them).
+    fn default() -> Self {
+        MujocoContact {
+            soft: MujocoSoft::default(),
+            margin: 0.0,
+        }
+    }
+}
+
+/// MuJoCo's soft constraint (`solref` = (timeconst, dampratio), `solimp` =
+/// (dmin, dmax, width, mid, power)), as joint limits ([`Self::motor`]) and
+/// floor contacts ([`Self::contact_dist`]) use it. For one active limit MuJoCo's solver
+/// gives the constrained acceleration `(1 - d) a_free + d a_ref`, with
+/// `a_ref = -b v - k d r` (r the signed distance past the limit, v its rate,
+/// `b = 2 / (dmax timeconst)`, `k = 1 / (dmax timeconst dampratio)^2`) and the
+/// impedance d(|r|) rising from dmin to dmax over `width`. A rapier spring
+/// cannot say this: its softness mixes the free *velocity* with the target,
+/// so it either lets through MuJoCo's 5 % of the free acceleration or keeps
+/// MuJoCo's 80 % of the velocity per 2 ms step, never both. A joint motor
+/// can: its target velocity `v + h a_ref` and a mixing weight d (an
+/// acceleration-based motor of damping `d / ((1 - d) h)`) are set before
+/// every pipeline step while the joint is past its limit (one-sided only in
+/// that it acts only there).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MujocoSoft {
+    pub timeconst: f32,
+    pub dampratio: f32,
+    pub solimp: [f32; 5],
+}
+
+impl Default for MujocoSoft {
+    /// MuJoCo's defaults, which walker2d_v5.xml and hopper_v5.xml keep for
+    /// their joint limits.
+    fn default() -> Self {
+        MujocoSoft {
+            timeconst: 0.02,
+            dampratio: 1.0,
+            solimp: [0.9, 0.95, 0.001, 0.5, 2.0],
+        }
+    }
+}
+
+impl MujocoSoft {
+    /// The impedance d at distance `depth` (>= 0) past the limit.
+    pub fn impedance(&self, depth: f32) -> f32 {
+        let [dmin, dmax, width, mid, power] = self.solimp;
+        let x = depth / width;
+        if x >= 1.0 || width <= 0.0 {
+            return dmax;
+        }
+        let y = if x <= mid {
+            x.powf(power) / mid.powf(power - 1.0)
+        } else {
+            1.0 - (1.0 - x).powf(power) / (1.0 - mid).powf(power - 1.0)
+        };
+        dmin + y * (dmax - dmin)
+    }
+
+    /// The limit's motor for one step of `h` seconds, `None` where MuJoCo's
+    /// limit exerts no force: a joint at `q` moving at `v` past `limit`
+    /// (`upper`: past the top of its range), whose free acceleration is
+    /// about `a_free` and whose inverse inertia at `qpos0` is `invweight0`
+    /// (MuJoCo's `dof_invweight0`, which scales its regulariser
+    /// R = (1 - d) / d invweight0). Returns (target velocity `v + h a_ref`,
+    /// the force-based motor damping 1 / (h R)): rapier then mixes the free
+    /// velocity and the target as A / (A + R), MuJoCo's weights.
+    pub fn motor(
+        &self,
+        [q, v]: [f32; 2],
+        a_free: f32,
+        limit: f32,
+        upper: bool,
+        invweight0: f32,
+        h: f32,
+    ) -> Option<(f32, f32)> {
+        // The constraint coordinate grows into the range.
+        let n = if upper { -1.0 } else { 1.0 };
+        let r = n * (q - limit);
+        if r >= 0.0 {
+            return None;
+        }
+        let d = self.impedance(-r);
+        let dmax = self.solimp[1];
+        let b = 2.0 / (dmax * self.timeconst);
+        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let a_ref = -b * (n * v) - k * d * r;
+        // A limit only pushes: none where the joint already heads into its
+        // range faster than the reference asks.
+        if n * a_free >= a_ref {
+            return None;
+        }
+        let regulariser = (1.0 - d) / d * invweight0;
+        Some((v + n * h * a_ref, 1.0 / (h * regulariser)))
+    }
+
+    /// [`Self::motor`] for a model MuJoCo integrates by RK4 (ant.xml): the
+    /// limit's own equation followed through the step instead of its
+    /// reference acceleration taken at the start. A limit is stiff against an
+    /// 0.01 s step (its time constant 0.02 s), so the two differ: the ant's
+    /// ankles, which start 0.52 rad outside their range, leave it at 9.6 rad/s
+    /// under RK4 (the exact solution's 9.64) and at 12.6 under Euler; and
+    /// RK4's stages feel a limit that the joint reaches within the step. The
+    /// joint's constraint coordinate r (its rate u) obeys
+    /// `u' = a_free + d(r) max(0, a_ref - a_free)` while r < 0 (MuJoCo's
+    /// mixture for one active limit, gated as its force only pushes), and
+    /// `u' = a_free` inside the range, here integrated by `substeps` RK4 steps
+    /// to the velocity `v_h` reached after `h`. `None` where the limit does
+    /// not act within the step; else the motor gets the target that makes
+    /// rapier's mixture `(1 - d) (v + h a_free) + d target` equal `v_h` and
+    /// the damping 1 / (h R) of [`Self::motor`], d taken at the start.
+    #[allow(clippy::too_many_arguments)]
+    pub fn motor_integrated(
+        &self,
+        [q, v]: [f32; 2],
+        a_free: f32,
+        limit: f32,
+        upper: bool,
+        invweight0: f32,
+        h: f32,
+        substeps: usize,
+    ) -> Option<(f32, f32)> {
+        let n = if upper { -1.0 } else { 1.0 };
+        let r0 = n * (q - limit);
+        let u_h = self.integrate(r0, n * v, n * a_free, h, substeps)?;
+        let d = self.impedance((-r0).max(0.0));
+        let regulariser = (1.0 - d) / d * invweight0;
+        let target = (n * u_h - (1.0 - d) * (v + h * a_free)) / d;
+        Some((target, 1.0 / (h * regulariser)))
+    }
+
+    /// A constraint coordinate r (> 0: clear, < 0: past the limit or inside
+    /// the contact's margin) moving at u with free acceleration `af`,
+    /// followed for `h` by `substeps` RK4 steps of
+    /// `u' = af + d(r) max(0, a_ref - af)` (r < 0; `af` alone for r >= 0):
+    /// the rate reached, `None` if the constraint never pushed.
+    fn integrate(&self, r: f32, u: f32, af: f32, h: f32, substeps: usize) -> Option<f32> {
+        let dmax = self.solimp[1];
+        let b = 2.0 / (dmax * self.timeconst);
+        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let mut acted = false;
+        let mut accel = |r: f32, u: f32| -> f32 {
+            if r >= 0.0 {
+                return af;
+            }
+            let d = self.impedance(-r);
+            let push = (-b * u - k * d * r - af).max(0.0);
+            acted |= push > 0.0;
+            af + d * push
+        };
+        let (mut r, mut u) = (r, u);
+        let dt = h / substeps.max(1) as f32;
+        for _ in 0..substeps.max(1) {
+            let (k1r, k1u) = (u, accel(r, u));
+            let (k2r, k2u) = (
+                u + 0.5 * dt * k1u,
+                accel(r + 0.5 * dt * k1r, u + 0.5 * dt * k1u),
+            );
+            let (k3r, k3u) = (
+                u + 0.5 * dt * k2u,
+                accel(r + 0.5 * dt * k2r, u + 0.5 * dt * k2u),
+            );
+            let (k4r, k4u) = (u + dt * k3u, accel(r + dt * k3r, u + dt * k3u));
+            r += dt / 6.0 * (k1r + 2.0 * k2r + 2.0 * k3r + k4r);
+            u += dt / 6.0 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u);
+        }
+        acted.then_some(u)
+    }
+
+    /// MuJoCo's soft floor contact through rapier's rigid one: the
+    /// separation to hand rapier's solver for a contact point `dist` past
+    /// MuJoCo's margin (negative: inside it) approaching at normal velocity `vn` (< 0:
+    /// closing), whose free normal acceleration is about `a_free` (gravity),
+    /// for one step of `h` seconds. Rapier's contact lets a point close at
+    /// most `dist / h` and stops it there within the step, rigidly; MuJoCo's
+    /// accelerates it by (1 - d) a_free + d a_ref, a_ref = -b vn - k d dist,
+    /// spreading a landing over its time constant (about 4 steps of 8 ms for
+    /// the hopper at 1 m/s). So: no contact before the point is within the
+    /// margin, then the separation that makes rapier's
+    /// bound MuJoCo's velocity `vn + h a` (a negative separation, where
+    /// MuJoCo pushes out, is corrected as rapier corrects penetration).
+    pub fn contact_dist(&self, dist: f32, vn: f32, a_free: f32, h: f32) -> f32 {
+        if dist >= 0.0 {
+            return dist + CONTACT_FREE;
+        }
+        let d = self.impedance(-dist);
+        let dmax = self.solimp[1];
+        let b = 2.0 / (dmax * self.timeconst);
+        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let a_ref = -b * vn - k * d * dist;
+        // A contact only pushes.
+        if a_ref <= a_free {
+            return CONTACT_FREE;
+        }
+        let target = vn + h * (d * a_ref + (1.0 - d) * a_free);
+        -h * target
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deep past a limit (d = dmax), with no free acceleration, the limit is
+    /// a critically damped spring of rate omega = 1 / timeconst: from rest at
+    /// r0 < 0, u(t) = -r0 omega^2 t e^(-omega t) until its force would pull,
+    /// at t = 1 / omega (u = -r0 omega / e); then the joint coasts.
+    #[test]
+    fn an_integrated_limit_follows_the_closed_form() {
+        let soft = MujocoSoft::default();
+        let omega = 1.0 / soft.timeconst as f64;
+        let (r0, w, d) = (-0.524f32, 0.99f32, soft.solimp[1]);
+        for h in [0.005f32, 0.015, 0.05] {
+            let (target, damping) = soft
+                .motor_integrated([0.0, 0.0], 0.0, -r0, false, w, h, 64)
+                .expect("pushes");
+            // Rapier's mixture of the free velocity (0) and the target.
+            let reached = d as f64 * target as f64;
+            let t = (h as f64).min(1.0 / omega);
+            let exact = -r0 as f64 * omega * omega * t * (-omega * t).exp();
+            assert!(
+                (reached - exact).abs() < 1e-3 * exact,
+                "h {h}: {reached} vs {exact}"
+            );
+            let regulariser = (1.0 - d) / d * w;
+            assert!((damping - 1.0 / (h * regulariser)).abs() < 1e-3 * damping);
+        }
+        // Euler's motor takes the reference at the start: 12.6 rad/s after
+        // 0.01 s where the joint reaches its peak 9.64 at 0.02 s.
+        let (target, _) = soft.motor([0.0, 0.0], 0.0, -r0, false, w, 0.01).unwrap();
+        assert!(d * target > 12.0, "{target}");
+    }
+
+    #[test]
+    fn an_integrated_limit_acts_only_where_it_pushes() {
+        let soft = MujocoSoft::default();
+        // Inside the range and not reaching the limit within the step.
+        assert!(soft
+            .motor_integrated([0.0, 1.0], 0.0, 0.5, true, 1.0, 0.01, 8)
+            .is_none());
+        // Past the limit but heading into the range faster than the
+        // reference asks.
+        assert!(soft
+            .motor_integrated([0.51, -50.0], 0.0, 0.5, true, 1.0, 0.01, 8)
+            .is_none());
+        // Inside the range, reaching the limit within the step: caught.
+        let (target, _) = soft
+            .motor_integrated([0.49, 5.0], 0.0, 0.5, true, 1.0, 0.01, 8)
+            .expect("reaches the limit");
+        assert!(target < 5.0, "{target}");
+    }
+}
