@@ -7,12 +7,16 @@ policy head), runs the policy deterministically (SAC: tanh of the mean; TD3,
 LBPO: the network's output) in the Gymnasium environment, and prints one
 JSON object: the episode returns, their mean and standard deviation.
 
-Usage: transfer.py CHECKPOINT GYM_ID [--episodes 10] [--seed 0] [--json OUT]
+Usage: transfer.py CHECKPOINT GYM_ID [--episodes 10] [--seed 0] [--json OUT] [--make KEY=VALUE ...]
 
 e.g. `transfer.py runs/sac-half-cheetah-s0/checkpoints/final HalfCheetah-v5`
 (needs `pip install "gymnasium[mujoco]"`). saferl's locomotion tasks observe
 Gymnasium v5's vectors in the same order and take actions in [-1, 1] scaled
 to the same bounds, so the policy is fed the Gymnasium observation as it is.
+`--make KEY=VALUE` passes a keyword to `gymnasium.make` (values read as JSON
+where they parse, e.g. `--make include_cfrc_ext_in_observation=false`); Ant-v5
+gets that one by default, since saferl's ant observes the 27 numbers without
+the contact forces.
 """
 
 import argparse
@@ -33,6 +37,10 @@ ACTIVATIONS = {
     "tanh": np.tanh,
     "silu": lambda x: x / (1.0 + np.exp(-x)),
 }
+
+# Keywords for gymnasium.make by environment family, so that the original
+# observes what saferl's task observes.
+DEFAULT_MAKE = {"Ant": {"include_cfrc_ext_in_observation": False}}
 
 
 def read_safetensors(path):
@@ -92,12 +100,22 @@ def main():
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json")
+    ap.add_argument("--make", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
 
     import gymnasium as gym
 
     policy = Policy(args.checkpoint)
-    env = gym.make(args.gym_id)
+    kwargs = dict(DEFAULT_MAKE.get(args.gym_id.split("-")[0], {}))
+    for item in args.make:
+        key, sep, value = item.partition("=")
+        if not sep:
+            sys.exit(f"--make takes KEY=VALUE, got {item!r}")
+        try:
+            kwargs[key] = json.loads(value)
+        except json.JSONDecodeError:
+            kwargs[key] = value
+    env = gym.make(args.gym_id, **kwargs)
     obs_dim = env.observation_space.shape[0]
     if obs_dim != policy.obs_dim:
         sys.exit(f"{args.gym_id} observes {obs_dim} numbers, the policy {policy.obs_dim}")
@@ -118,6 +136,7 @@ def main():
         "saferl_env": policy.meta["env"]["name"],
         "env_steps": policy.meta["env_steps"],
         "episodes": args.episodes,
+        "make": kwargs,
         "returns": returns,
         "lengths": lengths,
         "mean": float(np.mean(returns)),
