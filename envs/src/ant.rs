@@ -20,8 +20,10 @@
 //! default solref (0.02, 1) and solimp (0.9, 0.95, 0.001) for both, and its
 //! geoms' margins of 0.01 make every floor contact act from 0.02 apart (the
 //! pair's `includemargin`). A limit is a joint motor set before each pipeline
-//! step while the hinge is past its range (target `v + h a_ref`, damping from
-//! MuJoCo's regulariser at the hinge's `dof_invweight0`); a floor contact
+//! step where it acts within the step, its target the velocity MuJoCo's
+//! limit equation reaches over the step, followed by RK4 as ant.xml's
+//! integrator follows it ([`MujocoSoft::motor_integrated`]), its damping from
+//! MuJoCo's regulariser at the hinge's `dof_invweight0`; a floor contact
 //! point gets, in a solver-contact hook, the separation at which rapier's
 //! rigid bound is MuJoCo's soft-contact velocity. Rapier's rigid limits
 //! stopped a hinge at its range in one step where MuJoCo's take several, and
@@ -554,8 +556,9 @@ impl Ant {
         }
     }
 
-    /// MuJoCo's soft limit ([`MujocoSoft::motor`]) as each hinge's motor for
-    /// the next pipeline step: on past a limit, off inside the range.
+    /// MuJoCo's soft limit ([`MujocoSoft::motor_integrated`]) as each hinge's
+    /// motor for the next pipeline step: on where the limit pushes within
+    /// the step, off elsewhere.
     fn set_limit_motors(&mut self, action: &[f32]) {
         let Some((limit, invweight0)) = self.limits else {
             return;
