@@ -22,7 +22,7 @@ What it measures, per run (`saferl export`'s episodes.csv and metrics.csv):
 
 Usage:
   scripts/lbpo_tables.py [--tasks point-goal1 ...] [--methods lbpo ppo-lagrangian ...]
-      [--seeds 3] [--steps N] [--set KEY=VALUE ...] [--safe-init-config FILE]
+      [--seeds 3] [--from-seed 0] [--steps N] [--set KEY=VALUE ...] [--safe-init-config FILE]
       [--cpus 0 1] [--reverse] [--report-only]
       [--bin target/release/saferl] [--runs runs/lbpo-tables] [--out results/lbpo]
 
@@ -176,6 +176,8 @@ def main():
     ap.add_argument("--tasks", nargs="+", default=["point-goal1"])
     ap.add_argument("--methods", nargs="+", default=METHODS)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--from-seed", type=int, default=0,
+                    help="run seeds from-seed .. seeds-1 (earlier seeds stay as the report carries them)")
     ap.add_argument("--steps", type=int, help="env steps per run (default: the config's)")
     ap.add_argument("--safe-init-config",
                     help="the safe initial policy's config (default configs/<task>-safe-init.toml)")
@@ -199,7 +201,7 @@ def main():
             sys.exit(f"--methods: {m!r} is not one of {', '.join(METHODS)}")
     os.makedirs(a.out, exist_ok=True)
 
-    jobs = [(t, m, s) for t in a.tasks for m in a.methods for s in range(a.seeds)]
+    jobs = [(t, m, s) for t in a.tasks for m in a.methods for s in range(a.from_seed, a.seeds)]
     order = list(enumerate(jobs))
     if a.reverse:
         order.reverse()
