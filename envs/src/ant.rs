@@ -89,6 +89,16 @@ const TORSO_HEIGHT: f32 = 0.75;
 
 /// Gymnasium's actuator order as MuJoCo joint indices (hip 1 = 0, ankle 1 = 1, ...).
 const ACTUATED_JOINT: [usize; 8] = [6, 7, 0, 1, 2, 3, 4, 5];
+/// The actuator of each MuJoCo joint: [`ACTUATED_JOINT`] inverted.
+const ACTUATOR_OF_JOINT: [usize; 8] = {
+    let mut inv = [0; 8];
+    let mut k = 0;
+    while k < 8 {
+        inv[ACTUATED_JOINT[k]] = k;
+        k += 1;
+    }
+    inv
+};
 
 /// Everything rapier keeps between steps, snapshotted for exact resets.
 #[derive(Clone)]
@@ -579,10 +589,7 @@ impl Ant {
             // its qpos0 inertia (gravity and the other joints left out):
             // enough to tell a joint driven out of its limit from one
             // pressed in.
-            let k = ACTUATED_JOINT
-                .iter()
-                .position(|&aj| aj == j)
-                .expect("actuated");
+            let k = ACTUATOR_OF_JOINT[j];
             let ctrl = action.get(k).copied().unwrap_or(0.0).clamp(-1.0, 1.0);
             let w = invweight0[j];
             let a_free = w * (self.gears[k] * ctrl - HINGE_DAMPING * v);

@@ -69,6 +69,15 @@ impl Default for MujocoSoft {
 }
 
 impl MujocoSoft {
+    /// a_ref's damping and stiffness, `b = 2 / (dmax timeconst)` and
+    /// `k = 1 / (dmax timeconst dampratio)^2`.
+    fn reference_gains(&self) -> (f32, f32) {
+        let dmax = self.solimp[1];
+        let b = 2.0 / (dmax * self.timeconst);
+        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        (b, k)
+    }
+
     /// The impedance d at distance `depth` (>= 0) past the limit.
     pub fn impedance(&self, depth: f32) -> f32 {
         let [dmin, dmax, width, mid, power] = self.solimp;
@@ -108,9 +117,7 @@ impl MujocoSoft {
             return None;
         }
         let d = self.impedance(-r);
-        let dmax = self.solimp[1];
-        let b = 2.0 / (dmax * self.timeconst);
-        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let (b, k) = self.reference_gains();
         let a_ref = -b * (n * v) - k * d * r;
         // A limit only pushes: none where the joint already heads into its
         // range faster than the reference asks.
@@ -162,9 +169,7 @@ impl MujocoSoft {
     /// `u' = af + d(r) max(0, a_ref - af)` (r < 0; `af` alone for r >= 0):
     /// the rate reached, `None` if the constraint never pushed.
     fn integrate(&self, r: f32, u: f32, af: f32, h: f32, substeps: usize) -> Option<f32> {
-        let dmax = self.solimp[1];
-        let b = 2.0 / (dmax * self.timeconst);
-        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let (b, k) = self.reference_gains();
         let mut acted = false;
         let mut accel = |r: f32, u: f32| -> f32 {
             if r >= 0.0 {
@@ -211,9 +216,7 @@ impl MujocoSoft {
             return dist + CONTACT_FREE;
         }
         let d = self.impedance(-dist);
-        let dmax = self.solimp[1];
-        let b = 2.0 / (dmax * self.timeconst);
-        let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
+        let (b, k) = self.reference_gains();
         let a_ref = -b * vn - k * d * dist;
         // A contact only pushes.
         if a_ref <= a_free {
