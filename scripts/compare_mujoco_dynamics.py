@@ -19,6 +19,9 @@ with the same states and controls and compares the states they reach:
 - with `--policy CHECKPOINT`, onestep samples the states MuJoCo visits
   under a saferl policy instead, each stepped with the policy's action: the
   errors a transferred policy meets;
+- closed-loop (needs `--policy`): the policy run in both simulators from
+  the same starts, each on its own states: healthy steps, distance, and the
+  step where the root poses part;
 - impact: the initial pose dropped onto the floor (from 1 mm short of
   MuJoCo's first contact, i.e. of the pair margin, falling at 0.5, 1 and
   2 m/s, zero control), the root's vertical velocity
@@ -26,7 +29,7 @@ with the same states and controls and compares the states they reach:
 
 Usage:
   compare_mujoco_dynamics.py [--env hopper] [--bin PATH] [--n 2000]
-      [--seed 0] [--json OUT] [--only first rollout onestep impact]
+      [--seed 0] [--json OUT] [--only first rollout onestep closed-loop impact]
       [--dump-onestep FILE] [--policy CHECKPOINT]
 
 PATH defaults to $CARGO_TARGET_DIR/release/examples/dynamics (build it with
@@ -124,6 +127,32 @@ class Rapier:
         return np.array(
             [[float(x) for x in line.split()] for line in res.stdout.splitlines()]
         )
+
+
+class RapierSession:
+    """The `dynamics` example driven one step at a time (closed loop: the
+    next control depends on the state it prints)."""
+
+    def __init__(self, rapier):
+        self.proc = subprocess.Popen(
+            [rapier.binary, rapier.name], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            text=True, bufsize=1, env=rapier.env,
+        )
+
+    def set_state(self, q, v):
+        self.proc.stdin.write("S " + fmt(np.concatenate([q, v])) + "\n")
+
+    def step(self, ctrl):
+        self.proc.stdin.write("A " + fmt(ctrl) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            sys.exit(f"{self.proc.args[0]} stopped")
+        return np.array([float(x) for x in line.split()])
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait()
 
 
 def fmt(v):
@@ -308,6 +337,55 @@ def policy_states(mj, policy, n, rng, max_len=1000):
     return np.array(states[:n]), np.array(actions[:n])
 
 
+def closed_loop(mj, rp, policy, episodes, rng, max_len=1000, action_noise=0.0):
+    """The policy in both simulators from the same start (v5's reset noise),
+    each acting on its own states: how long each keeps it healthy, how far
+    it goes, and the step where the root poses part (any of the root's
+    position coordinates 0.05 apart). MuJoCo's env judges health for both.
+    `action_noise`: Gaussian noise of this scale on every action (the same
+    draws on both sides), to see how robust the policy is in each."""
+    out = []
+    root = slice(0, 3)  # x, z, pitch (planar); x, y, z (the ant)
+    for _ in range(episodes):
+        q0 = mj.init_qpos + rng.uniform(-5e-3, 5e-3, mj.nq)
+        v0 = mj.init_qvel + rng.uniform(-5e-3, 5e-3, mj.nv)
+        runs = {}
+        noise = rng.normal(0.0, action_noise, (max_len, mj.nu))
+        for side in ("mujoco", "rapier"):
+            mj.set_state(q0, v0)
+            session = None
+            if side == "rapier":
+                session = RapierSession(rp)
+                session.set_state(q0, v0)
+            path = [np.concatenate([q0, v0])]
+            for t in range(max_len):
+                a = np.clip(policy(mj.env._get_obs()) + noise[t], -1, 1)
+                if side == "mujoco":
+                    s = mj.step(a)
+                else:
+                    s = session.step(a)
+                    mj.set_state(s[: mj.nq], s[mj.nq :])
+                path.append(s)
+                if fallen(mj, s) or not getattr(mj.env, "is_healthy", True):
+                    break
+            if session:
+                session.close()
+            runs[side] = np.array(path)
+        n = min(len(runs["mujoco"]), len(runs["rapier"]))
+        gap = np.abs(runs["mujoco"][:n, root] - runs["rapier"][:n, root]).max(axis=1)
+        parted = np.nonzero(gap > 0.05)[0]
+        out.append(
+            {
+                "mujoco_steps": len(runs["mujoco"]) - 1,
+                "rapier_steps": len(runs["rapier"]) - 1,
+                "mujoco_distance": round(float(runs["mujoco"][-1, 0] - q0[0]), 3),
+                "rapier_distance": round(float(runs["rapier"][-1, 0] - q0[0]), 3),
+                "parted_at_step": int(parted[0]) if len(parted) else None,
+            }
+        )
+    return out
+
+
 def one_step(mj, rp, states, rng, lift=0.0, ctrls=None):
     nq = mj.nq
     if ctrls is None:
@@ -411,6 +489,8 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--only", nargs="*", default=["first", "rollout", "onestep"])
     ap.add_argument("--dump-onestep", default=None)
+    ap.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
+    ap.add_argument("--action-noise", type=float, default=0.0, help="closed-loop: N(0, s) on every action")
     ap.add_argument(
         "--policy",
         default=None,
@@ -427,6 +507,13 @@ def main():
         help="step MuJoCo with this integrator instead of the model's (ant.xml: RK4): how much of a "
         "difference is the integrator's",
     )
+    ap.add_argument(
+        "--mujoco-cone",
+        choices=["pyramidal", "elliptic"],
+        help="MuJoCo's friction cone (the v5 models: pyramidal, whose edges MuJoCo regularises by "
+        "2 mu^2 R each: with the hopper's foot friction 2 the contact is ten times softer along its "
+        "normal than an elliptic cone's)",
+    )
     args = ap.parse_args()
 
     binary = args.bin or os.path.join(
@@ -438,9 +525,16 @@ def main():
         mj.model.jnt_stiffness[:] = 0
     if args.mujoco_integrator:
         mj.model.opt.integrator = ["euler", "rk4", "implicit", "implicitfast"].index(args.mujoco_integrator)
+    if args.mujoco_cone:
+        mj.model.opt.cone = ["pyramidal", "elliptic"].index(args.mujoco_cone)
     rng = np.random.default_rng(args.seed)
     names, dof_qpos = dof_names(mj)
-    report = {"env": args.env, "gym_id": GYM_IDS[args.env], "mujoco_integrator": int(mj.model.opt.integrator)}
+    report = {
+        "env": args.env,
+        "gym_id": GYM_IDS[args.env],
+        "mujoco_integrator": int(mj.model.opt.integrator),
+        "mujoco_cone": int(mj.model.opt.cone),
+    }
 
     if "first" in args.only:
         rows = first_step(mj, rp)
@@ -504,6 +598,26 @@ def main():
                     },
                     f,
                 )
+
+    if "closed-loop" in args.only:
+        if not args.policy:
+            sys.exit("--only closed-loop needs --policy CHECKPOINT")
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from transfer import Policy
+
+        eps = closed_loop(mj, rp, Policy(args.policy), args.episodes, rng, action_noise=args.action_noise)
+        report["closed_loop"] = {
+            "policy": os.path.abspath(args.policy),
+            "action_noise": args.action_noise,
+            "episodes": eps,
+        }
+        print(f"{args.env}: the policy in both simulators from the same starts")
+        for e in eps:
+            print(
+                f"  healthy steps mujoco {e['mujoco_steps']:>4} rapier {e['rapier_steps']:>4}, "
+                f"distance {e['mujoco_distance']:>7} / {e['rapier_distance']:>7} m, "
+                f"root poses part at step {e['parted_at_step']}"
+            )
 
     if "impact" in args.only:
         report["impact"] = impacts(mj, rp)

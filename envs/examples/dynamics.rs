@@ -130,6 +130,8 @@ fn main() {
                 assert_eq!(nums.len(), nu, "line {}: A takes nu", lineno + 1);
                 let text: Vec<String> = body.step(&nums).iter().map(|x| x.to_string()).collect();
                 writeln!(out, "{}", text.join(" ")).expect("stdout");
+                // A closed-loop caller waits for each state before it acts.
+                out.flush().expect("stdout");
             }
             other => panic!("line {}: unknown command {other:?}", lineno + 1),
         }
@@ -171,7 +173,9 @@ fn planar(name: &str) -> PlanarBody {
         Ok("0") => model.softness.mujoco_limit = None,
         _ => {}
     }
-    if let Some(contact) = mujoco_contacts_override(Default::default()) {
+    if let Some(contact) =
+        mujoco_contacts_override(model.softness.mujoco_contact.unwrap_or_default())
+    {
         model.softness.mujoco_contact = contact;
     }
     // Without joint springs (`--no-stiffness` of the comparison script).
