@@ -1,6 +1,6 @@
 //! saferl-core: what the roles share above the wire.
 //!
-//! - [`nn`], [`rng`], [`spec`]: the numerics layer, `saferl-num`, re-exported;
+//! - [`nn`], [`rng`], [`spec`], [`divergence`]: the numerics layer, `saferl-num`, re-exported;
 //! - [`config`]: experiment files; [`checkpoint`]: safetensors checkpoints;
 //! - [`policy`]: a policy network that acts; [`planning`]: asking the planner, with fallback.
 //!
@@ -12,4 +12,4 @@ pub mod config;
 pub mod planning;
 pub mod policy;
 
-pub use saferl_num::{nn, rng, spec, state};
+pub use saferl_num::{divergence, nn, rng, spec, state};

@@ -62,6 +62,11 @@ impl Expert {
         self.states.len() / self.obs_dim
     }
 
+    /// Every state of every episode, row-major.
+    pub fn states(&self) -> &[f32] {
+        &self.states
+    }
+
     /// Episode `k`'s states, row-major.
     pub fn episode(&self, k: usize) -> &[f32] {
         &self.states[self.starts[k] * self.obs_dim..self.starts[k + 1] * self.obs_dim]

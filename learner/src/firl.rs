@@ -327,25 +327,14 @@ impl FirlReward {
         let h: Vec<f32> = self.log_ratios().into_iter().map(|l| div.h(l)).collect();
         let r = self.reward.forward(&mut self.reward_tape, &self.x);
         let c = self.cfg.reward_clamp;
-        let (mut t1, mut t2) = (vec![0.0f64; m], vec![0.0f64; m]);
-        for k in 0..n {
-            t1[self.owner[k]] += h[k] as f64;
-            t2[self.owner[k]] += r[k].clamp(-c, c) as f64;
-        }
-        let mean = |v: &[f64]| v.iter().sum::<f64>() / m as f64;
-        let (m1, m2) = (mean(&t1), mean(&t2));
-        let cross = t1.iter().zip(&t2).map(|(a, b)| a * b).sum::<f64>() / m as f64;
-        let loss = ((cross - m1 * m2) / horizon as f64) as f32;
+        let clamped: Vec<f32> = r.iter().map(|x| x.clamp(-c, c)).collect();
+        let cov = covariance_loss(&h, &clamped, &self.owner, m, horizon);
         if grad {
             reshape(&mut self.d_out, 1, n);
-            let scale = 1.0 / (m as f64 * horizon as f64);
             for k in 0..n {
+                // The clamp passes no gradient outside its bounds.
                 let inside = r[k].abs() < c;
-                self.d_out[(0, k)] = if inside {
-                    ((t1[self.owner[k]] - m1) * scale) as f32
-                } else {
-                    0.0
-                };
+                self.d_out[(0, k)] = if inside { cov.d_reward[k] as f32 } else { 0.0 };
             }
             self.reward.backward(
                 &mut self.reward_tape,
@@ -354,7 +343,45 @@ impl FirlReward {
                 None,
             );
         }
-        (loss, m1 as f32)
+        (cov.loss as f32, cov.mean_t1 as f32)
+    }
+}
+
+/// Eq. 3.20's loss and its gradient in each state's reward.
+pub struct CovarianceLoss {
+    /// cov_i(t1_i, t2_i) / T.
+    pub loss: f64,
+    /// d loss / d r(s_k) = (t1_i - mean t1) / (M T) for s_k in trajectory i.
+    pub d_reward: Vec<f64>,
+    /// mean_i t1_i.
+    pub mean_t1: f64,
+}
+
+/// Eq. 3.20 over `m` trajectories, from each visited state's h_f value
+/// `h[k]`, reward `r[k]` and trajectory `owner[k]`: t1_i = sum h, t2_i =
+/// sum r over trajectory i, the loss cov(t1, t2) / `horizon`. Its gradient
+/// is alpha times the f-divergence's (Theorem 3.5.1), which the inner SAC's
+/// temperature absorbs.
+pub fn covariance_loss(
+    h: &[f32],
+    r: &[f32],
+    owner: &[usize],
+    m: usize,
+    horizon: f32,
+) -> CovarianceLoss {
+    let (mut t1, mut t2) = (vec![0.0f64; m], vec![0.0f64; m]);
+    for k in 0..h.len() {
+        t1[owner[k]] += h[k] as f64;
+        t2[owner[k]] += r[k] as f64;
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / m as f64;
+    let (m1, m2) = (mean(&t1), mean(&t2));
+    let cross = t1.iter().zip(&t2).map(|(a, b)| a * b).sum::<f64>() / m as f64;
+    let scale = 1.0 / (m as f64 * horizon as f64);
+    CovarianceLoss {
+        loss: (cross - m1 * m2) / horizon as f64,
+        d_reward: owner.iter().map(|&i| (t1[i] - m1) * scale).collect(),
+        mean_t1: m1,
     }
 }
 
@@ -468,6 +495,179 @@ mod tests {
                     "{div:?} param {p}: finite difference {fd}, backward {g}"
                 );
             }
+        }
+    }
+
+    /// A deterministic chain MDP small enough to solve exactly: states
+    /// 0..5, actions left / stay / right (clamped at the ends), start at 2,
+    /// horizon T, tabular reward r(s) = theta_s. The MaxEnt policy of
+    /// temperature alpha, by soft value iteration, puts on an action
+    /// sequence the probability exp(sum_t r(s_t) / alpha) / Z.
+    struct Chain {
+        horizon: usize,
+        alpha: f64,
+    }
+
+    const CHAIN_STATES: usize = 5;
+
+    impl Chain {
+        fn next(s: usize, a: usize) -> usize {
+            (s + a).saturating_sub(1).min(CHAIN_STATES - 1)
+        }
+
+        /// pi_t(a | s) for t = 0..T, by soft value iteration backwards.
+        fn policy(&self, theta: &[f64]) -> Vec<[[f64; 3]; CHAIN_STATES]> {
+            let mut v = [0.0f64; CHAIN_STATES];
+            let mut pi = vec![[[0.0; 3]; CHAIN_STATES]; self.horizon];
+            for t in (0..self.horizon).rev() {
+                let mut v_new = [0.0; CHAIN_STATES];
+                for s in 0..CHAIN_STATES {
+                    let q: Vec<f64> = (0..3)
+                        .map(|a| {
+                            let s2 = Self::next(s, a);
+                            theta[s2] + v[s2]
+                        })
+                        .collect();
+                    let top = q.iter().cloned().fold(f64::MIN, f64::max);
+                    let z: f64 = q.iter().map(|x| ((x - top) / self.alpha).exp()).sum();
+                    v_new[s] = top + self.alpha * z.ln();
+                    for a in 0..3 {
+                        pi[t][s][a] = ((q[a] - v_new[s]) / self.alpha).exp();
+                    }
+                }
+                v = v_new;
+            }
+            pi
+        }
+
+        /// Every action sequence's states s_1..s_T and probability.
+        fn trajectories(&self, theta: &[f64]) -> Vec<(Vec<usize>, f64)> {
+            let pi = self.policy(theta);
+            let mut out = vec![(vec![], 1.0)];
+            for step in pi.iter() {
+                out = out
+                    .into_iter()
+                    .flat_map(|(states, p): (Vec<usize>, f64)| {
+                        let s = *states.last().unwrap_or(&2);
+                        (0..3).map(move |a| {
+                            let mut next = states.clone();
+                            next.push(Self::next(s, a));
+                            (next, p * step[s][a])
+                        })
+                    })
+                    .collect();
+            }
+            out
+        }
+
+        /// rho_theta(s) = (1 / T) sum_t P(s_t = s).
+        fn marginal(&self, theta: &[f64]) -> Vec<f64> {
+            let mut rho = vec![0.0; CHAIN_STATES];
+            for (states, p) in self.trajectories(theta) {
+                for &s in &states {
+                    rho[s] += p / self.horizon as f64;
+                }
+            }
+            rho
+        }
+    }
+
+    /// D_f(rho_E || rho) = sum_s rho f(rho_E / rho), f as in Table 3.2.
+    fn f_divergence(div: Divergence, expert: &[f64], rho: &[f64]) -> f64 {
+        let f = |u: f64| match div {
+            Divergence::Fkl => u * u.ln(),
+            Divergence::Rkl => -u.ln(),
+            Divergence::Js => u * u.ln() - (1.0 + u) * ((1.0 + u) / 2.0).ln(),
+        };
+        rho.iter().zip(expert).map(|(&q, &p)| q * f(p / q)).sum()
+    }
+
+    /// Theorem 3.5.1 on the chain: the covariance of sum_t h_f and sum_t
+    /// grad r over the MaxEnt policy's trajectories, divided by alpha T, is
+    /// the gradient of D_f(rho_E || rho_theta) by finite differences, for
+    /// FKL, RKL and JS: computed exactly over the 243 action sequences, and
+    /// estimated by `covariance_loss` (f-IRL's own estimator, h_f from the
+    /// exact log ratio) from 20,000 sampled trajectories.
+    #[test]
+    fn the_sample_gradient_of_eq_3_20_is_the_f_divergence_gradient() {
+        let chain = Chain {
+            horizon: 5,
+            alpha: 0.5,
+        };
+        let theta = [0.3, -0.2, 0.1, 0.5, -0.4];
+        let expert = [0.1, 0.15, 0.2, 0.3, 0.25];
+        let t = chain.horizon as f64;
+        let rho = chain.marginal(&theta);
+        for div in [Divergence::Fkl, Divergence::Rkl, Divergence::Js] {
+            // Central differences of the exact divergence.
+            let fd: Vec<f64> = (0..CHAIN_STATES)
+                .map(|s| {
+                    let eps = 1e-5;
+                    let mut up = theta;
+                    up[s] += eps;
+                    let mut down = theta;
+                    down[s] -= eps;
+                    (f_divergence(div, &expert, &chain.marginal(&up))
+                        - f_divergence(div, &expert, &chain.marginal(&down)))
+                        / (2.0 * eps)
+                })
+                .collect();
+            let h = |s: usize| div.h((expert[s] / rho[s]).ln() as f32) as f64;
+            // The exact covariance over every trajectory.
+            let paths = chain.trajectories(&theta);
+            let mean_t1: f64 = paths
+                .iter()
+                .map(|(states, p)| p * states.iter().map(|&s| h(s)).sum::<f64>())
+                .sum();
+            let mut exact = vec![0.0; CHAIN_STATES];
+            for (states, p) in &paths {
+                let t1: f64 = states.iter().map(|&s| h(s)).sum();
+                for &s in states {
+                    exact[s] += p * (t1 - mean_t1) / (chain.alpha * t);
+                }
+            }
+            for s in 0..CHAIN_STATES {
+                assert!(
+                    (exact[s] - fd[s]).abs() < 1e-6 + 1e-4 * fd[s].abs(),
+                    "{div:?} state {s}: covariance {} against finite differences {}",
+                    exact[s],
+                    fd[s]
+                );
+            }
+            // The estimator on sampled trajectories.
+            let mut rng = Rng::new(21);
+            let pi = chain.policy(&theta);
+            let m = 20_000;
+            let (mut hs, mut rs, mut owner, mut visited) = (vec![], vec![], vec![], vec![]);
+            for i in 0..m {
+                let mut s = 2;
+                for step in &pi {
+                    let u = rng.uniform();
+                    let a = if u < step[s][0] {
+                        0
+                    } else if u < step[s][0] + step[s][1] {
+                        1
+                    } else {
+                        2
+                    };
+                    s = Chain::next(s, a);
+                    hs.push(h(s) as f32);
+                    rs.push(theta[s] as f32);
+                    owner.push(i);
+                    visited.push(s);
+                }
+            }
+            let cov = covariance_loss(&hs, &rs, &owner, m, t as f32);
+            let mut sampled = vec![0.0; CHAIN_STATES];
+            for (k, &s) in visited.iter().enumerate() {
+                sampled[s] += cov.d_reward[k] / chain.alpha;
+            }
+            let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let err: Vec<f64> = sampled.iter().zip(&fd).map(|(a, b)| a - b).collect();
+            assert!(
+                norm(&err) < 0.05 * norm(&fd),
+                "{div:?}: sampled gradient {sampled:?} against {fd:?}"
+            );
         }
     }
 

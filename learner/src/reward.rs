@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use nalgebra::DMatrix;
 use saferl_bus::Board;
+use saferl_core::divergence::knn_kl;
 use saferl_core::nn::Mlp;
 use saferl_core::rng::Rng;
 use saferl_wire::{Metrics, TransitionBatch, Weights};
@@ -91,6 +92,33 @@ impl Trajectories {
     pub fn obs_dim(&self) -> usize {
         self.obs_dim
     }
+}
+
+/// At most this many states of each side enter [`state_marginal_kl`], and
+/// at least this few.
+const KL_POINTS: usize = 10_000;
+const KL_MIN_POINTS: usize = 100;
+
+/// KL(expert || agent) and KL(agent || expert) between two sets of states
+/// (row-major, `dim` each) by the k-nearest-neighbour estimator (k = 3,
+/// Chebyshev distance, `saferl_num::divergence`), each set thinned to
+/// every j-th state when larger than [`KL_POINTS`]; `None` where a set has
+/// fewer than [`KL_MIN_POINTS`].
+pub fn state_marginal_kl(expert: &[f32], agent: &[f32], dim: usize) -> (Option<f64>, Option<f64>) {
+    if expert.len().min(agent.len()) < KL_MIN_POINTS * dim {
+        return (None, None);
+    }
+    let thin = |x: &[f32]| -> Vec<f32> {
+        let n = x.len() / dim;
+        let stride = n.div_ceil(KL_POINTS).max(1);
+        x.chunks_exact(dim)
+            .step_by(stride)
+            .flatten()
+            .copied()
+            .collect()
+    };
+    let (e, a) = (thin(expert), thin(agent));
+    (knn_kl(&e, &a, dim, 3).ok(), knn_kl(&a, &e, dim, 3).ok())
 }
 
 /// The learner's reward stream (discriminator minibatches, resampled expert trajectories).
@@ -175,6 +203,12 @@ impl BesideModel for RewardLearner {
         let t = Instant::now();
         self.last = self.model.update(&self.expert, &self.agent, &mut self.rng);
         self.time += t.elapsed();
+        // Every IRL run's metric (thesis section 3.6): how far the agent's
+        // state marginal is from the expert's, both ways.
+        let agent: Vec<f32> = self.agent.all().flatten().copied().collect();
+        let (fkl, rkl) = state_marginal_kl(self.expert.states(), &agent, self.expert.obs_dim);
+        self.last.extend(fkl.map(|v| ("state_fkl", v)));
+        self.last.extend(rkl.map(|v| ("state_rkl", v)));
         self.version += 1;
         self.trained_steps = consumed;
         self.publish()?;
@@ -215,5 +249,26 @@ impl BesideModel for RewardLearner {
         for &(k, v) in &self.last {
             m.push(k, v);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn state_marginal_kl_thins_large_sets_and_skips_tiny_ones() {
+        let mut rng = Rng::new(4);
+        let mut normal = |n: usize, mean: f32| -> Vec<f32> {
+            (0..2 * n).map(|_| mean + rng.normal_f32()).collect()
+        };
+        // 30,000 expert states (thinned to every third), 5,000 agent states,
+        // means (0, 0) and (1, 1): both KLs are 1.
+        let (expert, agent) = (normal(30_000, 0.0), normal(5_000, 1.0));
+        let (fkl, rkl) = state_marginal_kl(&expert, &agent, 2);
+        for kl in [fkl.unwrap(), rkl.unwrap()] {
+            assert!((kl - 1.0).abs() < 0.1, "{kl}");
+        }
+        assert_eq!(state_marginal_kl(&expert, &agent[..198], 2), (None, None));
     }
 }
