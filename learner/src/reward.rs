@@ -94,6 +94,9 @@ impl Trajectories {
     }
 }
 
+/// The agent's newest trajectories that the logged KLs compare with the expert's.
+const KL_TRAJECTORIES: usize = 20;
+
 /// At most this many states of each side enter [`state_marginal_kl`], and
 /// at least this few.
 const KL_POINTS: usize = 10_000;
@@ -204,8 +207,11 @@ impl BesideModel for RewardLearner {
         self.last = self.model.update(&self.expert, &self.agent, &mut self.rng);
         self.time += t.elapsed();
         // Every IRL run's metric (thesis section 3.6): how far the agent's
-        // state marginal is from the expert's, both ways.
-        let agent: Vec<f32> = self.agent.all().flatten().copied().collect();
+        // state marginal (its newest trajectories, the stochastic training
+        // policy's) is from the expert's, both ways.
+        let kept: Vec<&[f32]> = self.agent.all().collect();
+        let recent = &kept[kept.len().saturating_sub(KL_TRAJECTORIES)..];
+        let agent: Vec<f32> = recent.concat();
         let (fkl, rkl) = state_marginal_kl(self.expert.states(), &agent, self.expert.obs_dim);
         self.last.extend(fkl.map(|v| ("state_fkl", v)));
         self.last.extend(rkl.map(|v| ("state_rkl", v)));
