@@ -334,6 +334,7 @@ fn algos_list_the_registry_with_their_tables() {
         text.push_str(&toml_table(name, table));
         std::fs::write(&cfg, text).unwrap();
         let out = dir.join(format!("run-{name}"));
+        let mut sets: Vec<String> = Vec::new();
         let mut args = vec![
             "run",
             cfg.to_str().unwrap(),
@@ -346,14 +347,16 @@ fn algos_list_the_registry_with_their_tables() {
             "reward-learning" => {
                 fails_with(&args, &["expert.path"]);
                 args.extend(["--expert", expert.to_str().unwrap()]);
-                args.extend([
-                    "--set",
-                    "firl.iteration_steps=300",
-                    "--set",
-                    "firl.disc_steps=5",
-                ]);
+                // One short reward update at 300 steps.
+                sets.push(format!("{name}.iteration_steps=300"));
+                if table.contains_key("disc_steps") {
+                    sets.push(format!("{name}.disc_steps=5"));
+                }
             }
             _ => {}
+        }
+        for set in &sets {
+            args.extend(["--set", set.as_str()]);
         }
         let summary = dir.join(format!("{name}.json"));
         run_ok(

@@ -15,8 +15,17 @@ use crate::replay::Batch;
 use crate::reward::RewardModel;
 use crate::rollout::Rollout;
 use crate::{
-    backtrack::Backtrack, cpo::Cpo, firl::Firl, lbpo::Lbpo, ppo::Ppo,
-    ppo_lagrangian::PpoLagrangian, sac::Sac, sddpg::Sddpg, td3::Td3,
+    backtrack::Backtrack,
+    cpo::Cpo,
+    firl::Firl,
+    fmax::{FMaxRkl, Gail},
+    lbpo::Lbpo,
+    maxent_irl::MaxEntIrl,
+    ppo::Ppo,
+    ppo_lagrangian::PpoLagrangian,
+    sac::Sac,
+    sddpg::Sddpg,
+    td3::Td3,
 };
 
 /// Every algorithm the learner runs, one row each.
@@ -25,6 +34,9 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<Td3>(),
     entry::<Ppo>(),
     entry::<Firl>(),
+    entry::<MaxEntIrl>(),
+    entry::<Gail>(),
+    entry::<FMaxRkl>(),
     entry::<Lbpo>(),
     entry::<PpoLagrangian>(),
     entry::<Backtrack>(),

@@ -20,14 +20,17 @@
 
 use nalgebra::DMatrix;
 use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
-use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
+use saferl_core::nn::{AdamConfig, Mlp};
 use saferl_core::rng::Rng;
 use saferl_core::state::StateVisitor;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
-use crate::reward::{RewardModel, Trajectories};
+use crate::reward::{
+    newest_and_expert, softplus, stack_states, RewardModel, RewardNet, StateDiscriminator,
+    Trajectories,
+};
 use crate::sac::{Sac, SacConfig};
 
 /// Which f-divergence between the expert's and the agent's state marginals.
@@ -52,18 +55,6 @@ impl Divergence {
             Divergence::Js => -softplus(l),
         }
     }
-}
-
-fn softplus(x: f32) -> f32 {
-    if x > 20.0 {
-        x
-    } else {
-        x.exp().ln_1p()
-    }
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }
 
 /// The `[firl]` table (the authors' settings), with the inner SAC's as `[firl.sac]`.
@@ -188,17 +179,10 @@ impl Algorithm for Firl {
 
 pub struct FirlReward {
     cfg: FirlConfig,
-    disc: Mlp,
-    disc_adam: Adam,
-    disc_tape: Tape,
-    disc_grad: Vec<f32>,
-    reward: Mlp,
-    reward_adam: Adam,
-    reward_tape: Tape,
-    reward_grad: Vec<f32>,
+    disc: StateDiscriminator,
+    reward: RewardNet,
     // Scratch.
     x: DMatrix<f32>,
-    d_out: DMatrix<f32>,
     agent_states: Vec<f32>,
     /// Per column of the reward gradient's states: its trajectory.
     owner: Vec<usize>,
@@ -206,142 +190,50 @@ pub struct FirlReward {
 
 impl FirlReward {
     pub fn new(obs_dim: usize, cfg: &FirlConfig, rng: &mut Rng) -> Self {
-        let disc = Mlp::new(
-            MlpSpec::layered(
-                obs_dim,
-                &cfg.disc_hidden,
-                1,
-                Activation::Tanh,
-                Activation::Identity,
-            ),
+        let disc = StateDiscriminator::new(
+            obs_dim,
+            &cfg.disc_hidden,
+            AdamConfig::lr(cfg.disc_lr).with_weight_decay(cfg.disc_weight_decay),
+            cfg.logit_clamp,
+            cfg.disc_steps,
+            cfg.disc_batch,
             rng,
         );
-        let reward = Mlp::new(
-            MlpSpec::layered(
-                obs_dim,
-                &cfg.reward_hidden,
-                1,
-                Activation::Relu,
-                Activation::Identity,
-            ),
+        let reward = RewardNet::new(
+            obs_dim,
+            &cfg.reward_hidden,
+            AdamConfig::lr(cfg.reward_lr).with_weight_decay(cfg.reward_weight_decay),
+            cfg.reward_clamp,
             rng,
         );
         FirlReward {
-            disc_adam: Adam::new(
-                disc.num_params(),
-                AdamConfig::lr(cfg.disc_lr).with_weight_decay(cfg.disc_weight_decay),
-            ),
-            reward_adam: Adam::new(
-                reward.num_params(),
-                AdamConfig::lr(cfg.reward_lr).with_weight_decay(cfg.reward_weight_decay),
-            ),
-            disc_tape: disc.new_tape(),
-            reward_tape: reward.new_tape(),
-            disc_grad: vec![0.0; disc.num_params()],
-            reward_grad: vec![0.0; reward.num_params()],
             disc,
             reward,
             cfg: cfg.clone(),
             x: DMatrix::zeros(0, 0),
-            d_out: DMatrix::zeros(0, 0),
             agent_states: Vec::new(),
             owner: Vec::new(),
         }
     }
 
-    /// The discriminator's clamped logits, log(rho_E / rho_theta), of the
-    /// columns of `self.x`.
-    fn log_ratios(&mut self) -> Vec<f32> {
-        let c = self.cfg.logit_clamp;
-        self.disc
-            .forward(&mut self.disc_tape, &self.x)
-            .iter()
-            .map(|z| z.clamp(-c, c))
-            .collect()
-    }
-
-    /// Step 1: `disc_steps` BCE steps, expert states labelled 1, agent 0.
-    /// Returns the last step's loss.
-    fn fit_discriminator(&mut self, expert: &Expert, agent: &Trajectories, rng: &mut Rng) -> f32 {
-        let od = expert.obs_dim;
-        self.agent_states.clear();
-        for t in agent.all() {
-            self.agent_states.extend_from_slice(t);
-        }
-        let n_agent = self.agent_states.len() / od;
-        let b = self.cfg.disc_batch;
-        let c = self.cfg.logit_clamp;
-        let mut loss = 0.0;
-        for _ in 0..self.cfg.disc_steps {
-            reshape(&mut self.x, od, 2 * b);
-            for k in 0..b {
-                let s = expert.sample_state(rng);
-                self.x.as_mut_slice()[k * od..(k + 1) * od].copy_from_slice(s);
-                let j = rng.below(n_agent as u64) as usize;
-                self.x.as_mut_slice()[(b + k) * od..(b + k + 1) * od]
-                    .copy_from_slice(&self.agent_states[j * od..(j + 1) * od]);
-            }
-            let z = self.disc.forward(&mut self.disc_tape, &self.x);
-            reshape(&mut self.d_out, 1, 2 * b);
-            let mut l = 0.0f64;
-            for k in 0..2 * b {
-                let y = (k < b) as u8 as f32;
-                let zk = z[k].clamp(-c, c);
-                l += (softplus(zk) - y * zk) as f64;
-                // The clamp passes no gradient outside its bounds.
-                let inside = z[k].abs() < c;
-                self.d_out[(0, k)] = if inside {
-                    (sigmoid(zk) - y) / (2 * b) as f32
-                } else {
-                    0.0
-                };
-            }
-            loss = (l / (2 * b) as f64) as f32;
-            self.disc.backward(
-                &mut self.disc_tape,
-                &self.d_out,
-                Some(&mut self.disc_grad),
-                None,
-            );
-            self.disc_adam.step(self.disc.params_mut(), &self.disc_grad);
-        }
-        loss
-    }
-
     /// Step 2: the covariance loss over `trajectories` (each row-major
-    /// states) and, with `grad`, its gradient in `self.reward_grad`.
+    /// states) and, with `grad`, its gradient in `self.reward.grad`.
     /// Returns (loss, mean t1).
     fn reward_loss(&mut self, trajectories: &[&[f32]], od: usize, grad: bool) -> (f32, f32) {
         let m = trajectories.len();
-        let n: usize = trajectories.iter().map(|t| t.len() / od).sum();
         let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f32;
-        reshape(&mut self.x, od, n);
-        self.owner.clear();
-        let mut col = 0;
-        for (i, t) in trajectories.iter().enumerate() {
-            self.x.as_mut_slice()[col * od..col * od + t.len()].copy_from_slice(t);
-            col += t.len() / od;
-            self.owner.extend(std::iter::repeat_n(i, t.len() / od));
-        }
+        stack_states(trajectories, od, &mut self.x, &mut self.owner);
         let div = self.cfg.divergence;
-        let h: Vec<f32> = self.log_ratios().into_iter().map(|l| div.h(l)).collect();
-        let r = self.reward.forward(&mut self.reward_tape, &self.x);
-        let c = self.cfg.reward_clamp;
-        let clamped: Vec<f32> = r.iter().map(|x| x.clamp(-c, c)).collect();
-        let cov = covariance_loss(&h, &clamped, &self.owner, m, horizon);
+        let h: Vec<f32> = self
+            .disc
+            .logits(&self.x)
+            .into_iter()
+            .map(|l| div.h(l))
+            .collect();
+        let r = self.reward.forward(&self.x);
+        let cov = covariance_loss(&h, &r, &self.owner, m, horizon);
         if grad {
-            reshape(&mut self.d_out, 1, n);
-            for k in 0..n {
-                // The clamp passes no gradient outside its bounds.
-                let inside = r[k].abs() < c;
-                self.d_out[(0, k)] = if inside { cov.d_reward[k] as f32 } else { 0.0 };
-            }
-            self.reward.backward(
-                &mut self.reward_tape,
-                &self.d_out,
-                Some(&mut self.reward_grad),
-                None,
-            );
+            self.reward.gradient(&cov.d_reward);
         }
         (cov.loss as f32, cov.mean_t1 as f32)
     }
@@ -391,10 +283,8 @@ impl RewardModel for FirlReward {
     }
 
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
-        v.net("reward", &mut self.reward)?;
-        self.reward_adam.visit("reward.adam", v)?;
-        v.net("discriminator", &mut self.disc)?;
-        self.disc_adam.visit("discriminator.adam", v)
+        self.reward.visit_state(v)?;
+        self.disc.visit_state(v)
     }
 
     fn update(
@@ -404,18 +294,15 @@ impl RewardModel for FirlReward {
         rng: &mut Rng,
     ) -> Vec<(&'static str, f64)> {
         let od = expert.obs_dim;
-        let disc_loss = self.fit_discriminator(expert, agent, rng);
-        let mut trajectories: Vec<&[f32]> = agent.all().collect();
-        let skip = trajectories.len().saturating_sub(self.cfg.trajectories);
-        trajectories.drain(..skip);
-        let n_agent = trajectories.len();
-        for _ in 0..n_agent {
-            let k = rng.below(expert.episodes() as u64) as usize;
-            trajectories.push(expert.episode(k));
+        // Step 1 on every kept agent state.
+        self.agent_states.clear();
+        for t in agent.all() {
+            self.agent_states.extend_from_slice(t);
         }
+        let disc_loss = self.disc.fit(expert, &self.agent_states, rng);
+        let (trajectories, n_agent) = newest_and_expert(agent, expert, self.cfg.trajectories, rng);
         let (loss, t1) = self.reward_loss(&trajectories, od, true);
-        self.reward_adam
-            .step(self.reward.params_mut(), &self.reward_grad);
+        self.reward.step();
         // Mean reward of the expert's and the agent's states, for the record.
         let mut mean_reward = |ts: &[&[f32]]| {
             let mut out = Vec::new();
@@ -441,14 +328,11 @@ impl RewardModel for FirlReward {
     }
 
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
-        let c = self.cfg.reward_clamp;
-        let r = self.reward.forward(&mut self.reward_tape, states);
-        out.clear();
-        out.extend(r.iter().map(|x| x.clamp(-c, c)));
+        *out = self.reward.forward(states);
     }
 
     fn net(&self) -> &Mlp {
-        &self.reward
+        &self.reward.net
     }
 }
 
@@ -480,15 +364,15 @@ mod tests {
                 .collect();
             let ts: Vec<&[f32]> = trajectories.iter().map(Vec::as_slice).collect();
             f.reward_loss(&ts, 2, true);
-            let grad = f.reward_grad.clone();
+            let grad = f.reward.grad.clone();
             let h = 1e-2f32;
             for (p, &g) in grad.iter().enumerate() {
-                let x0 = f.reward.params()[p];
-                f.reward.params_mut()[p] = x0 + h;
+                let x0 = f.reward.net.params()[p];
+                f.reward.net.params_mut()[p] = x0 + h;
                 let (lp, _) = f.reward_loss(&ts, 2, false);
-                f.reward.params_mut()[p] = x0 - h;
+                f.reward.net.params_mut()[p] = x0 - h;
                 let (lm, _) = f.reward_loss(&ts, 2, false);
-                f.reward.params_mut()[p] = x0;
+                f.reward.net.params_mut()[p] = x0;
                 let fd = (lp - lm) / (2.0 * h);
                 assert!(
                     (fd - g).abs() < 1e-3 + 2e-2 * g.abs(),
@@ -675,33 +559,19 @@ mod tests {
     fn the_discriminator_separates_expert_from_agent_states() {
         // Expert states near (1, 1), the agent's near (-1, -1): after fitting,
         // the log ratio is high on the expert's and low on the agent's.
-        let (mut f, mut rng) = tiny(Divergence::Fkl);
-        f.cfg.disc_steps = 300;
-        f.cfg.disc_batch = 32;
-        f.cfg.disc_lr = 1e-2;
-        f.disc_adam = Adam::new(f.disc.num_params(), AdamConfig::lr(1e-2));
-        let mut batch = TransitionBatch::new(0, 2, 1);
-        let mut states = Vec::new();
-        for t in 0..50 {
+        let mut rng = Rng::new(5);
+        let mut disc =
+            StateDiscriminator::new(2, &[6], AdamConfig::lr(1e-2), 10.0, 300, 32, &mut rng);
+        let mut agent = Vec::new();
+        let mut expert_batch = TransitionBatch::new(0, 2, 1);
+        for _ in 0..50 {
             let s = [1.0 + 0.1 * rng.normal_f32(), 1.0 + 0.1 * rng.normal_f32()];
-            states.push(s);
-            let a = [-1.0 + 0.1 * rng.normal_f32(), -1.0 + 0.1 * rng.normal_f32()];
-            batch.push(&a, &[0.0], 0.0, 0.0, &a, false, t == 49, 0, 1);
+            expert_batch.push(&s, &[0.0], 0.0, 0.0, &s, false, false, 0, 1);
+            agent.extend([-1.0 + 0.1 * rng.normal_f32(), -1.0 + 0.1 * rng.normal_f32()]);
         }
-        let expert_batch = {
-            let mut b = TransitionBatch::new(0, 2, 1);
-            for s in &states {
-                b.push(s, &[0.0], 0.0, 0.0, s, false, false, 0, 1);
-            }
-            b
-        };
         let expert = Expert::from_batches(&[expert_batch], None).unwrap();
-        let mut agent = Trajectories::new(2, 10);
-        agent.observe(&batch);
-        assert_eq!(agent.len(), 1);
-        f.fit_discriminator(&expert, &agent, &mut rng);
-        f.x = DMatrix::from_column_slice(2, 2, &[1.0, 1.0, -1.0, -1.0]);
-        let l = f.log_ratios();
+        disc.fit(&expert, &agent, &mut rng);
+        let l = disc.logits(&DMatrix::from_column_slice(2, 2, &[1.0, 1.0, -1.0, -1.0]));
         assert!(l[0] > 2.0 && l[1] < -2.0, "log ratios {l:?}");
     }
 

@@ -13,7 +13,7 @@ use anyhow::{anyhow, Result};
 use nalgebra::DMatrix;
 use saferl_bus::Board;
 use saferl_core::divergence::knn_kl;
-use saferl_core::nn::Mlp;
+use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
 use saferl_wire::{Metrics, TransitionBatch, Weights};
 
@@ -39,6 +39,226 @@ pub trait RewardModel: Send {
     fn net(&self) -> &Mlp;
     /// Its networks and optimisers, for checkpoints and resumes.
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
+}
+
+/// A state-only reward r(s): an MLP (ReLU hidden layers) clamped to
+/// +-`clamp`, with its Adam optimiser (f-IRL's and MaxEnt IRL's reward).
+pub struct RewardNet {
+    pub net: Mlp,
+    adam: Adam,
+    tape: Tape,
+    /// The last [`Self::gradient`].
+    pub grad: Vec<f32>,
+    clamp: f32,
+    /// The raw outputs of the last forward pass.
+    raw: Vec<f32>,
+    d_out: DMatrix<f32>,
+}
+
+impl RewardNet {
+    pub fn new(
+        obs_dim: usize,
+        hidden: &[usize],
+        adam: AdamConfig,
+        clamp: f32,
+        rng: &mut Rng,
+    ) -> Self {
+        let net = Mlp::new(
+            MlpSpec::layered(obs_dim, hidden, 1, Activation::Relu, Activation::Identity),
+            rng,
+        );
+        RewardNet {
+            adam: Adam::new(net.num_params(), adam),
+            tape: net.new_tape(),
+            grad: vec![0.0; net.num_params()],
+            clamp,
+            raw: Vec::new(),
+            d_out: DMatrix::zeros(0, 0),
+            net,
+        }
+    }
+
+    /// r(s) of every column of `states`, clamped; kept for [`Self::gradient`].
+    pub fn forward(&mut self, states: &DMatrix<f32>) -> Vec<f32> {
+        let c = self.clamp;
+        self.raw.clear();
+        self.raw
+            .extend(self.net.forward(&mut self.tape, states).iter());
+        self.raw.iter().map(|r| r.clamp(-c, c)).collect()
+    }
+
+    /// The parameter gradient of a loss whose derivative in each reward of
+    /// the last forward pass is `d_reward` (none where the clamp held).
+    pub fn gradient(&mut self, d_reward: &[f64]) {
+        let n = d_reward.len();
+        reshape(&mut self.d_out, 1, n);
+        for (k, (&raw, &d)) in self.raw.iter().zip(d_reward).enumerate() {
+            let inside = raw.abs() < self.clamp;
+            self.d_out[(0, k)] = if inside { d as f32 } else { 0.0 };
+        }
+        self.net
+            .backward(&mut self.tape, &self.d_out, Some(&mut self.grad), None);
+    }
+
+    /// One Adam step along the last [`Self::gradient`].
+    pub fn step(&mut self) {
+        self.adam.step(self.net.params_mut(), &self.grad);
+    }
+
+    pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net("reward", &mut self.net)?;
+        self.adam.visit("reward.adam", v)
+    }
+}
+
+/// A discriminator D(s) of expert (1) against agent (0) states, trained by
+/// binary cross-entropy: its logit, clamped to +-`clamp`, estimates
+/// log(rho_E / rho_agent) (f-IRL's density ratio, eq. 3.21; GAIL's and
+/// f-MAX's reward). A tanh MLP with its Adam optimiser.
+pub struct StateDiscriminator {
+    pub net: Mlp,
+    adam: Adam,
+    tape: Tape,
+    grad: Vec<f32>,
+    clamp: f32,
+    steps: usize,
+    batch: usize,
+    x: DMatrix<f32>,
+    d_out: DMatrix<f32>,
+}
+
+impl StateDiscriminator {
+    /// `steps` BCE steps of `batch` states per class at each [`Self::fit`].
+    pub fn new(
+        obs_dim: usize,
+        hidden: &[usize],
+        adam: AdamConfig,
+        clamp: f32,
+        steps: usize,
+        batch: usize,
+        rng: &mut Rng,
+    ) -> Self {
+        let net = Mlp::new(
+            MlpSpec::layered(obs_dim, hidden, 1, Activation::Tanh, Activation::Identity),
+            rng,
+        );
+        StateDiscriminator {
+            adam: Adam::new(net.num_params(), adam),
+            tape: net.new_tape(),
+            grad: vec![0.0; net.num_params()],
+            clamp,
+            steps,
+            batch,
+            x: DMatrix::zeros(0, 0),
+            d_out: DMatrix::zeros(0, 0),
+            net,
+        }
+    }
+
+    /// The clamped logits log(rho_E / rho_agent) of the columns of `states`.
+    pub fn logits(&mut self, states: &DMatrix<f32>) -> Vec<f32> {
+        let c = self.clamp;
+        self.net
+            .forward(&mut self.tape, states)
+            .iter()
+            .map(|z| z.clamp(-c, c))
+            .collect()
+    }
+
+    /// The BCE steps on expert states (1) against `agent` states (0,
+    /// row-major), minibatches drawn uniformly from each. Returns the last
+    /// step's loss.
+    pub fn fit(&mut self, expert: &Expert, agent: &[f32], rng: &mut Rng) -> f32 {
+        let od = expert.obs_dim;
+        let n_agent = agent.len() / od;
+        let (b, c) = (self.batch, self.clamp);
+        let mut loss = 0.0;
+        for _ in 0..self.steps {
+            reshape(&mut self.x, od, 2 * b);
+            for k in 0..b {
+                let s = expert.sample_state(rng);
+                self.x.as_mut_slice()[k * od..(k + 1) * od].copy_from_slice(s);
+                let j = rng.below(n_agent as u64) as usize;
+                self.x.as_mut_slice()[(b + k) * od..(b + k + 1) * od]
+                    .copy_from_slice(&agent[j * od..(j + 1) * od]);
+            }
+            let z = self.net.forward(&mut self.tape, &self.x);
+            reshape(&mut self.d_out, 1, 2 * b);
+            let mut l = 0.0f64;
+            for k in 0..2 * b {
+                let y = (k < b) as u8 as f32;
+                let zk = z[k].clamp(-c, c);
+                l += (softplus(zk) - y * zk) as f64;
+                // The clamp passes no gradient outside its bounds.
+                let inside = z[k].abs() < c;
+                self.d_out[(0, k)] = if inside {
+                    (sigmoid(zk) - y) / (2 * b) as f32
+                } else {
+                    0.0
+                };
+            }
+            loss = (l / (2 * b) as f64) as f32;
+            self.net
+                .backward(&mut self.tape, &self.d_out, Some(&mut self.grad), None);
+            self.adam.step(self.net.params_mut(), &self.grad);
+        }
+        loss
+    }
+
+    pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net("discriminator", &mut self.net)?;
+        self.adam.visit("discriminator.adam", v)
+    }
+}
+
+pub fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The columns of a matrix holding these trajectories' states one after
+/// another, and each column's trajectory.
+pub fn stack_states(
+    trajectories: &[&[f32]],
+    od: usize,
+    x: &mut DMatrix<f32>,
+    owner: &mut Vec<usize>,
+) {
+    let n: usize = trajectories.iter().map(|t| t.len() / od).sum();
+    reshape(x, od, n);
+    owner.clear();
+    let mut col = 0;
+    for (i, t) in trajectories.iter().enumerate() {
+        x.as_mut_slice()[col * od..col * od + t.len()].copy_from_slice(t);
+        col += t.len() / od;
+        owner.extend(std::iter::repeat_n(i, t.len() / od));
+    }
+}
+
+/// The agent's `m` newest trajectories and `m` of the expert's resampled
+/// with replacement (eq. 3.23's mixture; MaxEnt IRL's two expectations).
+pub fn newest_and_expert<'a>(
+    agent: &'a Trajectories,
+    expert: &'a Expert,
+    m: usize,
+    rng: &mut Rng,
+) -> (Vec<&'a [f32]>, usize) {
+    let mut trajectories: Vec<&[f32]> = agent.all().collect();
+    let skip = trajectories.len().saturating_sub(m);
+    trajectories.drain(..skip);
+    let n_agent = trajectories.len();
+    for _ in 0..n_agent {
+        let k = rng.below(expert.episodes() as u64) as usize;
+        trajectories.push(expert.episode(k));
+    }
+    (trajectories, n_agent)
 }
 
 /// The agent's most recent complete trajectories, as states s_1..s_T (the

@@ -1,0 +1,259 @@
+//! MaxEnt IRL (Ziebart et al. 2008; deep, Wulfmeier et al. 2015), state-only
+//! as the thesis compares it (section 3.6, "the rewards of the baselines are
+//! parameterized to be state-only"), with SAC as the MaxEnt RL inner loop.
+//! Every `maxent-irl.iteration_steps` env steps, over the agent's newest
+//! trajectories and as many of the expert's resampled with replacement:
+//!
+//!   loss = T (mean over agent states of r(s) - mean over expert states of r(s)),
+//!
+//! the likelihood gradient of the expert's trajectories, E_agent[grad r] -
+//! E_expert[grad r] (thesis eq. 3.8 with the soft-optimal policy's samples),
+//! one Adam step on it; SAC's minibatches are relabelled with r(s'). It
+//! minimises the forward KL in trajectory space (Observation 3.3.0.1).
+//! The authors' f-IRL code runs it in the same loop as f-IRL, with the same
+//! reward network and settings: those are the defaults.
+
+use nalgebra::DMatrix;
+use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
+use saferl_core::nn::{AdamConfig, Mlp};
+use saferl_core::rng::Rng;
+use saferl_core::state::StateVisitor;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{Algorithm, Learning, Params, Schedule};
+use crate::expert::Expert;
+use crate::reward::{newest_and_expert, stack_states, RewardModel, RewardNet, Trajectories};
+use crate::sac::{Sac, SacConfig};
+
+const TABLE: &str = "maxent-irl";
+
+/// The `[maxent-irl]` table, with the inner SAC's as `[maxent-irl.sac]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MaxEntIrlConfig {
+    /// Env steps of SAC between reward updates.
+    pub iteration_steps: u64,
+    /// Agent trajectories in each update (the newest); as many expert
+    /// trajectories are resampled with replacement.
+    pub trajectories: usize,
+    pub reward_hidden: Vec<usize>,
+    pub reward_lr: f32,
+    pub reward_weight_decay: f32,
+    /// Bound on r(s).
+    pub reward_clamp: f32,
+    pub sac: SacConfig,
+}
+
+impl Default for MaxEntIrlConfig {
+    fn default() -> Self {
+        MaxEntIrlConfig {
+            iteration_steps: 5000,
+            trajectories: 10,
+            reward_hidden: vec![64, 64],
+            reward_lr: 1e-4,
+            reward_weight_decay: 1e-3,
+            reward_clamp: 10.0,
+            sac: SacConfig {
+                init_alpha: 0.2,
+                autotune: false,
+                ..Default::default()
+            },
+        }
+    }
+}
+
+impl Params for MaxEntIrlConfig {
+    fn check(&self) -> Result<(), ConfigError> {
+        positive("maxent-irl.iteration_steps", self.iteration_steps as f64)?;
+        positive("maxent-irl.trajectories", self.trajectories as f64)?;
+        positive("maxent-irl.reward_lr", self.reward_lr as f64)?;
+        positive("maxent-irl.reward_clamp", self.reward_clamp as f64)?;
+        if self.reward_hidden.is_empty() || self.reward_hidden.contains(&0) {
+            return Err(ConfigError(
+                "config key `maxent-irl.reward_hidden`: at least one layer, each at least 1 wide"
+                    .into(),
+            ));
+        }
+        self.sac
+            .check()
+            .map_err(|e| ConfigError(e.0.replace("`sac.", "`maxent-irl.sac.")))
+    }
+
+    fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
+        match config.expert.path {
+            Some(_) => Ok(()),
+            None => Err(ConfigError(
+                "config key `expert.path`: MaxEnt IRL learns its reward from expert data; name \
+                 an expert recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
+                    .into(),
+            )),
+        }
+    }
+}
+
+/// The registry row: SAC with MaxEnt IRL's reward beside it.
+pub struct MaxEntIrl {
+    sac: Sac,
+    reward: MaxEntIrlReward,
+}
+
+impl Algorithm for MaxEntIrl {
+    const NAME: &'static str = TABLE;
+    const DOC: &'static str =
+        "MaxEnt IRL (Ziebart et al. 2008), state-only reward, SAC inner loop (f-IRL's baseline)";
+    const SCHEDULE: Schedule = Schedule::RewardLearning;
+    type Params = MaxEntIrlConfig;
+    fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        agent: &AgentConfig,
+        cfg: &MaxEntIrlConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        MaxEntIrl {
+            sac: <Sac as Algorithm>::new(obs_dim, act_dim, agent, &cfg.sac, rng),
+            reward: MaxEntIrlReward::new(obs_dim, cfg, rng),
+        }
+    }
+    fn learning(self) -> Learning {
+        Learning::RewardLearning {
+            agent: Box::new(self.sac),
+            reward: Box::new(self.reward),
+        }
+    }
+}
+
+pub struct MaxEntIrlReward {
+    cfg: MaxEntIrlConfig,
+    reward: RewardNet,
+    x: DMatrix<f32>,
+    owner: Vec<usize>,
+}
+
+impl MaxEntIrlReward {
+    pub fn new(obs_dim: usize, cfg: &MaxEntIrlConfig, rng: &mut Rng) -> Self {
+        MaxEntIrlReward {
+            reward: RewardNet::new(
+                obs_dim,
+                &cfg.reward_hidden,
+                AdamConfig::lr(cfg.reward_lr).with_weight_decay(cfg.reward_weight_decay),
+                cfg.reward_clamp,
+                rng,
+            ),
+            cfg: cfg.clone(),
+            x: DMatrix::zeros(0, 0),
+            owner: Vec::new(),
+        }
+    }
+
+    /// The loss over agent trajectories `0..n_agent` of `trajectories` and
+    /// expert ones after, with its gradient in `self.reward.grad`; returns
+    /// (loss, mean agent reward, mean expert reward).
+    fn loss(&mut self, trajectories: &[&[f32]], n_agent: usize, od: usize) -> (f64, f64, f64) {
+        let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f64;
+        stack_states(trajectories, od, &mut self.x, &mut self.owner);
+        let r = self.reward.forward(&self.x);
+        let is_agent: Vec<bool> = self.owner.iter().map(|&i| i < n_agent).collect();
+        let n_a = is_agent.iter().filter(|&&a| a).count().max(1) as f64;
+        let n_e = (is_agent.len() as f64 - n_a).max(1.0);
+        let (mut mean_a, mut mean_e) = (0.0, 0.0);
+        for (k, &a) in is_agent.iter().enumerate() {
+            if a {
+                mean_a += r[k] as f64 / n_a;
+            } else {
+                mean_e += r[k] as f64 / n_e;
+            }
+        }
+        let d: Vec<f64> = is_agent
+            .iter()
+            .map(|&a| if a { horizon / n_a } else { -horizon / n_e })
+            .collect();
+        self.reward.gradient(&d);
+        (horizon * (mean_a - mean_e), mean_a, mean_e)
+    }
+}
+
+impl RewardModel for MaxEntIrlReward {
+    fn every(&self) -> u64 {
+        self.cfg.iteration_steps
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        self.reward.visit_state(v)
+    }
+
+    fn update(
+        &mut self,
+        expert: &Expert,
+        agent: &Trajectories,
+        rng: &mut Rng,
+    ) -> Vec<(&'static str, f64)> {
+        let (trajectories, n_agent) = newest_and_expert(agent, expert, self.cfg.trajectories, rng);
+        let (loss, agent_reward, expert_reward) = self.loss(&trajectories, n_agent, expert.obs_dim);
+        self.reward.step();
+        vec![
+            ("maxent_irl_loss", loss),
+            ("reward_agent_mean", agent_reward),
+            ("reward_expert_mean", expert_reward),
+        ]
+    }
+
+    fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
+        *out = self.reward.forward(states);
+    }
+
+    fn net(&self) -> &Mlp {
+        &self.reward.net
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The gradient is the loss's, by finite differences, and Adam steps
+    /// raise the expert states' reward above the agent's.
+    #[test]
+    fn the_reward_rises_on_expert_states_and_falls_on_the_agents() {
+        let mut rng = Rng::new(9);
+        let cfg = MaxEntIrlConfig {
+            reward_hidden: vec![8],
+            reward_lr: 1e-2,
+            ..Default::default()
+        };
+        let mut m = MaxEntIrlReward::new(2, &cfg, &mut rng);
+        let mut traj = |centre: f32| -> Vec<f32> {
+            (0..40).map(|_| centre + 0.2 * rng.normal_f32()).collect()
+        };
+        let (a1, a2, e1, e2) = (traj(-1.0), traj(-1.0), traj(1.0), traj(1.0));
+        let ts: Vec<&[f32]> = vec![&a1, &a2, &e1, &e2];
+        m.loss(&ts, 2, 2);
+        let grad = m.reward.grad.clone();
+        let h = 1e-3f32;
+        for (p, &g) in grad.iter().enumerate() {
+            let x0 = m.reward.net.params()[p];
+            m.reward.net.params_mut()[p] = x0 + h;
+            let (lp, ..) = m.loss(&ts, 2, 2);
+            m.reward.net.params_mut()[p] = x0 - h;
+            let (lm, ..) = m.loss(&ts, 2, 2);
+            m.reward.net.params_mut()[p] = x0;
+            let fd = (lp - lm) / (2.0 * h as f64);
+            assert!(
+                (fd - g as f64).abs() < 2e-2 + 2e-2 * fd.abs(),
+                "param {p}: finite difference {fd}, backward {g}"
+            );
+        }
+        let (_, a0, e0) = m.loss(&ts, 2, 2);
+        for _ in 0..100 {
+            m.loss(&ts, 2, 2);
+            m.reward.step();
+        }
+        let (_, a, e) = m.loss(&ts, 2, 2);
+        assert!(
+            e - a > (e0 - a0) + 1.0,
+            "expert - agent reward {} -> {}",
+            e0 - a0,
+            e - a
+        );
+    }
+}
