@@ -9,7 +9,8 @@ use anyhow::{anyhow, Result};
 use saferl_core::config::{Config, Registered};
 use saferl_core::nn::{gemm, Activation, Mlp, MlpSpec, Strided};
 use saferl_core::rng::Rng;
-use saferl_learner::{make_agent, Batch, Learning, ReplayBuffer};
+use saferl_learner::reward::Trajectories;
+use saferl_learner::{make_agent, Batch, Expert, Learning, ReplayBuffer};
 use saferl_wire::{self as wire, TransitionBatch, Weights};
 use serde_json::{json, Value};
 
@@ -119,9 +120,11 @@ pub fn sgemm_gflops(m: usize, k: usize, n: usize, seconds: f64) -> f64 {
 }
 
 fn agent_config(algo: &str, hidden: &[usize]) -> Config {
-    let text = format!(
+    let mut text = format!(
         "[run]\nname = \"bench\"\nenv_steps = 1\n[env]\nname = \"pendulum\"\n[agent]\nalgo = \"{algo}\"\nhidden = {hidden:?}\nbatch_size = 256\n"
     );
+    // Reward learning checks for expert data; the benchmark makes its own.
+    text.push_str("[expert]\npath = \"bench-expert.mcap\"\n");
     Config::from_toml(&text, &[], Registered::default()).expect("a valid benchmark config")
 }
 
@@ -169,6 +172,51 @@ fn bench_update(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
         "fraction_of_sgemm": gflops / peak,
         "best_fraction_of_sgemm": best * flops / 1e9 / peak,
         "buffer_samples_per_s": sample_per_s,
+    })
+}
+
+/// One reward update of a reward-learning algorithm (f-IRL's thesis
+/// Algorithm 2 reward side, or a baseline's) with its default settings at
+/// hopper's size: 4 expert episodes and the learner's 100 kept agent
+/// trajectories of 1000 random 11-d states.
+fn bench_reward_update(algo: &str, seconds: f64, peak: f64) -> Value {
+    let (obs_dim, horizon) = (11, 1000);
+    let cfg = agent_config(algo, &[256, 256]);
+    let mut rng = Rng::new(0);
+    let Learning::RewardLearning { mut reward, .. } =
+        make_agent(&cfg, obs_dim, 3, &mut rng).expect("a registered algorithm")
+    else {
+        panic!("{algo}: the reward benchmark times reward-learning updates");
+    };
+    let mut episodes = |n: usize| -> Vec<TransitionBatch> {
+        (0..n as u64)
+            .map(|e| {
+                let mut b = TransitionBatch::new(0, obs_dim, 3);
+                let mut s = vec![0.0f32; obs_dim];
+                for t in 0..horizon {
+                    rng.fill_normal(&mut s, 1.0);
+                    b.push(&s, &[0.0; 3], 0.0, 0.0, &s, false, t + 1 == horizon, e, 0);
+                }
+                b
+            })
+            .collect()
+    };
+    let expert = Expert::from_batches(&episodes(4), None).expect("expert episodes");
+    let mut agent = Trajectories::new(obs_dim, 100);
+    for b in episodes(100) {
+        agent.observe(&b);
+    }
+    let per_s = rate(seconds, || {
+        reward.update(&expert, &agent, &mut rng);
+    });
+    let flops = reward.flops_per_update(horizon);
+    json!({
+        "obs_dim": obs_dim,
+        "trajectory_states": horizon,
+        "seconds_per_update": 1.0 / per_s,
+        "gflop_per_update": flops / 1e9,
+        "gflops": per_s * flops / 1e9,
+        "fraction_of_sgemm": per_s * flops / 1e9 / peak,
     })
 }
 
@@ -223,6 +271,9 @@ fn bench_nn(only: Option<&str>, seconds: f64) -> Result<Value> {
         if a.schedule == saferl_learner::Schedule::OffPolicy {
             out[a.name] = bench_update(a.name, 3, 1, seconds, peak);
             out[format!("{}_17x6", a.name)] = bench_update(a.name, 17, 6, seconds, peak);
+        }
+        if a.schedule == saferl_learner::Schedule::RewardLearning {
+            out[a.name] = bench_reward_update(a.name, seconds, peak);
         }
         if a.schedule == saferl_learner::Schedule::OnPolicy {
             // PPO at SB3's sizes; the thesis's safe methods with their 3 x 256

@@ -334,6 +334,14 @@ impl RewardModel for FirlReward {
     fn net(&self) -> &Mlp {
         &self.reward.net
     }
+
+    fn flops_per_update(&self, horizon: usize) -> f64 {
+        // The discriminator's fit; then on the 2 M trajectories' states its
+        // log ratios, the reward's forward and backward, and the recorded
+        // mean rewards' forward.
+        let n = (2 * self.cfg.trajectories * horizon) as f64;
+        self.disc.fit_flops() + n * (self.disc.forward_flops() + 4.0 * self.reward.forward_flops())
+    }
 }
 
 #[cfg(test)]

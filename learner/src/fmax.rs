@@ -348,6 +348,11 @@ impl RewardModel for FMaxReward {
     fn net(&self) -> &Mlp {
         &self.disc.net
     }
+
+    fn flops_per_update(&self, horizon: usize) -> f64 {
+        // The fit, and the recorded mean rewards of two trajectories.
+        self.disc.fit_flops() + (2 * horizon) as f64 * self.disc.forward_flops()
+    }
 }
 
 #[cfg(test)]

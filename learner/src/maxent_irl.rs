@@ -205,6 +205,10 @@ impl RewardModel for MaxEntIrlReward {
     fn net(&self) -> &Mlp {
         &self.reward.net
     }
+
+    fn flops_per_update(&self, horizon: usize) -> f64 {
+        (2 * self.cfg.trajectories * horizon) as f64 * 3.0 * self.reward.forward_flops()
+    }
 }
 
 #[cfg(test)]

@@ -35,6 +35,10 @@ pub trait RewardModel: Send {
     ) -> Vec<(&'static str, f64)>;
     /// r(s) for every column of `states`.
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>);
+    /// Floating-point operations of one update (GEMM work: a layer's
+    /// forward 2 m k n, its backward twice that) when every trajectory has
+    /// `horizon` states.
+    fn flops_per_update(&self, horizon: usize) -> f64;
     /// The reward network, as published.
     fn net(&self) -> &Mlp;
     /// Its networks and optimisers, for checkpoints and resumes.
@@ -103,6 +107,11 @@ impl RewardNet {
     /// One Adam step along the last [`Self::gradient`].
     pub fn step(&mut self) {
         self.adam.step(self.net.params_mut(), &self.grad);
+    }
+
+    /// Forward FLOPs per state.
+    pub fn forward_flops(&self) -> f64 {
+        self.net.spec().forward_flops_per_sample() as f64
     }
 
     pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
@@ -203,6 +212,16 @@ impl StateDiscriminator {
             self.adam.step(self.net.params_mut(), &self.grad);
         }
         loss
+    }
+
+    /// FLOPs of one [`Self::fit`] (forward and backward of every step).
+    pub fn fit_flops(&self) -> f64 {
+        (self.steps * 2 * self.batch) as f64 * 3.0 * self.forward_flops()
+    }
+
+    /// Forward FLOPs per state.
+    pub fn forward_flops(&self) -> f64 {
+        self.net.spec().forward_flops_per_sample() as f64
     }
 
     pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
