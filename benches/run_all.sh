@@ -8,6 +8,7 @@ py=${PYTHON:-python3}
 mkdir -p "$out"
 taskset -c 1 "$bin" bench nn --json --seconds 4 > "$out/nn.json"
 taskset -c 1 "$py" benches/torch_update.py --seconds 4 > "$out/torch.json"
+taskset -c 1 "$py" benches/torch_firl.py --updates 3 > "$out/torch-firl.json"
 taskset -c 1 "$bin" bench codec --json --seconds 2 > "$out/codec.json"
 for env in pendulum inverted-pendulum; do
   taskset -c 1 "$bin" bench env "$env" --json --seconds 2 > "$out/env-$env.json"
