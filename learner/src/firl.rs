@@ -28,8 +28,8 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    newest_and_expert, softplus, stack_states, RewardModel, RewardNet, StateDiscriminator,
-    Trajectories,
+    check_hidden, inner_sac, newest_and_expert, require_expert, softplus, stack_states,
+    RewardModel, RewardNet, StateDiscriminator, Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -100,11 +100,7 @@ impl Default for FirlConfig {
             reward_lr: 1e-4,
             reward_weight_decay: 1e-3,
             reward_clamp: 10.0,
-            sac: SacConfig {
-                init_alpha: 0.2,
-                autotune: false,
-                ..Default::default()
-            },
+            sac: inner_sac(),
         }
     }
 }
@@ -118,30 +114,15 @@ impl Params for FirlConfig {
         positive("firl.reward_lr", self.reward_lr as f64)?;
         positive("firl.logit_clamp", self.logit_clamp as f64)?;
         positive("firl.reward_clamp", self.reward_clamp as f64)?;
-        for (key, hidden) in [
-            ("firl.disc_hidden", &self.disc_hidden),
-            ("firl.reward_hidden", &self.reward_hidden),
-        ] {
-            if hidden.is_empty() || hidden.contains(&0) {
-                return Err(ConfigError(format!(
-                    "config key `{key}`: at least one layer, each at least 1 wide"
-                )));
-            }
-        }
+        check_hidden("firl.disc_hidden", &self.disc_hidden)?;
+        check_hidden("firl.reward_hidden", &self.reward_hidden)?;
         self.sac
             .check()
             .map_err(|e| ConfigError(e.0.replace("`sac.", "`firl.sac.")))
     }
 
     fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
-        match config.expert.path {
-            Some(_) => Ok(()),
-            None => Err(ConfigError(
-                "config key `expert.path`: f-IRL learns its reward from expert data; name an \
-                 expert recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
-                    .into(),
-            )),
-        }
+        require_expert(config, "f-IRL")
     }
 }
 
@@ -295,10 +276,7 @@ impl RewardModel for FirlReward {
     ) -> Vec<(&'static str, f64)> {
         let od = expert.obs_dim;
         // Step 1 on every kept agent state.
-        self.agent_states.clear();
-        for t in agent.all() {
-            self.agent_states.extend_from_slice(t);
-        }
+        agent.states_into(&mut self.agent_states);
         let disc_loss = self.disc.fit(expert, &self.agent_states, rng);
         let (trajectories, n_agent) = newest_and_expert(agent, expert, self.cfg.trajectories, rng);
         let (loss, t1) = self.reward_loss(&trajectories, od, true);

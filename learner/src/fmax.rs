@@ -34,7 +34,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
-use crate::reward::{softplus, RewardModel, StateDiscriminator, Trajectories};
+use crate::reward::{
+    check_hidden, inner_sac, require_expert, softplus, RewardModel, StateDiscriminator,
+    Trajectories,
+};
 use crate::sac::{Sac, SacConfig};
 
 /// Which f-divergence the policy minimises, by its reward.
@@ -92,11 +95,7 @@ impl Default for FMaxConfig {
             disc_weight_decay: 0.0,
             logit_clamp: 10.0,
             reward_scale: 0.2,
-            sac: SacConfig {
-                init_alpha: 0.2,
-                autotune: false,
-                ..Default::default()
-            },
+            sac: inner_sac(),
         }
     }
 }
@@ -118,24 +117,10 @@ impl FMaxConfig {
                 self.disc_beta1
             )));
         }
-        if self.disc_hidden.is_empty() || self.disc_hidden.contains(&0) {
-            return Err(ConfigError(format!(
-                "config key `{table}.disc_hidden`: at least one layer, each at least 1 wide"
-            )));
-        }
+        check_hidden(&format!("{table}.disc_hidden"), &self.disc_hidden)?;
         self.sac
             .check()
             .map_err(|e| ConfigError(e.0.replace("`sac.", &format!("`{table}.sac."))))
-    }
-
-    fn check_expert(config: &Config, what: &str) -> Result<(), ConfigError> {
-        match config.expert.path {
-            Some(_) => Ok(()),
-            None => Err(ConfigError(format!(
-                "config key `expert.path`: {what} imitates expert data; name an expert \
-                 recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
-            ))),
-        }
     }
 }
 
@@ -149,7 +134,7 @@ impl Params for GailConfig {
         self.0.check_in(Gail::NAME)
     }
     fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
-        FMaxConfig::check_expert(config, "GAIL")
+        require_expert(config, "GAIL")
     }
 }
 
@@ -163,7 +148,7 @@ impl Params for FMaxRklConfig {
         self.0.check_in(FMaxRkl::NAME)
     }
     fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
-        FMaxConfig::check_expert(config, "f-MAX-RKL")
+        require_expert(config, "f-MAX-RKL")
     }
 }
 
@@ -316,10 +301,7 @@ impl RewardModel for FMaxReward {
         agent: &Trajectories,
         rng: &mut Rng,
     ) -> Vec<(&'static str, f64)> {
-        self.agent_states.clear();
-        for t in agent.all() {
-            self.agent_states.extend_from_slice(t);
-        }
+        agent.states_into(&mut self.agent_states);
         let disc_loss = self.disc.fit(expert, &self.agent_states, rng);
         let od = expert.obs_dim;
         // Mean reward on the newest agent trajectory and on the expert's

@@ -22,7 +22,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
-use crate::reward::{newest_and_expert, stack_states, RewardModel, RewardNet, Trajectories};
+use crate::reward::{
+    check_hidden, inner_sac, newest_and_expert, require_expert, stack_states, RewardModel,
+    RewardNet, Trajectories,
+};
 use crate::sac::{Sac, SacConfig};
 
 const TABLE: &str = "maxent-irl";
@@ -53,11 +56,7 @@ impl Default for MaxEntIrlConfig {
             reward_lr: 1e-4,
             reward_weight_decay: 1e-3,
             reward_clamp: 10.0,
-            sac: SacConfig {
-                init_alpha: 0.2,
-                autotune: false,
-                ..Default::default()
-            },
+            sac: inner_sac(),
         }
     }
 }
@@ -68,26 +67,14 @@ impl Params for MaxEntIrlConfig {
         positive("maxent-irl.trajectories", self.trajectories as f64)?;
         positive("maxent-irl.reward_lr", self.reward_lr as f64)?;
         positive("maxent-irl.reward_clamp", self.reward_clamp as f64)?;
-        if self.reward_hidden.is_empty() || self.reward_hidden.contains(&0) {
-            return Err(ConfigError(
-                "config key `maxent-irl.reward_hidden`: at least one layer, each at least 1 wide"
-                    .into(),
-            ));
-        }
+        check_hidden("maxent-irl.reward_hidden", &self.reward_hidden)?;
         self.sac
             .check()
             .map_err(|e| ConfigError(e.0.replace("`sac.", "`maxent-irl.sac.")))
     }
 
     fn check_run(&self, config: &Config) -> Result<(), ConfigError> {
-        match config.expert.path {
-            Some(_) => Ok(()),
-            None => Err(ConfigError(
-                "config key `expert.path`: MaxEnt IRL learns its reward from expert data; name \
-                 an expert recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
-                    .into(),
-            )),
-        }
+        require_expert(config, "MaxEnt IRL")
     }
 }
 

@@ -20,6 +20,8 @@ use saferl_wire::{Metrics, TransitionBatch, Weights};
 use crate::dynamics::BesideModel;
 use crate::expert::Expert;
 use crate::replay::{Batch, ReplayBuffer};
+use crate::sac::SacConfig;
+use saferl_core::config::{Config, ConfigError};
 
 /// What an inverse-RL algorithm supplies: its reward and how it learns it.
 pub trait RewardModel: Send {
@@ -43,6 +45,37 @@ pub trait RewardModel: Send {
     fn net(&self) -> &Mlp;
     /// Its networks and optimisers, for checkpoints and resumes.
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
+}
+
+/// The inner SAC of f-IRL and its baselines: the authors' fixed
+/// temperature 0.2, otherwise SAC's defaults.
+pub fn inner_sac() -> SacConfig {
+    SacConfig {
+        init_alpha: 0.2,
+        autotune: false,
+        ..Default::default()
+    }
+}
+
+/// `check_run` of an algorithm that learns from expert data (`what` names it).
+pub fn require_expert(config: &Config, what: &str) -> Result<(), ConfigError> {
+    match config.expert.path {
+        Some(_) => Ok(()),
+        None => Err(ConfigError(format!(
+            "config key `expert.path`: {what} learns from expert data; name an expert \
+             recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
+        ))),
+    }
+}
+
+/// A hidden-layer list: at least one layer, none empty (`key` names it).
+pub fn check_hidden(key: &str, hidden: &[usize]) -> Result<(), ConfigError> {
+    if hidden.is_empty() || hidden.contains(&0) {
+        return Err(ConfigError(format!(
+            "config key `{key}`: at least one layer, each at least 1 wide"
+        )));
+    }
+    Ok(())
 }
 
 /// A state-only reward r(s): an MLP (ReLU hidden layers) clamped to
@@ -312,6 +345,14 @@ impl Trajectories {
                     self.done.pop_front();
                 }
             }
+        }
+    }
+
+    /// Every kept trajectory's states, one after another, into `out`.
+    pub fn states_into(&self, out: &mut Vec<f32>) {
+        out.clear();
+        for t in self.all() {
+            out.extend_from_slice(t);
         }
     }
 
