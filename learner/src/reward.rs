@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use nalgebra::DMatrix;
 use saferl_bus::Board;
+use saferl_core::config::{Config, ConfigError};
 use saferl_core::divergence::knn_kl;
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
@@ -21,7 +22,6 @@ use crate::dynamics::BesideModel;
 use crate::expert::Expert;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sac::SacConfig;
-use saferl_core::config::{Config, ConfigError};
 
 /// What an inverse-RL algorithm supplies: its reward and how it learns it.
 pub trait RewardModel: Send {
