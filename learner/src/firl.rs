@@ -205,13 +205,12 @@ impl FirlReward {
         let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f32;
         stack_states(trajectories, od, &mut self.x, &mut self.owner);
         let div = self.cfg.divergence;
-        let h: Vec<f32> = self
-            .disc
-            .logits(&self.x)
-            .into_iter()
-            .map(|l| div.h(l))
-            .collect();
-        let r = self.reward.forward(&self.x);
+        let (mut h, mut r) = (Vec::new(), Vec::new());
+        self.disc.logits(&self.x, &mut h);
+        for l in h.iter_mut() {
+            *l = div.h(*l);
+        }
+        self.reward.forward(&self.x, &mut r);
         let cov = covariance_loss(&h, &r, &self.owner, m, horizon);
         if grad {
             self.reward.gradient(&cov.d_reward);
@@ -282,20 +281,8 @@ impl RewardModel for FirlReward {
         let (loss, t1) = self.reward_loss(&trajectories, od, true);
         self.reward.step();
         // Mean reward of the expert's and the agent's states, for the record.
-        let mut mean_reward = |ts: &[&[f32]]| {
-            let mut out = Vec::new();
-            let mut total = (0.0f64, 0usize);
-            for t in ts {
-                let mut x = DMatrix::zeros(od, t.len() / od);
-                x.as_mut_slice().copy_from_slice(t);
-                self.reward(&x, &mut out);
-                total.0 += out.iter().map(|&r| r as f64).sum::<f64>();
-                total.1 += out.len();
-            }
-            total.0 / total.1.max(1) as f64
-        };
-        let agent_reward = mean_reward(&trajectories[..n_agent]);
-        let expert_reward = mean_reward(&trajectories[n_agent..]);
+        let agent_reward = self.mean_reward(&trajectories[..n_agent], od);
+        let expert_reward = self.mean_reward(&trajectories[n_agent..], od);
         vec![
             ("disc_loss", disc_loss as f64),
             ("firl_loss", loss as f64),
@@ -306,7 +293,7 @@ impl RewardModel for FirlReward {
     }
 
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
-        *out = self.reward.forward(states);
+        self.reward.forward(states, out);
     }
 
     fn net(&self) -> &Mlp {
@@ -557,7 +544,11 @@ mod tests {
         }
         let expert = Expert::from_batches(&[expert_batch], None).unwrap();
         disc.fit(&expert, &agent, &mut rng);
-        let l = disc.logits(&DMatrix::from_column_slice(2, 2, &[1.0, 1.0, -1.0, -1.0]));
+        let mut l = Vec::new();
+        disc.logits(
+            &DMatrix::from_column_slice(2, 2, &[1.0, 1.0, -1.0, -1.0]),
+            &mut l,
+        );
         assert!(l[0] > 2.0 && l[1] < -2.0, "log ratios {l:?}");
     }
 

@@ -274,16 +274,6 @@ impl FMaxReward {
             agent_states: Vec::new(),
         }
     }
-
-    fn mean_reward(&mut self, states: &[f32], od: usize) -> f64 {
-        let n = states.len() / od;
-        if n == 0 {
-            return 0.0;
-        }
-        let mut out = Vec::new();
-        self.reward(&DMatrix::from_column_slice(od, n, states), &mut out);
-        out.iter().map(|&r| r as f64).sum::<f64>() / n as f64
-    }
 }
 
 impl RewardModel for FMaxReward {
@@ -306,9 +296,9 @@ impl RewardModel for FMaxReward {
         let od = expert.obs_dim;
         // Mean reward on the newest agent trajectory and on the expert's
         // first, for the record.
-        let newest = agent.all().last().unwrap_or(&[]).to_vec();
+        let newest: Vec<&[f32]> = agent.all().last().into_iter().collect();
         let agent_reward = self.mean_reward(&newest, od);
-        let expert_reward = self.mean_reward(expert.episode(0), od);
+        let expert_reward = self.mean_reward(&[expert.episode(0)], od);
         vec![
             ("disc_loss", disc_loss as f64),
             ("reward_agent_mean", agent_reward),
@@ -318,13 +308,10 @@ impl RewardModel for FMaxReward {
 
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
         let (div, scale) = (self.divergence, self.cfg.reward_scale);
-        out.clear();
-        out.extend(
-            self.disc
-                .logits(states)
-                .into_iter()
-                .map(|l| scale * div.reward(l)),
-        );
+        self.disc.logits(states, out);
+        for l in out.iter_mut() {
+            *l = scale * div.reward(*l);
+        }
     }
 
     fn net(&self) -> &Mlp {

@@ -139,7 +139,8 @@ impl MaxEntIrlReward {
     fn loss(&mut self, trajectories: &[&[f32]], n_agent: usize, od: usize) -> (f64, f64, f64) {
         let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f64;
         stack_states(trajectories, od, &mut self.x, &mut self.owner);
-        let r = self.reward.forward(&self.x);
+        let mut r = Vec::new();
+        self.reward.forward(&self.x, &mut r);
         let is_agent: Vec<bool> = self.owner.iter().map(|&i| i < n_agent).collect();
         let n_a = is_agent.iter().filter(|&&a| a).count().max(1) as f64;
         let n_e = (is_agent.len() as f64 - n_a).max(1.0);
@@ -186,7 +187,7 @@ impl RewardModel for MaxEntIrlReward {
     }
 
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
-        *out = self.reward.forward(states);
+        self.reward.forward(states, out);
     }
 
     fn net(&self) -> &Mlp {

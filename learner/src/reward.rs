@@ -37,6 +37,17 @@ pub trait RewardModel: Send {
     ) -> Vec<(&'static str, f64)>;
     /// r(s) for every column of `states`.
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>);
+    /// The mean reward over the states of these trajectories (row-major,
+    /// `obs_dim` each), for the record.
+    fn mean_reward(&mut self, trajectories: &[&[f32]], obs_dim: usize) -> f64 {
+        let (mut x, mut owner, mut out) = (DMatrix::zeros(0, 0), Vec::new(), Vec::new());
+        stack_states(trajectories, obs_dim, &mut x, &mut owner);
+        if owner.is_empty() {
+            return 0.0;
+        }
+        self.reward(&x, &mut out);
+        out.iter().map(|&r| r as f64).sum::<f64>() / out.len() as f64
+    }
     /// Floating-point operations of one update (GEMM work: a layer's
     /// forward 2 m k n, its backward twice that) when every trajectory has
     /// `horizon` states.
@@ -115,13 +126,15 @@ impl RewardNet {
         }
     }
 
-    /// r(s) of every column of `states`, clamped; kept for [`Self::gradient`].
-    pub fn forward(&mut self, states: &DMatrix<f32>) -> Vec<f32> {
+    /// r(s) of every column of `states`, clamped, into `out` (kept for
+    /// [`Self::gradient`]).
+    pub fn forward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
         let c = self.clamp;
         self.raw.clear();
         self.raw
             .extend(self.net.forward(&mut self.tape, states).iter());
-        self.raw.iter().map(|r| r.clamp(-c, c)).collect()
+        out.clear();
+        out.extend(self.raw.iter().map(|r| r.clamp(-c, c)));
     }
 
     /// The parameter gradient of a loss whose derivative in each reward of
@@ -197,14 +210,17 @@ impl StateDiscriminator {
         }
     }
 
-    /// The clamped logits log(rho_E / rho_agent) of the columns of `states`.
-    pub fn logits(&mut self, states: &DMatrix<f32>) -> Vec<f32> {
+    /// The clamped logits log(rho_E / rho_agent) of the columns of
+    /// `states`, into `out`.
+    pub fn logits(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
         let c = self.clamp;
-        self.net
-            .forward(&mut self.tape, states)
-            .iter()
-            .map(|z| z.clamp(-c, c))
-            .collect()
+        out.clear();
+        out.extend(
+            self.net
+                .forward(&mut self.tape, states)
+                .iter()
+                .map(|z| z.clamp(-c, c)),
+        );
     }
 
     /// The BCE steps on expert states (1) against `agent` states (0,
