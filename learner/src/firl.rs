@@ -28,8 +28,8 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    check_hidden, inner_sac, newest_and_expert, require_expert, softplus, stack_states,
-    RewardModel, RewardNet, StateDiscriminator, Trajectories,
+    check_hidden, check_inner_sac, inner_sac, newest_and_expert, require_expert, softplus,
+    stack_states, RewardModel, RewardNet, StateDiscriminator, Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -116,9 +116,7 @@ impl Params for FirlConfig {
         positive("firl.reward_clamp", self.reward_clamp as f64)?;
         check_hidden("firl.disc_hidden", &self.disc_hidden)?;
         check_hidden("firl.reward_hidden", &self.reward_hidden)?;
-        self.sac
-            .check()
-            .map_err(|e| ConfigError(e.0.replace("`sac.", "`firl.sac.")))
+        check_inner_sac(&self.sac, "firl")
     }
 
     fn check_run(&self, config: &Config) -> Result<(), ConfigError> {

@@ -35,8 +35,8 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    check_hidden, inner_sac, require_expert, softplus, RewardModel, StateDiscriminator,
-    Trajectories,
+    check_hidden, check_inner_sac, inner_sac, require_expert, softplus, RewardModel,
+    StateDiscriminator, Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -118,9 +118,7 @@ impl FMaxConfig {
             )));
         }
         check_hidden(&format!("{table}.disc_hidden"), &self.disc_hidden)?;
-        self.sac
-            .check()
-            .map_err(|e| ConfigError(e.0.replace("`sac.", &format!("`{table}.sac."))))
+        check_inner_sac(&self.sac, table)
     }
 }
 

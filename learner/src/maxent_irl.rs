@@ -23,8 +23,8 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    check_hidden, inner_sac, newest_and_expert, require_expert, stack_states, RewardModel,
-    RewardNet, Trajectories,
+    check_hidden, check_inner_sac, inner_sac, newest_and_expert, require_expert, stack_states,
+    RewardModel, RewardNet, Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -68,9 +68,7 @@ impl Params for MaxEntIrlConfig {
         positive("maxent-irl.reward_lr", self.reward_lr as f64)?;
         positive("maxent-irl.reward_clamp", self.reward_clamp as f64)?;
         check_hidden("maxent-irl.reward_hidden", &self.reward_hidden)?;
-        self.sac
-            .check()
-            .map_err(|e| ConfigError(e.0.replace("`sac.", "`maxent-irl.sac.")))
+        check_inner_sac(&self.sac, TABLE)
     }
 
     fn check_run(&self, config: &Config) -> Result<(), ConfigError> {

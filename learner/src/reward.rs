@@ -18,6 +18,7 @@ use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape}
 use saferl_core::rng::Rng;
 use saferl_wire::{Metrics, TransitionBatch, Weights};
 
+use crate::agent::Params;
 use crate::dynamics::BesideModel;
 use crate::expert::Expert;
 use crate::replay::{Batch, ReplayBuffer};
@@ -66,6 +67,12 @@ pub fn inner_sac() -> SacConfig {
         autotune: false,
         ..Default::default()
     }
+}
+
+/// The inner SAC's checks, its keys named under the algorithm's `table`.
+pub fn check_inner_sac(sac: &SacConfig, table: &str) -> Result<(), ConfigError> {
+    sac.check()
+        .map_err(|e| ConfigError(e.0.replace("`sac.", &format!("`{table}.sac."))))
 }
 
 /// `check_run` of an algorithm that learns from expert data (`what` names it).
