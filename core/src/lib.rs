@@ -12,4 +12,4 @@ pub mod config;
 pub mod planning;
 pub mod policy;
 
-pub use saferl_num::{divergence, nn, rng, spec, state};
+pub use saferl_num::{density, divergence, nn, rng, spec, state};

@@ -4,10 +4,12 @@
 //! - [`nn`]: MLPs with exact backward and JVP, Adam, Polyak averaging, the
 //!   dynamics ensemble, packed SIMD kernels and vectorisable math;
 //! - [`spec`]: what an environment looks like from outside;
-//! - [`divergence`]: KL divergences between sample sets (k-nearest neighbours).
+//! - [`divergence`]: KL divergences between sample sets (k-nearest neighbours);
+//! - [`density`]: known target densities and kernel density estimates.
 //!
 //! The environments build on this crate alone; `saferl-core` re-exports it.
 
+pub mod density;
 pub mod divergence;
 pub mod nn;
 pub mod rng;
