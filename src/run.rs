@@ -75,10 +75,19 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
         }
     }
     // Actors and the learner finish on their own; then the services are told to.
+    // Joined as they end: a learner (or evaluator) that fails stops the
+    // actors at once rather than leaving them to wait out their timeouts.
     let mut reports = Vec::new();
-    let (services, finishers): (Vec<_>, Vec<_>) =
+    let (services, mut finishers): (Vec<_>, Vec<_>) =
         running.into_iter().partition(|(row, _, _)| row.serves);
-    for (row, name, handle) in finishers.into_iter().rev() {
+    finishers.reverse();
+    let mut failed = None;
+    while !finishers.is_empty() {
+        let Some(k) = finishers.iter().position(|(_, _, h)| h.is_finished()) else {
+            thread::sleep(Duration::from_millis(20));
+            continue;
+        };
+        let (row, name, handle) = finishers.remove(k);
         match handle.join().map_err(|_| anyhow!("{name} panicked"))? {
             Ok(r) => reports.push(r),
             // Without data the learner cannot finish: stop it, keep what it has.
@@ -86,8 +95,14 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
                 stop.store(true, Ordering::SeqCst);
                 tracing::error!("{name}: {e:#}");
             }
-            Err(e) => return Err(e.context(name)),
+            Err(e) => {
+                stop.store(true, Ordering::SeqCst);
+                failed.get_or_insert(e.context(name));
+            }
         }
+    }
+    if let Some(e) = failed {
+        return Err(e);
     }
     services_stop.store(true, Ordering::SeqCst);
     for (_, name, handle) in services {

@@ -187,11 +187,22 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     let timeout = Duration::from_secs_f64(cfg.actor.wait_timeout_s);
     for role in &opts.wait_for {
         let key = format!("{}/alive/{role}/*", keys.prefix());
-        if !wait_for_liveliness(session, &key, timeout)? {
-            bail!(
-                "actor {id}: no {role} joined run {:?} within {timeout:?}",
-                keys.run()
-            );
+        // In short waits, so that a stop (a role of the same run that
+        // failed to start, Ctrl-C) ends the wait at once.
+        let deadline = Instant::now() + timeout;
+        while !wait_for_liveliness(session, &key, Duration::from_secs(1))? {
+            if opts.stop.load(Ordering::Relaxed) {
+                bail!(
+                    "actor {id}: stopped before a {role} joined run {:?}",
+                    keys.run()
+                );
+            }
+            if Instant::now() >= deadline {
+                bail!(
+                    "actor {id}: no {role} joined run {:?} within {timeout:?}",
+                    keys.run()
+                );
+            }
         }
     }
     // The learner's first weights may have gone out before this actor could
