@@ -354,10 +354,25 @@ pub fn expert(
     Ok(())
 }
 
-/// The expert data a config names (`expert.path`), read from its recording.
+/// The random stream of an expert density's draws.
+const EXPERT_DRAWS: u64 = 0xE4DE;
+
+/// The expert data a config names: the recording at `expert.path`, or the
+/// density `[expert.density]` with its draws (seeded by the run's seed).
 pub fn load_expert(
     config: &saferl_core::config::Config,
 ) -> Result<Option<std::sync::Arc<saferl_learner::Expert>>> {
+    if let Some(d) = &config.expert.density {
+        let seed = saferl_core::rng::Rng::derive(config.run.seed, EXPERT_DRAWS).next_u64();
+        let expert = saferl_learner::Expert::from_density(d, seed).map_err(|e| anyhow!(e))?;
+        tracing::info!(
+            "expert: a {:?} density on observation coordinates {:?}, {} draws",
+            d.kind,
+            d.coords,
+            expert.num_states()
+        );
+        return Ok(Some(std::sync::Arc::new(expert)));
+    }
     let Some(path) = &config.expert.path else {
         return Ok(None);
     };

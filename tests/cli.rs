@@ -72,8 +72,12 @@ fn every_shipped_config_loads() {
             let c = saferl_core::config::Config::load(&path, &[], registered)
                 .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             // What the algorithm asks of the rest of the config (with the
-            // expert recording a reward learner is handed at run time).
-            let handed = ["expert.path=\"expert.mcap\"".to_string()];
+            // expert recording a reward learner is handed at run time, unless
+            // its expert is a density).
+            let handed = match c.expert.density {
+                Some(_) => vec![],
+                None => vec!["expert.path=\"expert.mcap\"".to_string()],
+            };
             let with_expert = saferl_core::config::Config::load(&path, &handed, registered)
                 .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             saferl_learner::agent::check_run(&with_expert)
@@ -305,6 +309,85 @@ fn a_run_whose_output_pipe_closes_still_finishes_its_summary_and_recording() {
         "--json",
     ])));
     assert_eq!(i["episode_returns"].as_array().unwrap().len(), 2, "{i}");
+}
+
+/// f-IRL, MaxEnt IRL and GAIL on the reacher fingertip's expert density
+/// (the shipped configs, 900 steps): three reward updates each, the
+/// state-marginal KL logged on the density's coordinates; bad density
+/// settings name their key.
+#[test]
+fn reward_learners_match_an_expert_density_end_to_end() {
+    let dir = scratch("cli-density");
+    for algo in ["firl", "maxent-irl", "gail"] {
+        let config = format!("configs/{algo}-reacher-trace.toml");
+        let out = dir.join(algo);
+        let summary = dir.join(format!("{algo}.json"));
+        run_ok(saferl().args([
+            "run",
+            &config,
+            "--quiet",
+            "--steps",
+            "900",
+            "--set",
+            "eval.every_steps=0",
+            "--out",
+            out.to_str().unwrap(),
+            "--summary",
+            summary.to_str().unwrap(),
+        ]));
+        let s = read_json(&summary);
+        assert_eq!(
+            s["model_version"], 3,
+            "{algo}: updates at 300, 600, 900 steps"
+        );
+        let export = dir.join(format!("{algo}-export"));
+        run_ok(saferl().args([
+            "export",
+            out.to_str().unwrap(),
+            "--out",
+            export.to_str().unwrap(),
+        ]));
+        let csv = std::fs::read_to_string(export.join("metrics.csv")).unwrap();
+        // Logged with the learner's metrics (each the newest update's).
+        for metric in [",state_fkl,", ",state_rkl,"] {
+            let kl: Vec<f64> = csv
+                .lines()
+                .filter(|l| l.contains(metric))
+                .map(|l| l.rsplit(',').next().unwrap().parse().unwrap())
+                .collect();
+            assert!(!kl.is_empty(), "{algo}: no {metric} in {csv}");
+            assert!(
+                kl.iter().all(|k| k.is_finite() && *k > 0.0),
+                "{algo}: {kl:?}"
+            );
+        }
+    }
+    let firl = "configs/firl-reacher-trace.toml";
+    fails_with(
+        &["run", firl, "--set", "expert.density.coords=[0, 9]"],
+        &["expert.density.coords", "9"],
+    );
+    fails_with(
+        &[
+            "run",
+            firl,
+            "--set",
+            "expert.density.means=[[0.0, 0.0], [0.1, 0.0]]",
+        ],
+        &["expert.density.means", "one mean"],
+    );
+    fails_with(
+        &["run", firl, "--set", "expert.density.kind=\"beta\""],
+        &["expert.density", "gaussian", "mixture", "uniform"],
+    );
+    fails_with(
+        &["run", firl, "--set", "expert.density.low=[0.0, 0.0]"],
+        &["expert.density.low"],
+    );
+    fails_with(
+        &["run", firl, "--expert", "expert.mcap"],
+        &["expert.path", "expert.density"],
+    );
 }
 
 #[test]

@@ -277,6 +277,120 @@ pub struct ExpertConfig {
     /// Use only its first N episodes (default: all).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub trajectories: Option<usize>,
+    /// In place of a recording, the expert's state density on a few
+    /// observation coordinates (thesis section 3.6.1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub density: Option<DensityConfig>,
+}
+
+/// Which family an expert density is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DensityKind {
+    /// One isotropic Gaussian: `means = [[...]]`, `std`.
+    Gaussian,
+    /// Isotropic Gaussians of one `std`, mixed by `weights` (default equal).
+    Mixture,
+    /// Uniform over the box `low`..`high`.
+    Uniform,
+}
+
+/// `[expert.density]`: a target state marginal (the reacher's and the
+/// point mass's of Appendix 3.7.2) and how the agent's density is estimated.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DensityConfig {
+    pub kind: DensityKind,
+    /// The observation coordinates it is a density of (its domain).
+    pub coords: Vec<usize>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub means: Vec<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub std: Option<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub weights: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub low: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub high: Vec<f64>,
+    /// The region the agent can reach, a disc about the domain's origin:
+    /// draws outside it are dropped (the thesis keeps "the valid ones").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub support_radius: Option<f64>,
+    /// Expert states drawn for the state-marginal KL metric.
+    #[serde(default = "default_density_samples")]
+    pub samples: usize,
+    /// Bandwidth of the Epanechnikov KDE of the agent's states (the
+    /// thesis's: 0.02 on the reacher, 0.2 on the point mass).
+    pub bandwidth: f64,
+}
+
+fn default_density_samples() -> usize {
+    10_000
+}
+
+impl DensityConfig {
+    /// Every value checked against its kind, the key named.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let k = "expert.density";
+        if self.coords.is_empty() {
+            return err(format!(
+                "config key `{k}.coords`: name the observation coordinates, e.g. [0, 1]"
+            ));
+        }
+        let d = self.coords.len();
+        positive(&format!("{k}.bandwidth"), self.bandwidth)?;
+        positive(&format!("{k}.samples"), self.samples as f64)?;
+        if let Some(r) = self.support_radius {
+            positive(&format!("{k}.support_radius"), r)?;
+        }
+        let gaussian = matches!(self.kind, DensityKind::Gaussian | DensityKind::Mixture);
+        let unused = |key: &str, set: bool| -> Result<(), ConfigError> {
+            if set {
+                return err(format!(
+                    "config key `{k}.{key}`: not a setting of kind {:?}",
+                    self.kind
+                ));
+            }
+            Ok(())
+        };
+        if gaussian {
+            unused("low", !self.low.is_empty())?;
+            unused("high", !self.high.is_empty())?;
+            let n = self.means.len();
+            let wanted = match self.kind {
+                DensityKind::Gaussian => n == 1,
+                _ => n >= 1,
+            };
+            if !wanted || self.means.iter().any(|m| m.len() != d) {
+                return err(format!(
+                    "config key `{k}.means`: {} of {d} coordinates each (as many as `coords`), e.g. [[-0.21, 0.0]]",
+                    if self.kind == DensityKind::Gaussian { "one mean" } else { "a list of means" }
+                ));
+            }
+            positive(&format!("{k}.std"), self.std.unwrap_or(f64::NAN))?;
+            if !self.weights.is_empty()
+                && (self.weights.len() != n || self.weights.iter().any(|&w| w.is_nan() || w <= 0.0))
+            {
+                return err(format!(
+                    "config key `{k}.weights`: one positive weight per mean ({n})"
+                ));
+            }
+        } else {
+            unused("means", !self.means.is_empty())?;
+            unused("std", self.std.is_some())?;
+            unused("weights", !self.weights.is_empty())?;
+            if self.low.len() != d
+                || self.high.len() != d
+                || self.low.iter().zip(&self.high).any(|(l, h)| l.is_nan() || h.is_nan() || l >= h)
+            {
+                return err(format!(
+                    "config key `{k}.low`/`{k}.high`: {d} bounds each (as many as `coords`), low below high"
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -515,6 +629,14 @@ impl Config {
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;
         positive("record.flush_every_s", self.record.flush_every_s)?;
         positive("record.weights_every", self.record.weights_every as f64)?;
+        if let Some(d) = &self.expert.density {
+            if self.expert.path.is_some() {
+                return err(
+                    "config keys `expert.path` and `expert.density`: the expert is a recording or a density, not both",
+                );
+            }
+            d.validate()?;
+        }
         match &self.mpc {
             None if self.planner.is_some() || self.dynamics.is_some() => {
                 return err("config tables `planner` and `dynamics` need a `[loop]` table");

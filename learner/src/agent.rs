@@ -289,6 +289,18 @@ pub trait Algorithm: Sized + 'static {
     /// The agent as its schedule drives it (`Learning::OffPolicy(Box::new(self))`
     /// or `OnPolicy`), matching `SCHEDULE`.
     fn learning(self) -> Learning;
+    /// `new` for a run's config: where an algorithm needs more of the
+    /// config than `[agent]` and its own table (a reward model's input: the
+    /// expert's coordinates).
+    fn for_run(
+        config: &Config,
+        obs_dim: usize,
+        act_dim: usize,
+        params: &Self::Params,
+        rng: &mut Rng,
+    ) -> Self {
+        Self::new(obs_dim, act_dim, &config.agent, params, rng)
+    }
 }
 
 /// How a row builds its agent from a config and the environment's sizes.
@@ -352,7 +364,7 @@ fn build<A: Algorithm>(
     rng: &mut Rng,
 ) -> Result<Learning, ConfigError> {
     let p = params::<A>(&config.algo_table)?;
-    Ok(A::new(obs_dim, act_dim, &config.agent, &p, rng).learning())
+    Ok(A::for_run(config, obs_dim, act_dim, &p, rng).learning())
 }
 
 /// The registry row of a name, or an error that lists the names.

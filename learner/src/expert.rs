@@ -1,17 +1,56 @@
 //! The expert's data for inverse RL and imitation: the states its episodes
-//! visit, read from an expert recording (`saferl expert`).
+//! visit, read from an expert recording (`saferl expert`), or a known
+//! state density on a few observation coordinates (`[expert.density]`,
+//! thesis section 3.6.1) with states drawn from it for the KL metric.
 
 use std::collections::BTreeMap;
 
+use saferl_core::config::{DensityConfig, DensityKind};
+use saferl_core::density::{Kde, Target};
 use saferl_core::rng::Rng;
 use saferl_wire::TransitionBatch;
 
 pub struct Expert {
-    pub obs_dim: usize,
-    /// Every visited state s_1..s_T of every episode, row-major, episode after episode.
+    /// The dimension of the expert's states: `coords.len()`.
+    pub dim: usize,
+    /// The observation coordinates its states are made of (all of them for
+    /// a recording); rewards and discriminators see only these.
+    coords: Vec<usize>,
+    /// Every visited state s_1..s_T of every episode, row-major, episode
+    /// after episode (a density's draws: one episode).
     states: Vec<f32>,
     /// Episode k's states are rows `starts[k]..starts[k + 1]`.
     starts: Vec<usize>,
+    density: Option<ExpertDensity>,
+}
+
+/// A known expert density, and the agent density estimate beside it.
+pub struct ExpertDensity {
+    pub target: Target,
+    /// The Epanechnikov KDE's bandwidth for the agent's states.
+    pub bandwidth: f64,
+}
+
+/// Bound on log(rho_E / rho_agent) from a density: finite where the
+/// target's density underflows.
+pub const LOG_RATIO_BOUND: f32 = 50.0;
+
+/// Draws of the target kept per draw tried, at least (else the support
+/// misses the target).
+const MIN_ACCEPTANCE: usize = 100;
+
+impl ExpertDensity {
+    /// log(rho_E / rho_agent) at every state of `at` (row-major), rho_agent
+    /// the KDE of the agent's states `fit`, into `out`.
+    pub fn log_ratio(&self, fit: &[f32], at: &[f32], out: &mut Vec<f32>) {
+        let dim = self.target.dim();
+        let kde = Kde::fit(fit, dim, self.bandwidth);
+        out.clear();
+        out.extend(at.chunks_exact(dim).map(|s| {
+            let l = self.target.log_density(s) - kde.log_density(s);
+            (l as f32).clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
+        }));
+    }
 }
 
 impl Expert {
@@ -48,10 +87,80 @@ impl Expert {
             starts.push(states.len() / obs_dim);
         }
         Ok(Expert {
-            obs_dim,
+            dim: obs_dim,
+            coords: (0..obs_dim).collect(),
             states,
             starts,
+            density: None,
         })
+    }
+
+    /// The density `cfg` names, with `cfg.samples` states drawn from it
+    /// inside the support (seeded by `seed`).
+    pub fn from_density(cfg: &DensityConfig, seed: u64) -> Result<Self, String> {
+        let target = match cfg.kind {
+            DensityKind::Gaussian | DensityKind::Mixture => Target::Mixture {
+                means: cfg.means.clone(),
+                std: cfg.std.unwrap_or(1.0),
+                weights: if cfg.weights.is_empty() {
+                    vec![1.0; cfg.means.len()]
+                } else {
+                    cfg.weights.clone()
+                },
+            },
+            DensityKind::Uniform => Target::Uniform {
+                low: cfg.low.clone(),
+                high: cfg.high.clone(),
+            },
+        };
+        let dim = cfg.coords.len();
+        let mut rng = Rng::new(seed);
+        let mut states = Vec::with_capacity(cfg.samples * dim);
+        let mut x = vec![0.0f32; dim];
+        let mut tried = 0;
+        while states.len() < cfg.samples * dim {
+            target.sample(&mut rng, &mut x);
+            tried += 1;
+            let inside = cfg
+                .support_radius
+                .is_none_or(|r| x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() <= r * r);
+            if inside {
+                states.extend_from_slice(&x);
+            } else if tried > MIN_ACCEPTANCE * cfg.samples {
+                return Err(format!(
+                    "config key `expert.density.support_radius`: fewer than 1 in {MIN_ACCEPTANCE} \
+                     of the density's draws fall inside it"
+                ));
+            }
+        }
+        Ok(Expert {
+            dim,
+            coords: cfg.coords.clone(),
+            states,
+            starts: vec![0, cfg.samples],
+            density: Some(ExpertDensity {
+                target,
+                bandwidth: cfg.bandwidth,
+            }),
+        })
+    }
+
+    /// The known density, for an expert given as one.
+    pub fn density(&self) -> Option<&ExpertDensity> {
+        self.density.as_ref()
+    }
+
+    /// The observation coordinates of the expert's states.
+    pub fn coords(&self) -> &[usize] {
+        &self.coords
+    }
+
+    /// The expert's coordinates of each observation in `obs` (row-major,
+    /// `obs_dim` each), appended to `out`.
+    pub fn project_into(&self, obs: &[f32], obs_dim: usize, out: &mut Vec<f32>) {
+        for o in obs.chunks_exact(obs_dim) {
+            out.extend(self.coords.iter().map(|&c| o[c]));
+        }
     }
 
     pub fn episodes(&self) -> usize {
@@ -59,7 +168,7 @@ impl Expert {
     }
 
     pub fn num_states(&self) -> usize {
-        self.states.len() / self.obs_dim
+        self.states.len() / self.dim
     }
 
     /// Every state of every episode, row-major.
@@ -69,12 +178,149 @@ impl Expert {
 
     /// Episode `k`'s states, row-major.
     pub fn episode(&self, k: usize) -> &[f32] {
-        &self.states[self.starts[k] * self.obs_dim..self.starts[k + 1] * self.obs_dim]
+        &self.states[self.starts[k] * self.dim..self.starts[k + 1] * self.dim]
     }
 
     /// One state drawn uniformly from all the expert's states.
     pub fn sample_state(&self, rng: &mut Rng) -> &[f32] {
         let i = rng.below(self.num_states() as u64) as usize;
-        &self.states[i * self.obs_dim..(i + 1) * self.obs_dim]
+        &self.states[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+#[cfg(test)]
+pub mod tests {
+    use super::*;
+
+    /// An expert density on two coordinates: N(mean, 0.05^2) inside the
+    /// disc of radius 0.21 (the reacher fingertip's reach).
+    pub fn gaussian_expert(mean: [f64; 2], coords: [usize; 2]) -> Expert {
+        let cfg = DensityConfig {
+            kind: DensityKind::Gaussian,
+            coords: coords.to_vec(),
+            means: vec![mean.to_vec()],
+            std: Some(0.05),
+            weights: vec![],
+            low: vec![],
+            high: vec![],
+            support_radius: Some(0.21),
+            samples: 10_000,
+            bandwidth: 0.02,
+        };
+        Expert::from_density(&cfg, 1).unwrap()
+    }
+
+    /// `n` points uniform in the disc of radius 0.21, row-major.
+    pub fn uniform_disc(n: usize, rng: &mut Rng) -> Vec<f32> {
+        let mut out = Vec::with_capacity(2 * n);
+        while out.len() < 2 * n {
+            let (x, y) = (rng.uniform_f32(-0.21, 0.21), rng.uniform_f32(-0.21, 0.21));
+            if x * x + y * y <= 0.21 * 0.21 {
+                out.extend([x, y]);
+            }
+        }
+        out
+    }
+
+    /// Trajectories of `horizon` states each (2-D) from `states`.
+    pub fn trajectories_of(states: &[f32], horizon: usize) -> crate::reward::Trajectories {
+        let mut t = crate::reward::Trajectories::new(2, states.len() / (2 * horizon));
+        let mut b = TransitionBatch::new(0, 2, 1);
+        for (k, s) in states.chunks(2).enumerate() {
+            let episode = (k / horizon) as u64;
+            let last = k % horizon == horizon - 1;
+            b.push(s, &[0.0], 0.0, 0.0, s, false, last, episode, 0);
+        }
+        t.observe(&b);
+        t
+    }
+
+    /// Each net's value at the expert density's mean (-0.1, 0.05) and at
+    /// the far side of the disc (0.15, -0.1).
+    pub fn at_expert_and_far(
+        f: &mut dyn FnMut(&nalgebra::DMatrix<f32>, &mut Vec<f32>),
+    ) -> (f32, f32) {
+        let x = nalgebra::DMatrix::from_column_slice(2, 2, &[-0.1, 0.05, 0.15, -0.1]);
+        let mut out = Vec::new();
+        f(&x, &mut out);
+        (out[0], out[1])
+    }
+
+    #[test]
+    fn a_density_expert_draws_inside_its_support_or_says_it_cannot() {
+        let e = gaussian_expert([-0.21, 0.0], [0, 1]);
+        assert_eq!(
+            (e.dim, e.num_states(), e.coords()),
+            (2, 10_000, &[0, 1][..])
+        );
+        let r2 = |s: &[f32]| (s[0] * s[0] + s[1] * s[1]) as f64;
+        assert!(e.states().chunks(2).all(|s| r2(s) <= 0.21 * 0.21 + 1e-9));
+        // About half the Gaussian at the rim is inside: the draws' mean x
+        // lies inside the disc, right of the centre.
+        let mean_x: f64 = e.states().chunks(2).map(|s| s[0] as f64).sum::<f64>() / 1e4;
+        assert!(mean_x > -0.21 + 0.01 && mean_x < -0.15, "{mean_x}");
+        let far = DensityConfig {
+            support_radius: Some(0.01),
+            ..gaussian_cfg([1.0, 1.0])
+        };
+        let err = Expert::from_density(&far, 1).err().unwrap();
+        assert!(err.contains("expert.density.support_radius"), "{err}");
+    }
+
+    fn gaussian_cfg(mean: [f64; 2]) -> DensityConfig {
+        DensityConfig {
+            kind: DensityKind::Gaussian,
+            coords: vec![0, 1],
+            means: vec![mean.to_vec()],
+            std: Some(0.05),
+            weights: vec![],
+            low: vec![],
+            high: vec![],
+            support_radius: None,
+            samples: 1000,
+            bandwidth: 0.02,
+        }
+    }
+
+    /// Importance weights rho_E / rho_agent from the KDE turn an
+    /// expectation over the agent's states into one over the expert's:
+    /// the agent uniform on the reacher's disc (30,000 states, as the
+    /// thesis's KDE), the expert N((-0.1, 0.05), 0.05^2) inside it.
+    #[test]
+    fn the_log_ratio_importance_weights_agent_states_into_expert_ones() {
+        let e = gaussian_expert([-0.1, 0.05], [0, 1]);
+        let mut rng = Rng::new(3);
+        let agent = uniform_disc(30_000, &mut rng);
+        let mut l = Vec::new();
+        e.density().unwrap().log_ratio(&agent, &agent, &mut l);
+        let n = l.len() as f64;
+        let w: Vec<f64> = l.iter().map(|&l| (l as f64).exp()).collect();
+        let mass = w.iter().sum::<f64>() / n;
+        let mean = |k: usize| {
+            w.iter()
+                .zip(agent.chunks(2))
+                .map(|(w, s)| w * s[k] as f64)
+                .sum::<f64>()
+                / n
+        };
+        // The expert's mass inside the disc is 1 (to 1e-3); its mean (-0.1, 0.05).
+        assert!((mass - 1.0).abs() < 0.05, "mass {mass}");
+        assert!((mean(0) + 0.1).abs() < 0.01, "mean x {}", mean(0));
+        assert!((mean(1) - 0.05).abs() < 0.01, "mean y {}", mean(1));
+        // And the log ratio is the exact one where the agent's density is
+        // known (1 / (pi 0.21^2)), to the KDE's noise.
+        let exact = |s: &[f32]| {
+            let target = &e.density().unwrap().target;
+            target.log_density(s) + (std::f64::consts::PI * 0.21 * 0.21).ln()
+        };
+        let centre = [-0.1f32, 0.05];
+        let mut at = Vec::new();
+        e.density().unwrap().log_ratio(&agent, &centre, &mut at);
+        assert!(
+            (at[0] as f64 - exact(&centre)).abs() < 0.15,
+            "{} against {}",
+            at[0],
+            exact(&centre)
+        );
     }
 }

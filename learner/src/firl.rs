@@ -10,8 +10,15 @@
 //!    t1_i = sum_t h_f(s_t) (FKL: -ratio, RKL: -log ratio, JS: -log(1 + ratio)),
 //!    t2_i = sum_t r_theta(s_t); the loss is cov_i(t1, t2) / T (eq. 3.20) and
 //!    its gradient d loss / d r_theta(s_t in tau_i) = (t1_i - mean t1) / (M T);
-//! 3. one Adam step on r_theta, published as `weights/reward`; SAC's
-//!    minibatches are relabelled with r_theta(s') from then on.
+//! 3. `reward_steps` Adam steps on r_theta (the authors': one), published
+//!    as `weights/reward`; SAC's minibatches are relabelled with r_theta(s')
+//!    from then on.
+//!
+//! From an expert density (`[expert.density]`, section 3.6.1) step 1 is
+//! exact on the expert's side: log rho_E(s) is known, log rho_theta(s) a
+//! kernel density estimate of the agent's kept states; step 2 runs over the
+//! agent's newest trajectories alone (eq. 3.20), on the density's
+//! coordinates.
 //!
 //! The authors' settings are the defaults (their discriminator's residual
 //! tanh blocks are a plain tanh MLP here; their reward net ReLU).
@@ -28,8 +35,9 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    check_hidden, check_inner_sac, inner_sac, newest_and_expert, require_expert, softplus,
-    stack_states, RewardModel, RewardNet, StateDiscriminator, Trajectories,
+    check_hidden, check_inner_sac, inner_sac, newest, newest_and_expert, require_expert,
+    reward_dim, softplus, stack_states, ExpertStates, RewardModel, RewardNet, StateDiscriminator,
+    Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -80,6 +88,8 @@ pub struct FirlConfig {
     pub reward_weight_decay: f32,
     /// Bound on r_theta(s).
     pub reward_clamp: f32,
+    /// Adam steps on the reward per iteration (h_f held fixed).
+    pub reward_steps: usize,
     /// The inner SAC: fixed temperature 0.2 as the authors ran it.
     pub sac: SacConfig,
 }
@@ -100,6 +110,7 @@ impl Default for FirlConfig {
             reward_lr: 1e-4,
             reward_weight_decay: 1e-3,
             reward_clamp: 10.0,
+            reward_steps: 1,
             sac: inner_sac(),
         }
     }
@@ -114,6 +125,7 @@ impl Params for FirlConfig {
         positive("firl.reward_lr", self.reward_lr as f64)?;
         positive("firl.logit_clamp", self.logit_clamp as f64)?;
         positive("firl.reward_clamp", self.reward_clamp as f64)?;
+        positive("firl.reward_steps", self.reward_steps as f64)?;
         check_hidden("firl.disc_hidden", &self.disc_hidden)?;
         check_hidden("firl.reward_hidden", &self.reward_hidden)?;
         check_inner_sac(&self.sac, "firl")
@@ -148,6 +160,18 @@ impl Algorithm for Firl {
             reward: FirlReward::new(obs_dim, cfg, rng),
         }
     }
+    fn for_run(
+        config: &Config,
+        obs_dim: usize,
+        act_dim: usize,
+        cfg: &FirlConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        Firl {
+            sac: <Sac as Algorithm>::new(obs_dim, act_dim, &config.agent, &cfg.sac, rng),
+            reward: FirlReward::new(reward_dim(config, obs_dim), cfg, rng),
+        }
+    }
     fn learning(self) -> Learning {
         Learning::RewardLearning {
             agent: Box::new(self.sac),
@@ -163,6 +187,8 @@ pub struct FirlReward {
     // Scratch.
     x: DMatrix<f32>,
     agent_states: Vec<f32>,
+    /// h_f at each column of `x`.
+    h: Vec<f32>,
     /// Per column of the reward gradient's states: its trajectory.
     owner: Vec<usize>,
 }
@@ -191,25 +217,35 @@ impl FirlReward {
             cfg: cfg.clone(),
             x: DMatrix::zeros(0, 0),
             agent_states: Vec::new(),
+            h: Vec::new(),
             owner: Vec::new(),
         }
     }
 
-    /// Step 2: the covariance loss over `trajectories` (each row-major
-    /// states) and, with `grad`, its gradient in `self.reward.grad`.
-    /// Returns (loss, mean t1).
-    fn reward_loss(&mut self, trajectories: &[&[f32]], od: usize, grad: bool) -> (f32, f32) {
-        let m = trajectories.len();
-        let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f32;
-        stack_states(trajectories, od, &mut self.x, &mut self.owner);
-        let div = self.cfg.divergence;
-        let (mut h, mut r) = (Vec::new(), Vec::new());
-        self.disc.logits(&self.x, &mut h);
-        for l in h.iter_mut() {
-            *l = div.h(*l);
+    /// Steps 1 and 2's first half: `trajectories` (row-major states) stacked
+    /// into `x`, h_f of each state's log ratio into `h`: from the known
+    /// density and the KDE of the agent's states `agent`, or from the
+    /// discriminator.
+    fn h_values(&mut self, expert: &Expert, trajectories: &[&[f32]], agent: &[f32]) {
+        stack_states(trajectories, expert.dim, &mut self.x, &mut self.owner);
+        match expert.density() {
+            Some(d) => d.log_ratio(agent, self.x.as_slice(), &mut self.h),
+            None => self.disc.logits(&self.x, &mut self.h),
         }
+        let div = self.cfg.divergence;
+        self.h.iter_mut().for_each(|l| *l = div.h(*l));
+    }
+
+    /// Step 2: the covariance loss over the trajectories in `x` with their
+    /// h values, and, with `grad`, its gradient in `self.reward.grad`.
+    /// Returns (loss, mean t1).
+    fn reward_loss(&mut self, m: usize, grad: bool) -> (f32, f32) {
+        let mut length = vec![0usize; m];
+        self.owner.iter().for_each(|&i| length[i] += 1);
+        let horizon = length.iter().copied().max().unwrap_or(1) as f32;
+        let mut r = Vec::new();
         self.reward.forward(&self.x, &mut r);
-        let cov = covariance_loss(&h, &r, &self.owner, m, horizon);
+        let cov = covariance_loss(&self.h, &r, &self.owner, m, horizon);
         if grad {
             self.reward.gradient(&cov.d_reward);
         }
@@ -271,23 +307,48 @@ impl RewardModel for FirlReward {
         agent: &Trajectories,
         rng: &mut Rng,
     ) -> Vec<(&'static str, f64)> {
-        let od = expert.obs_dim;
-        // Step 1 on every kept agent state.
+        let od = expert.dim;
         agent.states_into(&mut self.agent_states);
-        let disc_loss = self.disc.fit(expert, &self.agent_states, rng);
-        let (trajectories, n_agent) = newest_and_expert(agent, expert, self.cfg.trajectories, rng);
-        let (loss, t1) = self.reward_loss(&trajectories, od, true);
-        self.reward.step();
-        // Mean reward of the expert's and the agent's states, for the record.
+        let m = self.cfg.trajectories;
+        let (trajectories, n_agent, disc_loss) = match expert.density() {
+            // Eq. 3.20 over the agent's trajectories; the ratio needs no fit.
+            Some(_) => {
+                let t = newest(agent, m);
+                let n = t.len();
+                (t, n, None)
+            }
+            // Step 1 on every kept agent state; eq. 3.23's mixture.
+            None => {
+                let disc_loss =
+                    self.disc
+                        .fit(&ExpertStates::Recorded(expert), &self.agent_states, rng);
+                let (t, n) = newest_and_expert(agent, expert, m, rng);
+                (t, n, Some(disc_loss))
+            }
+        };
+        let agent_states = std::mem::take(&mut self.agent_states);
+        self.h_values(expert, &trajectories, &agent_states);
+        self.agent_states = agent_states;
+        let (mut loss, mut t1) = (0.0, 0.0);
+        for _ in 0..self.cfg.reward_steps {
+            (loss, t1) = self.reward_loss(trajectories.len(), true);
+            self.reward.step();
+        }
+        // Mean reward of the agent's states and the expert's, for the record.
         let agent_reward = self.mean_reward(&trajectories[..n_agent], od);
-        let expert_reward = self.mean_reward(&trajectories[n_agent..], od);
-        vec![
-            ("disc_loss", disc_loss as f64),
+        let expert_reward = self.mean_reward(&[expert.states()], od);
+        let mut out = vec![
             ("firl_loss", loss as f64),
             ("firl_h_mean", t1 as f64),
             ("reward_agent_mean", agent_reward),
             ("reward_expert_mean", expert_reward),
-        ]
+        ];
+        out.extend(disc_loss.map(|l| ("disc_loss", l as f64)));
+        out
+    }
+
+    fn trajectories_kept(&self) -> usize {
+        self.cfg.trajectories
     }
 
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>) {
@@ -303,7 +364,9 @@ impl RewardModel for FirlReward {
         // log ratios, the reward's forward and backward, and the recorded
         // mean rewards' forward.
         let n = (2 * self.cfg.trajectories * horizon) as f64;
-        self.disc.fit_flops() + n * (self.disc.forward_flops() + 4.0 * self.reward.forward_flops())
+        let steps = self.cfg.reward_steps as f64;
+        self.disc.fit_flops()
+            + n * (self.disc.forward_flops() + (3.0 * steps + 1.0) * self.reward.forward_flops())
     }
 }
 
@@ -334,15 +397,18 @@ mod tests {
                 })
                 .collect();
             let ts: Vec<&[f32]> = trajectories.iter().map(Vec::as_slice).collect();
-            f.reward_loss(&ts, 2, true);
+            stack_states(&ts, 2, &mut f.x, &mut f.owner);
+            f.disc.logits(&f.x, &mut f.h);
+            f.h.iter_mut().for_each(|l| *l = div.h(*l));
+            f.reward_loss(ts.len(), true);
             let grad = f.reward.grad.clone();
             let h = 1e-2f32;
             for (p, &g) in grad.iter().enumerate() {
                 let x0 = f.reward.net.params()[p];
                 f.reward.net.params_mut()[p] = x0 + h;
-                let (lp, _) = f.reward_loss(&ts, 2, false);
+                let (lp, _) = f.reward_loss(ts.len(), false);
                 f.reward.net.params_mut()[p] = x0 - h;
-                let (lm, _) = f.reward_loss(&ts, 2, false);
+                let (lm, _) = f.reward_loss(ts.len(), false);
                 f.reward.net.params_mut()[p] = x0;
                 let fd = (lp - lm) / (2.0 * h);
                 assert!(
@@ -526,6 +592,41 @@ mod tests {
         }
     }
 
+    /// From an expert density the reward rises where the expert's states
+    /// are, for FKL, RKL and JS: agent trajectories uniform on the
+    /// reacher's disc, the expert N((-0.1, 0.05), 0.05^2) inside it.
+    #[test]
+    fn from_a_density_the_reward_rises_where_the_expert_is() {
+        use crate::expert::tests::{
+            at_expert_and_far, gaussian_expert, trajectories_of, uniform_disc,
+        };
+        let expert = gaussian_expert([-0.1, 0.05], [0, 1]);
+        let mut rng = Rng::new(4);
+        let agent = trajectories_of(&uniform_disc(3000, &mut rng), 30);
+        for div in [Divergence::Fkl, Divergence::Rkl, Divergence::Js] {
+            let cfg = FirlConfig {
+                divergence: div,
+                trajectories: 100,
+                reward_lr: 1e-2,
+                reward_steps: 2,
+                ..Default::default()
+            };
+            let mut f = FirlReward::new(2, &cfg, &mut rng);
+            let before = at_expert_and_far(&mut |x, out| f.reward(x, out));
+            for _ in 0..20 {
+                let m = f.update(&expert, &agent, &mut rng);
+                assert!(m.iter().all(|(k, _)| *k != "disc_loss"), "no discriminator");
+            }
+            let (near, far) = at_expert_and_far(&mut |x, out| f.reward(x, out));
+            assert!(
+                near - far > before.0 - before.1 + 0.5,
+                "{div:?}: r(expert) - r(far) {} -> {}",
+                before.0 - before.1,
+                near - far
+            );
+        }
+    }
+
     #[test]
     fn the_discriminator_separates_expert_from_agent_states() {
         // Expert states near (1, 1), the agent's near (-1, -1): after fitting,
@@ -541,7 +642,7 @@ mod tests {
             agent.extend([-1.0 + 0.1 * rng.normal_f32(), -1.0 + 0.1 * rng.normal_f32()]);
         }
         let expert = Expert::from_batches(&[expert_batch], None).unwrap();
-        disc.fit(&expert, &agent, &mut rng);
+        disc.fit(&ExpertStates::Recorded(&expert), &agent, &mut rng);
         let mut l = Vec::new();
         disc.logits(
             &DMatrix::from_column_slice(2, 2, &[1.0, 1.0, -1.0, -1.0]),

@@ -35,8 +35,8 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    check_hidden, check_inner_sac, inner_sac, require_expert, softplus, RewardModel,
-    StateDiscriminator, Trajectories,
+    check_hidden, check_inner_sac, inner_sac, require_expert, reward_dim, softplus, ExpertStates,
+    RewardModel, StateDiscriminator, Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -163,17 +163,17 @@ struct FMax {
 }
 
 impl FMax {
+    /// `reward_dim`: the discriminator's input (the expert's coordinates).
     fn new(
         div: FMaxDivergence,
-        obs_dim: usize,
-        act_dim: usize,
+        (obs_dim, act_dim, reward_dim): (usize, usize, usize),
         agent: &AgentConfig,
         cfg: &FMaxConfig,
         rng: &mut Rng,
     ) -> Self {
         FMax {
             sac: <Sac as Algorithm>::new(obs_dim, act_dim, agent, &cfg.sac, rng),
-            reward: FMaxReward::new(div, obs_dim, cfg, rng),
+            reward: FMaxReward::new(div, reward_dim, cfg, rng),
         }
     }
 
@@ -198,11 +198,21 @@ impl Algorithm for Gail {
         cfg: &GailConfig,
         rng: &mut Rng,
     ) -> Self {
+        let dims = (obs_dim, act_dim, obs_dim);
+        Gail(FMax::new(FMaxDivergence::Js, dims, agent, &cfg.0, rng))
+    }
+    fn for_run(
+        config: &Config,
+        obs_dim: usize,
+        act_dim: usize,
+        cfg: &GailConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        let dims = (obs_dim, act_dim, reward_dim(config, obs_dim));
         Gail(FMax::new(
             FMaxDivergence::Js,
-            obs_dim,
-            act_dim,
-            agent,
+            dims,
+            &config.agent,
             &cfg.0,
             rng,
         ))
@@ -225,11 +235,21 @@ impl Algorithm for FMaxRkl {
         cfg: &FMaxRklConfig,
         rng: &mut Rng,
     ) -> Self {
+        let dims = (obs_dim, act_dim, obs_dim);
+        FMaxRkl(FMax::new(FMaxDivergence::Rkl, dims, agent, &cfg.0, rng))
+    }
+    fn for_run(
+        config: &Config,
+        obs_dim: usize,
+        act_dim: usize,
+        cfg: &FMaxRklConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        let dims = (obs_dim, act_dim, reward_dim(config, obs_dim));
         FMaxRkl(FMax::new(
             FMaxDivergence::Rkl,
-            obs_dim,
-            act_dim,
-            agent,
+            dims,
+            &config.agent,
             &cfg.0,
             rng,
         ))
@@ -290,8 +310,11 @@ impl RewardModel for FMaxReward {
         rng: &mut Rng,
     ) -> Vec<(&'static str, f64)> {
         agent.states_into(&mut self.agent_states);
-        let disc_loss = self.disc.fit(expert, &self.agent_states, rng);
-        let od = expert.obs_dim;
+        // From a density, the expert's states importance-sampled from the
+        // agent's (thesis eq. 3.43).
+        let expert_states = ExpertStates::of(expert, &self.agent_states);
+        let disc_loss = self.disc.fit(&expert_states, &self.agent_states, rng);
+        let od = expert.dim;
         // Mean reward on the newest agent trajectory and on the expert's
         // first, for the record.
         let newest: Vec<&[f32]> = agent.all().last().into_iter().collect();
@@ -376,6 +399,32 @@ mod tests {
                 get("reward_expert_mean") > get("reward_agent_mean") + 0.5,
                 "{div:?}: {metrics:?}"
             );
+        }
+    }
+
+    /// From an expert density (the discriminator's expert side
+    /// importance-sampled, eq. 3.43) the reward rises where the expert's
+    /// states are.
+    #[test]
+    fn from_a_density_the_reward_rises_where_the_expert_is() {
+        use crate::expert::tests::{
+            at_expert_and_far, gaussian_expert, trajectories_of, uniform_disc,
+        };
+        let expert = gaussian_expert([-0.1, 0.05], [0, 1]);
+        let mut rng = Rng::new(4);
+        let agent = trajectories_of(&uniform_disc(3000, &mut rng), 30);
+        for div in [FMaxDivergence::Js, FMaxDivergence::Rkl] {
+            let cfg = FMaxConfig {
+                disc_hidden: vec![32],
+                disc_lr: 1e-2,
+                disc_steps: 300,
+                disc_batch: 128,
+                ..FMaxConfig::default()
+            };
+            let mut m = FMaxReward::new(div, 2, &cfg, &mut rng);
+            m.update(&expert, &agent, &mut rng);
+            let (near, far) = at_expert_and_far(&mut |x, out| m.reward(x, out));
+            assert!(near > far + 0.5, "{div:?}: r(expert) {near}, r(far) {far}");
         }
     }
 }

@@ -12,6 +12,11 @@
 //! minimises the forward KL in trajectory space (Observation 3.3.0.1).
 //! The authors' f-IRL code runs it in the same loop as f-IRL, with the same
 //! reward network and settings: those are the defaults.
+//!
+//! From an expert density (section 3.6.1, eq. 3.42) the expert's
+//! expectation is importance-sampled from the agent's states,
+//! E_E[r] = E_agent[rho_E / rho_agent r], rho_agent their kernel density
+//! estimate: loss = T mean over agent states of (1 - rho_E / rho_agent) r(s).
 
 use nalgebra::DMatrix;
 use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
@@ -23,8 +28,8 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
-    check_hidden, check_inner_sac, inner_sac, newest_and_expert, require_expert, stack_states,
-    RewardModel, RewardNet, Trajectories,
+    check_hidden, check_inner_sac, inner_sac, newest, newest_and_expert, require_expert,
+    reward_dim, stack_states, RewardModel, RewardNet, Trajectories,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -44,6 +49,8 @@ pub struct MaxEntIrlConfig {
     pub reward_weight_decay: f32,
     /// Bound on r(s).
     pub reward_clamp: f32,
+    /// Adam steps on the reward per iteration.
+    pub reward_steps: usize,
     pub sac: SacConfig,
 }
 
@@ -56,6 +63,7 @@ impl Default for MaxEntIrlConfig {
             reward_lr: 1e-4,
             reward_weight_decay: 1e-3,
             reward_clamp: 10.0,
+            reward_steps: 1,
             sac: inner_sac(),
         }
     }
@@ -67,6 +75,7 @@ impl Params for MaxEntIrlConfig {
         positive("maxent-irl.trajectories", self.trajectories as f64)?;
         positive("maxent-irl.reward_lr", self.reward_lr as f64)?;
         positive("maxent-irl.reward_clamp", self.reward_clamp as f64)?;
+        positive("maxent-irl.reward_steps", self.reward_steps as f64)?;
         check_hidden("maxent-irl.reward_hidden", &self.reward_hidden)?;
         check_inner_sac(&self.sac, TABLE)
     }
@@ -100,6 +109,18 @@ impl Algorithm for MaxEntIrl {
             reward: MaxEntIrlReward::new(obs_dim, cfg, rng),
         }
     }
+    fn for_run(
+        config: &Config,
+        obs_dim: usize,
+        act_dim: usize,
+        cfg: &MaxEntIrlConfig,
+        rng: &mut Rng,
+    ) -> Self {
+        MaxEntIrl {
+            sac: <Sac as Algorithm>::new(obs_dim, act_dim, &config.agent, &cfg.sac, rng),
+            reward: MaxEntIrlReward::new(reward_dim(config, obs_dim), cfg, rng),
+        }
+    }
     fn learning(self) -> Learning {
         Learning::RewardLearning {
             agent: Box::new(self.sac),
@@ -113,6 +134,9 @@ pub struct MaxEntIrlReward {
     reward: RewardNet,
     x: DMatrix<f32>,
     owner: Vec<usize>,
+    agent_states: Vec<f32>,
+    /// rho_E / rho_agent at each agent state of `x` (from a density).
+    weights: Vec<f32>,
 }
 
 impl MaxEntIrlReward {
@@ -128,32 +152,44 @@ impl MaxEntIrlReward {
             cfg: cfg.clone(),
             x: DMatrix::zeros(0, 0),
             owner: Vec::new(),
+            agent_states: Vec::new(),
+            weights: Vec::new(),
         }
     }
 
     /// The loss over agent trajectories `0..n_agent` of `trajectories` and
-    /// expert ones after, with its gradient in `self.reward.grad`; returns
-    /// (loss, mean agent reward, mean expert reward).
+    /// expert ones after (or, with importance weights in `self.weights`,
+    /// agent trajectories alone), with its gradient in `self.reward.grad`;
+    /// returns (loss, mean agent reward, mean expert reward).
     fn loss(&mut self, trajectories: &[&[f32]], n_agent: usize, od: usize) -> (f64, f64, f64) {
         let horizon = trajectories.iter().map(|t| t.len() / od).max().unwrap_or(1) as f64;
         stack_states(trajectories, od, &mut self.x, &mut self.owner);
         let mut r = Vec::new();
         self.reward.forward(&self.x, &mut r);
+        let weighted = !self.weights.is_empty();
         let is_agent: Vec<bool> = self.owner.iter().map(|&i| i < n_agent).collect();
         let n_a = is_agent.iter().filter(|&&a| a).count().max(1) as f64;
-        let n_e = (is_agent.len() as f64 - n_a).max(1.0);
-        let (mut mean_a, mut mean_e) = (0.0, 0.0);
-        for (k, &a) in is_agent.iter().enumerate() {
-            if a {
-                mean_a += r[k] as f64 / n_a;
-            } else {
-                mean_e += r[k] as f64 / n_e;
+        let n_e = if weighted {
+            n_a
+        } else {
+            (is_agent.len() as f64 - n_a).max(1.0)
+        };
+        // Each state's part in the two means: (agent, expert).
+        let part = |k: usize| -> (f64, f64) {
+            match (weighted, is_agent[k]) {
+                (true, _) => (1.0 / n_a, self.weights[k] as f64 / n_e),
+                (false, true) => (1.0 / n_a, 0.0),
+                (false, false) => (0.0, 1.0 / n_e),
             }
+        };
+        let (mut mean_a, mut mean_e) = (0.0, 0.0);
+        let mut d = Vec::with_capacity(r.len());
+        for (k, &rk) in r.iter().enumerate() {
+            let (a, e) = part(k);
+            mean_a += a * rk as f64;
+            mean_e += e * rk as f64;
+            d.push(horizon * (a - e));
         }
-        let d: Vec<f64> = is_agent
-            .iter()
-            .map(|&a| if a { horizon / n_a } else { -horizon / n_e })
-            .collect();
         self.reward.gradient(&d);
         (horizon * (mean_a - mean_e), mean_a, mean_e)
     }
@@ -174,9 +210,24 @@ impl RewardModel for MaxEntIrlReward {
         agent: &Trajectories,
         rng: &mut Rng,
     ) -> Vec<(&'static str, f64)> {
-        let (trajectories, n_agent) = newest_and_expert(agent, expert, self.cfg.trajectories, rng);
-        let (loss, agent_reward, expert_reward) = self.loss(&trajectories, n_agent, expert.obs_dim);
-        self.reward.step();
+        let m = self.cfg.trajectories;
+        let (trajectories, n_agent) = match expert.density() {
+            Some(d) => {
+                let t = newest(agent, m);
+                agent.states_into(&mut self.agent_states);
+                let at: Vec<f32> = t.concat();
+                d.log_ratio(&self.agent_states, &at, &mut self.weights);
+                self.weights.iter_mut().for_each(|l| *l = l.exp());
+                let n = t.len();
+                (t, n)
+            }
+            None => newest_and_expert(agent, expert, m, rng),
+        };
+        let (mut loss, mut agent_reward, mut expert_reward) = (0.0, 0.0, 0.0);
+        for _ in 0..self.cfg.reward_steps {
+            (loss, agent_reward, expert_reward) = self.loss(&trajectories, n_agent, expert.dim);
+            self.reward.step();
+        }
         vec![
             ("maxent_irl_loss", loss),
             ("reward_agent_mean", agent_reward),
@@ -193,7 +244,12 @@ impl RewardModel for MaxEntIrlReward {
     }
 
     fn flops_per_update(&self, horizon: usize) -> f64 {
-        (2 * self.cfg.trajectories * horizon) as f64 * 3.0 * self.reward.forward_flops()
+        let steps = self.cfg.reward_steps as f64;
+        (2 * self.cfg.trajectories * horizon) as f64 * 3.0 * steps * self.reward.forward_flops()
+    }
+
+    fn trajectories_kept(&self) -> usize {
+        self.cfg.trajectories
     }
 }
 
@@ -244,6 +300,35 @@ mod tests {
             "expert - agent reward {} -> {}",
             e0 - a0,
             e - a
+        );
+    }
+
+    /// From an expert density (importance-sampled, eq. 3.42) the reward
+    /// rises where the expert's states are.
+    #[test]
+    fn from_a_density_the_reward_rises_where_the_expert_is() {
+        use crate::expert::tests::{
+            at_expert_and_far, gaussian_expert, trajectories_of, uniform_disc,
+        };
+        let expert = gaussian_expert([-0.1, 0.05], [0, 1]);
+        let mut rng = Rng::new(4);
+        let agent = trajectories_of(&uniform_disc(3000, &mut rng), 30);
+        let cfg = MaxEntIrlConfig {
+            trajectories: 100,
+            reward_lr: 1e-2,
+            ..Default::default()
+        };
+        let mut m = MaxEntIrlReward::new(2, &cfg, &mut rng);
+        let before = at_expert_and_far(&mut |x, out| m.reward(x, out));
+        for _ in 0..20 {
+            m.update(&expert, &agent, &mut rng);
+        }
+        let (near, far) = at_expert_and_far(&mut |x, out| m.reward(x, out));
+        assert!(
+            near - far > before.0 - before.1 + 0.5,
+            "r(expert) - r(far) {} -> {}",
+            before.0 - before.1,
+            near - far
         );
     }
 }

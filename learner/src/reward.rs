@@ -53,6 +53,10 @@ pub trait RewardModel: Send {
     /// forward 2 m k n, its backward twice that) when every trajectory has
     /// `horizon` states.
     fn flops_per_update(&self, horizon: usize) -> f64;
+    /// Agent trajectories the learner keeps for its updates, at least.
+    fn trajectories_kept(&self) -> usize {
+        0
+    }
     /// The reward network, as published.
     fn net(&self) -> &Mlp;
     /// Its networks and optimisers, for checkpoints and resumes.
@@ -77,13 +81,24 @@ pub fn check_inner_sac(sac: &SacConfig, table: &str) -> Result<(), ConfigError> 
 
 /// `check_run` of an algorithm that learns from expert data (`what` names it).
 pub fn require_expert(config: &Config, what: &str) -> Result<(), ConfigError> {
-    match config.expert.path {
-        Some(_) => Ok(()),
-        None => Err(ConfigError(format!(
+    match (&config.expert.path, &config.expert.density) {
+        (None, None) => Err(ConfigError(format!(
             "config key `expert.path`: {what} learns from expert data; name an expert \
-             recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE)"
+             recording (`saferl expert CHECKPOINT --out FILE`, then --expert FILE) or \
+             give `[expert.density]`"
         ))),
+        _ => Ok(()),
     }
+}
+
+/// The input size of a reward model: the expert density's coordinates, or
+/// the whole observation.
+pub fn reward_dim(config: &Config, obs_dim: usize) -> usize {
+    config
+        .expert
+        .density
+        .as_ref()
+        .map_or(obs_dim, |d| d.coords.len())
 }
 
 /// A hidden-layer list: at least one layer, none empty (`key` names it).
@@ -230,18 +245,20 @@ impl StateDiscriminator {
         );
     }
 
-    /// The BCE steps on expert states (1) against `agent` states (0,
+    /// The BCE steps on the expert's states (1) against `agent` states (0,
     /// row-major), minibatches drawn uniformly from each. Returns the last
     /// step's loss.
-    pub fn fit(&mut self, expert: &Expert, agent: &[f32], rng: &mut Rng) -> f32 {
-        let od = expert.obs_dim;
+    pub fn fit(&mut self, expert: &ExpertStates, agent: &[f32], rng: &mut Rng) -> f32 {
+        let od = expert.dim();
         let n_agent = agent.len() / od;
         let (b, c) = (self.batch, self.clamp);
         let mut loss = 0.0;
+        let mut weight = vec![1.0f32; b];
         for _ in 0..self.steps {
             reshape(&mut self.x, od, 2 * b);
-            for k in 0..b {
-                let s = expert.sample_state(rng);
+            for (k, w) in weight.iter_mut().enumerate() {
+                let (s, sw) = expert.draw(rng);
+                *w = sw;
                 self.x.as_mut_slice()[k * od..(k + 1) * od].copy_from_slice(s);
                 let j = rng.below(n_agent as u64) as usize;
                 self.x.as_mut_slice()[(b + k) * od..(b + k + 1) * od]
@@ -251,13 +268,13 @@ impl StateDiscriminator {
             reshape(&mut self.d_out, 1, 2 * b);
             let mut l = 0.0f64;
             for k in 0..2 * b {
-                let y = (k < b) as u8 as f32;
+                let (y, w) = if k < b { (1.0, weight[k]) } else { (0.0, 1.0) };
                 let zk = z[k].clamp(-c, c);
-                l += (softplus(zk) - y * zk) as f64;
+                l += (w * (softplus(zk) - y * zk)) as f64;
                 // The clamp passes no gradient outside its bounds.
                 let inside = z[k].abs() < c;
                 self.d_out[(0, k)] = if inside {
-                    (sigmoid(zk) - y) / (2 * b) as f32
+                    w * (sigmoid(zk) - y) / (2 * b) as f32
                 } else {
                     0.0
                 };
@@ -283,6 +300,61 @@ impl StateDiscriminator {
     pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
         v.net("discriminator", &mut self.net)?;
         self.adam.visit("discriminator.adam", v)
+    }
+}
+
+/// The expert's side of an expectation over rho_E: its own states, equally
+/// weighted, or (an expert density, which has no trajectories) the agent's
+/// states importance-weighted by rho_E / rho_agent, rho_agent their KDE
+/// (thesis eq. 3.42-3.43).
+pub enum ExpertStates<'a> {
+    Recorded(&'a Expert),
+    Weighted {
+        states: &'a [f32],
+        weights: Vec<f32>,
+        dim: usize,
+    },
+}
+
+impl<'a> ExpertStates<'a> {
+    /// For `expert`, given the agent's states (row-major, the expert's
+    /// coordinates).
+    pub fn of(expert: &'a Expert, agent: &'a [f32]) -> Self {
+        match expert.density() {
+            None => ExpertStates::Recorded(expert),
+            Some(d) => {
+                let mut weights = Vec::new();
+                d.log_ratio(agent, agent, &mut weights);
+                weights.iter_mut().for_each(|l| *l = l.exp());
+                ExpertStates::Weighted {
+                    states: agent,
+                    weights,
+                    dim: expert.dim,
+                }
+            }
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        match self {
+            ExpertStates::Recorded(e) => e.dim,
+            ExpertStates::Weighted { dim, .. } => *dim,
+        }
+    }
+
+    /// One state drawn uniformly, and its weight.
+    pub fn draw(&self, rng: &mut Rng) -> (&[f32], f32) {
+        match self {
+            ExpertStates::Recorded(e) => (e.sample_state(rng), 1.0),
+            ExpertStates::Weighted {
+                states,
+                weights,
+                dim,
+            } => {
+                let i = rng.below(weights.len() as u64) as usize;
+                (&states[i * dim..(i + 1) * dim], weights[i])
+            }
+        }
     }
 }
 
@@ -317,6 +389,14 @@ pub fn stack_states(
     }
 }
 
+/// The agent's `m` newest trajectories.
+pub fn newest(agent: &Trajectories, m: usize) -> Vec<&[f32]> {
+    let mut trajectories: Vec<&[f32]> = agent.all().collect();
+    let skip = trajectories.len().saturating_sub(m);
+    trajectories.drain(..skip);
+    trajectories
+}
+
 /// The agent's `m` newest trajectories and `m` of the expert's resampled
 /// with replacement (eq. 3.23's mixture; MaxEnt IRL's two expectations).
 pub fn newest_and_expert<'a>(
@@ -325,9 +405,7 @@ pub fn newest_and_expert<'a>(
     m: usize,
     rng: &mut Rng,
 ) -> (Vec<&'a [f32]>, usize) {
-    let mut trajectories: Vec<&[f32]> = agent.all().collect();
-    let skip = trajectories.len().saturating_sub(m);
-    trajectories.drain(..skip);
+    let mut trajectories = newest(agent, m);
     let n_agent = trajectories.len();
     for _ in 0..n_agent {
         let k = rng.below(expert.episodes() as u64) as usize;
@@ -337,9 +415,12 @@ pub fn newest_and_expert<'a>(
 }
 
 /// The agent's most recent complete trajectories, as states s_1..s_T (the
-/// next states of each transition), kept as batches arrive.
+/// next states of each transition, on the expert's coordinates), kept as
+/// batches arrive.
 pub struct Trajectories {
     obs_dim: usize,
+    /// The observation coordinates kept (all: `None`).
+    coords: Option<Vec<usize>>,
     keep: usize,
     done: VecDeque<Vec<f32>>,
     open: BTreeMap<(u32, u64), Vec<f32>>,
@@ -349,18 +430,31 @@ impl Trajectories {
     pub fn new(obs_dim: usize, keep: usize) -> Self {
         Trajectories {
             obs_dim,
+            coords: None,
             keep,
             done: VecDeque::new(),
             open: BTreeMap::new(),
         }
     }
 
+    /// Keeping only the observation coordinates `coords` of each state.
+    pub fn on_coords(mut self, coords: &[usize]) -> Self {
+        if coords.len() != self.obs_dim || coords.iter().enumerate().any(|(i, &c)| i != c) {
+            self.coords = Some(coords.to_vec());
+        }
+        self
+    }
+
     pub fn observe(&mut self, b: &TransitionBatch) {
-        let od = self.obs_dim;
+        let od = b.obs_dim;
         for i in 0..b.len() {
             let key = (b.actor, b.episode[i]);
             let states = self.open.entry(key).or_default();
-            states.extend_from_slice(&b.next_obs[i * od..(i + 1) * od]);
+            let s = &b.next_obs[i * od..(i + 1) * od];
+            match &self.coords {
+                None => states.extend_from_slice(s),
+                Some(coords) => states.extend(coords.iter().map(|&c| s[c])),
+            }
             if b.terminated[i] || b.truncated[i] {
                 let states = self.open.remove(&key).unwrap_or_default();
                 self.done.push_back(states);
@@ -392,16 +486,15 @@ impl Trajectories {
         self.done.is_empty()
     }
 
-    pub fn obs_dim(&self) -> usize {
-        self.obs_dim
+    /// The dimension of the kept states.
+    pub fn dim(&self) -> usize {
+        self.coords.as_ref().map_or(self.obs_dim, Vec::len)
     }
 }
 
-/// The agent's newest trajectories that the logged KLs compare with the expert's.
-const KL_TRAJECTORIES: usize = 20;
-
-/// At most this many states of each side enter [`state_marginal_kl`], and
-/// at least this few.
+/// At most this many states of each side enter [`state_marginal_kl`]
+/// (the agent's: its newest trajectories up to this many), and at least
+/// this few.
 const KL_POINTS: usize = 10_000;
 const KL_MIN_POINTS: usize = 100;
 
@@ -444,6 +537,8 @@ pub struct RewardLearner {
     time: Duration,
     last: Vec<(&'static str, f64)>,
     rewards: Vec<f32>,
+    /// Relabelled states on the expert's coordinates (scratch).
+    states: DMatrix<f32>,
 }
 
 impl RewardLearner {
@@ -460,17 +555,26 @@ impl RewardLearner {
                 "this algorithm learns a reward from expert data: set `expert.path` (or --expert)"
             )
         })?;
-        if expert.obs_dim != obs_dim {
+        if expert.density().is_none() && expert.dim != obs_dim {
             return Err(anyhow!(
                 "the expert's states have {} dimensions; the environment's {obs_dim}",
-                expert.obs_dim
+                expert.dim
+            ));
+        }
+        if let Some(c) = expert.coords().iter().find(|&&c| c >= obs_dim) {
+            return Err(anyhow!(
+                "config key `expert.density.coords`: coordinate {c} is outside the \
+                 environment's {obs_dim}-dimensional observation"
             ));
         }
         let every = model.every();
+        let agent = Trajectories::new(obs_dim, keep.max(model.trajectories_kept()))
+            .on_coords(expert.coords());
         Ok(RewardLearner {
             model,
             expert,
-            agent: Trajectories::new(obs_dim, keep),
+            agent,
+            states: DMatrix::zeros(0, 0),
             rng: Rng::derive(seed, REWARD_STREAM),
             out,
             next_update: every,
@@ -512,10 +616,15 @@ impl BesideModel for RewardLearner {
         // Every IRL run's metric (thesis section 3.6): how far the agent's
         // state marginal (its newest trajectories, the stochastic training
         // policy's) is from the expert's, both ways.
-        let kept: Vec<&[f32]> = self.agent.all().collect();
-        let recent = &kept[kept.len().saturating_sub(KL_TRAJECTORIES)..];
-        let agent: Vec<f32> = recent.concat();
-        let (fkl, rkl) = state_marginal_kl(self.expert.states(), &agent, self.expert.obs_dim);
+        let dim = self.expert.dim;
+        let mut agent: Vec<f32> = Vec::new();
+        for t in self.agent.all().collect::<Vec<_>>().iter().rev() {
+            if agent.len() >= KL_POINTS * dim {
+                break;
+            }
+            agent.extend_from_slice(t);
+        }
+        let (fkl, rkl) = state_marginal_kl(self.expert.states(), &agent, dim);
         self.last.extend(fkl.map(|v| ("state_fkl", v)));
         self.last.extend(rkl.map(|v| ("state_rkl", v)));
         self.version += 1;
@@ -543,7 +652,21 @@ impl BesideModel for RewardLearner {
     }
 
     fn relabel(&mut self, batch: &mut Batch) {
-        self.model.reward(&batch.next_obs, &mut self.rewards);
+        let coords = self.expert.coords();
+        let all = coords.len() == batch.next_obs.nrows()
+            && coords.iter().enumerate().all(|(i, &c)| i == c);
+        if all {
+            self.model.reward(&batch.next_obs, &mut self.rewards);
+        } else {
+            let n = batch.next_obs.ncols();
+            reshape(&mut self.states, coords.len(), n);
+            for j in 0..n {
+                for (i, &c) in coords.iter().enumerate() {
+                    self.states[(i, j)] = batch.next_obs[(c, j)];
+                }
+            }
+            self.model.reward(&self.states, &mut self.rewards);
+        }
         let n = batch.reward.len();
         batch.reward.copy_from_slice(&self.rewards[..n]);
     }
