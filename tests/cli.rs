@@ -427,6 +427,10 @@ fn algos_list_the_registry_with_their_tables() {
         ];
         match a["schedule"].as_str().unwrap() {
             "on-policy" => args.extend(["--set", "agent.warmup_steps=0"]),
+            "imitation" => {
+                fails_with(&args, &["expert.path"]);
+                args.extend(["--expert", expert.to_str().unwrap()]);
+            }
             "reward-learning" => {
                 fails_with(&args, &["expert.path"]);
                 args.extend(["--expert", expert.to_str().unwrap()]);

@@ -16,6 +16,7 @@ use crate::reward::RewardModel;
 use crate::rollout::Rollout;
 use crate::{
     backtrack::Backtrack,
+    bc::Bc,
     cpo::Cpo,
     firl::Firl,
     fmax::{FMaxRkl, Gail},
@@ -34,6 +35,7 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<Td3>(),
     entry::<Ppo>(),
     entry::<Firl>(),
+    entry::<Bc>(),
     entry::<MaxEntIrl>(),
     entry::<Gail>(),
     entry::<FMaxRkl>(),
@@ -122,19 +124,26 @@ pub enum Learning {
         agent: Box<dyn OffPolicyAgent>,
         reward: Box<dyn RewardModel>,
     },
+    /// An off-policy agent whose minibatches are the expert's state-action
+    /// pairs (behaviour cloning).
+    Imitation(Box<dyn OffPolicyAgent>),
 }
 
 impl Learning {
     pub fn agent(&self) -> &dyn Agent {
         match self {
-            Learning::OffPolicy(a) | Learning::RewardLearning { agent: a, .. } => a.as_ref(),
+            Learning::OffPolicy(a)
+            | Learning::Imitation(a)
+            | Learning::RewardLearning { agent: a, .. } => a.as_ref(),
             Learning::OnPolicy(a) => a.as_ref(),
         }
     }
 
     pub fn agent_mut(&mut self) -> &mut dyn Agent {
         match self {
-            Learning::OffPolicy(a) | Learning::RewardLearning { agent: a, .. } => a.as_mut(),
+            Learning::OffPolicy(a)
+            | Learning::Imitation(a)
+            | Learning::RewardLearning { agent: a, .. } => a.as_mut(),
             Learning::OnPolicy(a) => a.as_mut(),
         }
     }
@@ -144,16 +153,19 @@ impl Learning {
             Learning::OffPolicy(_) => Schedule::OffPolicy,
             Learning::OnPolicy(_) => Schedule::OnPolicy,
             Learning::RewardLearning { .. } => Schedule::RewardLearning,
+            Learning::Imitation(_) => Schedule::Imitation,
         }
     }
 
     /// The agent, and the reward model beside it if there is one (the
-    /// schedule trains that; the agent learns off-policy on its rewards).
+    /// schedule trains that; the agent learns off-policy on its rewards,
+    /// or, imitating, on the expert's minibatches).
     pub fn split(self) -> (Learning, Option<Box<dyn RewardModel>>) {
         match self {
             Learning::RewardLearning { agent, reward } => {
                 (Learning::OffPolicy(agent), Some(reward))
             }
+            Learning::Imitation(agent) => (Learning::OffPolicy(agent), None),
             other => (other, None),
         }
     }
@@ -249,6 +261,10 @@ pub enum Schedule {
     /// Off-policy on a reward learnt beside the agent from expert data
     /// (f-IRL, GAIL, AIRL, ...).
     RewardLearning,
+    /// Off-policy updates on minibatches of the expert's recorded
+    /// state-action pairs; the actors' data only shows how the policy does
+    /// (behaviour cloning).
+    Imitation,
 }
 
 impl Schedule {
@@ -257,6 +273,7 @@ impl Schedule {
             Schedule::OffPolicy => "off-policy",
             Schedule::OnPolicy => "on-policy",
             Schedule::RewardLearning => "reward-learning",
+            Schedule::Imitation => "imitation",
         }
     }
 }

@@ -4,6 +4,15 @@
 //! thesis section 3.6.1) with states drawn from it for the KL metric.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{anyhow, Result};
+use saferl_core::state::StateVisitor;
+use saferl_wire::Metrics;
+
+use crate::dynamics::BesideModel;
+use crate::replay::{Batch, ReplayBuffer};
 
 use saferl_core::config::{DensityConfig, DensityKind};
 use saferl_core::density::{Kde, Target};
@@ -22,6 +31,11 @@ pub struct Expert {
     /// Episode k's states are rows `starts[k]..starts[k + 1]`.
     starts: Vec<usize>,
     density: Option<ExpertDensity>,
+    /// A recording's state-action pairs (s_t, a_t): observations and
+    /// actions, row-major (behaviour cloning's data).
+    pair_obs: Vec<f32>,
+    pair_act: Vec<f32>,
+    act_dim: usize,
 }
 
 /// A known expert density, and the agent density estimate beside it.
@@ -61,29 +75,34 @@ impl Expert {
             .first()
             .map(|b| b.obs_dim)
             .ok_or("the expert recording holds no transitions")?;
-        let mut episodes: BTreeMap<(u32, u64), Vec<f32>> = BTreeMap::new();
+        let act_dim = batches[0].act_dim;
+        // Per episode: its next states, its observations, its actions.
+        type Episode = (Vec<f32>, Vec<f32>, Vec<f32>);
+        let mut episodes: BTreeMap<(u32, u64), Episode> = BTreeMap::new();
         for b in batches {
-            if b.obs_dim != obs_dim {
+            if b.obs_dim != obs_dim || b.act_dim != act_dim {
                 return Err(format!(
-                    "expert transitions disagree on obs_dim ({} and {obs_dim})",
-                    b.obs_dim
+                    "expert transitions disagree on obs_dim/act_dim ({}/{} and {obs_dim}/{act_dim})",
+                    b.obs_dim, b.act_dim
                 ));
             }
             for (i, &e) in b.episode.iter().enumerate() {
-                episodes
-                    .entry((b.actor, e))
-                    .or_default()
-                    .extend_from_slice(&b.next_obs[i * obs_dim..(i + 1) * obs_dim]);
+                let (next, obs, act) = episodes.entry((b.actor, e)).or_default();
+                next.extend_from_slice(&b.next_obs[i * obs_dim..(i + 1) * obs_dim]);
+                obs.extend_from_slice(&b.obs[i * obs_dim..(i + 1) * obs_dim]);
+                act.extend_from_slice(&b.action[i * act_dim..(i + 1) * act_dim]);
             }
         }
         let take = max.unwrap_or(usize::MAX);
         if take == 0 {
             return Err("config key `expert.trajectories`: must be at least 1".into());
         }
-        let mut states = Vec::new();
+        let (mut states, mut pair_obs, mut pair_act) = (Vec::new(), Vec::new(), Vec::new());
         let mut starts = vec![0];
-        for s in episodes.into_values().take(take) {
-            states.extend_from_slice(&s);
+        for (next, obs, act) in episodes.into_values().take(take) {
+            states.extend_from_slice(&next);
+            pair_obs.extend_from_slice(&obs);
+            pair_act.extend_from_slice(&act);
             starts.push(states.len() / obs_dim);
         }
         Ok(Expert {
@@ -92,6 +111,9 @@ impl Expert {
             states,
             starts,
             density: None,
+            pair_obs,
+            pair_act,
+            act_dim,
         })
     }
 
@@ -142,6 +164,9 @@ impl Expert {
                 target,
                 bandwidth: cfg.bandwidth,
             }),
+            pair_obs: Vec::new(),
+            pair_act: Vec::new(),
+            act_dim: 0,
         })
     }
 
@@ -181,10 +206,90 @@ impl Expert {
         &self.states[self.starts[k] * self.dim..self.starts[k + 1] * self.dim]
     }
 
+    /// The recorded state-action pairs: how many, and pair `k`'s
+    /// observation and action.
+    pub fn num_pairs(&self) -> usize {
+        self.pair_obs.len().checked_div(self.dim).unwrap_or(0)
+    }
+
+    pub fn pair(&self, k: usize) -> (&[f32], &[f32]) {
+        let (od, ad) = (self.dim, self.act_dim);
+        (
+            &self.pair_obs[k * od..(k + 1) * od],
+            &self.pair_act[k * ad..(k + 1) * ad],
+        )
+    }
+
     /// One state drawn uniformly from all the expert's states.
     pub fn sample_state(&self, rng: &mut Rng) -> &[f32] {
         let i = rng.below(self.num_states() as u64) as usize;
         &self.states[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+/// The imitation schedule's minibatches: every minibatch the agent is
+/// handed has its observations and actions replaced by expert pairs drawn
+/// uniformly with replacement.
+pub struct ExpertMinibatches {
+    expert: Arc<Expert>,
+    rng: Rng,
+}
+
+/// The stream of the expert minibatches' draws.
+pub const EXPERT_STREAM: u64 = 0xB0C1;
+
+impl ExpertMinibatches {
+    pub fn new(expert: Arc<Expert>, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Self> {
+        if expert.num_pairs() == 0 {
+            return Err(anyhow!(
+                "config key `expert.path`: imitation learns from a recording's state-action \
+                 pairs (an expert density has none)"
+            ));
+        }
+        if (expert.dim, expert.act_dim) != (obs_dim, act_dim) {
+            return Err(anyhow!(
+                "the expert's pairs have obs/act dimensions {}/{}; the environment's {obs_dim}/{act_dim}",
+                expert.dim,
+                expert.act_dim
+            ));
+        }
+        Ok(ExpertMinibatches {
+            expert,
+            rng: Rng::derive(seed, EXPERT_STREAM),
+        })
+    }
+}
+
+impl BesideModel for ExpertMinibatches {
+    fn due(&self, _consumed: u64) -> bool {
+        false
+    }
+
+    fn train(&mut self, _data: &ReplayBuffer, _consumed: u64) -> Result<()> {
+        Ok(())
+    }
+
+    fn progress(&self) -> (u64, Duration) {
+        (0, Duration::ZERO)
+    }
+
+    fn push_metrics(&self, _m: &mut Metrics) {}
+
+    fn relabel(&mut self, batch: &mut Batch) {
+        let n = self.expert.num_pairs() as u64;
+        for j in 0..batch.obs.ncols() {
+            let (obs, act) = self.expert.pair(self.rng.below(n) as usize);
+            batch.obs.column_mut(j).copy_from_slice(obs);
+            batch.action.column_mut(j).copy_from_slice(act);
+        }
+    }
+
+    fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.rng("expert_minibatches", &mut self.rng)
+    }
+
+    fn republish(&self) -> Result<()> {
+        Ok(())
     }
 }
 

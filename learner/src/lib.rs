@@ -2,7 +2,8 @@
 //! trains them on transitions arriving over zenoh.
 //!
 //! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`,
-//! `ppo.rs`, `firl.rs`; the safe methods of thesis chapter 4: `lbpo.rs`,
+//! `ppo.rs`, `firl.rs` with its baselines `bc.rs`, `maxent_irl.rs`,
+//! `fmax.rs`; the safe methods of thesis chapter 4: `lbpo.rs`,
 //! `ppo_lagrangian.rs`, `cpo.rs`, `backtrack.rs`, `sddpg.rs`) and has one row
 //! in the registry (`agent.rs`, [`ALGORITHMS`]); `training.rs` tallies the
 //! episodes that acted while it learnt (unsafe iterations);
@@ -12,6 +13,7 @@
 
 pub mod agent;
 pub mod backtrack;
+pub mod bc;
 pub mod cpo;
 pub mod critic;
 pub mod dynamics;

@@ -16,7 +16,7 @@ use zenoh::Session;
 
 use crate::agent::{Learning, Schedule};
 use crate::dynamics::{BesideModel, DynamicsFit};
-use crate::expert::Expert;
+use crate::expert::{Expert, ExpertMinibatches};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::reward::{RewardLearner, RewardModel};
 use crate::role::{LearnerReport, Trainee};
@@ -81,6 +81,17 @@ pub fn schedule_for(
             )?;
             let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
             s.beside.push(Box::new(learner));
+            Box::new(s)
+        }
+        Schedule::Imitation => {
+            let expert = expert.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "imitation learns from expert data: set `expert.path` (or --expert)"
+                )
+            })?;
+            let pairs = ExpertMinibatches::new(expert, spec.obs_dim, spec.act_dim, cfg.run.seed)?;
+            let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
+            s.beside.push(Box::new(pairs));
             Box::new(s)
         }
         Schedule::OnPolicy => Box::new(OnPolicy::new(session, keys, t)?),
