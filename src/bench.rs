@@ -132,7 +132,7 @@ fn agent_config(algo: &str, hidden: &[usize]) -> Config {
 fn bench_update(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: f64) -> Value {
     let cfg = agent_config(algo, &[256, 256]);
     let mut rng = Rng::new(0);
-    let Learning::OffPolicy(mut agent) =
+    let (Learning::OffPolicy(mut agent) | Learning::Imitation(mut agent)) =
         make_agent(&cfg, obs_dim, act_dim, &mut rng).expect("a registered algorithm")
     else {
         panic!("{algo}: the update benchmark times off-policy minibatch updates");
@@ -178,7 +178,7 @@ fn bench_update(algo: &str, obs_dim: usize, act_dim: usize, seconds: f64, peak: 
 /// One reward update of a reward-learning algorithm (f-IRL's thesis
 /// Algorithm 2 reward side, or a baseline's) with its default settings at
 /// hopper's size: 4 expert episodes and the learner's 100 kept agent
-/// trajectories of 1000 random 11-d states.
+/// trajectories of 1000 random 11-d states (3-d actions).
 fn bench_reward_update(algo: &str, seconds: f64, peak: f64) -> Value {
     let (obs_dim, horizon) = (11, 1000);
     let cfg = agent_config(algo, &[256, 256]);
@@ -206,8 +206,13 @@ fn bench_reward_update(algo: &str, seconds: f64, peak: f64) -> Value {
     for b in episodes(100) {
         agent.observe(&b);
     }
+    // The agent's replay holds its 100 trajectories' transitions (AIRL's
+    // discriminator draws from it).
+    let learner = saferl_learner::reward::StandIn::new(obs_dim, 3)
+        .with_transitions(&episodes(100), 100 * horizon);
+    let data = learner.data(&expert, &agent);
     let per_s = rate(seconds, || {
-        reward.update(&expert, &agent, &mut rng);
+        reward.update(&data, &mut rng);
     });
     let flops = reward.flops_per_update(horizon);
     json!({
@@ -268,7 +273,10 @@ fn bench_nn(only: Option<&str>, seconds: f64) -> Result<Value> {
         if only.is_some_and(|name| name != a.name) {
             continue;
         }
-        if a.schedule == saferl_learner::Schedule::OffPolicy {
+        if matches!(
+            a.schedule,
+            saferl_learner::Schedule::OffPolicy | saferl_learner::Schedule::Imitation
+        ) {
             out[a.name] = bench_update(a.name, 3, 1, seconds, peak);
             out[format!("{}_17x6", a.name)] = bench_update(a.name, 17, 6, seconds, peak);
         }

@@ -15,6 +15,7 @@ use crate::replay::Batch;
 use crate::reward::RewardModel;
 use crate::rollout::Rollout;
 use crate::{
+    airl::Airl,
     backtrack::Backtrack,
     bc::Bc,
     cpo::Cpo,
@@ -36,6 +37,7 @@ pub static ALGORITHMS: &[AlgoEntry] = &[
     entry::<Ppo>(),
     entry::<Firl>(),
     entry::<Bc>(),
+    entry::<Airl>(),
     entry::<MaxEntIrl>(),
     entry::<Gail>(),
     entry::<FMaxRkl>(),

@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Algorithm, Learning, OffPolicyAgent, Params, Schedule, UpdateStats};
 use crate::replay::Batch;
+use crate::sac::squashed_log_prob;
 
 const TABLE: &str = "bc";
 
@@ -142,25 +143,17 @@ impl Bc {
         );
         let out = self.actor.forward(&mut self.tape, &batch.obs);
         reshape(&mut self.d_out, 2 * ad, n);
-        let half_log_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
         let (mut loss, mut log_std) = (0.0f64, 0.0f64);
+        let (mut d_mean, mut d_ls) = (vec![0.0; ad], vec![0.0; ad]);
         for j in 0..n {
+            let (mean, raw) = out.as_slice()[j * 2 * ad..(j + 1) * 2 * ad].split_at(ad);
+            let a = &batch.action.as_slice()[j * ad..(j + 1) * ad];
+            let grad = Some((&mut d_mean[..], &mut d_ls[..]));
+            loss -= squashed_log_prob(mean, raw, a, (lo, hi), bound, grad) as f64;
+            log_std += raw.iter().map(|r| r.clamp(lo, hi) as f64).sum::<f64>();
             for i in 0..ad {
-                let a = batch.action[(i, j)].clamp(-bound, bound);
-                let u = a.atanh();
-                let (mu, raw) = (out[(i, j)], out[(ad + i, j)]);
-                let ls = raw.clamp(lo, hi);
-                let z = (u - mu) * (-ls).exp();
-                let logp = -0.5 * z * z - ls - half_log_2pi - (1.0 - a * a).ln();
-                loss -= logp as f64;
-                log_std += ls as f64;
-                self.d_out[(i, j)] = -z * (-ls).exp() / n as f32;
-                let inside = raw > lo && raw < hi;
-                self.d_out[(ad + i, j)] = if inside {
-                    (1.0 - z * z) / n as f32
-                } else {
-                    0.0
-                };
+                self.d_out[(i, j)] = -d_mean[i] / n as f32;
+                self.d_out[(ad + i, j)] = -d_ls[i] / n as f32;
             }
         }
         ((loss / n as f64) as f32, (log_std / (n * ad) as f64) as f32)

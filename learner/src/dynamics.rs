@@ -7,10 +7,11 @@ use anyhow::Result;
 use saferl_bus::Board;
 use saferl_core::config::Config;
 use saferl_core::nn::ensemble::{Ensemble, FitReport};
+use saferl_core::nn::Mlp;
 use saferl_core::rng::Rng;
 use saferl_core::state::StateVisitor;
 use saferl_wire::keys::Keys;
-use saferl_wire::{EnvSpec, Metrics, ModelWeights, TransitionBatch};
+use saferl_wire::{EnvSpec, Metrics, ModelWeights, PolicyHead, TransitionBatch};
 use zenoh::Session;
 
 use crate::replay::{Batch, ReplayBuffer};
@@ -22,8 +23,14 @@ pub trait BesideModel: Send {
     fn observe(&mut self, _batch: &TransitionBatch) {}
     /// Whether it is due for training at this many consumed env steps.
     fn due(&self, consumed: u64) -> bool;
-    /// Train on the agent's data and publish the result.
-    fn train(&mut self, data: &ReplayBuffer, consumed: u64) -> Result<()>;
+    /// Train on the agent's data (its transitions, its current policy) and
+    /// publish the result.
+    fn train(
+        &mut self,
+        data: &ReplayBuffer,
+        policy: (&Mlp, PolicyHead),
+        consumed: u64,
+    ) -> Result<()>;
     /// Its version (0: never trained) and training time so far.
     fn progress(&self) -> (u64, Duration);
     fn push_metrics(&self, m: &mut Metrics);
@@ -89,7 +96,12 @@ impl BesideModel for DynamicsFit {
         consumed >= self.next_fit
     }
 
-    fn train(&mut self, data: &ReplayBuffer, consumed: u64) -> Result<()> {
+    fn train(
+        &mut self,
+        data: &ReplayBuffer,
+        _policy: (&Mlp, PolicyHead),
+        consumed: u64,
+    ) -> Result<()> {
         let t = Instant::now();
         let report = self.ensemble.fit(&data.model_data(), &mut self.rng);
         self.fit_time += t.elapsed();

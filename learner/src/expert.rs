@@ -35,6 +35,9 @@ pub struct Expert {
     /// actions, row-major (behaviour cloning's data).
     pair_obs: Vec<f32>,
     pair_act: Vec<f32>,
+    /// Whether pair k's transition ended the MDP (its next state is
+    /// `states` row k).
+    pair_terminated: Vec<bool>,
     act_dim: usize,
 }
 
@@ -77,7 +80,7 @@ impl Expert {
             .ok_or("the expert recording holds no transitions")?;
         let act_dim = batches[0].act_dim;
         // Per episode: its next states, its observations, its actions.
-        type Episode = (Vec<f32>, Vec<f32>, Vec<f32>);
+        type Episode = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<bool>);
         let mut episodes: BTreeMap<(u32, u64), Episode> = BTreeMap::new();
         for b in batches {
             if b.obs_dim != obs_dim || b.act_dim != act_dim {
@@ -87,10 +90,11 @@ impl Expert {
                 ));
             }
             for (i, &e) in b.episode.iter().enumerate() {
-                let (next, obs, act) = episodes.entry((b.actor, e)).or_default();
+                let (next, obs, act, done) = episodes.entry((b.actor, e)).or_default();
                 next.extend_from_slice(&b.next_obs[i * obs_dim..(i + 1) * obs_dim]);
                 obs.extend_from_slice(&b.obs[i * obs_dim..(i + 1) * obs_dim]);
                 act.extend_from_slice(&b.action[i * act_dim..(i + 1) * act_dim]);
+                done.push(b.terminated[i]);
             }
         }
         let take = max.unwrap_or(usize::MAX);
@@ -98,11 +102,13 @@ impl Expert {
             return Err("config key `expert.trajectories`: must be at least 1".into());
         }
         let (mut states, mut pair_obs, mut pair_act) = (Vec::new(), Vec::new(), Vec::new());
+        let mut pair_terminated = Vec::new();
         let mut starts = vec![0];
-        for (next, obs, act) in episodes.into_values().take(take) {
+        for (next, obs, act, done) in episodes.into_values().take(take) {
             states.extend_from_slice(&next);
             pair_obs.extend_from_slice(&obs);
             pair_act.extend_from_slice(&act);
+            pair_terminated.extend(done);
             starts.push(states.len() / obs_dim);
         }
         Ok(Expert {
@@ -113,6 +119,7 @@ impl Expert {
             density: None,
             pair_obs,
             pair_act,
+            pair_terminated,
             act_dim,
         })
     }
@@ -166,6 +173,7 @@ impl Expert {
             }),
             pair_obs: Vec::new(),
             pair_act: Vec::new(),
+            pair_terminated: Vec::new(),
             act_dim: 0,
         })
     }
@@ -220,6 +228,22 @@ impl Expert {
         )
     }
 
+    /// Pair `k`'s whole transition: (s, a, s', terminated).
+    pub fn transition(&self, k: usize) -> (&[f32], &[f32], &[f32], bool) {
+        let (s, a) = self.pair(k);
+        let od = self.dim;
+        (
+            s,
+            a,
+            &self.states[k * od..(k + 1) * od],
+            self.pair_terminated[k],
+        )
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     /// One state drawn uniformly from all the expert's states.
     pub fn sample_state(&self, rng: &mut Rng) -> &[f32] {
         let i = rng.below(self.num_states() as u64) as usize;
@@ -265,7 +289,12 @@ impl BesideModel for ExpertMinibatches {
         false
     }
 
-    fn train(&mut self, _data: &ReplayBuffer, _consumed: u64) -> Result<()> {
+    fn train(
+        &mut self,
+        _data: &ReplayBuffer,
+        _policy: (&saferl_core::nn::Mlp, saferl_wire::PolicyHead),
+        _consumed: u64,
+    ) -> Result<()> {
         Ok(())
     }
 

@@ -36,8 +36,8 @@ use crate::agent::{Algorithm, Learning, Params, Schedule};
 use crate::expert::Expert;
 use crate::reward::{
     check_hidden, check_inner_sac, inner_sac, newest, newest_and_expert, require_expert,
-    reward_dim, softplus, stack_states, ExpertStates, RewardModel, RewardNet, StateDiscriminator,
-    Trajectories,
+    reward_dim, softplus, stack_states, ExpertStates, RewardData, RewardModel, RewardNet,
+    StateDiscriminator,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -301,12 +301,8 @@ impl RewardModel for FirlReward {
         self.disc.visit_state(v)
     }
 
-    fn update(
-        &mut self,
-        expert: &Expert,
-        agent: &Trajectories,
-        rng: &mut Rng,
-    ) -> Vec<(&'static str, f64)> {
+    fn update(&mut self, data: &RewardData, rng: &mut Rng) -> Vec<(&'static str, f64)> {
+        let (expert, agent) = (data.expert, data.agent);
         let od = expert.dim;
         agent.states_into(&mut self.agent_states);
         let m = self.cfg.trajectories;
@@ -373,6 +369,8 @@ impl RewardModel for FirlReward {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::expert::Expert;
+    use crate::reward::StandIn;
 
     fn tiny(div: Divergence) -> (FirlReward, Rng) {
         let mut rng = Rng::new(5);
@@ -614,7 +612,7 @@ mod tests {
             let mut f = FirlReward::new(2, &cfg, &mut rng);
             let before = at_expert_and_far(&mut |x, out| f.reward(x, out));
             for _ in 0..20 {
-                let m = f.update(&expert, &agent, &mut rng);
+                let m = f.update(&StandIn::new(2, 1).data(&expert, &agent), &mut rng);
                 assert!(m.iter().all(|(k, _)| *k != "disc_loss"), "no discriminator");
             }
             let (near, far) = at_expert_and_far(&mut |x, out| f.reward(x, out));

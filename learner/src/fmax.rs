@@ -33,10 +33,9 @@ use saferl_core::state::StateVisitor;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Algorithm, Learning, Params, Schedule};
-use crate::expert::Expert;
 use crate::reward::{
     check_hidden, check_inner_sac, inner_sac, require_expert, reward_dim, softplus, ExpertStates,
-    RewardModel, StateDiscriminator, Trajectories,
+    RewardData, RewardModel, StateDiscriminator,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -303,12 +302,8 @@ impl RewardModel for FMaxReward {
         self.disc.visit_state(v)
     }
 
-    fn update(
-        &mut self,
-        expert: &Expert,
-        agent: &Trajectories,
-        rng: &mut Rng,
-    ) -> Vec<(&'static str, f64)> {
+    fn update(&mut self, data: &RewardData, rng: &mut Rng) -> Vec<(&'static str, f64)> {
+        let (expert, agent) = (data.expert, data.agent);
         agent.states_into(&mut self.agent_states);
         // From a density, the expert's states importance-sampled from the
         // agent's (thesis eq. 3.43).
@@ -348,6 +343,8 @@ impl RewardModel for FMaxReward {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::expert::Expert;
+    use crate::reward::{StandIn, Trajectories};
 
     /// Each reward is f-MAX's for its divergence: in terms of D = sigmoid(l),
     /// GAIL's log D, f-MAX-RKL's log D - log(1 - D), FAIRL's
@@ -393,7 +390,7 @@ mod tests {
                 ..FMaxConfig::default()
             };
             let mut m = FMaxReward::new(div, 2, &cfg, &mut rng);
-            let metrics = m.update(&expert, &agent, &mut rng);
+            let metrics = m.update(&StandIn::new(2, 1).data(&expert, &agent), &mut rng);
             let get = |k: &str| metrics.iter().find(|(n, _)| *n == k).unwrap().1;
             assert!(
                 get("reward_expert_mean") > get("reward_agent_mean") + 0.5,
@@ -422,7 +419,7 @@ mod tests {
                 ..FMaxConfig::default()
             };
             let mut m = FMaxReward::new(div, 2, &cfg, &mut rng);
-            m.update(&expert, &agent, &mut rng);
+            m.update(&StandIn::new(2, 1).data(&expert, &agent), &mut rng);
             let (near, far) = at_expert_and_far(&mut |x, out| m.reward(x, out));
             assert!(near > far + 0.5, "{div:?}: r(expert) {near}, r(far) {far}");
         }

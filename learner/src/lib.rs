@@ -3,7 +3,7 @@
 //!
 //! Each algorithm reads top to bottom in its own file (`td3.rs`, `sac.rs`,
 //! `ppo.rs`, `firl.rs` with its baselines `bc.rs`, `maxent_irl.rs`,
-//! `fmax.rs`; the safe methods of thesis chapter 4: `lbpo.rs`,
+//! `fmax.rs`, `airl.rs`; the safe methods of thesis chapter 4: `lbpo.rs`,
 //! `ppo_lagrangian.rs`, `cpo.rs`, `backtrack.rs`, `sddpg.rs`) and has one row
 //! in the registry (`agent.rs`, [`ALGORITHMS`]); `training.rs` tallies the
 //! episodes that acted while it learnt (unsafe iterations);
@@ -12,6 +12,7 @@
 //! trained beside an agent (LOOP's ensemble); `role.rs` the learner role.
 
 pub mod agent;
+pub mod airl;
 pub mod backtrack;
 pub mod bc;
 pub mod cpo;

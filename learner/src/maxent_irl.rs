@@ -26,10 +26,9 @@ use saferl_core::state::StateVisitor;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Algorithm, Learning, Params, Schedule};
-use crate::expert::Expert;
 use crate::reward::{
     check_hidden, check_inner_sac, inner_sac, newest, newest_and_expert, require_expert,
-    reward_dim, stack_states, RewardModel, RewardNet, Trajectories,
+    reward_dim, stack_states, RewardData, RewardModel, RewardNet,
 };
 use crate::sac::{Sac, SacConfig};
 
@@ -204,12 +203,8 @@ impl RewardModel for MaxEntIrlReward {
         self.reward.visit_state(v)
     }
 
-    fn update(
-        &mut self,
-        expert: &Expert,
-        agent: &Trajectories,
-        rng: &mut Rng,
-    ) -> Vec<(&'static str, f64)> {
+    fn update(&mut self, data: &RewardData, rng: &mut Rng) -> Vec<(&'static str, f64)> {
+        let (expert, agent) = (data.expert, data.agent);
         let m = self.cfg.trajectories;
         let (trajectories, n_agent) = match expert.density() {
             Some(d) => {
@@ -256,6 +251,7 @@ impl RewardModel for MaxEntIrlReward {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::reward::StandIn;
 
     /// The gradient is the loss's, by finite differences, and Adam steps
     /// raise the expert states' reward above the agent's.
@@ -321,7 +317,7 @@ mod tests {
         let mut m = MaxEntIrlReward::new(2, &cfg, &mut rng);
         let before = at_expert_and_far(&mut |x, out| m.reward(x, out));
         for _ in 0..20 {
-            m.update(&expert, &agent, &mut rng);
+            m.update(&StandIn::new(2, 1).data(&expert, &agent), &mut rng);
         }
         let (near, far) = at_expert_and_far(&mut |x, out| m.reward(x, out));
         assert!(

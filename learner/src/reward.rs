@@ -16,7 +16,7 @@ use saferl_core::config::{Config, ConfigError};
 use saferl_core::divergence::knn_kl;
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
-use saferl_wire::{Metrics, TransitionBatch, Weights};
+use saferl_wire::{Metrics, PolicyHead, TransitionBatch, Weights};
 
 use crate::agent::Params;
 use crate::dynamics::BesideModel;
@@ -28,14 +28,21 @@ use crate::sac::SacConfig;
 pub trait RewardModel: Send {
     /// Env steps between reward updates (an IRL iteration).
     fn every(&self) -> u64;
-    /// One reward update from the expert's data and the agent's recent
-    /// trajectories; diagnostics as metric name and value.
-    fn update(
+    /// One reward update from the expert's data and the agent's (its
+    /// recent trajectories, its transitions, its policy); diagnostics as
+    /// metric name and value.
+    fn update(&mut self, data: &RewardData, rng: &mut Rng) -> Vec<(&'static str, f64)>;
+    /// The rewards of a sampled minibatch whose next states, on the
+    /// expert's coordinates, are `next_states`, into `out` (a state-only
+    /// reward: r(s')).
+    fn minibatch_rewards(
         &mut self,
-        expert: &Expert,
-        agent: &Trajectories,
-        rng: &mut Rng,
-    ) -> Vec<(&'static str, f64)>;
+        _batch: &Batch,
+        next_states: &DMatrix<f32>,
+        out: &mut Vec<f32>,
+    ) {
+        self.reward(next_states, out);
+    }
     /// r(s) for every column of `states`.
     fn reward(&mut self, states: &DMatrix<f32>, out: &mut Vec<f32>);
     /// The mean reward over the states of these trajectories (row-major,
@@ -61,6 +68,63 @@ pub trait RewardModel: Send {
     fn net(&self) -> &Mlp;
     /// Its networks and optimisers, for checkpoints and resumes.
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
+}
+
+/// What a reward update learns from.
+pub struct RewardData<'a> {
+    pub expert: &'a Expert,
+    /// The agent's recent complete trajectories (on the expert's coordinates).
+    pub agent: &'a Trajectories,
+    /// Every transition the agent has learnt from.
+    pub replay: &'a ReplayBuffer,
+    /// The agent's current policy.
+    pub policy: (&'a Mlp, PolicyHead),
+}
+
+/// A learner's side where there is none (tests, the reward benchmark):
+/// an empty replay buffer and a small squashed-Gaussian policy.
+pub struct StandIn {
+    replay: ReplayBuffer,
+    policy: Mlp,
+}
+
+impl StandIn {
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        let spec = MlpSpec::layered(
+            obs_dim,
+            &[8],
+            2 * act_dim,
+            Activation::Relu,
+            Activation::Identity,
+        );
+        StandIn {
+            replay: ReplayBuffer::new(obs_dim, act_dim, 1),
+            policy: Mlp::new(spec, &mut Rng::new(0)),
+        }
+    }
+
+    /// With these transitions in its buffer.
+    pub fn with_transitions(mut self, batches: &[TransitionBatch], capacity: usize) -> Self {
+        let b = &batches[0];
+        self.replay = ReplayBuffer::new(b.obs_dim, b.act_dim, capacity);
+        batches.iter().for_each(|b| self.replay.extend(b));
+        self
+    }
+
+    pub fn data<'a>(&'a self, expert: &'a Expert, agent: &'a Trajectories) -> RewardData<'a> {
+        RewardData {
+            expert,
+            agent,
+            replay: &self.replay,
+            policy: (
+                &self.policy,
+                PolicyHead::SquashedGaussian {
+                    log_std_min: -20.0,
+                    log_std_max: 2.0,
+                },
+            ),
+        }
+    }
 }
 
 /// The inner SAC of f-IRL and its baselines: the authors' fixed
@@ -183,8 +247,13 @@ impl RewardNet {
     }
 
     pub fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String> {
-        v.net("reward", &mut self.net)?;
-        self.adam.visit("reward.adam", v)
+        self.visit_as("reward", v)
+    }
+
+    /// Its state under another name (a second net of the same kind).
+    pub fn visit_as(&mut self, name: &str, v: &mut dyn StateVisitor) -> Result<(), String> {
+        v.net(name, &mut self.net)?;
+        self.adam.visit(&format!("{name}.adam"), v)
     }
 }
 
@@ -609,9 +678,20 @@ impl BesideModel for RewardLearner {
         consumed >= self.next_update && !self.agent.is_empty()
     }
 
-    fn train(&mut self, _data: &ReplayBuffer, consumed: u64) -> Result<()> {
+    fn train(
+        &mut self,
+        replay: &ReplayBuffer,
+        policy: (&Mlp, PolicyHead),
+        consumed: u64,
+    ) -> Result<()> {
         let t = Instant::now();
-        self.last = self.model.update(&self.expert, &self.agent, &mut self.rng);
+        let data = RewardData {
+            expert: &self.expert,
+            agent: &self.agent,
+            replay,
+            policy,
+        };
+        self.last = self.model.update(&data, &mut self.rng);
         self.time += t.elapsed();
         // Every IRL run's metric (thesis section 3.6): how far the agent's
         // state marginal (its newest trajectories, the stochastic training
@@ -656,7 +736,8 @@ impl BesideModel for RewardLearner {
         let all = coords.len() == batch.next_obs.nrows()
             && coords.iter().enumerate().all(|(i, &c)| i == c);
         if all {
-            self.model.reward(&batch.next_obs, &mut self.rewards);
+            self.model
+                .minibatch_rewards(batch, &batch.next_obs, &mut self.rewards);
         } else {
             let n = batch.next_obs.ncols();
             reshape(&mut self.states, coords.len(), n);
@@ -665,7 +746,8 @@ impl BesideModel for RewardLearner {
                     self.states[(i, j)] = batch.next_obs[(c, j)];
                 }
             }
-            self.model.reward(&self.states, &mut self.rewards);
+            self.model
+                .minibatch_rewards(batch, &self.states, &mut self.rewards);
         }
         let n = batch.reward.len();
         batch.reward.copy_from_slice(&self.rewards[..n]);

@@ -75,6 +75,34 @@ pub fn squash_backward<T: Float>(
     }
 }
 
+/// log pi(a) of a given action `a` under the squashed Gaussian of `mean`
+/// and `raw_log_std` (the density [`squash_forward`] draws from: u =
+/// atanh(a), `a` clipped to +-`bound` first), and with `grad`, d log pi /
+/// d mean and d log pi / d raw_log_std written into it (zero where the
+/// clamp to `ls` holds).
+pub fn squashed_log_prob(
+    mean: &[f32],
+    raw_log_std: &[f32],
+    a: &[f32],
+    ls: (f32, f32),
+    bound: f32,
+    mut grad: Option<(&mut [f32], &mut [f32])>,
+) -> f32 {
+    let mut logp = 0.0;
+    for i in 0..mean.len() {
+        let ai = a[i].clamp(-bound, bound);
+        let l = raw_log_std[i].clamp(ls.0, ls.1);
+        let z = (ai.atanh() - mean[i]) * (-l).exp();
+        logp += -0.5 * z * z - l - HALF_LOG_2PI as f32 - (1.0 - ai * ai + SQUASH_EPS as f32).ln();
+        if let Some((d_mean, d_ls)) = grad.as_mut() {
+            d_mean[i] = z * (-l).exp();
+            let inside = raw_log_std[i] > ls.0 && raw_log_std[i] < ls.1;
+            d_ls[i] = if inside { z * z - 1.0 } else { 0.0 };
+        }
+    }
+    logp
+}
+
 /// The `[sac]` table.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -455,6 +483,26 @@ mod tests {
     }
 
     /// In 1-D, pi(a) is the Gaussian density of u over |da/du| (change of variables).
+    /// The log-density of a given action is the one the sampler reports.
+    #[test]
+    fn squashed_log_prob_of_a_sample_is_its_log_prob() {
+        let mut rng = Rng::new(6);
+        for _ in 0..50 {
+            let (mean, ls, eps) = (
+                [0.3f32, -0.7],
+                [-0.5f32, 0.2],
+                [rng.normal_f32(), rng.normal_f32()],
+            );
+            let mut a = [0.0f32; 2];
+            let logp = squash_forward(&mean, &ls, &eps, -5.0, 2.0, &mut a);
+            let again = squashed_log_prob(&mean, &ls, &a, (-5.0, 2.0), 1.0 - 1e-7, None);
+            assert!(
+                (logp - again).abs() < 2e-3 * (1.0 + logp.abs()),
+                "{logp} against {again}"
+            );
+        }
+    }
+
     #[test]
     fn log_prob_is_the_change_of_variables_density() {
         let (mean, ls, eps) = ([0.3f64], [-0.4f64], [0.8f64]);

@@ -178,7 +178,7 @@ impl DataSchedule for OffPolicy {
         self.refill(b);
         for model in &mut self.beside {
             if model.due(consumed) {
-                model.train(&self.buffer, consumed)?;
+                model.train(&self.buffer, t.learning.agent().policy(), consumed)?;
             }
         }
         let start = Instant::now();
