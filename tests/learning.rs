@@ -2,7 +2,8 @@
 //! RL Zoo's settings reaches a mean evaluation return of at least -250 over
 //! 10 episodes within 15,000 env steps (seeded, lockstep: the same result
 //! on every run on the same machine), and so does SAC learning offline from
-//! that run's recording; PPO balances the inverted pendulum.
+//! that run's recording; PPO balances the inverted pendulum; f-IRL moves the
+//! reacher's fingertip towards an expert density.
 
 mod common;
 
@@ -91,4 +92,38 @@ fn ppo_solves_inverted_pendulum_within_40960_steps() {
         ret >= 950.0,
         "mean evaluation return {ret} < 950 after 40,960 steps"
     );
+}
+
+/// f-IRL (FKL) matching the reacher fingertip's Gaussian expert density
+/// (thesis section 3.6.1, the shipped config): within 20,000 env steps (66
+/// reward updates from the density alone, no expert data) the logged
+/// state-marginal FKL(expert || agent) falls below 0.6 of its first value
+/// and RKL below 0.7 (seed 0, lockstep, AMD EPYC: 3.16 -> 1.47 and 7.36 ->
+/// 3.93, the last five logged values' mean).
+#[test]
+fn firl_moves_the_reacher_to_an_expert_density_within_20000_steps() {
+    let s = learn(
+        "learning-firl-reacher",
+        "firl-reacher-trace.toml",
+        &["--lockstep", "--steps", "20000"],
+    );
+    assert_eq!(s["env_steps"], 20000);
+    let run = s["run_dir"].as_str().unwrap();
+    let export = std::path::Path::new(run).with_file_name("export");
+    run_ok(saferl().args(["export", run, "--out", export.to_str().unwrap()]));
+    let csv = std::fs::read_to_string(export.join("metrics.csv")).unwrap();
+    for (metric, bound) in [(",state_fkl,", 0.6), (",state_rkl,", 0.7)] {
+        let kl: Vec<f64> = csv
+            .lines()
+            .filter(|l| l.contains(metric))
+            .map(|l| l.rsplit(',').next().unwrap().parse().unwrap())
+            .collect();
+        assert!(kl.len() >= 10, "{metric}: {kl:?}");
+        let last = kl[kl.len() - 5..].iter().sum::<f64>() / 5.0;
+        assert!(
+            last < bound * kl[0],
+            "{metric}: from {} to {last} (the last five), not below {bound} of the first: {kl:?}",
+            kl[0]
+        );
+    }
 }
