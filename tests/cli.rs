@@ -362,6 +362,75 @@ fn reward_learners_match_an_expert_density_end_to_end() {
             );
         }
     }
+    // SAC from scratch on f-IRL's learnt reward (thesis Table 3.4), on the
+    // density's coordinates; a checkpoint without a reward, or an on-policy
+    // agent, is refused by name.
+    let learnt = dir.join("firl");
+    let sac = dir.join("sac-on-learnt");
+    run_ok(saferl().args([
+        "run",
+        "configs/sac-pendulum.toml",
+        "--quiet",
+        "--steps",
+        "600",
+        "--set",
+        "env.name=\"reacher-trace\"",
+        "--set",
+        &format!("agent.reward_from={:?}", learnt.to_str().unwrap()),
+        "--set",
+        "expert.density.coords=[0, 1]",
+        "--set",
+        "expert.density.kind=\"gaussian\"",
+        "--set",
+        "expert.density.means=[[-0.21, 0.0]]",
+        "--set",
+        "expert.density.std=0.05",
+        "--set",
+        "expert.density.bandwidth=0.02",
+        "--set",
+        "eval.every_steps=0",
+        "--out",
+        sac.to_str().unwrap(),
+    ]));
+    let rewards: Vec<f64> = {
+        let export = dir.join("sac-export");
+        run_ok(saferl().args([
+            "export",
+            sac.to_str().unwrap(),
+            "--out",
+            export.to_str().unwrap(),
+        ]));
+        std::fs::read_to_string(export.join("episodes.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(4).unwrap().parse().unwrap())
+            .collect()
+    };
+    assert_eq!(rewards.len(), 20, "30-step episodes");
+    assert!(
+        rewards.iter().all(|&r| r == 0.0),
+        "episodes keep reacher-trace's own reward (0)"
+    );
+    let gail = dir.join("gail");
+    fails_with(
+        &[
+            "run",
+            "configs/sac-pendulum.toml",
+            "--set",
+            &format!("agent.reward_from={:?}", gail.to_str().unwrap()),
+        ],
+        &["agent.reward_from", "no learnt reward"],
+    );
+    fails_with(
+        &[
+            "run",
+            "configs/ppo-inverted-pendulum.toml",
+            "--set",
+            &format!("agent.reward_from={:?}", learnt.to_str().unwrap()),
+        ],
+        &["agent.reward_from", "off-policy"],
+    );
     let firl = "configs/firl-reacher-trace.toml";
     fails_with(
         &["run", firl, "--set", "expert.density.coords=[0, 9]"],

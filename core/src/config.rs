@@ -181,6 +181,21 @@ pub struct AgentConfig {
     /// (`--init`): the same safe initial policy for every safe method.
     #[serde(default)]
     pub init: Option<String>,
+    /// A reward-learning run's checkpoint (folder): an off-policy agent
+    /// learns on its learnt reward, r(s') clamped to +-`agent.reward_clamp`
+    /// relabelling every minibatch (thesis Table 3.4: SAC retrained from
+    /// scratch on each learnt reward). Episodes and evaluations keep the
+    /// task's reward.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward_from: Option<String>,
+    /// The bound the learnt reward was trained under (f-IRL's, MaxEnt
+    /// IRL's and AIRL's default: 10).
+    #[serde(default = "default_reward_clamp")]
+    pub reward_clamp: f32,
+}
+
+fn default_reward_clamp() -> f32 {
+    10.0
 }
 
 /// `agent.objective`.
@@ -382,7 +397,11 @@ impl DensityConfig {
             unused("weights", !self.weights.is_empty())?;
             if self.low.len() != d
                 || self.high.len() != d
-                || self.low.iter().zip(&self.high).any(|(l, h)| l.is_nan() || h.is_nan() || l >= h)
+                || self
+                    .low
+                    .iter()
+                    .zip(&self.high)
+                    .any(|(l, h)| l.is_nan() || h.is_nan() || l >= h)
             {
                 return err(format!(
                     "config key `{k}.low`/`{k}.high`: {d} bounds each (as many as `coords`), low below high"
@@ -624,6 +643,7 @@ impl Config {
         }
         positive("agent.updates_per_step", a.updates_per_step)?;
         positive("agent.publish_every", a.publish_every as f64)?;
+        positive("agent.reward_clamp", a.reward_clamp as f64)?;
         positive("actor.batch_steps", self.actor.batch_steps as f64)?;
         positive("actor.wait_timeout_s", self.actor.wait_timeout_s)?;
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;

@@ -589,6 +589,103 @@ pub fn state_marginal_kl(expert: &[f32], agent: &[f32], dim: usize) -> (Option<f
     (knn_kl(&e, &a, dim, 3).ok(), knn_kl(&a, &e, dim, 3).ok())
 }
 
+/// A learnt reward, fixed: the reward net of a reward-learning run's
+/// checkpoint (`agent.reward_from`), relabelling every minibatch with
+/// r(s') clamped to +-`clamp` (on the expert density's coordinates where
+/// the net was learnt on those).
+pub struct FixedReward {
+    net: Mlp,
+    tape: Tape,
+    clamp: f32,
+    coords: Option<Vec<usize>>,
+    states: DMatrix<f32>,
+}
+
+impl FixedReward {
+    /// From the checkpoint folder `path` (or a run folder: its newest).
+    pub fn load(config: &Config, obs_dim: usize) -> Result<Option<Self>> {
+        let Some(path) = &config.agent.reward_from else {
+            return Ok(None);
+        };
+        let key = "config key `agent.reward_from`";
+        let (dir, _) = saferl_core::checkpoint::newest_checkpoint(std::path::Path::new(path))
+            .map_err(|e| anyhow!("{key}: {e}"))?;
+        let ck =
+            saferl_core::checkpoint::Checkpoint::load(&dir).map_err(|e| anyhow!("{key}: {e}"))?;
+        let net = ck.nets.get("reward").cloned().ok_or_else(|| {
+            anyhow!(
+                "{key}: {} holds no learnt reward (f-IRL, MaxEnt IRL and AIRL learn one;                  GAIL and f-MAX-RKL a discriminator)",
+                dir.display()
+            )
+        })?;
+        let input = net.spec().sizes[0];
+        let coords = match &config.expert.density {
+            _ if input == obs_dim => None,
+            Some(d) if d.coords.len() == input && d.coords.iter().all(|&c| c < obs_dim) => {
+                Some(d.coords.clone())
+            }
+            _ => {
+                return Err(anyhow!(
+                    "{key}: its reward takes {input} inputs, the environment's observation has                      {obs_dim} (a reward on some coordinates needs `expert.density.coords`)"
+                ))
+            }
+        };
+        tracing::info!("learning on the reward of {}", dir.display());
+        Ok(Some(FixedReward {
+            tape: net.new_tape(),
+            net,
+            clamp: config.agent.reward_clamp,
+            coords,
+            states: DMatrix::zeros(0, 0),
+        }))
+    }
+}
+
+impl BesideModel for FixedReward {
+    fn due(&self, _consumed: u64) -> bool {
+        false
+    }
+
+    fn train(&mut self, _: &ReplayBuffer, _: (&Mlp, PolicyHead), _: u64) -> Result<()> {
+        Ok(())
+    }
+
+    fn progress(&self) -> (u64, Duration) {
+        (0, Duration::ZERO)
+    }
+
+    fn push_metrics(&self, _m: &mut Metrics) {}
+
+    fn relabel(&mut self, batch: &mut Batch) {
+        let input = match &self.coords {
+            None => &batch.next_obs,
+            Some(coords) => {
+                let n = batch.next_obs.ncols();
+                reshape(&mut self.states, coords.len(), n);
+                for j in 0..n {
+                    for (i, &c) in coords.iter().enumerate() {
+                        self.states[(i, j)] = batch.next_obs[(c, j)];
+                    }
+                }
+                &self.states
+            }
+        };
+        let c = self.clamp;
+        let r = self.net.forward(&mut self.tape, input);
+        for (out, r) in batch.reward.iter_mut().zip(r.iter()) {
+            *out = r.clamp(-c, c);
+        }
+    }
+
+    fn visit_state(&mut self, _v: &mut dyn StateVisitor) -> Result<(), String> {
+        Ok(())
+    }
+
+    fn republish(&self) -> Result<()> {
+        Ok(())
+    }
+}
+
 /// The learner's reward stream (discriminator minibatches, resampled expert trajectories).
 pub const REWARD_STREAM: u64 = 0x12E7;
 

@@ -18,7 +18,7 @@ use crate::agent::{Learning, Schedule};
 use crate::dynamics::{BesideModel, DynamicsFit};
 use crate::expert::{Expert, ExpertMinibatches};
 use crate::replay::{Batch, ReplayBuffer};
-use crate::reward::{RewardLearner, RewardModel};
+use crate::reward::{FixedReward, RewardLearner, RewardModel};
 use crate::role::{LearnerReport, Trainee};
 use crate::rollout::Rollout;
 
@@ -67,6 +67,13 @@ pub fn schedule_for(
         reward,
         expert,
     } = inputs;
+    if cfg.agent.reward_from.is_some() && kind != Schedule::OffPolicy {
+        anyhow::bail!(
+            "config key `agent.reward_from`: an off-policy agent (sac, td3) learns on a learnt \
+             reward; this algorithm's schedule is {}",
+            kind.name()
+        );
+    }
     Ok(match kind {
         Schedule::OffPolicy => Box::new(OffPolicy::new(session, keys, cfg, spec, rejects)?),
         Schedule::RewardLearning => {
@@ -152,6 +159,9 @@ impl OffPolicy {
         let mut beside: Vec<Box<dyn BesideModel>> = Vec::new();
         if cfg.plans() {
             beside.push(Box::new(DynamicsFit::new(session, keys, cfg, spec)?));
+        }
+        if let Some(fixed) = FixedReward::load(cfg, od)? {
+            beside.push(Box::new(fixed));
         }
         Ok(OffPolicy {
             buffer: ReplayBuffer::new(od, ad, cfg.agent.buffer_capacity),
