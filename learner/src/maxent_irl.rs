@@ -17,6 +17,12 @@
 //! expectation is importance-sampled from the agent's states,
 //! E_E[r] = E_agent[rho_E / rho_agent r], rho_agent their kernel density
 //! estimate: loss = T mean over agent states of (1 - rho_E / rho_agent) r(s).
+//! The authors' code (`f_div_current_state_loss`) takes the weights'
+//! covariance with r instead, loss = T (mean w mean r - mean w r): the same
+//! gradient scaled by mean w where the weights are right, and none where
+//! the agent sees no expert mass (mean w ~ 0), where the unnormalised form
+//! pushes r down on every state the agent visits until the clamp holds
+//! (`maxent-irl.density_weights = "covariance"`).
 
 use nalgebra::DMatrix;
 use saferl_core::config::{positive, AgentConfig, Config, ConfigError};
@@ -50,7 +56,21 @@ pub struct MaxEntIrlConfig {
     pub reward_clamp: f32,
     /// Adam steps on the reward per iteration.
     pub reward_steps: usize,
+    /// From an expert density: eq. 3.42's importance weights as they are,
+    /// or their covariance with r (the authors' code).
+    pub density_weights: DensityWeights,
     pub sac: SacConfig,
+}
+
+/// `maxent-irl.density_weights`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DensityWeights {
+    /// T (mean r - mean w r), the thesis's eq. 3.42.
+    #[default]
+    Unnormalised,
+    /// T (mean w mean r - mean w r), the authors' code.
+    Covariance,
 }
 
 impl Default for MaxEntIrlConfig {
@@ -63,6 +83,7 @@ impl Default for MaxEntIrlConfig {
             reward_weight_decay: 1e-3,
             reward_clamp: 10.0,
             reward_steps: 1,
+            density_weights: DensityWeights::Unnormalised,
             sac: inner_sac(),
         }
     }
@@ -173,10 +194,17 @@ impl MaxEntIrlReward {
         } else {
             (is_agent.len() as f64 - n_a).max(1.0)
         };
+        // The agent's mean scaled by mean w in the covariance form.
+        let agent_scale = match self.cfg.density_weights {
+            DensityWeights::Covariance if weighted => {
+                self.weights.iter().map(|&w| w as f64).sum::<f64>() / n_a
+            }
+            _ => 1.0,
+        };
         // Each state's part in the two means: (agent, expert).
         let part = |k: usize| -> (f64, f64) {
             match (weighted, is_agent[k]) {
-                (true, _) => (1.0 / n_a, self.weights[k] as f64 / n_e),
+                (true, _) => (agent_scale / n_a, self.weights[k] as f64 / n_e),
                 (false, true) => (1.0 / n_a, 0.0),
                 (false, false) => (0.0, 1.0 / n_e),
             }
@@ -309,22 +337,41 @@ mod tests {
         let expert = gaussian_expert([-0.1, 0.05], [0, 1]);
         let mut rng = Rng::new(4);
         let agent = trajectories_of(&uniform_disc(3000, &mut rng), 30);
+        for density_weights in [DensityWeights::Unnormalised, DensityWeights::Covariance] {
+            let cfg = MaxEntIrlConfig {
+                trajectories: 100,
+                reward_lr: 1e-2,
+                density_weights,
+                ..Default::default()
+            };
+            let mut m = MaxEntIrlReward::new(2, &cfg, &mut rng);
+            let before = at_expert_and_far(&mut |x, out| m.reward(x, out));
+            for _ in 0..20 {
+                m.update(&StandIn::new(2, 1).data(&expert, &agent), &mut rng);
+            }
+            let (near, far) = at_expert_and_far(&mut |x, out| m.reward(x, out));
+            assert!(
+                near - far > before.0 - before.1 + 0.5,
+                "{density_weights:?}: r(expert) - r(far) {} -> {}",
+                before.0 - before.1,
+                near - far
+            );
+        }
+        // The covariance form ignores a shift of r: with every weight equal
+        // its gradient vanishes.
         let cfg = MaxEntIrlConfig {
-            trajectories: 100,
-            reward_lr: 1e-2,
+            density_weights: DensityWeights::Covariance,
+            reward_hidden: vec![4],
             ..Default::default()
         };
         let mut m = MaxEntIrlReward::new(2, &cfg, &mut rng);
-        let before = at_expert_and_far(&mut |x, out| m.reward(x, out));
-        for _ in 0..20 {
-            m.update(&StandIn::new(2, 1).data(&expert, &agent), &mut rng);
-        }
-        let (near, far) = at_expert_and_far(&mut |x, out| m.reward(x, out));
+        let states = uniform_disc(50, &mut rng);
+        m.weights = vec![0.7; 50];
+        m.loss(&[&states], 1, 2);
         assert!(
-            near - far > before.0 - before.1 + 0.5,
-            "r(expert) - r(far) {} -> {}",
-            before.0 - before.1,
-            near - far
+            m.reward.grad.iter().all(|g| g.abs() < 1e-5),
+            "{:?}",
+            m.reward.grad
         );
     }
 }
