@@ -147,3 +147,48 @@ fn on_policy_runs_with_two_async_actors_are_bit_identical() {
     let (c, _) = run("c", "1");
     assert_ne!(last_weights(&a), last_weights(&c));
 }
+
+/// Reward learning from an expert density in lockstep (f-IRL on the
+/// reacher's Gaussian, the shipped config, 1,200 steps: 4 reward updates,
+/// the KDE and the expert's draws included): every weights message, the
+/// actor's and the reward's, is the same bit for bit in two runs, and
+/// another seed changes them.
+#[test]
+fn reward_learning_from_a_density_is_bit_identical_in_lockstep() {
+    let dir = scratch("lockstep-density");
+    let run = |tag: &str, seed: &str| {
+        let out = dir.join(tag);
+        run_ok(saferl().args([
+            "run",
+            "configs/firl-reacher-trace.toml",
+            "--lockstep",
+            "--quiet",
+            "--steps",
+            "1200",
+            "--seed",
+            seed,
+            "--set",
+            "eval.every_steps=600",
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        let rec = Recording::read(&out.join("recording.mcap")).unwrap();
+        let weights: Vec<(String, u64, Vec<u32>)> = rec
+            .decoded()
+            .filter_map(|(_, m)| match m {
+                Ok(AnyMessage::Weights(w)) => Some((
+                    w.net.clone(),
+                    w.version,
+                    w.params.iter().map(|p| p.to_bits()).collect(),
+                )),
+                _ => None,
+            })
+            .collect();
+        weights
+    };
+    let (a, b) = (run("a", "0"), run("b", "0"));
+    let rewards = a.iter().filter(|w| w.0 == "reward").count();
+    assert!(rewards >= 4, "{rewards} reward versions recorded");
+    assert_eq!(a, b, "weights differ between seeded lockstep runs");
+    assert_ne!(a, run("c", "1"), "another seed gives the same weights");
+}
