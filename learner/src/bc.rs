@@ -16,7 +16,7 @@
 
 use nalgebra::DMatrix;
 use saferl_core::config::{AgentConfig, Config, ConfigError};
-use saferl_core::nn::{reshape, Adam, AdamConfig, Mlp, MlpSpec, Tape};
+use saferl_core::nn::{reshape, Adam, AdamConfig, Mlp, Tape};
 use saferl_core::rng::Rng;
 use saferl_core::state::StateVisitor;
 use saferl_wire::PolicyHead;
@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Algorithm, Learning, OffPolicyAgent, Params, Schedule, UpdateStats};
 use crate::replay::Batch;
-use crate::sac::squashed_log_prob;
+use crate::sac::{squashed_gaussian_actor, squashed_log_prob};
 
 const TABLE: &str = "bc";
 
@@ -105,16 +105,7 @@ impl Algorithm for Bc {
         cfg: &BcConfig,
         rng: &mut Rng,
     ) -> Self {
-        let actor = Mlp::new(
-            MlpSpec::layered(
-                obs_dim,
-                &agent.hidden,
-                2 * act_dim,
-                agent.activation,
-                saferl_core::nn::Activation::Identity,
-            ),
-            rng,
-        );
+        let actor = squashed_gaussian_actor(obs_dim, act_dim, agent, rng);
         let n = actor.num_params();
         Bc {
             adam: Adam::new(n, AdamConfig::lr(agent.actor_lr)),

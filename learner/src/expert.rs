@@ -369,6 +369,15 @@ pub mod tests {
         t
     }
 
+    /// The density tests' setting: the expert N((-0.1, 0.05), 0.05^2) on
+    /// the reacher's disc, 100 agent trajectories of 30 states uniform on it.
+    pub fn density_fixture() -> (Expert, crate::reward::Trajectories, Rng) {
+        let expert = gaussian_expert([-0.1, 0.05], [0, 1]);
+        let mut rng = Rng::new(4);
+        let agent = trajectories_of(&uniform_disc(3000, &mut rng), 30);
+        (expert, agent, rng)
+    }
+
     /// Each net's value at the expert density's mean (-0.1, 0.05) and at
     /// the far side of the disc (0.15, -0.1).
     pub fn at_expert_and_far(

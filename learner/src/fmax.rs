@@ -404,12 +404,8 @@ mod tests {
     /// states are.
     #[test]
     fn from_a_density_the_reward_rises_where_the_expert_is() {
-        use crate::expert::tests::{
-            at_expert_and_far, gaussian_expert, trajectories_of, uniform_disc,
-        };
-        let expert = gaussian_expert([-0.1, 0.05], [0, 1]);
-        let mut rng = Rng::new(4);
-        let agent = trajectories_of(&uniform_disc(3000, &mut rng), 30);
+        use crate::expert::tests::{at_expert_and_far, density_fixture};
+        let (expert, agent, mut rng) = density_fixture();
         for div in [FMaxDivergence::Js, FMaxDivergence::Rkl] {
             let cfg = FMaxConfig {
                 disc_hidden: vec![32],

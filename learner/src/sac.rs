@@ -103,6 +103,25 @@ pub fn squashed_log_prob(
     logp
 }
 
+/// SAC's actor network: [mean; raw log-std] of each action dimension.
+pub fn squashed_gaussian_actor(
+    obs_dim: usize,
+    act_dim: usize,
+    agent: &AgentConfig,
+    rng: &mut Rng,
+) -> Mlp {
+    Mlp::new(
+        MlpSpec::layered(
+            obs_dim,
+            &agent.hidden,
+            2 * act_dim,
+            agent.activation,
+            Activation::Identity,
+        ),
+        rng,
+    )
+}
+
 /// The `[sac]` table.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -160,16 +179,7 @@ impl Algorithm for Sac {
         sac: &SacConfig,
         rng: &mut Rng,
     ) -> Self {
-        let actor = Mlp::new(
-            MlpSpec::layered(
-                obs_dim,
-                &agent.hidden,
-                2 * act_dim,
-                agent.activation,
-                Activation::Identity,
-            ),
-            rng,
-        );
+        let actor = squashed_gaussian_actor(obs_dim, act_dim, agent, rng);
         let critic = TwinCritic::new(
             obs_dim,
             act_dim,
