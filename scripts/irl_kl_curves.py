@@ -100,9 +100,11 @@ def main():
                     finals[seed] = float(values[last].mean())
                 c = np.array(curves)
                 mean = c.mean(axis=0)
-                ax.plot(grid, mean, label=f"{LABELS[method]} ({len(curves)})")
+                # One colour per method in every panel.
+                colour = f"C{METHODS.index(method)}"
+                ax.plot(grid, mean, color=colour, label=f"{LABELS[method]} ({len(curves)})")
                 if len(curves) > 1:
-                    ax.fill_between(grid, c.min(axis=0), c.max(axis=0), alpha=0.15)
+                    ax.fill_between(grid, c.min(axis=0), c.max(axis=0), color=colour, alpha=0.15)
                 v = np.array(list(finals.values()))
                 table.setdefault(density, {}).setdefault(method, {})[key] = {
                     "per_seed": finals,
@@ -113,7 +115,7 @@ def main():
             ax.set_xlabel("env steps")
             ax.set_ylabel("nats")
             ax.grid(alpha=0.3)
-            if row == 0 and col == 0:
+            if col == 0:
                 ax.legend(fontsize=8)
     fig.suptitle("reacher-trace: state-marginal KL to the expert density "
                  "(mean over seeds, band min-max; k-NN estimator, k = 3)")
