@@ -43,6 +43,13 @@ const TABLE: &str = "airl";
 /// saturated tanh policy records +-1).
 const ACTION_BOUND: f32 = 0.999;
 
+/// f(s, s') of each column from g(s) and h of [s | s'] (2n values).
+fn shaped(gamma: f32, g: &[f32], h: &[f32], not_done: &[f32], out: &mut Vec<f32>) {
+    let n = g.len();
+    out.clear();
+    out.extend((0..n).map(|k| g[k] + gamma * not_done[k] * h[n + k] - h[k]));
+}
+
 /// The `[airl]` table, with the inner SAC's as `[airl.sac]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -155,6 +162,15 @@ pub struct AirlReward {
     s_and_next: DMatrix<f32>,
     not_done: Vec<f32>,
     agent: Batch,
+    /// Scratch of [`RewardModel::minibatch_rewards`].
+    relabel: RelabelScratch,
+}
+
+#[derive(Default)]
+struct RelabelScratch {
+    g: Vec<f32>,
+    h: Vec<f32>,
+    not_done: Vec<f32>,
 }
 
 impl AirlReward {
@@ -179,14 +195,8 @@ impl AirlReward {
             s_and_next: DMatrix::zeros(0, 0),
             not_done: Vec::new(),
             agent: Batch::new(),
+            relabel: RelabelScratch::default(),
         }
-    }
-
-    /// f(s, s') of each column from g(s) and h of [s | s'] (2n values).
-    fn shaped(&self, g: &[f32], h: &[f32], not_done: &[f32], out: &mut Vec<f32>) {
-        let n = g.len();
-        out.clear();
-        out.extend((0..n).map(|k| g[k] + self.gamma * not_done[k] * h[n + k] - h[k]));
     }
 
     /// log pi(a | s) of each column of `s`, `a` under `policy`.
@@ -240,10 +250,7 @@ impl AirlReward {
                 .copy_from(&self.agent.next_obs.column(k));
             self.not_done[b + k] = 1.0 - self.agent.terminated[k];
         }
-        for k in 0..2 * b {
-            let col = self.s.column(k).clone_owned();
-            self.s_and_next.column_mut(k).copy_from(&col);
-        }
+        self.s_and_next.columns_mut(0, 2 * b).copy_from(&self.s);
     }
 
     /// The BCE loss of the drawn minibatch on logits f - log pi, and the
@@ -257,7 +264,7 @@ impl AirlReward {
         self.g.forward(&self.s, &mut g);
         self.h.forward(&self.s_and_next, &mut h);
         let not_done = std::mem::take(&mut self.not_done);
-        self.shaped(&g, &h, &not_done, &mut f);
+        shaped(self.gamma, &g, &h, &not_done, &mut f);
         let (mut loss, mut d_g) = (0.0f64, vec![0.0f64; 2 * b]);
         let mut d_h = vec![0.0f64; 4 * b];
         for k in 0..2 * b {
@@ -328,11 +335,13 @@ impl RewardModel for AirlReward {
         reshape(&mut self.s_and_next, od, 2 * n);
         self.s_and_next.columns_mut(0, n).copy_from(&batch.obs);
         self.s_and_next.columns_mut(n, n).copy_from(&batch.next_obs);
-        let (mut g, mut h) = (Vec::new(), Vec::new());
-        self.g.forward(&batch.obs, &mut g);
-        self.h.forward(&self.s_and_next, &mut h);
-        let not_done: Vec<f32> = batch.terminated.iter().map(|t| 1.0 - t).collect();
-        self.shaped(&g, &h, &not_done, out);
+        // Every SAC minibatch passes here: scratch buffers, no allocation.
+        let s = &mut self.relabel;
+        self.g.forward(&batch.obs, &mut s.g);
+        self.h.forward(&self.s_and_next, &mut s.h);
+        s.not_done.clear();
+        s.not_done.extend(batch.terminated.iter().map(|t| 1.0 - t));
+        shaped(self.gamma, &s.g, &s.h, &s.not_done, out);
     }
 
     fn net(&self) -> &Mlp {

@@ -135,17 +135,16 @@ impl Bc {
         let out = self.actor.forward(&mut self.tape, &batch.obs);
         reshape(&mut self.d_out, 2 * ad, n);
         let (mut loss, mut log_std) = (0.0f64, 0.0f64);
-        let (mut d_mean, mut d_ls) = (vec![0.0; ad], vec![0.0; ad]);
         for j in 0..n {
             let (mean, raw) = out.as_slice()[j * 2 * ad..(j + 1) * 2 * ad].split_at(ad);
             let a = &batch.action.as_slice()[j * ad..(j + 1) * ad];
-            let grad = Some((&mut d_mean[..], &mut d_ls[..]));
-            loss -= squashed_log_prob(mean, raw, a, (lo, hi), bound, grad) as f64;
+            // d log pi straight into this column of d_out, then scaled to
+            // d loss = -d log pi / n.
+            let d = &mut self.d_out.as_mut_slice()[j * 2 * ad..(j + 1) * 2 * ad];
+            let (d_mean, d_ls) = d.split_at_mut(ad);
+            loss -= squashed_log_prob(mean, raw, a, (lo, hi), bound, Some((d_mean, d_ls))) as f64;
+            d.iter_mut().for_each(|g| *g /= -(n as f32));
             log_std += raw.iter().map(|r| r.clamp(lo, hi) as f64).sum::<f64>();
-            for i in 0..ad {
-                self.d_out[(i, j)] = -d_mean[i] / n as f32;
-                self.d_out[(ad + i, j)] = -d_ls[i] / n as f32;
-            }
         }
         ((loss / n as f64) as f32, (log_std / (n * ad) as f64) as f32)
     }

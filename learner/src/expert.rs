@@ -8,6 +8,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, Result};
+use nalgebra::DMatrix;
+use saferl_core::nn::reshape;
 use saferl_core::state::StateVisitor;
 use saferl_wire::Metrics;
 
@@ -57,6 +59,13 @@ pub const LOG_RATIO_BOUND: f32 = 50.0;
 const MIN_ACCEPTANCE: usize = 100;
 
 impl ExpertDensity {
+    /// The importance weights rho_E / rho_agent at every state of `at`, as
+    /// [`Self::log_ratio`].
+    pub fn weights(&self, fit: &[f32], at: &[f32], out: &mut Vec<f32>) {
+        self.log_ratio(fit, at, out);
+        out.iter_mut().for_each(|l| *l = l.exp());
+    }
+
     /// log(rho_E / rho_agent) at every state of `at` (row-major), rho_agent
     /// the KDE of the agent's states `fit`, into `out`.
     pub fn log_ratio(&self, fit: &[f32], at: &[f32], out: &mut Vec<f32>) {
@@ -188,12 +197,12 @@ impl Expert {
         &self.coords
     }
 
-    /// The expert's coordinates of each observation in `obs` (row-major,
-    /// `obs_dim` each), appended to `out`.
-    pub fn project_into(&self, obs: &[f32], obs_dim: usize, out: &mut Vec<f32>) {
-        for o in obs.chunks_exact(obs_dim) {
-            out.extend(self.coords.iter().map(|&c| o[c]));
-        }
+    /// The coordinates to pick out of an `obs_dim` observation, or `None`
+    /// where they are the whole observation, in order.
+    pub fn projection(&self, obs_dim: usize) -> Option<&[usize]> {
+        let whole =
+            self.coords.len() == obs_dim && self.coords.iter().enumerate().all(|(i, &c)| i == c);
+        (!whole).then_some(self.coords.as_slice())
     }
 
     pub fn episodes(&self) -> usize {
@@ -240,14 +249,22 @@ impl Expert {
         )
     }
 
-    pub fn act_dim(&self) -> usize {
-        self.act_dim
-    }
-
     /// One state drawn uniformly from all the expert's states.
     pub fn sample_state(&self, rng: &mut Rng) -> &[f32] {
         let i = rng.below(self.num_states() as u64) as usize;
         &self.states[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+/// Rows `coords` of every column of `x`, into `out` (a minibatch's
+/// observations on the expert's coordinates).
+pub fn project_columns(x: &DMatrix<f32>, coords: &[usize], out: &mut DMatrix<f32>) {
+    let n = x.ncols();
+    reshape(out, coords.len(), n);
+    for j in 0..n {
+        for (i, &c) in coords.iter().enumerate() {
+            out[(i, j)] = x[(c, j)];
+        }
     }
 }
 

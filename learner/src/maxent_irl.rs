@@ -239,8 +239,7 @@ impl RewardModel for MaxEntIrlReward {
                 let t = newest(agent, m);
                 agent.states_into(&mut self.agent_states);
                 let at: Vec<f32> = t.concat();
-                d.log_ratio(&self.agent_states, &at, &mut self.weights);
-                self.weights.iter_mut().for_each(|l| *l = l.exp());
+                d.weights(&self.agent_states, &at, &mut self.weights);
                 let n = t.len();
                 (t, n)
             }

@@ -20,7 +20,7 @@ use saferl_wire::{Metrics, PolicyHead, TransitionBatch, Weights};
 
 use crate::agent::Params;
 use crate::dynamics::BesideModel;
-use crate::expert::Expert;
+use crate::expert::{project_columns, Expert};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sac::SacConfig;
 
@@ -393,8 +393,7 @@ impl<'a> ExpertStates<'a> {
             None => ExpertStates::Recorded(expert),
             Some(d) => {
                 let mut weights = Vec::new();
-                d.log_ratio(agent, agent, &mut weights);
-                weights.iter_mut().for_each(|l| *l = l.exp());
+                d.weights(agent, agent, &mut weights);
                 ExpertStates::Weighted {
                     states: agent,
                     weights,
@@ -506,11 +505,10 @@ impl Trajectories {
         }
     }
 
-    /// Keeping only the observation coordinates `coords` of each state.
-    pub fn on_coords(mut self, coords: &[usize]) -> Self {
-        if coords.len() != self.obs_dim || coords.iter().enumerate().any(|(i, &c)| i != c) {
-            self.coords = Some(coords.to_vec());
-        }
+    /// Keeping only the observation coordinates `coords` of each state
+    /// (`None`: all of them, [`Expert::projection`]).
+    pub fn on_coords(mut self, coords: Option<&[usize]>) -> Self {
+        self.coords = coords.map(<[usize]>::to_vec);
         self
     }
 
@@ -543,7 +541,7 @@ impl Trajectories {
     }
 
     /// The kept trajectories, oldest first, each row-major states.
-    pub fn all(&self) -> impl Iterator<Item = &[f32]> {
+    pub fn all(&self) -> impl DoubleEndedIterator<Item = &[f32]> {
         self.done.iter().map(Vec::as_slice)
     }
 
@@ -660,13 +658,7 @@ impl BesideModel for FixedReward {
         let input = match &self.coords {
             None => &batch.next_obs,
             Some(coords) => {
-                let n = batch.next_obs.ncols();
-                reshape(&mut self.states, coords.len(), n);
-                for j in 0..n {
-                    for (i, &c) in coords.iter().enumerate() {
-                        self.states[(i, j)] = batch.next_obs[(c, j)];
-                    }
-                }
+                project_columns(&batch.next_obs, coords, &mut self.states);
                 &self.states
             }
         };
@@ -703,6 +695,9 @@ pub struct RewardLearner {
     time: Duration,
     last: Vec<(&'static str, f64)>,
     rewards: Vec<f32>,
+    /// The observation coordinates the expert's states are made of, where
+    /// they are not the whole observation.
+    project: Option<Vec<usize>>,
     /// Relabelled states on the expert's coordinates (scratch).
     states: DMatrix<f32>,
 }
@@ -734,12 +729,14 @@ impl RewardLearner {
             ));
         }
         let every = model.every();
+        let project = expert.projection(obs_dim).map(<[usize]>::to_vec);
         let agent = Trajectories::new(obs_dim, keep.max(model.trajectories_kept()))
-            .on_coords(expert.coords());
+            .on_coords(project.as_deref());
         Ok(RewardLearner {
             model,
             expert,
             agent,
+            project,
             states: DMatrix::zeros(0, 0),
             rng: Rng::derive(seed, REWARD_STREAM),
             out,
@@ -795,7 +792,7 @@ impl BesideModel for RewardLearner {
         // policy's) is from the expert's, both ways.
         let dim = self.expert.dim;
         let mut agent: Vec<f32> = Vec::new();
-        for t in self.agent.all().collect::<Vec<_>>().iter().rev() {
+        for t in self.agent.all().rev() {
             if agent.len() >= KL_POINTS * dim {
                 break;
             }
@@ -829,23 +826,14 @@ impl BesideModel for RewardLearner {
     }
 
     fn relabel(&mut self, batch: &mut Batch) {
-        let coords = self.expert.coords();
-        let all = coords.len() == batch.next_obs.nrows()
-            && coords.iter().enumerate().all(|(i, &c)| i == c);
-        if all {
-            self.model
-                .minibatch_rewards(batch, &batch.next_obs, &mut self.rewards);
-        } else {
-            let n = batch.next_obs.ncols();
-            reshape(&mut self.states, coords.len(), n);
-            for j in 0..n {
-                for (i, &c) in coords.iter().enumerate() {
-                    self.states[(i, j)] = batch.next_obs[(c, j)];
-                }
+        let next = match &self.project {
+            None => &batch.next_obs,
+            Some(coords) => {
+                project_columns(&batch.next_obs, coords, &mut self.states);
+                &self.states
             }
-            self.model
-                .minibatch_rewards(batch, &self.states, &mut self.rewards);
-        }
+        };
+        self.model.minibatch_rewards(batch, next, &mut self.rewards);
         let n = batch.reward.len();
         batch.reward.copy_from_slice(&self.rewards[..n]);
     }
