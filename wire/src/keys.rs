@@ -16,6 +16,7 @@ pub enum Role {
     Planner,
     Recorder,
     Evaluator,
+    RewardLearner,
 }
 
 impl fmt::Display for Role {
@@ -26,6 +27,7 @@ impl fmt::Display for Role {
             Role::Planner => "planner",
             Role::Recorder => "recorder",
             Role::Evaluator => "evaluator",
+            Role::RewardLearner => "reward-learner",
         })
     }
 }
@@ -82,6 +84,16 @@ impl Keys {
     }
     pub fn weights(&self, net: &str) -> String {
         format!("{}/weights/{net}", self.prefix)
+    }
+    /// The transitions the learner consumed, in its order, forwarded to a
+    /// reward learner of its own: copies of `exp/*`, never recorded twice.
+    pub fn consumed(&self) -> String {
+        format!("{}/consumed", self.prefix)
+    }
+    /// A model's whole state, from the process that trains it to those
+    /// that follow it (a reward learner's to the policy learner).
+    pub fn model_state(&self, model: &str) -> String {
+        format!("{}/state/{model}", self.prefix)
     }
     /// Model transitions a planner met while planning (LOOP's replay
     /// augmentation, thesis 2.5.4).

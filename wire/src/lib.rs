@@ -38,10 +38,11 @@ pub enum Kind {
     Model = 9,
     EvalRequest = 10,
     Evaluation = 11,
+    State = 12,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 11] = [
+    pub const ALL: [Kind; 12] = [
         Kind::Spec,
         Kind::Transitions,
         Kind::Episode,
@@ -53,6 +54,7 @@ impl Kind {
         Kind::Model,
         Kind::EvalRequest,
         Kind::Evaluation,
+        Kind::State,
     ];
     /// The schema name written to MCAP.
     pub fn type_name(self) -> &'static str {
@@ -68,6 +70,7 @@ impl Kind {
             Kind::Model => "saferl.ModelWeights",
             Kind::EvalRequest => "saferl.EvalRequest",
             Kind::Evaluation => "saferl.Evaluation",
+            Kind::State => "saferl.ModelState",
         }
     }
 }
@@ -177,6 +180,7 @@ pub enum AnyMessage {
     Model(ModelWeights),
     EvalRequest(EvalRequest),
     Evaluation(Evaluation),
+    State(ModelState),
 }
 
 pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
@@ -193,6 +197,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<AnyMessage, WireError> {
         Kind::Model => AnyMessage::Model(decode(bytes)?),
         Kind::EvalRequest => AnyMessage::EvalRequest(decode(bytes)?),
         Kind::Evaluation => AnyMessage::Evaluation(decode(bytes)?),
+        Kind::State => AnyMessage::State(decode(bytes)?),
     })
 }
 
@@ -536,6 +541,44 @@ impl Message for Weights {
         }
         if let Some(PolicyHead::Deterministic { noise_std }) = self.head {
             finite("head", &[noise_std])?;
+        }
+        Ok(())
+    }
+}
+
+/// A model's whole state (networks, optimiser moments, counters, random
+/// stream: what a checkpoint holds of it) from the process that trains it
+/// to those that follow it: a reward learner in its own process to the
+/// policy learner (`run.reward_learner = "separate"`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelState {
+    pub model: String,
+    /// Its updates so far: one new version per update.
+    pub version: u64,
+    /// Env steps consumed at the update that made it.
+    pub trained_steps: u64,
+    pub nets: Vec<Weights>,
+    /// Named vectors (optimiser moments; counters and random streams as
+    /// bit patterns, so not checked for finiteness).
+    pub tensors: Vec<(String, Vec<f32>)>,
+    /// Diagnostics of that update (metric name, value).
+    pub metrics: Vec<(String, f64)>,
+    /// Seconds spent updating it so far.
+    pub fit_s: f64,
+}
+
+impl Message for ModelState {
+    const KIND: Kind = Kind::State;
+    fn validate(&self) -> Result<(), WireError> {
+        for net in &self.nets {
+            net.validate()?;
+        }
+        let total = self.tensors.iter().map(|(_, t)| t.len()).sum::<usize>();
+        if total > codec::MAX_PAYLOAD / 4 {
+            return Err(WireError::Dimensions(format!("{total} tensor values")));
+        }
+        if !self.fit_s.is_finite() || self.metrics.iter().any(|(_, v)| !v.is_finite()) {
+            return Err(WireError::NonFinite("metrics"));
         }
         Ok(())
     }
@@ -940,6 +983,18 @@ mod tests {
                 explore: true,
             }),
             encode(&sample_model()),
+            encode(&ModelState {
+                model: "reward".into(),
+                version: 2,
+                trained_steps: 5000,
+                nets: vec![weights.clone()],
+                tensors: vec![(
+                    "reward.version".into(),
+                    vec![f32::from_bits(0x7fc0_0001), 0.0],
+                )],
+                metrics: vec![("state_fkl".into(), 0.5)],
+                fit_s: 1.25,
+            }),
             encode(&PlanReply {
                 action: vec![0.1],
                 predicted_return: 1.0,
@@ -968,8 +1023,44 @@ mod tests {
                 AnyMessage::Model(m) => encode(m),
                 AnyMessage::EvalRequest(m) => encode(m),
                 AnyMessage::Evaluation(m) => encode(m),
+                AnyMessage::State(m) => encode(m),
             };
             assert_eq!(bytes, again);
+        }
+    }
+
+    /// A model state's networks are checked as weights are; its tensors
+    /// (counters as bit patterns) only for their total size.
+    #[test]
+    fn model_states_are_checked() {
+        let spec = MlpSpec::new(vec![2, 3, 1], Activation::Relu, Activation::Identity);
+        let net = |v: f32| Weights {
+            net: "reward".into(),
+            version: 1,
+            params: vec![v; spec.num_params()],
+            spec: spec.clone(),
+            head: None,
+            trained_steps: 0,
+            updates: 1,
+        };
+        let ok = ModelState {
+            model: "reward".into(),
+            version: 1,
+            trained_steps: 300,
+            nets: vec![net(0.5)],
+            tensors: vec![("reward.rng.0".into(), vec![f32::from_bits(0x7fc0_0001)])],
+            metrics: vec![("state_fkl".into(), 1.0)],
+            fit_s: 0.1,
+        };
+        assert!(decode::<ModelState>(&encode(&ok)).is_ok());
+        let mut nan = ok.clone();
+        nan.nets = vec![net(f32::NAN)];
+        let mut short = ok.clone();
+        short.nets[0].params.pop();
+        let mut metric = ok.clone();
+        metric.metrics[0].1 = f64::INFINITY;
+        for bad in [nan, short, metric] {
+            assert!(decode::<ModelState>(&encode(&bad)).is_err(), "{bad:?}");
         }
     }
 
