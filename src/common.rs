@@ -239,6 +239,8 @@ impl ResumeFrom {
 const RESUMABLE_CHANGES: &[&str] = &[
     "run.env_steps",
     "run.out_dir",
+    // Where the reward trains changes nothing it learns.
+    "run.reward_learner",
     "actor.wait_timeout_s",
     "checkpoint.",
     "eval.",

@@ -107,7 +107,7 @@ pub fn launch(
     for row in rows {
         let n = (row.instances)(&config);
         for id in 0..n {
-            let mut args = vec![row.command.to_string()];
+            let mut args: Vec<String> = row.command.iter().map(|w| w.to_string()).collect();
             args.extend(common.iter().cloned());
             if row.hub {
                 args.extend(["--listen".into(), rendezvous.clone()]);

@@ -74,8 +74,8 @@ pub struct ExperimentArgs {
     pub expert: Option<PathBuf>,
     /// Go on from a run's newest checkpoint (a run folder) or from a
     /// checkpoint folder: the run continues in its folder, bit for bit in
-    /// lockstep. Only run.env_steps, checkpoint.*, eval.* and record.* may
-    /// differ from the checkpoint's config.
+    /// lockstep. Only run.env_steps, run.reward_learner, checkpoint.*,
+    /// eval.* and record.* may differ from the checkpoint's config.
     #[arg(long, value_name = "RUN_DIR|CHECKPOINT")]
     pub resume: Option<PathBuf>,
     /// Start the policy from a checkpoint's (a run folder's newest, or a
@@ -106,6 +106,13 @@ pub struct NetArgs {
     /// Pin this process to one CPU core.
     #[arg(long)]
     pub cpu: Option<usize>,
+}
+
+/// `saferl learner --only`.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LearnerHalf {
+    Reward,
+    Policy,
 }
 
 #[derive(Subcommand)]
@@ -179,6 +186,11 @@ enum Command {
         /// folder; repeatable), in recorded order, without actors.
         #[arg(long = "from", value_name = "REC")]
         from: Vec<PathBuf>,
+        /// A reward-learning algorithm's half: `reward` trains the reward
+        /// model, `policy` the agent on its newest state (both imply
+        /// `run.reward_learner = "separate"`; default: both in this process).
+        #[arg(long, value_enum)]
+        only: Option<LearnerHalf>,
     },
     /// Record a run's key space to MCAP.
     Record {
@@ -374,20 +386,30 @@ fn main() {
             },
         ),
         Command::Learner {
-            exp,
+            mut exp,
             net,
             summary,
             from,
-        } => roles::alone(
-            Role::Learner,
-            &exp,
-            &net,
-            AloneArgs {
-                summary,
-                from,
-                ..Default::default()
-            },
-        ),
+            only,
+        } => {
+            if only.is_some() {
+                exp.set.push("run.reward_learner=\"separate\"".into());
+            }
+            let role = match only {
+                Some(LearnerHalf::Reward) => Role::RewardLearner,
+                _ => Role::Learner,
+            };
+            roles::alone(
+                role,
+                &exp,
+                &net,
+                AloneArgs {
+                    summary,
+                    from,
+                    ..Default::default()
+                },
+            )
+        }
         Command::Record { exp, net, path } => roles::alone(
             Role::Recorder,
             &exp,

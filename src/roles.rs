@@ -12,8 +12,10 @@ use std::sync::Arc;
 use anyhow::{anyhow, Result};
 use saferl_actor::{run_actor, ActorOptions, ActorReport};
 use saferl_core::config::Config;
+use saferl_core::config::RewardLearnerPlace;
 use saferl_learner::{
-    run_evaluator, run_learner, EvaluatorOptions, EvaluatorReport, LearnerOptions, LearnerReport,
+    run_evaluator, run_learner, run_reward_learner, EvaluatorOptions, EvaluatorReport,
+    LearnerOptions, LearnerReport, RewardLearnerOptions, RewardLearnerReport,
 };
 use saferl_planner::PlannerReport;
 use saferl_record::{run_recorder, RecorderReport};
@@ -74,6 +76,7 @@ pub enum RoleReport {
     Planner(PlannerReport),
     Evaluator(EvaluatorReport),
     Learner(Box<LearnerReport>),
+    RewardLearner(RewardLearnerReport),
     Actor(ActorReport),
 }
 
@@ -103,6 +106,10 @@ impl RoleReport {
                 r.eval.cost_mean(),
                 r.checkpoint.display()
             ),
+            RoleReport::RewardLearner(r) => format!(
+                "reward learner: {} reward updates in {:.1} s to {} env steps ({} rejected)",
+                r.updates, r.fit_s, r.env_steps, r.rejected
+            ),
             RoleReport::Actor(r) => format!(
                 "actor {id}: {} env steps, {} episodes in {:.1} s",
                 r.env_steps, r.episodes, r.wall_s
@@ -114,8 +121,8 @@ impl RoleReport {
 /// One row of [`ROLES`].
 pub struct RoleRow {
     pub role: Role,
-    /// The subcommand that runs one instance alone: `saferl <command>`.
-    pub command: &'static str,
+    /// The subcommand that runs one instance alone: `saferl <command...>`.
+    pub command: &'static [&'static str],
     /// How many instances a run of this config starts (0: none).
     pub instances: fn(&Config) -> u32,
     /// Serves the others until the learner is done (then told to stop)
@@ -132,7 +139,7 @@ pub struct RoleRow {
 pub static ROLES: &[RoleRow] = &[
     RoleRow {
         role: Role::Recorder,
-        command: "record",
+        command: &["record"],
         instances: |c| c.record.enabled as u32,
         serves: false, // it stops on the learner's stop message
         hub: false,
@@ -140,7 +147,7 @@ pub static ROLES: &[RoleRow] = &[
     },
     RoleRow {
         role: Role::Planner,
-        command: "planner",
+        command: &["planner"],
         instances: |c| c.mpc.as_ref().is_some_and(|l| l.embedded_planner) as u32,
         serves: true,
         hub: false,
@@ -148,15 +155,23 @@ pub static ROLES: &[RoleRow] = &[
     },
     RoleRow {
         role: Role::Evaluator,
-        command: "evaluator",
+        command: &["evaluator"],
         instances: |_| 1,
         serves: true,
         hub: false,
         start: evaluator,
     },
     RoleRow {
+        role: Role::RewardLearner,
+        command: &["learner", "--only", "reward"],
+        instances: |c| (c.run.reward_learner == RewardLearnerPlace::Separate) as u32,
+        serves: true,
+        hub: false,
+        start: reward_learner,
+    },
+    RoleRow {
         role: Role::Learner,
-        command: "learner",
+        command: &["learner"],
         instances: |_| 1,
         serves: false,
         hub: true,
@@ -164,7 +179,7 @@ pub static ROLES: &[RoleRow] = &[
     },
     RoleRow {
         role: Role::Actor,
-        command: "actor",
+        command: &["actor"],
         instances: |c| c.run.actors,
         serves: false,
         hub: false,
@@ -255,6 +270,26 @@ fn learner(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
     Ok(RoleReport::Learner(Box::new(r)))
 }
 
+fn reward_learner(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
+    let expert = crate::tools::load_expert(&ctx.config)?;
+    let resume = match &ctx.resume {
+        Some(r) => Some(Checkpoint::load(&r.dir)?),
+        None => None,
+    };
+    let r = run_reward_learner(
+        session,
+        RewardLearnerOptions {
+            config: ctx.config,
+            keys: ctx.keys,
+            stop: ctx.stop,
+            ready: ctx.ready,
+            expert,
+            resume,
+        },
+    )?;
+    Ok(RoleReport::RewardLearner(r))
+}
+
 /// The checkpoint and the data the learner had consumed up to it: the
 /// checkpoint's own data file, else the run's recording (all segments).
 fn learner_resume(r: &ResumeFrom, ctx: &RoleContext) -> Result<LearnerResume> {
@@ -310,6 +345,9 @@ fn actor(session: &Session, mut ctx: RoleContext) -> Result<RoleReport> {
     ctx.started();
     // Nothing is published before those who must hear it are there.
     let mut wait_for = vec![Role::Learner];
+    if ctx.config.run.reward_learner == RewardLearnerPlace::Separate {
+        wait_for.push(Role::RewardLearner);
+    }
     if ctx.config.record.enabled {
         wait_for.push(Role::Recorder);
     }

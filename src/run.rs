@@ -118,7 +118,7 @@ pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: b
             RoleReport::Learner(l) => learner = Some(l),
             RoleReport::Recorder(r) => recorder = Some(r),
             RoleReport::Planner(p) => planner = Some(p),
-            RoleReport::Evaluator(_) => {}
+            RoleReport::Evaluator(_) | RoleReport::RewardLearner(_) => {}
         }
     }
     actors.reverse(); // joined last to first

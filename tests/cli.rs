@@ -457,6 +457,24 @@ fn reward_learners_match_an_expert_density_end_to_end() {
         &["run", firl, "--expert", "expert.mcap"],
         &["expert.path", "expert.density"],
     );
+    // Where the reward trains: the allowed places, and only for reward learners.
+    fails_with(
+        &["run", firl, "--set", "run.reward_learner=\"both\""],
+        &["run.reward_learner", "shared", "separate"],
+    );
+    fails_with(
+        &[
+            "run",
+            "configs/sac-pendulum.toml",
+            "--set",
+            "run.reward_learner=\"separate\"",
+        ],
+        &["run.reward_learner", "learns no reward"],
+    );
+    fails_with(
+        &["learner", "configs/sac-pendulum.toml", "--only", "reward"],
+        &["run.reward_learner", "learns no reward"],
+    );
 }
 
 #[test]

@@ -103,3 +103,123 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         .count();
     assert_eq!(n_exp, 30_000 / 50, "only the actor's batches are recorded");
 }
+
+/// With a reward learner of its own, the messages between the two
+/// learners are checked too: reward states of another model's shape, with
+/// non-finite networks or not decoding, transitions of the wrong size on the
+/// forwarding key and policies that are no policy are rejected and counted,
+/// and the run learns bit for bit what the one-process learner learns.
+#[test]
+fn forged_reward_states_and_forwarded_batches_are_rejected() {
+    let dir = scratch("hostile-reward");
+    let cfg =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/firl-reacher-trace.toml");
+    let common = [
+        "--lockstep",
+        "--quiet",
+        "--steps",
+        "6000",
+        "--run",
+        "hostile-reward",
+    ];
+    let one = dir.join("one");
+    run_ok(
+        saferl()
+            .arg("run")
+            .arg(&cfg)
+            .args(common)
+            .arg("--out")
+            .arg(&one),
+    );
+    let summary = dir.join("summary.json");
+    let endpoint = free_endpoint();
+    let split = dir.join("split");
+    let mut run = Proc::spawn(
+        "run",
+        saferl()
+            .arg("run")
+            .arg(&cfg)
+            .args(common)
+            .args([
+                "--set",
+                "run.reward_learner=\"separate\"",
+                "--listen",
+                &endpoint,
+            ])
+            .arg("--out")
+            .arg(&split)
+            .arg("--summary")
+            .arg(&summary),
+    );
+    let session = NetOptions {
+        connect: vec![endpoint.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    assert!(
+        saferl_bus::wait_for_liveliness(
+            &session,
+            "saferl/hostile-reward/alive/learner/*",
+            Duration::from_secs(30)
+        )
+        .unwrap(),
+        "the run's learner never appeared"
+    );
+    let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
+    let spec = MlpSpec::new(vec![2, 4, 1], Activation::Relu, Activation::Identity);
+    let net = |value: f32| Weights {
+        net: "reward".into(),
+        version: 1_000_000,
+        params: vec![value; spec.num_params()],
+        spec: spec.clone(),
+        head: None,
+        trained_steps: 0,
+        updates: 0,
+    };
+    let state = |value: f32| wire::ModelState {
+        model: "reward".into(),
+        version: 1_000_000,
+        trained_steps: 0,
+        nets: vec![net(value)],
+        tensors: vec![],
+        metrics: vec![],
+        fit_s: 0.0,
+    };
+    let mut wrong_dims = TransitionBatch::new(0, 5, 1);
+    wrong_dims.push(&[0.0; 5], &[0.1], 1.0, 0.0, &[0.0; 5], false, false, 0, 0);
+    for i in 0..20u8 {
+        put(
+            "saferl/hostile-reward/state/reward",
+            wire::encode(&state(0.5)),
+        );
+        put(
+            "saferl/hostile-reward/state/reward",
+            wire::encode(&state(f32::NAN)),
+        );
+        put(
+            "saferl/hostile-reward/state/reward",
+            vec![i; 9 + i as usize],
+        );
+        put("saferl/hostile-reward/consumed", wire::encode(&wrong_dims));
+        put(
+            "saferl/hostile-reward/weights/reward-policy",
+            wire::encode(&net(0.1)),
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    run.wait_ok(Duration::from_secs(180));
+    let s: serde_json::Value = read_json(&summary);
+    assert_eq!(s["env_steps"], 6000, "the run finished its budget");
+    // The learner's own: 60 states (the recorder and the reward learner count theirs).
+    assert!(
+        s["rejected"].as_u64().unwrap() >= 60,
+        "rejections counted: {s}"
+    );
+    let model =
+        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
+    assert!(
+        model(&one) == model(&split),
+        "forged messages changed what the split run learnt"
+    );
+}

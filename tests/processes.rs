@@ -429,3 +429,87 @@ fn no_test_names_a_fixed_port() {
     }
     assert!(fixed.is_empty(), "fixed ports: {fixed:#?}");
 }
+
+/// A reward learner in its own process (`saferl learner --only reward`)
+/// beside the policy learner (`--only policy`) and an actor, three OS
+/// processes in lockstep: AIRL (its discriminator reads the agent's policy
+/// and replay buffer at every update, sent across) learns bit for bit what
+/// one learner process learns, checkpoint and all.
+#[test]
+fn a_reward_learner_in_its_own_process_learns_what_one_learner_does() {
+    let dir = scratch("reward-process");
+    let sac = small_config(&dir, "reward-process-expert", "sac", 400);
+    let expert = dir.join("expert.mcap");
+    run_ok(saferl().args([
+        "run",
+        sac.to_str().unwrap(),
+        "--quiet",
+        "--out",
+        dir.join("sac").to_str().unwrap(),
+    ]));
+    run_ok(saferl().args([
+        "expert",
+        dir.join("sac/checkpoints/final").to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--out",
+        expert.to_str().unwrap(),
+    ]));
+    let cfg = small_config(&dir, "reward-process", "airl", 1500);
+    let sets = [
+        "--expert",
+        expert.to_str().unwrap(),
+        "--lockstep",
+        "--set",
+        "airl.iteration_steps=300",
+        "--set",
+        "airl.disc_steps=20",
+        "--set",
+        "record.enabled=false",
+    ];
+    let one = dir.join("one");
+    run_ok(
+        saferl()
+            .args(["run", cfg.to_str().unwrap(), "--quiet", "--out"])
+            .arg(&one)
+            .args(sets),
+    );
+    let split = dir.join("split");
+    let rendezvous = &free_endpoint();
+    let summary = dir.join("learner.json");
+    let summary_arg = ["--summary", summary.to_str().unwrap()];
+    let policy_args: Vec<&str> = [&["--only", "policy"][..], &summary_arg, &sets].concat();
+    let mut policy = role("learner", &cfg, &split, rendezvous, &policy_args);
+    // A learner process that connects rather than listens (`role` makes
+    // every learner the rendezvous).
+    let mut reward = Proc::spawn(
+        "reward learner",
+        saferl()
+            .args([
+                "learner",
+                "--only",
+                "reward",
+                cfg.to_str().unwrap(),
+                "--out",
+            ])
+            .arg(&split)
+            .args(["--connect", rendezvous, "--listen", "tcp/127.0.0.1:0"])
+            .args(sets),
+    );
+    let actor_args: Vec<&str> = [&["--id", "0"][..], &sets].concat();
+    let mut actor = role("actor", &cfg, &split, rendezvous, &actor_args);
+    actor.wait_ok(Duration::from_secs(180));
+    policy.wait_ok(Duration::from_secs(180));
+    let out = reward.wait_ok(Duration::from_secs(60));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(said.contains("reward learner: 5 reward updates"), "{said}");
+    let s: serde_json::Value = read_json(&summary);
+    assert_eq!(s["model_version"], 5, "{s}");
+    assert_eq!(s["rejected"], 0, "{s}");
+    let weights =
+        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
+    assert!(
+        weights(&one) == weights(&split),
+        "the split learner's checkpoint differs from the one-process learner's"
+    );
+}

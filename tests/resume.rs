@@ -268,3 +268,25 @@ fn an_offline_learner_on_a_recording_with_its_seed_is_the_recorded_learner() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nonexistent"));
 }
+
+/// A reward learner of its own (`run.reward_learner = "separate"`) resumes
+/// with the learner: the learner forwards what it refills, the reward
+/// learner restores its state from the same checkpoint, and the resumed
+/// split run ends bit for bit where the uninterrupted one-process run
+/// ends (f-IRL on the reacher's expert density: a reward update every 300
+/// steps, 6 of them before the checkpoint at 1,200).
+#[test]
+fn a_reward_learner_of_its_own_resumes_with_the_learner() {
+    let dir = scratch("resume-reward-learner");
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/firl-reacher-trace.toml");
+    let steps = ["--steps", "2400"];
+    let a = run_uninterrupted(&dir, &cfg, 1200, &steps);
+    let separate = [&steps[..], &["--set", "run.reward_learner=\"separate\""]].concat();
+    let (b, sb) = resume_a_copy(&dir, &cfg, &a, &separate);
+    let model = |d: &Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
+    assert!(model(&a) == model(&b), "the final checkpoints differ");
+    let sa = read_json(a.join("summary.json"));
+    assert_eq!(sa["model_version"], 8, "{sa}");
+    assert_eq!(sa["model_version"], sb["model_version"]);
+    assert_eq!(sa["eval_returns"], sb["eval_returns"]);
+}

@@ -120,6 +120,24 @@ pub struct RunConfig {
     /// Where run folders (recording, checkpoints, summary) are created.
     #[serde(default = "default_out_dir")]
     pub out_dir: String,
+    /// Where a reward-learning algorithm trains its reward: in the
+    /// learner's process, or in a reward learner of its own (`saferl
+    /// learner --only reward`) so that reward and policy updates overlap.
+    #[serde(default)]
+    pub reward_learner: RewardLearnerPlace,
+}
+
+/// `run.reward_learner`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardLearnerPlace {
+    /// The learner updates the reward between its policy updates.
+    #[default]
+    Shared,
+    /// A reward learner of its own updates it and sends the learner its
+    /// state after every update; in lockstep the learner waits for each
+    /// (bit-identical to `shared`), otherwise it uses the newest it has.
+    Separate,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -40,6 +40,10 @@ pub trait BesideModel: Send {
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
     /// Publish the restored model again (a resumed learner).
     fn republish(&self) -> Result<()>;
+    /// Before the final checkpoint: take in every update the run has made.
+    fn settle(&mut self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// The learner's model stream (member initialisation, holdout split, minibatches).

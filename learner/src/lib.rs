@@ -9,7 +9,8 @@
 //! episodes that acted while it learnt (unsafe iterations);
 //! `critic.rs` holds the twin critics both share; `schedule.rs` how an
 //! algorithm consumes data (off-policy replay); `dynamics.rs` the models
-//! trained beside an agent (LOOP's ensemble); `role.rs` the learner role.
+//! trained beside an agent (LOOP's ensemble); `role.rs` the learner role;
+//! `reward_process.rs` a reward learner in a process of its own.
 
 pub mod agent;
 pub mod airl;
@@ -29,6 +30,7 @@ pub mod ppo;
 pub mod ppo_lagrangian;
 pub mod replay;
 pub mod reward;
+pub mod reward_process;
 pub mod role;
 pub mod rollout;
 pub mod sac;
@@ -45,4 +47,5 @@ pub use eval::{evaluate, EvalResult};
 pub use evaluator::{run_evaluator, EvaluatorOptions, EvaluatorReport};
 pub use expert::Expert;
 pub use replay::{Batch, ReplayBuffer};
+pub use reward_process::{run_reward_learner, RewardLearnerOptions, RewardLearnerReport};
 pub use role::{run_learner, LearnerOptions, LearnerReport};

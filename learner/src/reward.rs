@@ -4,7 +4,7 @@
 //! every minibatch the agent samples has its rewards relabelled with the
 //! newest reward, r(s') of each transition's next state.
 
-use saferl_core::state::StateVisitor;
+use saferl_core::state::{StateRestorer, StateSaver, StateVisitor};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -16,7 +16,7 @@ use saferl_core::config::{Config, ConfigError};
 use saferl_core::divergence::knn_kl;
 use saferl_core::nn::{reshape, Activation, Adam, AdamConfig, Mlp, MlpSpec, Tape};
 use saferl_core::rng::Rng;
-use saferl_wire::{Metrics, PolicyHead, TransitionBatch, Weights};
+use saferl_wire::{Metrics, ModelState, PolicyHead, TransitionBatch, Weights};
 
 use crate::agent::Params;
 use crate::dynamics::BesideModel;
@@ -688,12 +688,14 @@ pub struct RewardLearner {
     expert: Arc<Expert>,
     agent: Trajectories,
     rng: Rng,
-    out: Board<Weights>,
+    /// Where it publishes `weights/reward` (none for a replica that follows
+    /// a reward learner in its own process: that one publishes).
+    out: Option<Board<Weights>>,
     next_update: u64,
     version: u64,
     trained_steps: u64,
     time: Duration,
-    last: Vec<(&'static str, f64)>,
+    last: Vec<(String, f64)>,
     rewards: Vec<f32>,
     /// The observation coordinates the expert's states are made of, where
     /// they are not the whole observation.
@@ -709,7 +711,7 @@ impl RewardLearner {
         obs_dim: usize,
         keep: usize,
         seed: u64,
-        out: Board<Weights>,
+        out: Option<Board<Weights>>,
     ) -> Result<Self> {
         let expert = expert.ok_or_else(|| {
             anyhow!(
@@ -750,8 +752,11 @@ impl RewardLearner {
     }
 
     fn publish(&self) -> Result<()> {
+        let Some(out) = &self.out else {
+            return Ok(());
+        };
         let net = self.model.net();
-        self.out.publish(&Weights {
+        out.publish(&Weights {
             net: "reward".into(),
             version: self.version,
             spec: net.spec().clone(),
@@ -760,6 +765,79 @@ impl RewardLearner {
             trained_steps: self.trained_steps,
             updates: self.version,
         })
+    }
+}
+
+impl RewardLearner {
+    /// Whether it has a complete agent trajectory to learn from.
+    pub fn has_trajectory(&self) -> bool {
+        !self.agent.is_empty()
+    }
+
+    /// Env steps between its updates.
+    pub fn every(&self) -> u64 {
+        self.model.every()
+    }
+
+    /// Its version (updates so far) and the env steps of its next update.
+    pub fn schedule(&self) -> (u64, u64) {
+        (self.version, self.next_update)
+    }
+
+    /// Its whole state (what a checkpoint holds of it) and the last
+    /// update's diagnostics, for a replica to follow.
+    pub fn state(&mut self) -> Result<ModelState> {
+        let mut saved = StateSaver::default();
+        self.visit_state(&mut saved).map_err(|e| anyhow!(e))?;
+        Ok(ModelState {
+            model: "reward".into(),
+            version: self.version,
+            trained_steps: self.trained_steps,
+            nets: (saved.nets.into_iter())
+                .map(|(name, net)| Weights {
+                    net: name,
+                    version: self.version,
+                    spec: net.spec().clone(),
+                    params: net.params().to_vec(),
+                    head: None,
+                    trained_steps: self.trained_steps,
+                    updates: self.version,
+                })
+                .collect(),
+            tensors: saved.tensors.into_iter().collect(),
+            metrics: self.last.clone(),
+            fit_s: self.time.as_secs_f64(),
+        })
+    }
+
+    /// Become the reward learner whose [`Self::state`] this is. A state
+    /// that does not fit (another config's networks) changes nothing.
+    pub fn follow(&mut self, s: &ModelState) -> Result<(), String> {
+        let mut nets = BTreeMap::new();
+        for w in &s.nets {
+            nets.insert(
+                w.net.clone(),
+                Mlp::from_params(w.spec.clone(), w.params.clone())?,
+            );
+        }
+        let tensors: BTreeMap<String, Vec<f32>> = s.tensors.iter().cloned().collect();
+        let mut before = StateSaver::default();
+        self.visit_state(&mut before)?;
+        let applied = self.visit_state(&mut StateRestorer {
+            nets: &nets,
+            tensors: &tensors,
+        });
+        if let Err(e) = applied {
+            // Put back what a partial restore overwrote.
+            self.visit_state(&mut StateRestorer {
+                nets: &before.nets,
+                tensors: &before.tensors,
+            })?;
+            return Err(e);
+        }
+        self.last.clone_from(&s.metrics);
+        self.time = Duration::from_secs_f64(s.fit_s);
+        Ok(())
     }
 }
 
@@ -785,7 +863,9 @@ impl BesideModel for RewardLearner {
             replay,
             policy,
         };
-        self.last = self.model.update(&data, &mut self.rng);
+        self.last = (self.model.update(&data, &mut self.rng).into_iter())
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
         self.time += t.elapsed();
         // Every IRL run's metric (thesis section 3.6): how far the agent's
         // state marginal (its newest trajectories, the stochastic training
@@ -799,8 +879,8 @@ impl BesideModel for RewardLearner {
             agent.extend_from_slice(t);
         }
         let (fkl, rkl) = state_marginal_kl(self.expert.states(), &agent, dim);
-        self.last.extend(fkl.map(|v| ("state_fkl", v)));
-        self.last.extend(rkl.map(|v| ("state_rkl", v)));
+        self.last.extend(fkl.map(|v| ("state_fkl".into(), v)));
+        self.last.extend(rkl.map(|v| ("state_rkl".into(), v)));
         self.version += 1;
         self.trained_steps = consumed;
         self.publish()?;
@@ -845,8 +925,8 @@ impl BesideModel for RewardLearner {
     fn push_metrics(&self, m: &mut Metrics) {
         m.push("reward_version", self.version as f64);
         m.push("reward_fit_s", self.time.as_secs_f64());
-        for &(k, v) in &self.last {
-            m.push(k, v);
+        for (k, v) in &self.last {
+            m.push(k, *v);
         }
     }
 }

@@ -216,6 +216,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
             rejects: &rejects,
             reward,
             expert: opts.expert.clone(),
+            offline: offline.is_some(),
         },
     )?;
     // The data it had consumed back in its buffers, its state restored
@@ -372,6 +373,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     let consumed_total = point.env_steps();
     t.publish_if_moved(consumed_total)?;
     let last = if t.stopping() { "stopped" } else { "final" };
+    schedule.settle()?;
     let ck_dir = checkpoints.save(&mut t, schedule.as_mut(), &point, last)?;
     let evals = evaluations
         .evaluate(
@@ -492,6 +494,11 @@ impl<'a> Trainee<'a> {
 
     pub fn stopping(&self) -> bool {
         self.opts.stop.load(Ordering::Relaxed)
+    }
+
+    /// What tells the learner to stop (Ctrl-C, a failed role).
+    pub fn stop_flag(&self) -> Arc<AtomicBool> {
+        self.opts.stop.clone()
     }
 
     pub fn agent(&self) -> &dyn Agent {

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use saferl_bus::{Board, Inbox, Rejects};
-use saferl_core::config::Config;
+use saferl_core::config::{Config, RewardLearnerPlace};
 use saferl_core::state::StateVisitor;
 use saferl_wire::keys::Keys;
 use saferl_wire::{Control, EnvSpec, Metrics, TransitionBatch};
@@ -19,6 +19,7 @@ use crate::dynamics::{BesideModel, DynamicsFit};
 use crate::expert::{Expert, ExpertMinibatches};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::reward::{FixedReward, RewardLearner, RewardModel};
+use crate::reward_process::RewardFollower;
 use crate::role::{LearnerReport, Trainee};
 use crate::rollout::Rollout;
 
@@ -38,6 +39,11 @@ pub trait DataSchedule {
     fn visit_state(&mut self, v: &mut dyn StateVisitor) -> Result<(), String>;
     /// After a resume: publish what it had published (models beside the agent).
     fn republish(&self) -> Result<()>;
+    /// Before the final checkpoint: wait for the models beside the agent
+    /// that are updated elsewhere (a reward learner of its own).
+    fn settle(&mut self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// What a schedule is built from besides the trainee.
@@ -50,6 +56,8 @@ pub struct ScheduleInputs<'a> {
     /// The reward model of a reward-learning algorithm, and the expert data it learns from.
     pub reward: Option<Box<dyn RewardModel>>,
     pub expert: Option<Arc<Expert>>,
+    /// It learns from recordings (`--from`), not from actors.
+    pub offline: bool,
 }
 
 /// The schedule of an algorithm's kind.
@@ -66,6 +74,7 @@ pub fn schedule_for(
         rejects,
         reward,
         expert,
+        offline,
     } = inputs;
     if cfg.agent.reward_from.is_some() && kind != Schedule::OffPolicy {
         anyhow::bail!(
@@ -74,20 +83,50 @@ pub fn schedule_for(
             kind.name()
         );
     }
+    if cfg.run.reward_learner == RewardLearnerPlace::Separate && kind != Schedule::RewardLearning {
+        anyhow::bail!(
+            "config key `run.reward_learner` is \"separate\": only a reward-learning algorithm \
+             (firl, maxent-irl, gail, f-max-rkl, airl) has a reward learner; this one's schedule \
+             is {}",
+            kind.name()
+        );
+    }
     Ok(match kind {
         Schedule::OffPolicy => Box::new(OffPolicy::new(session, keys, cfg, spec, rejects)?),
         Schedule::RewardLearning => {
             let model = reward.ok_or_else(|| anyhow::anyhow!("no reward model to learn"))?;
+            if offline && cfg.run.reward_learner == RewardLearnerPlace::Separate {
+                anyhow::bail!(
+                    "config key `run.reward_learner`: an offline learner (--from) trains its \
+                     reward itself; use \"shared\""
+                );
+            }
+            let separate = cfg.run.reward_learner == RewardLearnerPlace::Separate;
+            // A replica that follows a reward learner elsewhere publishes nothing.
+            let out = match separate {
+                true => None,
+                false => Some(Board::new(session, keys.weights("reward"))?),
+            };
             let learner = RewardLearner::new(
                 model,
                 expert,
                 spec.obs_dim,
                 REWARD_TRAJECTORIES,
                 cfg.run.seed,
-                Board::new(session, keys.weights("reward"))?,
+                out,
             )?;
             let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
-            s.beside.push(Box::new(learner));
+            match separate {
+                true => s.beside.push(Box::new(RewardFollower::new(
+                    learner,
+                    session,
+                    keys,
+                    cfg,
+                    rejects,
+                    t.stop_flag(),
+                )?)),
+                false => s.beside.push(Box::new(learner)),
+            }
             Box::new(s)
         }
         Schedule::Imitation => {
@@ -106,7 +145,7 @@ pub fn schedule_for(
 }
 
 /// Complete agent trajectories a reward learner keeps (its model uses the newest).
-const REWARD_TRAJECTORIES: usize = 100;
+pub(crate) const REWARD_TRAJECTORIES: usize = 100;
 
 /// Off-policy: every transition into a replay buffer; after
 /// `agent.warmup_steps`, `agent.updates_per_step` updates per consumed env
@@ -248,6 +287,10 @@ impl DataSchedule for OffPolicy {
 
     fn republish(&self) -> Result<()> {
         self.beside.iter().try_for_each(|m| m.republish())
+    }
+
+    fn settle(&mut self) -> Result<()> {
+        self.beside.iter_mut().try_for_each(|m| m.settle())
     }
 }
 

@@ -474,9 +474,13 @@ pub fn run_recorder(
 ) -> Result<RecorderReport> {
     let (tx, rx) = mpsc::channel::<(String, Vec<u8>, u64)>();
     let specs_tx = tx.clone();
+    let copies = keys.consumed();
     let sub = session
         .declare_subscriber(keys.all())
         .callback(move |sample| {
+            if sample.key_expr().as_str() == copies {
+                return; // the actors' batches, recorded as they came
+            }
             let _ = tx.send((
                 sample.key_expr().as_str().to_string(),
                 sample.payload().to_bytes().into_owned(),
