@@ -12,6 +12,26 @@ use saferl_record::Recording;
 use saferl_wire::{self as wire, TransitionBatch, Weights};
 use zenoh::Wait;
 
+/// A peer of the run at `endpoint`, once the run's learner is there.
+fn hostile_peer(endpoint: &str, run: &str) -> zenoh::Session {
+    let session = NetOptions {
+        connect: vec![endpoint.to_string()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    assert!(
+        saferl_bus::wait_for_liveliness(
+            &session,
+            &format!("saferl/{run}/alive/learner/*"),
+            Duration::from_secs(30)
+        )
+        .unwrap(),
+        "the run's learner never appeared"
+    );
+    session
+}
+
 #[test]
 fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     let dir = scratch("hostile");
@@ -34,21 +54,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
             summary.to_str().unwrap(),
         ]),
     );
-    let session = NetOptions {
-        connect: vec![endpoint.clone()],
-        ..Default::default()
-    }
-    .open()
-    .unwrap();
-    assert!(
-        saferl_bus::wait_for_liveliness(
-            &session,
-            "saferl/hostile/alive/learner/*",
-            Duration::from_secs(30)
-        )
-        .unwrap(),
-        "the run's learner never appeared"
-    );
+    let session = hostile_peer(&endpoint, "hostile");
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let mut nan = TransitionBatch::new(0, 3, 1);
     nan.push(
@@ -151,21 +157,7 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
             .arg("--summary")
             .arg(&summary),
     );
-    let session = NetOptions {
-        connect: vec![endpoint.clone()],
-        ..Default::default()
-    }
-    .open()
-    .unwrap();
-    assert!(
-        saferl_bus::wait_for_liveliness(
-            &session,
-            "saferl/hostile-reward/alive/learner/*",
-            Duration::from_secs(30)
-        )
-        .unwrap(),
-        "the run's learner never appeared"
-    );
+    let session = hostile_peer(&endpoint, "hostile-reward");
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let spec = MlpSpec::new(vec![2, 4, 1], Activation::Relu, Activation::Identity);
     let net = |value: f32| Weights {

@@ -755,16 +755,20 @@ impl RewardLearner {
         let Some(out) = &self.out else {
             return Ok(());
         };
-        let net = self.model.net();
-        out.publish(&Weights {
-            net: "reward".into(),
+        out.publish(&self.weights("reward", self.model.net()))
+    }
+
+    /// One of its networks as a message, under its version.
+    fn weights(&self, name: &str, net: &Mlp) -> Weights {
+        Weights {
+            net: name.into(),
             version: self.version,
             spec: net.spec().clone(),
             params: net.params().to_vec(),
             head: None,
             trained_steps: self.trained_steps,
             updates: self.version,
-        })
+        }
     }
 }
 
@@ -793,16 +797,8 @@ impl RewardLearner {
             model: "reward".into(),
             version: self.version,
             trained_steps: self.trained_steps,
-            nets: (saved.nets.into_iter())
-                .map(|(name, net)| Weights {
-                    net: name,
-                    version: self.version,
-                    spec: net.spec().clone(),
-                    params: net.params().to_vec(),
-                    head: None,
-                    trained_steps: self.trained_steps,
-                    updates: self.version,
-                })
+            nets: (saved.nets.iter())
+                .map(|(name, net)| self.weights(name, net))
                 .collect(),
             tensors: saved.tensors.into_iter().collect(),
             metrics: self.last.clone(),
