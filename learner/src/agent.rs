@@ -387,6 +387,15 @@ fn build<A: Algorithm>(
 }
 
 /// The registry row of a name, or an error that lists the names.
+/// The names of the registry's algorithms on one schedule, comma-separated (for errors).
+pub fn names_on(schedule: Schedule) -> String {
+    let names: Vec<&str> = (ALGORITHMS.iter())
+        .filter(|a| a.schedule == schedule)
+        .map(|a| a.name)
+        .collect();
+    names.join(", ")
+}
+
 pub fn algorithm(name: &str) -> Result<&'static AlgoEntry, ConfigError> {
     ALGORITHMS.iter().find(|a| a.name == name).ok_or_else(|| {
         ConfigError(format!(

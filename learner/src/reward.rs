@@ -770,9 +770,7 @@ impl RewardLearner {
             updates: self.version,
         }
     }
-}
 
-impl RewardLearner {
     /// Whether it has a complete agent trajectory to learn from.
     pub fn has_trajectory(&self) -> bool {
         !self.agent.is_empty()

@@ -317,8 +317,9 @@ pub fn run_reward_learner(
     if learning.schedule() != Schedule::RewardLearning {
         return Err(anyhow!(
             "config key `run.reward_learner`: algorithm {:?} learns no reward; only the reward \
-             learners (firl, maxent-irl, gail, f-max-rkl, airl) have a reward learner",
-            cfg.agent.algo
+             learners ({}) have a reward learner",
+            cfg.agent.algo,
+            crate::agent::names_on(Schedule::RewardLearning)
         ));
     }
     let model = learning

@@ -83,11 +83,12 @@ pub fn schedule_for(
             kind.name()
         );
     }
-    if cfg.run.reward_learner == RewardLearnerPlace::Separate && kind != Schedule::RewardLearning {
+    let separate = cfg.run.reward_learner == RewardLearnerPlace::Separate;
+    if separate && kind != Schedule::RewardLearning {
         anyhow::bail!(
             "config key `run.reward_learner` is \"separate\": only a reward-learning algorithm \
-             (firl, maxent-irl, gail, f-max-rkl, airl) has a reward learner; this one's schedule \
-             is {}",
+             ({}) has a reward learner; this one's schedule is {}",
+            crate::agent::names_on(Schedule::RewardLearning),
             kind.name()
         );
     }
@@ -95,13 +96,12 @@ pub fn schedule_for(
         Schedule::OffPolicy => Box::new(OffPolicy::new(session, keys, cfg, spec, rejects)?),
         Schedule::RewardLearning => {
             let model = reward.ok_or_else(|| anyhow::anyhow!("no reward model to learn"))?;
-            if offline && cfg.run.reward_learner == RewardLearnerPlace::Separate {
+            if offline && separate {
                 anyhow::bail!(
                     "config key `run.reward_learner`: an offline learner (--from) trains its \
                      reward itself; use \"shared\""
                 );
             }
-            let separate = cfg.run.reward_learner == RewardLearnerPlace::Separate;
             // A replica that follows a reward learner elsewhere publishes nothing.
             let out = match separate {
                 true => None,
