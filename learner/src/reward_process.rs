@@ -267,9 +267,16 @@ impl BesideModel for RewardFollower {
         Ok(()) // the reward learner publishes the reward
     }
 
-    /// The final checkpoint holds the reward of every update the run made.
+    /// The final checkpoint holds the reward of every update the run made,
+    /// or, if the reward learner has gone, the newest it sent.
     fn settle(&mut self) -> Result<()> {
-        self.wait_for(self.sent)
+        if let Err(e) = self.wait_for(self.sent) {
+            tracing::warn!(
+                "{e:#}; the final checkpoint holds reward update {}",
+                self.replica.schedule().0
+            );
+        }
+        Ok(())
     }
 }
 
