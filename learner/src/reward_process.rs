@@ -100,6 +100,8 @@ pub struct RewardFollower {
     /// Reward updates due so far (policies sent), and the env steps of the next.
     sent: u64,
     next_due: u64,
+    /// Whether it has said that the reward learner left.
+    warned_gone: bool,
 }
 
 impl RewardFollower {
@@ -146,6 +148,7 @@ impl RewardFollower {
             patience,
             sent: 0,
             next_due,
+            warned_gone: false,
         })
     }
 
@@ -231,13 +234,25 @@ impl BesideModel for RewardFollower {
         while self.next_due <= consumed {
             self.next_due += self.replica.every();
         }
-        match self.lockstep {
-            true => self.wait_for(self.sent),
-            false => {
-                self.take_newer();
-                Ok(())
+        if self.lockstep {
+            return self.wait_for(self.sent);
+        }
+        self.take_newer();
+        // Asynchronous: say so once if the reward learner has gone (the agent
+        // goes on with the newest reward it has).
+        let version = self.replica.schedule().0;
+        if !self.warned_gone && self.sent > version + 2 {
+            let alive = format!("{}/alive/{}/*", self.keys.prefix(), Role::RewardLearner);
+            if !wait_for_liveliness(&self.session, &alive, Duration::from_millis(500))? {
+                tracing::warn!(
+                    "the reward learner has left: the agent goes on with reward update {version} \
+                     of the {} due",
+                    self.sent
+                );
+                self.warned_gone = true;
             }
         }
+        Ok(())
     }
 
     fn relabel(&mut self, batch: &mut Batch) {
