@@ -513,3 +513,58 @@ fn a_reward_learner_in_its_own_process_learns_what_one_learner_does() {
         "the split learner's checkpoint differs from the one-process learner's"
     );
 }
+
+/// A reward learner of its own killed mid-run (SIGKILL) does not take the
+/// asynchronous run with it: the policy learner goes on with the newest
+/// reward it has, says so, and finishes its budget with a final checkpoint.
+#[test]
+fn a_killed_reward_learner_leaves_the_policy_learner_its_final_checkpoint() {
+    let dir = scratch("reward-process-killed");
+    let cfg =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/firl-reacher-trace.toml");
+    let sets = [
+        "--steps",
+        "15000",
+        "--set",
+        "actor.wait_timeout_s=5",
+        "--set",
+        "record.enabled=false",
+        "--set",
+        "run.reward_learner=\"separate\"",
+    ];
+    let rendezvous = &free_endpoint();
+    let summary = dir.join("learner.json");
+    let policy_args: Vec<&str> = [&["--summary", summary.to_str().unwrap()][..], &sets].concat();
+    let mut policy = role("learner", &cfg, &dir, rendezvous, &policy_args);
+    let reward = Proc::spawn(
+        "reward learner",
+        saferl()
+            .args(["learner", "--only", "reward"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&dir)
+            .args(["--connect", rendezvous, "--listen", "tcp/127.0.0.1:0"])
+            .args(sets),
+    );
+    let mut actor = role(
+        "actor",
+        &cfg,
+        &dir,
+        rendezvous,
+        &[&["--id", "0"][..], &sets].concat(),
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    reward.signal(libc::SIGKILL);
+    actor.wait_ok(Duration::from_secs(180));
+    let out = policy.wait_ok(Duration::from_secs(180));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the reward learner has left"), "{err}");
+    let s: serde_json::Value = read_json(&summary);
+    assert_eq!(s["env_steps"], 15000, "{s}");
+    let updates = s["model_version"].as_u64().unwrap();
+    assert!(
+        updates < 50,
+        "{updates} of 50 reward updates: the kill came too late"
+    );
+    assert!(dir.join("checkpoints/final/model.safetensors").exists());
+}
