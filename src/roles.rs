@@ -11,8 +11,7 @@ use std::sync::Arc;
 
 use anyhow::{anyhow, Result};
 use saferl_actor::{run_actor, ActorOptions, ActorReport};
-use saferl_core::config::Config;
-use saferl_core::config::RewardLearnerPlace;
+use saferl_core::config::{Config, RewardLearnerPlace};
 use saferl_learner::{
     run_evaluator, run_learner, run_reward_learner, EvaluatorOptions, EvaluatorReport,
     LearnerOptions, LearnerReport, RewardLearnerOptions, RewardLearnerReport,
