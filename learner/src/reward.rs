@@ -681,6 +681,9 @@ impl BesideModel for FixedReward {
 /// The learner's reward stream (discriminator minibatches, resampled expert trajectories).
 pub const REWARD_STREAM: u64 = 0x12E7;
 
+/// Complete agent trajectories a reward learner keeps, at least (its model uses the newest).
+const KEPT_TRAJECTORIES: usize = 100;
+
 /// A reward model on its schedule: every `every()` consumed env steps from
 /// the first complete agent trajectory, one update, published with a new version.
 pub struct RewardLearner {
@@ -709,7 +712,6 @@ impl RewardLearner {
         model: Box<dyn RewardModel>,
         expert: Option<Arc<Expert>>,
         obs_dim: usize,
-        keep: usize,
         seed: u64,
         out: Option<Board<Weights>>,
     ) -> Result<Self> {
@@ -732,7 +734,7 @@ impl RewardLearner {
         }
         let every = model.every();
         let project = expert.projection(obs_dim).map(<[usize]>::to_vec);
-        let agent = Trajectories::new(obs_dim, keep.max(model.trajectories_kept()))
+        let agent = Trajectories::new(obs_dim, KEPT_TRAJECTORIES.max(model.trajectories_kept()))
             .on_coords(project.as_deref());
         Ok(RewardLearner {
             model,
@@ -760,15 +762,8 @@ impl RewardLearner {
 
     /// One of its networks as a message, under its version.
     fn weights(&self, name: &str, net: &Mlp) -> Weights {
-        Weights {
-            net: name.into(),
-            version: self.version,
-            spec: net.spec().clone(),
-            params: net.params().to_vec(),
-            head: None,
-            trained_steps: self.trained_steps,
-            updates: self.version,
-        }
+        let (v, steps) = (self.version, self.trained_steps);
+        crate::role::weights(name, v, net, None, steps, v)
     }
 
     /// Whether it has a complete agent trajectory to learn from.
@@ -804,8 +799,9 @@ impl RewardLearner {
         })
     }
 
-    /// Become the reward learner whose [`Self::state`] this is. A state
-    /// that does not fit (another config's networks) changes nothing.
+    /// Become the reward learner whose [`Self::state`] this is. The state
+    /// must have this learner's shape (names and sizes; the follower checks
+    /// it on arrival): one that does not may leave it partly restored.
     pub fn follow(&mut self, s: &ModelState) -> Result<(), String> {
         let mut nets = BTreeMap::new();
         for w in &s.nets {
@@ -815,20 +811,10 @@ impl RewardLearner {
             );
         }
         let tensors: BTreeMap<String, Vec<f32>> = s.tensors.iter().cloned().collect();
-        let mut before = StateSaver::default();
-        self.visit_state(&mut before)?;
-        let applied = self.visit_state(&mut StateRestorer {
+        self.visit_state(&mut StateRestorer {
             nets: &nets,
             tensors: &tensors,
-        });
-        if let Err(e) = applied {
-            // Put back what a partial restore overwrote.
-            self.visit_state(&mut StateRestorer {
-                nets: &before.nets,
-                tensors: &before.tensors,
-            })?;
-            return Err(e);
-        }
+        })?;
         self.last.clone_from(&s.metrics);
         self.time = Duration::from_secs_f64(s.fit_s);
         Ok(())

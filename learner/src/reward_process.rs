@@ -45,7 +45,7 @@ use crate::dynamics::BesideModel;
 use crate::expert::Expert;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::reward::RewardLearner;
-use crate::role::LEARNER_STREAM;
+use crate::role::{weights, LEARNER_STREAM};
 
 /// The names and sizes of a model's state: what a state sent to follow it must have.
 struct StateShape {
@@ -87,6 +87,8 @@ pub struct RewardFollower {
     replica: RewardLearner,
     session: Session,
     keys: Keys,
+    /// The reward learner's liveliness key.
+    alive: String,
     policy_out: Board<Weights>,
     forward: saferl_bus::Outbox<TransitionBatch>,
     /// A batch that could not be forwarded (reported at the next update).
@@ -138,6 +140,7 @@ impl RewardFollower {
             replica,
             session: session.clone(),
             keys: keys.clone(),
+            alive,
             policy_out: Board::new(session, keys.weights(POLICY_NET))?,
             forward: saferl_bus::Outbox::new(session, keys.consumed())?,
             forward_failed: None,
@@ -171,7 +174,6 @@ impl RewardFollower {
 
     /// Wait until the reward learner's state `version` is here, then take it.
     fn wait_for(&mut self, version: u64) -> Result<()> {
-        let alive = format!("{}/alive/{}/*", self.keys.prefix(), Role::RewardLearner);
         let mut since = Instant::now();
         self.take_newer();
         while self.replica.schedule().0 < version {
@@ -186,7 +188,7 @@ impl RewardFollower {
                 return Ok(());
             }
             if since.elapsed() > self.patience {
-                if !wait_for_liveliness(&self.session, &alive, Duration::from_millis(500))? {
+                if !wait_for_liveliness(&self.session, &self.alive, Duration::from_millis(500))? {
                     return Err(anyhow!(
                         "run.reward_learner = \"separate\": no reward learner sent reward update \
                          {version} and none is running (start `saferl learner --only reward` \
@@ -222,15 +224,8 @@ impl BesideModel for RewardFollower {
             return Err(e.context("forwarding transitions to the reward learner"));
         }
         self.sent += 1;
-        self.policy_out.publish(&Weights {
-            net: POLICY_NET.into(),
-            version: self.sent,
-            spec: net.spec().clone(),
-            params: net.params().to_vec(),
-            head: Some(head),
-            trained_steps: consumed,
-            updates: self.sent,
-        })?;
+        let policy = weights(POLICY_NET, self.sent, net, Some(head), consumed, self.sent);
+        self.policy_out.publish(&policy)?;
         while self.next_due <= consumed {
             self.next_due += self.replica.every();
         }
@@ -241,16 +236,14 @@ impl BesideModel for RewardFollower {
         // Asynchronous: say so once if the reward learner has gone (the agent
         // goes on with the newest reward it has).
         let version = self.replica.schedule().0;
-        if !self.warned_gone && self.sent > version + 2 {
-            let alive = format!("{}/alive/{}/*", self.keys.prefix(), Role::RewardLearner);
-            if !wait_for_liveliness(&self.session, &alive, Duration::from_millis(500))? {
-                tracing::warn!(
-                    "the reward learner has left: the agent goes on with reward update {version} \
-                     of the {} due",
-                    self.sent
-                );
-                self.warned_gone = true;
-            }
+        let behind = !self.warned_gone && self.sent > version + 2;
+        if behind && !wait_for_liveliness(&self.session, &self.alive, Duration::from_millis(500))? {
+            tracing::warn!(
+                "the reward learner has left: the agent goes on with reward update {version} \
+                 of the {} due",
+                self.sent
+            );
+            self.warned_gone = true;
         }
         Ok(())
     }
@@ -352,7 +345,6 @@ pub fn run_reward_learner(
         model,
         opts.expert.clone(),
         od,
-        crate::schedule::REWARD_TRAJECTORIES,
         cfg.run.seed,
         Some(Board::new(session, keys.weights("reward"))?),
     )?;

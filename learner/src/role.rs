@@ -672,7 +672,8 @@ impl Checkpoints {
     }
 }
 
-fn weights(
+/// A network as a weights message.
+pub(crate) fn weights(
     name: &str,
     version: u64,
     net: &saferl_core::nn::Mlp,

@@ -107,14 +107,7 @@ pub fn schedule_for(
                 true => None,
                 false => Some(Board::new(session, keys.weights("reward"))?),
             };
-            let learner = RewardLearner::new(
-                model,
-                expert,
-                spec.obs_dim,
-                REWARD_TRAJECTORIES,
-                cfg.run.seed,
-                out,
-            )?;
+            let learner = RewardLearner::new(model, expert, spec.obs_dim, cfg.run.seed, out)?;
             let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
             match separate {
                 true => s.beside.push(Box::new(RewardFollower::new(
@@ -143,9 +136,6 @@ pub fn schedule_for(
         Schedule::OnPolicy => Box::new(OnPolicy::new(session, keys, t)?),
     })
 }
-
-/// Complete agent trajectories a reward learner keeps (its model uses the newest).
-pub(crate) const REWARD_TRAJECTORIES: usize = 100;
 
 /// Off-policy: every transition into a replay buffer; after
 /// `agent.warmup_steps`, `agent.updates_per_step` updates per consumed env
