@@ -8,6 +8,7 @@ LBPO: the network's output) in the Gymnasium environment, and prints one
 JSON object: the episode returns, their mean and standard deviation.
 
 Usage: transfer.py CHECKPOINT GYM_ID [--episodes 10] [--seed 0] [--json OUT] [--make KEY=VALUE ...]
+                   [--mujoco KEY=VALUE ...]
 
 e.g. `transfer.py runs/sac-half-cheetah-s0/checkpoints/final HalfCheetah-v5`
 (needs `pip install "gymnasium[mujoco]"`). saferl's locomotion tasks observe
@@ -16,7 +17,9 @@ to the same bounds, so the policy is fed the Gymnasium observation as it is.
 `--make KEY=VALUE` passes a keyword to `gymnasium.make` (values read as JSON
 where they parse, e.g. `--make include_cfrc_ext_in_observation=false`); Ant-v5
 gets that one by default, since saferl's ant observes the 27 numbers without
-the contact forces.
+the contact forces. `--mujoco KEY=VALUE` changes the original's own physics
+(its contact cone, integrator, contact time constant: `set_mujoco_options`),
+to see how much of a policy's return hangs on such details.
 """
 
 import argparse
@@ -93,6 +96,62 @@ class Policy:
         return self.low + 0.5 * (unit + 1.0) * (self.high - self.low)
 
 
+def run_episodes(env, act, episodes, seed):
+    """Episodes of `act` (observation -> action) from seeds seed, seed + 1, ...:
+    their returns and lengths."""
+    returns, lengths = [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(np.asarray(act(obs)).astype(env.action_space.dtype))
+            total += float(reward)
+            steps += 1
+            done = terminated or truncated
+        returns.append(total)
+        lengths.append(steps)
+    return returns, lengths
+
+
+def set_mujoco_options(env, items):
+    """MuJoCo variants of the original, each KEY=VALUE: cone=pyramidal|elliptic,
+    integrator=euler|rk4|implicit|implicitfast, noslip=N (no-slip iterations),
+    solref=TIMECONST,DAMPRATIO (every geom's contact), impratio=R. Returns what
+    was set, for the JSON."""
+    import mujoco
+
+    model = env.unwrapped.model
+    choices = {
+        "cone": {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC},
+        "integrator": {
+            "euler": mujoco.mjtIntegrator.mjINT_EULER,
+            "rk4": mujoco.mjtIntegrator.mjINT_RK4,
+            "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+            "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+        },
+    }
+    done = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            sys.exit(f"--mujoco takes KEY=VALUE, got {item!r}")
+        if key in choices:
+            if value not in choices[key]:
+                sys.exit(f"--mujoco {key}: {value!r} is not one of {', '.join(choices[key])}")
+            setattr(model.opt, key, choices[key][value])
+        elif key == "noslip":
+            model.opt.noslip_iterations = int(value)
+        elif key == "impratio":
+            model.opt.impratio = float(value)
+        elif key == "solref":
+            timeconst, dampratio = (float(x) for x in value.split(","))
+            model.geom_solref[:] = [timeconst, dampratio]
+        else:
+            sys.exit(f"--mujoco: unknown key {key!r} (cone, integrator, noslip, impratio, solref)")
+        done[key] = value
+    return done
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint")
@@ -101,6 +160,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json")
     ap.add_argument("--make", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--mujoco", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
 
     import gymnasium as gym
@@ -119,17 +179,8 @@ def main():
     obs_dim = env.observation_space.shape[0]
     if obs_dim != policy.obs_dim:
         sys.exit(f"{args.gym_id} observes {obs_dim} numbers, the policy {policy.obs_dim}")
-    returns, lengths = [], []
-    for ep in range(args.episodes):
-        obs, _ = env.reset(seed=args.seed + ep)
-        total, steps, done = 0.0, 0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(policy(obs).astype(env.action_space.dtype))
-            total += float(reward)
-            steps += 1
-            done = terminated or truncated
-        returns.append(total)
-        lengths.append(steps)
+    variant = set_mujoco_options(env, args.mujoco)
+    returns, lengths = run_episodes(env, policy, args.episodes, args.seed)
     out = {
         "checkpoint": os.path.abspath(args.checkpoint),
         "gym_id": args.gym_id,
@@ -137,6 +188,7 @@ def main():
         "env_steps": policy.meta["env_steps"],
         "episodes": args.episodes,
         "make": kwargs,
+        "mujoco": variant,
         "returns": returns,
         "lengths": lengths,
         "mean": float(np.mean(returns)),
