@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The same TD3 and SAC gradient steps as `saferl bench nn`, in PyTorch on CPU.
+"""The same TD3, SAC and BC gradient steps as `saferl bench nn`, in PyTorch on CPU.
 
 One thread, 256x256 ReLU networks, batch 256, the update order of saferl's
 learner (which follows Stable-Baselines3). Prints JSON with updates/s and
@@ -136,6 +136,28 @@ class SAC:
                 pt.mul_(0.995).add_(p, alpha=0.005)
 
 
+class BC:
+    """Behaviour cloning's step (learner/src/bc.rs): SAC's squashed Gaussian
+    actor by maximum likelihood of the expert's (s, a), log std in [-3, 2]."""
+
+    def __init__(self, obs, act, hidden=(256, 256)):
+        self.act = act
+        self.actor = mlp([obs, *hidden, 2 * act])
+        self.opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.flops = 3 * forward_flops([obs, *hidden, 2 * act]) * 256
+
+    def update(self, o, a, r, no, d):
+        out = self.actor(o)
+        mean, log_std = out[:, : self.act], out[:, self.act :].clamp(-3, 2)
+        a = a.clamp(-0.999, 0.999)
+        u = torch.atanh(a)
+        logp = (-0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(1)
+        loss = -(logp - torch.log(1 - a.pow(2)).sum(1)).mean()
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+
+
 def rate(seconds, f):
     f()
     n, start = 0, time.perf_counter()
@@ -168,7 +190,10 @@ def main():
     b = torch.randn(256, 256)
     mm = rate(args.seconds / 2, lambda: torch.mm(a, b))
     out["sgemm_256_gflops"] = mm * 2 * 256**3 / 1e9
-    for name, cls, obs, act in (("td3", TD3, 3, 1), ("sac", SAC, 3, 1), ("td3_17x6", TD3, 17, 6), ("sac_17x6", SAC, 17, 6)):
+    shapes = [(name + suffix, cls, obs, act)
+              for suffix, obs, act in (("", 3, 1), ("_17x6", 17, 6))
+              for name, cls in (("td3", TD3), ("sac", SAC), ("bc", BC))]
+    for name, cls, obs, act in shapes:
         agent = cls(obs, act)
         o, no = torch.randn(256, obs), torch.randn(256, obs)
         x = torch.rand(256, act) * 2 - 1
