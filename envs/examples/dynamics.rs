@@ -15,8 +15,10 @@
 //! `SAFERL_LIMIT_SOFTNESS` ("hz,zeta" or "none"), `SAFERL_STEPS`
 //! ("reps,substeps"), `SAFERL_NO_STIFFNESS=1` (no joint springs),
 //! `SAFERL_MUJOCO_LIMITS=1` or `0` (MuJoCo's soft limits as joint motors, or
-//! rapier's), `SAFERL_MUJOCO_CONTACTS=1`, `0` or `dmin,dmax,width,margin`
-//! (MuJoCo's soft floor contacts, or rapier's rigid ones). The ant takes
+//! rapier's), `SAFERL_MUJOCO_CONTACTS=1`, `0` or
+//! `dmin,dmax,width,margin[,timeconst,dampratio]` (MuJoCo's soft floor
+//! contacts, or rapier's rigid ones), `SAFERL_FRICTION_SCALE` (every geom's
+//! floor friction times this). The ant takes
 //! the last two ("1": its own defaults, MuJoCo's with margin 0.02).
 
 use std::io::{BufRead, BufWriter, Write};
@@ -178,6 +180,19 @@ fn planar(name: &str) -> PlanarBody {
     {
         model.softness.mujoco_contact = contact;
     }
+    if let Ok(text) = std::env::var("SAFERL_FRICTION_SCALE") {
+        let Ok(scale) = text.trim().parse::<f32>() else {
+            eprintln!("SAFERL_FRICTION_SCALE: want a number, got {text:?}");
+            std::process::exit(2);
+        };
+        for g in model
+            .torso
+            .iter_mut()
+            .chain(model.links.iter_mut().flat_map(|l| l.geoms.iter_mut()))
+        {
+            g.friction *= scale;
+        }
+    }
     // Without joint springs (`--no-stiffness` of the comparison script).
     if std::env::var("SAFERL_NO_STIFFNESS").is_ok_and(|v| v == "1") {
         for link in &mut model.links {
@@ -202,7 +217,8 @@ fn planar(name: &str) -> PlanarBody {
 
 /// `SAFERL_MUJOCO_CONTACTS`: MuJoCo's soft floor contacts
 /// (`MujocoSoft::contact_dist`) with the body's own parameters (`default`)
-/// for "1", "dmin,dmax,width,margin" (solref 0.02 1), or rapier's rigid ones
+/// for "1", "dmin,dmax,width,margin[,timeconst,dampratio]" (solref 0.02 1
+/// unless given), or rapier's rigid ones
 /// for "0"; `None` when unset.
 fn mujoco_contacts_override(default: MujocoContact) -> Option<Option<MujocoContact>> {
     let text = std::env::var("SAFERL_MUJOCO_CONTACTS").ok()?;
@@ -214,11 +230,25 @@ fn mujoco_contacts_override(default: MujocoContact) -> Option<Option<MujocoConta
                 .split(',')
                 .filter_map(|x| x.trim().parse().ok())
                 .collect();
-            let [dmin, dmax, width, margin] = v[..] else {
-                eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin");
+            let (&[dmin, dmax, width, margin], solref) =
+                (&v[..4.min(v.len())], &v[4.min(v.len())..])
+            else {
+                eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin[,timeconst,dampratio]");
                 std::process::exit(2);
             };
-            Some(MujocoContact::new([dmin, dmax, width], margin))
+            let mut contact = MujocoContact::new([dmin, dmax, width], margin);
+            match solref {
+                [] => {}
+                &[timeconst, dampratio] => {
+                    contact.soft.timeconst = timeconst;
+                    contact.soft.dampratio = dampratio;
+                }
+                _ => {
+                    eprintln!("SAFERL_MUJOCO_CONTACTS: solref is timeconst,dampratio");
+                    std::process::exit(2);
+                }
+            }
+            Some(contact)
         }
     })
 }
