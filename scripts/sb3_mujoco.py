@@ -22,7 +22,6 @@ Needs `pip install "gymnasium[mujoco]" stable-baselines3`.
 import argparse
 import json
 import os
-import struct
 import sys
 import time
 
@@ -32,21 +31,7 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from transfer import DEFAULT_MAKE, run_episodes  # noqa: E402
-
-
-def write_safetensors(path, tensors):
-    """The format `transfer.py` reads: header length, JSON header, raw f32 data."""
-    header, chunks, offset = {"__metadata__": {"format": "pt"}}, [], 0
-    for name, array in tensors.items():
-        data = np.ascontiguousarray(array, dtype="<f4").tobytes()
-        header[name] = {"dtype": "F32", "shape": list(array.shape), "data_offsets": [offset, offset + len(data)]}
-        chunks.append(data)
-        offset += len(data)
-    head = json.dumps(header, separators=(",", ":")).encode()
-    head += b" " * (-len(head) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(head)) + head + b"".join(chunks))
+from transfer import DEFAULT_MAKE, run_episodes, write_policy_checkpoint  # noqa: E402
 
 
 def bound(x):
@@ -92,10 +77,7 @@ def export_checkpoint(model, env, saferl_env, steps, out):
         "weights_version": 0,
         "config": f"# Stable-Baselines3 SAC trained in {env.spec.id} by scripts/sb3_mujoco.py\n",
     }
-    os.makedirs(out, exist_ok=True)
-    write_safetensors(os.path.join(out, "model.safetensors"), tensors)
-    with open(os.path.join(out, "checkpoint.json"), "w") as f:
-        json.dump(meta, f, indent=1)
+    write_policy_checkpoint(meta, tensors, out)
 
 
 def main():

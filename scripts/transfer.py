@@ -64,6 +64,36 @@ def read_safetensors(path):
     return tensors
 
 
+def write_safetensors(path, tensors):
+    """The same format written: header length, JSON header, raw f32 data."""
+    header, chunks, offset = {"__metadata__": {"format": "pt"}}, [], 0
+    for name, array in tensors.items():
+        data = np.ascontiguousarray(array, dtype="<f4").tobytes()
+        header[name] = {"dtype": "F32", "shape": list(array.shape), "data_offsets": [offset, offset + len(data)]}
+        chunks.append(data)
+        offset += len(data)
+    head = json.dumps(header, separators=(",", ":")).encode()
+    head += b" " * (-len(head) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(head)) + head + b"".join(chunks))
+
+
+def write_policy_checkpoint(meta, tensors, out):
+    """A checkpoint folder holding only the policy network (`meta["policy_net"]`):
+    what `saferl eval` and this script need, without critics, optimiser
+    state or the resume point."""
+    net = meta["policy_net"]
+    meta = dict(meta, nets={net: meta["nets"][net]})
+    meta.pop("model_sha3_256", None)
+    meta.pop("resume", None)
+    layers = len(meta["nets"][net]["sizes"]) - 1
+    keep = {f"{net}.{i}.{part}": tensors[f"{net}.{i}.{part}"] for i in range(layers) for part in ("weight", "bias")}
+    os.makedirs(out, exist_ok=True)
+    write_safetensors(os.path.join(out, "model.safetensors"), keep)
+    with open(os.path.join(out, "checkpoint.json"), "w") as f:
+        json.dump(meta, f, indent=1)
+
+
 class Policy:
     def __init__(self, checkpoint):
         with open(os.path.join(checkpoint, "checkpoint.json")) as f:

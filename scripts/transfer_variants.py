@@ -5,13 +5,14 @@ physics (contact cone, integrator, contact time constant, no-slip), and,
 given the `saferl` binary, on saferl's rapier body.
 
     transfer_variants.py GYM_ID NAME=CHECKPOINT [NAME=CHECKPOINT ...] \
-        [--saferl target/release/saferl] [--episodes 10] --json OUT.json [--png OUT.png]
+        [--saferl target/release/saferl] [--episodes 10] --json OUT.json [--png OUT.png] [--keep DIR]
 
 Each CHECKPOINT is a saferl checkpoint folder: trained by saferl on rapier, or
 by `sb3_mujoco.py` in MuJoCo. The table printed (and the picture) gives each
 policy's mean return in every variant as a fraction of its return where it
 was trained: the MuJoCo default for a MuJoCo-trained policy, rapier for a
-rapier-trained one (`saferl eval`, the same episodes' count).
+rapier-trained one (`saferl eval`, the same episodes' count). `--keep DIR`
+writes each policy, actor only, to DIR/NAME (`results/transfer/probes/`).
 """
 
 import argparse
@@ -26,7 +27,14 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from transfer import DEFAULT_MAKE, Policy, run_episodes, set_mujoco_options  # noqa: E402
+from transfer import (  # noqa: E402
+    DEFAULT_MAKE,
+    Policy,
+    read_safetensors,
+    run_episodes,
+    set_mujoco_options,
+    write_policy_checkpoint,
+)
 
 # (label, --mujoco items): MuJoCo's model as shipped first.
 VARIANTS = [
@@ -56,8 +64,7 @@ def main():
     ap.add_argument("gym_id")
     ap.add_argument("policies", nargs="+", metavar="NAME=CHECKPOINT")
     ap.add_argument("--saferl", help="the saferl binary, to evaluate on rapier as well")
-    ap.add_argument("--trained", action="append", default=[], metavar="NAME=rapier|mujoco",
-                    help="where a policy was trained (default: mujoco if its checkpoint says sb3, else rapier)")
+    ap.add_argument("--keep", metavar="DIR", help="write each policy, actor only, to DIR/NAME (probes for later checks)")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", required=True)
@@ -76,6 +83,10 @@ def main():
     results = {}
     for name, path in policies:
         policy = Policy(path)
+        if args.keep:
+            write_policy_checkpoint(
+                policy.meta, read_safetensors(os.path.join(path, "model.safetensors")), os.path.join(args.keep, name)
+            )
         trained = "mujoco" if policy.meta.get("saferl_version") == "sb3" else "rapier"
         row = {"checkpoint": os.path.abspath(path), "trained": trained, "returns": {}, "lengths": {}}
         for label, items in VARIANTS:

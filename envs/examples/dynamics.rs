@@ -230,23 +230,20 @@ fn mujoco_contacts_override(default: MujocoContact) -> Option<Option<MujocoConta
                 .split(',')
                 .filter_map(|x| x.trim().parse().ok())
                 .collect();
-            let (&[dmin, dmax, width, margin], solref) =
-                (&v[..4.min(v.len())], &v[4.min(v.len())..])
-            else {
-                eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin[,timeconst,dampratio]");
-                std::process::exit(2);
-            };
-            let mut contact = MujocoContact::new([dmin, dmax, width], margin);
-            match solref {
-                [] => {}
-                &[timeconst, dampratio] => {
-                    contact.soft.timeconst = timeconst;
-                    contact.soft.dampratio = dampratio;
+            let (solimp, margin, solref) = match v[..] {
+                [dmin, dmax, width, margin] => ([dmin, dmax, width], margin, None),
+                [dmin, dmax, width, margin, timeconst, dampratio] => {
+                    ([dmin, dmax, width], margin, Some((timeconst, dampratio)))
                 }
                 _ => {
-                    eprintln!("SAFERL_MUJOCO_CONTACTS: solref is timeconst,dampratio");
+                    eprintln!("SAFERL_MUJOCO_CONTACTS: want 0, 1 or dmin,dmax,width,margin[,timeconst,dampratio]");
                     std::process::exit(2);
                 }
+            };
+            let mut contact = MujocoContact::new(solimp, margin);
+            if let Some((timeconst, dampratio)) = solref {
+                contact.soft.timeconst = timeconst;
+                contact.soft.dampratio = dampratio;
             }
             Some(contact)
         }
