@@ -18,7 +18,9 @@
 //! rapier's), `SAFERL_MUJOCO_CONTACTS=1`, `0` or
 //! `dmin,dmax,width,margin[,timeconst,dampratio]` (MuJoCo's soft floor
 //! contacts, or rapier's rigid ones), `SAFERL_FRICTION_SCALE` (every geom's
-//! floor friction times this). The ant takes
+//! floor friction times this), `SAFERL_PYRAMID=1` or `0` (the planar bodies'
+//! floor contacts as MuJoCo's pyramidal cone, soft friction included, or
+//! the impedance alone with rigid friction). The ant takes
 //! the last two ("1": its own defaults, MuJoCo's with margin 0.02).
 
 use std::io::{BufRead, BufWriter, Write};
@@ -179,6 +181,19 @@ fn planar(name: &str) -> PlanarBody {
         mujoco_contacts_override(model.softness.mujoco_contact.unwrap_or_default())
     {
         model.softness.mujoco_contact = contact;
+    }
+    // MuJoCo's pyramidal cone on the floor contacts, or the impedance alone
+    // with rigid friction (`MujocoContact::pyramid`).
+    let pyramid = std::env::var("SAFERL_PYRAMID");
+    if let (Ok(text), Some(contact)) = (&pyramid, model.softness.mujoco_contact.as_mut()) {
+        contact.pyramid = match text.trim() {
+            "1" => true,
+            "0" => false,
+            _ => {
+                eprintln!("SAFERL_PYRAMID: want 0 or 1, got {text:?}");
+                std::process::exit(2);
+            }
+        };
     }
     if let Ok(text) = std::env::var("SAFERL_FRICTION_SCALE") {
         let Ok(scale) = text.trim().parse::<f32>() else {

@@ -150,6 +150,7 @@ impl Default for AntSoftness {
             contacts: Some(MujocoContact {
                 soft: MujocoSoft::default(),
                 margin: CONTACT_MARGIN,
+                pyramid: false,
             }),
         }
     }
@@ -182,7 +183,7 @@ impl PhysicsHooks for SoftFloor {
             _ => return,
         };
         let body = &bodies[robot];
-        let MujocoContact { soft, margin } = self.contact;
+        let MujocoContact { soft, margin, .. } = self.contact;
         let Some(m) = ctx.rigid_mut() else { return };
         for c in m.solver_contacts.iter_mut() {
             let point = if robot_second { c.anchor2 } else { c.anchor1 };

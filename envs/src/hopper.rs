@@ -118,7 +118,7 @@ pub fn model() -> Model {
             // hopper.xml's solimp; MuJoCo's pair margin: the sum of the
             // floor's and the geom's 0.001 (its contacts' `includemargin`
             // reads 0.002).
-            mujoco_contact: Some(MujocoContact::new([0.8, 0.8, 0.01], 0.002)),
+            mujoco_contact: Some(MujocoContact::new([0.8, 0.8, 0.01], 0.002).pyramidal()),
             ..Softness::default()
         },
     }

@@ -24,6 +24,7 @@
 //! Reset restores a snapshot of the freshly built world and sets the
 //! coordinates, so a seed determines the trajectory bit for bit.
 
+use rapier2d::na::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
 use rapier2d::prelude::*;
 
 use crate::mjcf::Planar;
@@ -141,7 +142,8 @@ pub struct Softness {
 }
 
 /// [`MujocoSoft::contact_dist`] on every floor contact of the robot's
-/// geoms, before each pipeline step's solve.
+/// geoms, before each pipeline step's solve (without
+/// [`MujocoContact::pyramid`]).
 struct SoftFloor {
     contact: MujocoContact,
     floor: RigidBodyHandle,
@@ -158,7 +160,7 @@ impl PhysicsHooks for SoftFloor {
             _ => return,
         };
         let body = &bodies[robot];
-        let MujocoContact { soft, margin } = self.contact;
+        let MujocoContact { soft, margin, .. } = self.contact;
         let Some(m) = ctx.rigid_mut() else { return };
         for c in m.solver_contacts.iter_mut() {
             let point = if robot_second { c.anchor2 } else { c.anchor1 };
@@ -171,6 +173,28 @@ impl PhysicsHooks for SoftFloor {
             c.dist = soft.contact_dist(c.dist - margin, vn, GRAVITY, self.h);
         }
     }
+}
+
+/// MuJoCo's floor contacts with its pyramidal cone ([`MujocoContact::pyramid`]),
+/// found, solved and applied by [`PlanarBody`] itself before each pipeline
+/// step; rapier's solver never sees them.
+struct PyramidFloor {
+    contact: MujocoContact,
+    /// MuJoCo's translational `body_invweight0` of each body (the mean of
+    /// the diagonal of J M^-1 J^T over MuJoCo's three axes at qpos0, the
+    /// lateral one 0 in a planar model), which scales the regulariser.
+    invweight0: Vec<f32>,
+}
+
+/// The multibody's smooth dynamics at the current state, as MuJoCo's
+/// constraint solver takes them.
+struct FreeDynamics {
+    /// Each body's centre-of-mass Jacobian (rows vx, vy, omega; 3 x nv).
+    jacobians: Vec<DMatrix<f64>>,
+    mass: Cholesky<f64, Dyn>,
+    /// M^-1 (applied + passive forces - bias): MuJoCo's `qacc_smooth`.
+    qacc: DVector<f64>,
+    qvel: DVector<f64>,
 }
 
 impl Softness {
@@ -190,6 +214,31 @@ impl Softness {
 }
 
 const GRAVITY: f32 = -9.81;
+
+/// Projected Gauss-Seidel sweeps at most, for the pyramidal floor's forces.
+const PGS_SWEEPS: usize = 200;
+
+/// The f >= 0 minimising 1/2 f'(A + diag(reg)) f - f' rhs (MuJoCo's primal
+/// problem for contact edges, rhs = a_ref - a_free), by projected
+/// Gauss-Seidel: each f_i in turn set to its minimiser given the others and
+/// clipped at 0, until no f_i moves by more than 1e-9 of the largest.
+fn projected_gauss_seidel(a: &DMatrix<f64>, reg: &[f64], rhs: &[f64]) -> DVector<f64> {
+    let m = rhs.len();
+    let mut f = DVector::<f64>::zeros(m);
+    for _ in 0..PGS_SWEEPS {
+        let mut change = 0.0f64;
+        for i in 0..m {
+            let residual = (a.row(i) * &f)[0] + reg[i] * f[i] - rhs[i];
+            let next = (f[i] - residual / (a[(i, i)] + reg[i])).max(0.0);
+            change = change.max((next - f[i]).abs());
+            f[i] = next;
+        }
+        if change <= 1e-9 * (1.0 + f.amax()) {
+            break;
+        }
+    }
+    f
+}
 
 /// Floor and robot collision groups: robot geoms touch the floor only.
 const ROBOT: Group = Group::GROUP_1;
@@ -225,6 +274,12 @@ pub struct PlanarBody {
     pipeline_dt: f32,
     /// With `Softness::mujoco_contact`: MuJoCo's soft floor.
     soft_floor: Option<SoftFloor>,
+    /// With [`MujocoContact::pyramid`]: MuJoCo's floor, solved here.
+    pyramid_floor: Option<PyramidFloor>,
+    /// Mass and rotational inertia (about the centre of mass) of each body.
+    masses: Vec<[f32; 2]>,
+    /// Each hinge's position in its child's frame.
+    hinge_anchors: Vec<Vector>,
 }
 
 fn v(p: [f64; 2]) -> Vector {
@@ -286,6 +341,8 @@ impl PlanarBody {
             .enumerate()
             .flat_map(|(i, gs)| gs.iter().map(move |g| (i, *g)))
             .collect();
+        let pyramid = model.softness.mujoco_contact.is_some_and(|c| c.pyramid);
+        let hooked = model.softness.mujoco_contact.is_some() && !pyramid;
         let mut bodies = Vec::new();
         for (i, p) in props.iter().enumerate() {
             let body = world.insert(
@@ -306,14 +363,15 @@ impl PlanarBody {
                         .friction(g.friction)
                         .friction_combine_rule(CoefficientCombineRule::Max)
                         .restitution(0.0)
-                        .active_hooks(if model.softness.mujoco_contact.is_some() {
+                        .active_hooks(if hooked {
                             ActiveHooks::MODIFY_SOLVER_CONTACTS
                         } else {
                             ActiveHooks::empty()
                         })
+                        // The pyramidal floor is not rapier's to solve.
                         .collision_groups(InteractionGroups::new(
                             ROBOT,
-                            FLOOR,
+                            if pyramid { Group::NONE } else { FLOOR },
                             InteractionTestMode::And,
                         )),
                     body,
@@ -404,7 +462,7 @@ impl PlanarBody {
             }
         }
 
-        PlanarBody {
+        let mut body = PlanarBody {
             template: world.clone(),
             world,
             pipeline: PhysicsPipeline::new(),
@@ -427,11 +485,190 @@ impl PlanarBody {
             invweight0,
             damping: model.links.iter().map(|l| l.hinge.damping as f32).collect(),
             pipeline_dt: model.dt / (model.reps * model.substeps) as f32,
-            soft_floor: model.softness.mujoco_contact.map(|contact| SoftFloor {
+            soft_floor: model
+                .softness
+                .mujoco_contact
+                .filter(|c| !c.pyramid)
+                .map(|contact| SoftFloor {
+                    contact,
+                    floor,
+                    h: model.dt / model.reps as f32,
+                }),
+            pyramid_floor: None,
+            masses: props
+                .iter()
+                .map(|p| [p.mass as f32, p.inertia as f32])
+                .collect(),
+            hinge_anchors: model.links.iter().map(|l| v(l.hinge.pos)).collect(),
+        };
+        if let Some(contact) = model.softness.mujoco_contact.filter(|c| c.pyramid) {
+            // MuJoCo's body_invweight0, at qpos0 as built.
+            let free = body.free_dynamics();
+            let invweight0 = free
+                .jacobians
+                .iter()
+                .map(|j| {
+                    let g = j * free.mass.solve(&j.transpose());
+                    ((g[(0, 0)] + g[(1, 1)]) / 3.0) as f32
+                })
+                .collect();
+            body.pyramid_floor = Some(PyramidFloor {
                 contact,
-                floor,
-                h: model.dt / model.reps as f32,
-            }),
+                invweight0,
+            });
+        }
+        body
+    }
+
+    /// [`FreeDynamics`] at the current state. M is assembled from the
+    /// bodies' Jacobians (the sum of J^T diag(m, m, I) J plus the hinges'
+    /// armature) as MuJoCo's is; the forces are gravity, the bodies' applied
+    /// forces and torques (motors, joint springs), the hinges' damping and
+    /// the velocity-product (Coriolis and centrifugal) bias, which in the
+    /// plane is each body's centre-of-mass acceleration at zero qacc:
+    /// -omega^2 r along the chain from the root.
+    fn free_dynamics(&self) -> FreeDynamics {
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get(self.root)
+            .expect("multibody");
+        let n = mb.ndofs();
+        let jacobians: Vec<DMatrix<f64>> = self
+            .link_ids
+            .iter()
+            .map(|id| {
+                mb.body_jacobian(*id)
+                    .clone()
+                    .cast::<f64>()
+                    .resize(3, n, 0.0)
+            })
+            .collect();
+        let qvel: DVector<f64> = mb.generalized_velocity().clone_owned().cast::<f64>();
+        let mut mass = DMatrix::<f64>::from_diagonal(&mb.armature().clone().cast::<f64>());
+        let mut force = DVector::<f64>::from_fn(n, |i, _| -(mb.damping()[i] as f64) * qvel[i]);
+        let body = |i: usize| &self.world.bodies[self.bodies[i]];
+        let d64 = |p: Vector| [p.x as f64, p.y as f64];
+        // Centre-of-mass accelerations at zero qacc, root first (a parent
+        // precedes its children).
+        let mut bias = vec![[0.0f64; 2]; self.bodies.len()];
+        let centripetal = |rb: &RigidBody, from: [f64; 2], to: [f64; 2]| {
+            let w2 = (rb.angvel() as f64).powi(2);
+            [-w2 * (to[0] - from[0]), -w2 * (to[1] - from[1])]
+        };
+        let torso = body(0);
+        bias[0] = centripetal(torso, d64(torso.translation()), d64(torso.center_of_mass()));
+        for (i, &p) in self.parents.iter().enumerate() {
+            let (parent, child) = (body(p), body(i + 1));
+            let joint = d64(child.position() * self.hinge_anchors[i]);
+            let a = centripetal(parent, d64(parent.center_of_mass()), joint);
+            let b = centripetal(child, joint, d64(child.center_of_mass()));
+            bias[i + 1] = [bias[p][0] + a[0] + b[0], bias[p][1] + a[1] + b[1]];
+        }
+        for (i, (j, [m, inertia])) in jacobians.iter().zip(&self.masses).enumerate() {
+            let (m, inertia) = (*m as f64, *inertia as f64);
+            let rb = body(i);
+            let w = Matrix3::from_diagonal(&Vector3::new(m, m, inertia));
+            mass += j.transpose() * w * j;
+            let f = rb.user_force();
+            let wrench = Vector3::new(
+                f.x as f64 - m * bias[i][0],
+                f.y as f64 + m * (GRAVITY as f64 - bias[i][1]),
+                rb.user_torque() as f64,
+            );
+            force += j.transpose() * wrench;
+        }
+        let mass = mass
+            .cholesky()
+            .expect("the mass matrix is positive definite");
+        let qacc = mass.solve(&force);
+        FreeDynamics {
+            jacobians,
+            mass,
+            qacc,
+            qvel,
+        }
+    }
+
+    /// MuJoCo's floor contacts for the next pipeline step, the way MuJoCo
+    /// makes and solves them, applied as forces at the contact points:
+    /// 1. each capsule end within the margin of the plane y = 0 is a contact
+    ///    (MuJoCo's capsule-plane test) at the middle of the gap;
+    /// 2. a contact is four pyramid edges n +- mu t (and n twice for the
+    ///    lateral tangent, which no planar DoF moves), each with MuJoCo's
+    ///    regulariser, reference acceleration -b (J v) - k d r and free
+    ///    acceleration J qacc_smooth;
+    /// 3. the edge forces f >= 0 minimise 1/2 f'(A + R) f + f'(a_free - a_ref),
+    ///    A = J M^-1 J' over all edges (MuJoCo's primal problem), by projected
+    ///    Gauss-Seidel.
+    ///
+    /// The forces then hold for the pipeline step, as MuJoCo's hold for its
+    /// step; only the joint limits are solved apart (by rapier).
+    fn apply_floor_forces(&mut self) {
+        let Some(floor) = &self.pyramid_floor else {
+            return;
+        };
+        let MujocoContact { soft, margin, .. } = floor.contact;
+        struct Contact {
+            body: usize,
+            at: Vector,
+            r: f32,
+            mu: f32,
+        }
+        let mut contacts = Vec::new();
+        for (b, g) in &self.geoms {
+            let pose = self.world.bodies[self.bodies[*b]].position();
+            for end in [g.from, g.to] {
+                let centre = *pose * v(end);
+                let dist = centre.y - g.radius as f32;
+                if dist < margin {
+                    contacts.push(Contact {
+                        body: *b,
+                        at: Vector::new(centre.x, 0.5 * dist),
+                        r: dist - margin,
+                        mu: g.friction,
+                    });
+                }
+            }
+        }
+        if contacts.is_empty() {
+            return;
+        }
+        let free = self.free_dynamics();
+        let (b_gain, k_gain) = soft.reference_gains();
+        let mut jac = Vec::new();
+        let (mut reg, mut rhs) = (Vec::new(), Vec::new());
+        for c in &contacts {
+            let j = &free.jacobians[c.body];
+            let rel = c.at - self.world.bodies[self.bodies[c.body]].center_of_mass();
+            // Velocity along +y: vy + omega r_x; along +x: vx - omega r_y.
+            let normal = j.row(1) + j.row(2) * rel.x as f64;
+            let tangent = j.row(0) - j.row(2) * rel.y as f64;
+            let mu = c.mu as f64;
+            let d = soft.impedance(-c.r);
+            let edge_reg = soft.pyramid_edge_regulariser(-c.r, floor.invweight0[c.body], c.mu, 1.0);
+            for edge in [
+                &normal + &tangent * mu,
+                &normal - &tangent * mu,
+                normal.clone_owned(),
+                normal.clone_owned(),
+            ] {
+                let vel = (&edge * &free.qvel)[0];
+                let a_ref = -(b_gain as f64) * vel - (k_gain * d * c.r) as f64;
+                rhs.push(a_ref - (&edge * &free.qacc)[0]);
+                reg.push(edge_reg as f64);
+                jac.push(edge);
+            }
+        }
+        let j = DMatrix::from_fn(jac.len(), free.qvel.len(), |r, c| jac[r][c]);
+        let a = &j * free.mass.solve(&j.transpose());
+        let f = projected_gauss_seidel(&a, &reg, &rhs);
+        for (k, c) in contacts.iter().enumerate() {
+            let e = &f.as_slice()[4 * k..4 * k + 4];
+            let normal = e.iter().sum::<f64>();
+            let tangent = c.mu as f64 * (e[0] - e[1]);
+            let force = Vector::new(tangent as f32, normal as f32);
+            self.world.bodies[self.bodies[c.body]].add_force_at_point(force, c.at, false);
         }
     }
 
@@ -520,6 +757,12 @@ impl PlanarBody {
             }
             if self.mujoco_limit.is_some() {
                 self.set_limit_motors(ctrl);
+            }
+            // The floor's forces change every pipeline step, so with it the
+            // applied forces are rebuilt every pipeline step.
+            if self.pyramid_floor.is_some() {
+                self.apply_torques(ctrl);
+                self.apply_floor_forces();
             }
             match &self.soft_floor {
                 Some(hooks) => self.world.step_with_hooks(&mut self.pipeline, hooks),
@@ -715,7 +958,7 @@ mod tests {
             v[1] = -1.0;
             body.set_state(&q, &v);
             let ctrl = vec![0.0f32; n - 3];
-            [0; 4].map(|_| {
+            [0; 6].map(|_| {
                 body.step(&ctrl);
                 body.qvel(&mut v);
                 v[1]
@@ -723,24 +966,31 @@ mod tests {
         };
         // MuJoCo's measured velocities (0.318 is not 1/pi).
         #[allow(clippy::approx_constant)]
+        // The hopper's pyramidal floor to 0.04 over six steps, the rebound
+        // included; the walker's (rapier's contact, which cannot push
+        // out) to 0.1 over the first four.
         let cases = [
             (
                 crate::hopper::model(),
                 -0.037,
-                [-0.706, -0.429, -0.219, -0.067],
+                [-0.706, -0.429, -0.219, -0.067, 0.037, 0.103],
+                6,
+                0.04,
             ),
             (
                 crate::walker2d::model(),
                 -0.039,
-                [-0.636, -0.318, -0.104, 0.030],
+                [-0.636, -0.318, -0.104, 0.030, 0.107, 0.144],
+                4,
+                0.1,
             ),
         ];
-        for (model, offset, mujoco) in cases {
+        for (model, offset, mujoco, steps, tolerance) in cases {
             assert!(model.softness.mujoco_contact.is_some());
             let soft = landing(&model, offset);
-            for (s, m) in soft.iter().zip(mujoco) {
+            for (s, m) in soft.iter().zip(mujoco).take(steps) {
                 assert!(
-                    (s - m).abs() < 0.1,
+                    (s - m).abs() < tolerance,
                     "{soft:?} where MuJoCo gives {mujoco:?}"
                 );
             }
@@ -748,6 +998,116 @@ mod tests {
             rigid.softness.mujoco_contact = None;
             let stopped = landing(&rigid, offset);
             assert!(stopped[0].abs() < 0.05, "rigid: {stopped:?}");
+        }
+    }
+
+    /// Projected Gauss-Seidel against the exact answer of a small problem:
+    /// the active set whose equality solution satisfies the KKT conditions
+    /// (f >= 0; gradient 0 where f > 0 and >= 0 where f = 0), found by
+    /// trying all 2^m of them.
+    #[test]
+    fn projected_gauss_seidel_finds_the_constrained_minimum() {
+        let mut rng = saferl_num::rng::Rng::new(3);
+        for _ in 0..50 {
+            let m = 5;
+            let b = DMatrix::<f64>::from_fn(m, 3, |_, _| rng.normal());
+            // Rank 3 (as pyramid edges' A is rank-deficient), R makes it definite.
+            let a = &b * b.transpose();
+            let reg: Vec<f64> = (0..m).map(|_| 0.05 + rng.uniform()).collect();
+            let rhs: Vec<f64> = (0..m).map(|_| rng.normal()).collect();
+            let h = &a + DMatrix::from_diagonal(&DVector::from_vec(reg.clone()));
+            let rhs_v = DVector::from_vec(rhs.clone());
+            let mut exact = None;
+            for set in 0..(1u32 << m) {
+                let on: Vec<usize> = (0..m).filter(|i| set >> i & 1 == 1).collect();
+                let mut f = DVector::<f64>::zeros(m);
+                if !on.is_empty() {
+                    let sub = DMatrix::from_fn(on.len(), on.len(), |r, c| h[(on[r], on[c])]);
+                    let r = DVector::from_fn(on.len(), |r, _| rhs_v[on[r]]);
+                    let x = sub.lu().solve(&r).expect("definite");
+                    for (k, i) in on.iter().enumerate() {
+                        f[*i] = x[k];
+                    }
+                }
+                let grad = &h * &f - &rhs_v;
+                let kkt = (0..m).all(|i| f[i] >= -1e-12 && (f[i] > 1e-12 || grad[i] >= -1e-9));
+                if kkt {
+                    exact = Some(f);
+                    break;
+                }
+            }
+            let exact = exact.expect("a convex problem has a KKT point");
+            let f = projected_gauss_seidel(&a, &reg, &rhs);
+            assert!((&f - &exact).amax() < 1e-6, "{f} vs {exact}");
+        }
+    }
+
+    /// One env step from 40 states that MuJoCo's Hopper-v5 visits with a
+    /// floor contact (`testdata/hopper-contact-onestep.txt`, under the
+    /// SB3-trained probe policy): the velocity error relative to MuJoCo's
+    /// own velocity change, per DoF over the states. MuJoCo's pyramidal
+    /// floor solved here keeps it under a tenth on average (rootz, the
+    /// contact's own direction, under 5 %); rapier's contact with MuJoCo's
+    /// separation (no rebound, rigid friction) missed rootz's change entirely.
+    #[test]
+    fn the_pyramidal_floor_steps_as_mujoco_does_in_contact() {
+        let fixture = include_str!("../testdata/hopper-contact-onestep.txt");
+        let rows: Vec<[Vec<f32>; 3]> = fixture
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| {
+                let mut parts = l.split('|').map(|p| {
+                    p.split_whitespace()
+                        .map(|x| x.parse::<f32>().expect("number"))
+                        .collect::<Vec<f32>>()
+                });
+                std::array::from_fn(|_| parts.next().expect("three parts"))
+            })
+            .collect();
+        assert_eq!(rows.len(), 40);
+        let relative_errors = |model: &Model| -> Vec<f32> {
+            let mut body = PlanarBody::new(model);
+            let n = body.nq();
+            let (mut err, mut change) = (vec![0.0f32; n], vec![0.0f32; n]);
+            let mut v = vec![0.0f32; n];
+            for [before, ctrl, after] in &rows {
+                body.set_state(&before[..n], &before[n..]);
+                body.step(ctrl);
+                body.qvel(&mut v);
+                for i in 0..n {
+                    err[i] += (v[i] - after[n + i]).powi(2);
+                    change[i] += (after[n + i] - before[n + i]).powi(2);
+                }
+            }
+            (0..n).map(|i| (err[i] / change[i]).sqrt()).collect()
+        };
+        let model = crate::hopper::model();
+        assert!(model.softness.mujoco_contact.is_some_and(|c| c.pyramid));
+        let pyramid = relative_errors(&model);
+        let mean = pyramid.iter().sum::<f32>() / pyramid.len() as f32;
+        assert!(mean < 0.1 && pyramid[1] < 0.05, "{pyramid:?}");
+        let mut hooked = model.clone();
+        hooked.softness.mujoco_contact = model.softness.mujoco_contact.map(|c| MujocoContact {
+            pyramid: false,
+            ..c
+        });
+        let old = relative_errors(&hooked);
+        assert!(old[1] > 0.5, "{old:?}");
+    }
+
+    /// MuJoCo's regulariser scale, `body_invweight0` (translation) of
+    /// Hopper-v5's torso, thigh, leg and foot (MuJoCo 4.2.0), from the
+    /// bodies' Jacobians and the assembled mass matrix at qpos0.
+    #[test]
+    fn the_pyramidal_floor_knows_mujocos_body_invweight0() {
+        let model = crate::hopper::model();
+        let mut model = model;
+        let contact = model.softness.mujoco_contact.expect("soft floor");
+        model.softness.mujoco_contact = Some(contact.pyramidal());
+        let body = PlanarBody::new(&model);
+        let got = &body.pyramid_floor.as_ref().expect("floor").invweight0;
+        for (w, want) in got.iter().zip([0.08492, 0.05192, 0.04960, 0.06690]) {
+            assert!((w - want).abs() < 1e-3 * want + 1e-4, "{got:?}");
         }
     }
 

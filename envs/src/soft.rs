@@ -13,6 +13,16 @@ const CONTACT_FREE: f32 = 1.0;
 pub struct MujocoContact {
     pub soft: MujocoSoft,
     pub margin: f32,
+    /// The contacts found and solved as MuJoCo does, with its pyramidal
+    /// friction cone (its default, `cone="pyramidal"`, `impratio` 1, as in
+    /// all four locomotion models; regularisers from
+    /// [`MujocoSoft::pyramid_edge_regulariser`]), and applied to the bodies
+    /// as forces: soft friction, a normal as soft as MuJoCo's for each
+    /// geom's friction, and the rebound of a compressed contact, none of
+    /// which rapier's rigid contact can give. `false`: rapier's contact with
+    /// the separation of [`MujocoSoft::contact_dist`] (the normal mixed by
+    /// the impedance d alone, no rebound) and rigid Coulomb friction.
+    pub pyramid: bool,
 }
 
 impl MujocoContact {
@@ -21,7 +31,19 @@ impl MujocoContact {
     pub fn new([dmin, dmax, width]: [f32; 3], margin: f32) -> Self {
         let mut soft = MujocoSoft::default();
         soft.solimp[..3].copy_from_slice(&[dmin, dmax, width]);
-        MujocoContact { soft, margin }
+        MujocoContact {
+            soft,
+            margin,
+            pyramid: false,
+        }
+    }
+
+    /// The same contact solved as MuJoCo's pyramidal cone (see [`Self::pyramid`]).
+    pub fn pyramidal(self) -> Self {
+        MujocoContact {
+            pyramid: true,
+            ..self
+        }
     }
 }
 
@@ -31,6 +53,7 @@ impl Default for MujocoContact {
         MujocoContact {
             soft: MujocoSoft::default(),
             margin: 0.0,
+            pyramid: false,
         }
     }
 }
@@ -71,7 +94,7 @@ impl Default for MujocoSoft {
 impl MujocoSoft {
     /// a_ref's damping and stiffness, `b = 2 / (dmax timeconst)` and
     /// `k = 1 / (dmax timeconst dampratio)^2`.
-    fn reference_gains(&self) -> (f32, f32) {
+    pub fn reference_gains(&self) -> (f32, f32) {
         let dmax = self.solimp[1];
         let b = 2.0 / (dmax * self.timeconst);
         let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
@@ -224,6 +247,28 @@ impl MujocoSoft {
         }
         let target = vn + h * (d * a_ref + (1.0 - d) * a_free);
         -h * target
+    }
+
+    /// The regulariser of each of the 4 edges n +- mu t_j of MuJoCo's
+    /// pyramidal cone (condim 3) for a contact `depth` inside the margin on
+    /// a body of translational `invweight0` (MuJoCo's `body_invweight0`)
+    /// with pair friction `mu`: (1 - d) / d invweight0 (1 + mu^2) 2 mu^2 /
+    /// impratio (checked against `efc_R` of Hopper-v5 for mu 1, 2, 3 and
+    /// impratio 1, 10). The four edges together act on the normal as one
+    /// row with R / 4 and on each tangent as one with R / (2 mu^2): a
+    /// high-friction geom (the hopper's foot, mu 2) has a normal 10 times
+    /// softer than its impedance alone says, and friction is soft.
+    pub fn pyramid_edge_regulariser(
+        &self,
+        depth: f32,
+        invweight0: f32,
+        mu: f32,
+        impratio: f32,
+    ) -> f32 {
+        // MuJoCo's floor on friction coefficients (mjMINMU).
+        let mu = mu.max(1e-5);
+        let d = self.impedance(depth);
+        (1.0 - d) / d * invweight0 * (1.0 + mu * mu) * 2.0 * mu * mu / impratio
     }
 }
 
