@@ -590,21 +590,23 @@ impl PlanarBody {
         }
     }
 
-    /// MuJoCo's floor contacts for the next pipeline step, the way MuJoCo
-    /// makes and solves them, applied as forces at the contact points:
+    /// MuJoCo's floor contacts and joint limits for the next pipeline step,
+    /// made and solved the way MuJoCo makes and solves them, and applied as
+    /// forces at the contact points and torques on the hinges:
     /// 1. each capsule end within the margin of the plane y = 0 is a contact
-    ///    (MuJoCo's capsule-plane test) at the middle of the gap;
+    ///    (MuJoCo's capsule-plane test) at the middle of the gap; each hinge
+    ///    past a stop of its range is a limit (with `mujoco_limit`);
     /// 2. a contact is four pyramid edges n +- mu t (and n twice for the
-    ///    lateral tangent, which no planar DoF moves), each with MuJoCo's
-    ///    regulariser, reference acceleration -b (J v) - k d r and free
-    ///    acceleration J qacc_smooth;
-    /// 3. the edge forces f >= 0 minimise 1/2 f'(A + R) f + f'(a_free - a_ref),
-    ///    A = J M^-1 J' over all edges (MuJoCo's primal problem), by projected
+    ///    lateral tangent, which no planar DoF moves), a limit one row; each
+    ///    with MuJoCo's regulariser, reference acceleration -b (J v) - k d r
+    ///    and free acceleration J qacc_smooth;
+    /// 3. the row forces f >= 0 minimise 1/2 f'(A + R) f + f'(a_free - a_ref),
+    ///    A = J M^-1 J' over all rows (MuJoCo's primal problem), by projected
     ///    Gauss-Seidel.
     ///
     /// The forces then hold for the pipeline step, as MuJoCo's hold for its
-    /// step; only the joint limits are solved apart (by rapier).
-    fn apply_floor_forces(&mut self) {
+    /// step.
+    fn apply_mujoco_constraints(&mut self) {
         let Some(floor) = &self.pyramid_floor else {
             return;
         };
@@ -631,36 +633,67 @@ impl PlanarBody {
                 }
             }
         }
-        if contacts.is_empty() {
+        // (hinge, rapier dof, +1 at the lower stop / -1 at the upper, r < 0)
+        let mut limits = Vec::new();
+        if self.mujoco_limit.is_some() {
+            let (mb, _) = self
+                .world
+                .multibody_joints
+                .get(self.root)
+                .expect("multibody");
+            for (i, &[lo, hi]) in self.ranges.iter().enumerate() {
+                let link = mb.link(self.link_ids[i + 1]).expect("link");
+                let q = link.joint().coords()[2];
+                if q < lo {
+                    limits.push((i, link.assembly_id(), 1.0f64, q - lo));
+                } else if q > hi {
+                    limits.push((i, link.assembly_id(), -1.0, hi - q));
+                }
+            }
+        }
+        if contacts.is_empty() && limits.is_empty() {
             return;
         }
         let free = self.free_dynamics();
-        let (b_gain, k_gain) = soft.reference_gains();
+        let n = free.qvel.len();
         let mut jac = Vec::new();
         let (mut reg, mut rhs) = (Vec::new(), Vec::new());
+        let mut row = |j: DMatrix<f64>, r: f32, soft: &MujocoSoft, regulariser: f32| {
+            let (b_gain, k_gain) = soft.reference_gains();
+            let d = soft.impedance(-r);
+            let vel = (&j * &free.qvel)[0];
+            let a_ref = -(b_gain as f64) * vel - (k_gain * d * r) as f64;
+            rhs.push(a_ref - (&j * &free.qacc)[0]);
+            reg.push(regulariser as f64);
+            jac.push(j);
+        };
         for c in &contacts {
             let j = &free.jacobians[c.body];
             let rel = c.at - self.world.bodies[self.bodies[c.body]].center_of_mass();
             // Velocity along +y: vy + omega r_x; along +x: vx - omega r_y.
-            let normal = j.row(1) + j.row(2) * rel.x as f64;
-            let tangent = j.row(0) - j.row(2) * rel.y as f64;
+            let normal: DMatrix<f64> = j.rows(1, 1) + j.rows(2, 1) * rel.x as f64;
+            let tangent: DMatrix<f64> = j.rows(0, 1) - j.rows(2, 1) * rel.y as f64;
             let mu = c.mu as f64;
-            let d = soft.impedance(-c.r);
             let edge_reg = soft.pyramid_edge_regulariser(-c.r, floor.invweight0[c.body], c.mu, 1.0);
             for edge in [
                 &normal + &tangent * mu,
                 &normal - &tangent * mu,
-                normal.clone_owned(),
-                normal.clone_owned(),
+                normal.clone(),
+                normal,
             ] {
-                let vel = (&edge * &free.qvel)[0];
-                let a_ref = -(b_gain as f64) * vel - (k_gain * d * c.r) as f64;
-                rhs.push(a_ref - (&edge * &free.qacc)[0]);
-                reg.push(edge_reg as f64);
-                jac.push(edge);
+                row(edge, c.r, &soft, edge_reg);
             }
         }
-        let j = DMatrix::from_fn(jac.len(), free.qvel.len(), |r, c| jac[r][c]);
+        if let Some(limit) = &self.mujoco_limit {
+            for &(i, dof, sign, r) in &limits {
+                let mut j = DMatrix::<f64>::zeros(1, n);
+                j[(0, dof)] = sign;
+                let d = limit.impedance(-r);
+                // MuJoCo's R for a limit: (1 - d) / d dof_invweight0.
+                row(j, r, limit, (1.0 - d) / d * self.invweight0[i]);
+            }
+        }
+        let j = DMatrix::from_fn(jac.len(), n, |r, c| jac[r][(0, c)]);
         let a = &j * free.mass.solve(&j.transpose());
         let f = projected_gauss_seidel(&a, &reg, &rhs);
         for (k, c) in contacts.iter().enumerate() {
@@ -669,6 +702,13 @@ impl PlanarBody {
             let tangent = c.mu as f64 * (e[0] - e[1]);
             let force = Vector::new(tangent as f32, normal as f32);
             self.world.bodies[self.bodies[c.body]].add_force_at_point(force, c.at, false);
+        }
+        for (k, &(i, _, sign, _)) in limits.iter().enumerate() {
+            // A generalized torque on the hinge: equal and opposite torques
+            // on the child and its parent (as the motors').
+            let tau = (sign * f[4 * contacts.len() + k]) as f32;
+            self.world.bodies[self.bodies[i + 1]].add_torque(tau, false);
+            self.world.bodies[self.bodies[self.parents[i]]].add_torque(-tau, false);
         }
     }
 
@@ -755,14 +795,13 @@ impl PlanarBody {
             if rep == 0 || springs {
                 self.apply_torques(ctrl);
             }
-            if self.mujoco_limit.is_some() {
-                self.set_limit_motors(ctrl);
-            }
-            // The floor's forces change every pipeline step, so with it the
-            // applied forces are rebuilt every pipeline step.
+            // The constraint forces change every pipeline step, so with
+            // them the applied forces are rebuilt every pipeline step.
             if self.pyramid_floor.is_some() {
                 self.apply_torques(ctrl);
-                self.apply_floor_forces();
+                self.apply_mujoco_constraints();
+            } else if self.mujoco_limit.is_some() {
+                self.set_limit_motors(ctrl);
             }
             match &self.soft_floor {
                 Some(hooks) => self.world.step_with_hooks(&mut self.pipeline, hooks),
@@ -897,46 +936,54 @@ mod tests {
     /// deg) set past its upper stop at (angle, rate, control): its rate after
     /// one env step against MuJoCo 4.1.0's Walker2d-v5 from the same state
     /// (the other hinges clear of their limits but the right leg's and the
-    /// left thigh's and leg's at -0.5 rad).
+    /// left thigh's and leg's at -0.5 rad). The limit is MuJoCo's row of the
+    /// constraint problem, its force held for each 2 ms pipeline step (Euler)
+    /// where MuJoCo integrates by RK4: within 15 % of MuJoCo's change at
+    /// 2 ms, and within 3 % at 0.25 ms, where the integrators agree.
     #[test]
     fn mujoco_limits_give_mujocos_one_step_response_at_a_stop() {
         let model = crate::walker2d::model();
         assert!(model.softness.mujoco_limit.is_some());
-        let mut body = PlanarBody::new(&model);
-        // MuJoCo's dof_invweight0 of the thigh, leg and foot.
-        for (w, want) in body.invweight0.iter().zip([12.106, 9.595, 18.211]) {
-            assert!((w - want).abs() < 1e-2, "{:?}", body.invweight0);
-        }
-        let n = body.nq();
-        // (angle, rate, control on the thigh) -> MuJoCo's rate after one step.
-        let cases = [
-            (0.01, 0.0, 0.0, -0.133),
-            (0.01, 0.0, 1.0, 0.190),
-            (0.0005, 0.0, 1.0, 0.343),
-            (0.01, 2.0, 0.0, 0.676),
-            (0.01, -2.0, 0.0, -2.021),
-            (0.05, 0.0, 1.0, -0.344),
-        ];
-        for (q0, v0, u, mujoco) in cases {
-            let mut q = vec![0.0f32; n];
-            q[1] = 2.25;
-            q[3] = q0;
-            for i in [4, 6, 7] {
-                q[i] = -0.5;
+        let mut fine = model.clone();
+        fine.reps *= 8;
+        for (model, tolerance) in [(model, 0.15), (fine, 0.03)] {
+            let mut body = PlanarBody::new(&model);
+            // MuJoCo's dof_invweight0 of the thigh, leg and foot.
+            for (w, want) in body.invweight0.iter().zip([12.106, 9.595, 18.211]) {
+                assert!((w - want).abs() < 1e-2, "{:?}", body.invweight0);
             }
-            let mut v = vec![0.0f32; n];
-            v[3] = v0;
-            body.set_state(&q, &v);
-            let mut ctrl = vec![0.0f32; n - 3];
-            ctrl[0] = u;
-            body.step(&ctrl);
-            body.qvel(&mut v);
-            let change: f32 = mujoco - v0;
-            assert!(
-                (v[3] - mujoco).abs() <= 0.1 * change.abs() + 0.01,
-                "from ({q0}, {v0}, {u}): {} where MuJoCo reaches {mujoco}",
-                v[3]
-            );
+            let n = body.nq();
+            // (angle, rate, control on the thigh) -> MuJoCo's rate after one step.
+            let cases = [
+                (0.01, 0.0, 0.0, -0.133),
+                (0.01, 0.0, 1.0, 0.190),
+                (0.0005, 0.0, 1.0, 0.343),
+                (0.01, 2.0, 0.0, 0.676),
+                (0.01, -2.0, 0.0, -2.021),
+                (0.05, 0.0, 1.0, -0.344),
+            ];
+            for (q0, v0, u, mujoco) in cases {
+                let mut q = vec![0.0f32; n];
+                q[1] = 2.25;
+                q[3] = q0;
+                for i in [4, 6, 7] {
+                    q[i] = -0.5;
+                }
+                let mut v = vec![0.0f32; n];
+                v[3] = v0;
+                body.set_state(&q, &v);
+                let mut ctrl = vec![0.0f32; n - 3];
+                ctrl[0] = u;
+                body.step(&ctrl);
+                body.qvel(&mut v);
+                let change: f32 = mujoco - v0;
+                assert!(
+                    (v[3] - mujoco).abs() <= tolerance * change.abs() + 0.005,
+                    "reps {}, from ({q0}, {v0}, {u}): {} where MuJoCo reaches {mujoco}",
+                    model.reps,
+                    v[3]
+                );
+            }
         }
     }
 
@@ -966,9 +1013,8 @@ mod tests {
         };
         // MuJoCo's measured velocities (0.318 is not 1/pi).
         #[allow(clippy::approx_constant)]
-        // The hopper's pyramidal floor to 0.04 over six steps, the rebound
-        // included; the walker's (rapier's contact, which cannot push
-        // out) to 0.1 over the first four.
+        // The pyramidal floor to 0.04 (the hopper) and 0.05 (the walker)
+        // over six steps, the rebound included.
         let cases = [
             (
                 crate::hopper::model(),
@@ -981,8 +1027,8 @@ mod tests {
                 crate::walker2d::model(),
                 -0.039,
                 [-0.636, -0.318, -0.104, 0.030, 0.107, 0.144],
-                4,
-                0.1,
+                6,
+                0.05,
             ),
         ];
         for (model, offset, mujoco, steps, tolerance) in cases {

@@ -117,7 +117,7 @@ pub fn model() -> Model {
         substeps: 1,
         softness: Softness {
             mujoco_limit: Some(MujocoSoft::default()),
-            mujoco_contact: Some(MujocoContact::default()),
+            mujoco_contact: Some(MujocoContact::default().pyramidal()),
             ..Softness::default()
         },
     }
