@@ -477,6 +477,48 @@ fn reward_learners_match_an_expert_density_end_to_end() {
     );
 }
 
+/// Issue 12's two probe policies (actor-only checkpoints in
+/// `results/transfer/probes/`, 200k steps of SAC each), evaluated on
+/// rapier's hopper, fall as they fall in MuJoCo's Hopper-v5 (4.2.0, 10
+/// episodes): the one trained on the earlier rapier body after 183-193
+/// steps there (return 511 +- 12), the one SB3 trained in MuJoCo after
+/// 241-415 (943). On the body before MuJoCo's constraint problem they
+/// stayed up 847 and 925 steps on average (returns 2610 and 2597).
+#[test]
+fn the_hopper_probes_fall_on_rapier_where_they_fall_in_mujoco() {
+    let probes = concat!(env!("CARGO_MANIFEST_DIR"), "/results/transfer/probes");
+    let eval = |name: &str| {
+        let probe = format!("{probes}/{name}");
+        let e = json_of(&run_ok(saferl().args([
+            "eval",
+            &probe,
+            "--episodes",
+            "10",
+            "--seed",
+            "0",
+            "--json",
+        ])));
+        let lengths: Vec<f64> = e["lengths"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|l| l.as_f64().unwrap())
+            .collect();
+        let mean_length = lengths.iter().sum::<f64>() / lengths.len() as f64;
+        (lengths, mean_length, e["return_mean"].as_f64().unwrap())
+    };
+    let (lengths, _, ret) = eval("hopper-rapier-sac-s0");
+    assert!(
+        lengths.iter().all(|l| (170.0..=210.0).contains(l)) && (450.0..570.0).contains(&ret),
+        "rapier-trained probe: {lengths:?}, return {ret}"
+    );
+    let (lengths, mean, ret) = eval("hopper-sb3-sac-s0");
+    assert!(
+        (220.0..420.0).contains(&mean) && (600.0..1300.0).contains(&ret),
+        "SB3 probe: {lengths:?}, return {ret}"
+    );
+}
+
 #[test]
 fn algos_list_the_registry_with_their_tables() {
     let algos = json_of(&run_ok(saferl().args(["algos", "--json"])));
