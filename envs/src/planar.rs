@@ -19,7 +19,12 @@
 //!   half-cheetah's joints 12-16 % short of MuJoCo's one-step response);
 //! - geoms collide with the floor only (MuJoCo's `contype`/`conaffinity`
 //!   leave these models without self-collision, hopper's non-adjacent links
-//!   aside), with MuJoCo's pair friction, the larger of the two geoms'.
+//!   aside), with MuJoCo's pair friction, the larger of the two geoms';
+//! - with [`MujocoContact::pyramid`] (the hopper and walker2d) the floor
+//!   contacts and joint limits are MuJoCo's constraint problem itself, made
+//!   and solved here before every pipeline step and applied as forces;
+//!   otherwise rapier's contact with MuJoCo's soft normal (a contact hook)
+//!   and joint motors for the limits.
 //!
 //! Reset restores a snapshot of the freshly built world and sets the
 //! coordinates, so a seed determines the trajectory bit for bit.
@@ -175,10 +180,11 @@ impl PhysicsHooks for SoftFloor {
     }
 }
 
-/// MuJoCo's floor contacts with its pyramidal cone ([`MujocoContact::pyramid`]),
-/// found, solved and applied by [`PlanarBody`] itself before each pipeline
-/// step; rapier's solver never sees them.
-struct PyramidFloor {
+/// MuJoCo's floor contacts with its pyramidal cone ([`MujocoContact::pyramid`])
+/// and, with `Softness::mujoco_limit`, its joint limits: found, solved and
+/// applied by [`PlanarBody`] itself before each pipeline step
+/// ([`PlanarBody::apply_mujoco_constraints`]); rapier's solver never sees them.
+struct MujocoConstraints {
     contact: MujocoContact,
     /// MuJoCo's translational `body_invweight0` of each body (the mean of
     /// the diagonal of J M^-1 J^T over MuJoCo's three axes at qpos0, the
@@ -215,11 +221,11 @@ impl Softness {
 
 const GRAVITY: f32 = -9.81;
 
-/// Projected Gauss-Seidel sweeps at most, for the pyramidal floor's forces.
+/// Projected Gauss-Seidel sweeps at most, for MuJoCo's constraint forces.
 const PGS_SWEEPS: usize = 200;
 
 /// The f >= 0 minimising 1/2 f'(A + diag(reg)) f - f' rhs (MuJoCo's primal
-/// problem for contact edges, rhs = a_ref - a_free), by projected
+/// problem over the constraint rows, rhs = a_ref - a_free), by projected
 /// Gauss-Seidel: each f_i in turn set to its minimiser given the others and
 /// clipped at 0, until no f_i moves by more than 1e-9 of the largest.
 fn projected_gauss_seidel(a: &DMatrix<f64>, reg: &[f64], rhs: &[f64]) -> DVector<f64> {
@@ -274,8 +280,8 @@ pub struct PlanarBody {
     pipeline_dt: f32,
     /// With `Softness::mujoco_contact`: MuJoCo's soft floor.
     soft_floor: Option<SoftFloor>,
-    /// With [`MujocoContact::pyramid`]: MuJoCo's floor, solved here.
-    pyramid_floor: Option<PyramidFloor>,
+    /// With [`MujocoContact::pyramid`]: MuJoCo's floor and limits, solved here.
+    mujoco_constraints: Option<MujocoConstraints>,
     /// Mass and rotational inertia (about the centre of mass) of each body.
     masses: Vec<[f32; 2]>,
     /// Each hinge's position in its child's frame.
@@ -494,7 +500,7 @@ impl PlanarBody {
                     floor,
                     h: model.dt / model.reps as f32,
                 }),
-            pyramid_floor: None,
+            mujoco_constraints: None,
             masses: props
                 .iter()
                 .map(|p| [p.mass as f32, p.inertia as f32])
@@ -512,7 +518,7 @@ impl PlanarBody {
                     ((g[(0, 0)] + g[(1, 1)]) / 3.0) as f32
                 })
                 .collect();
-            body.pyramid_floor = Some(PyramidFloor {
+            body.mujoco_constraints = Some(MujocoConstraints {
                 contact,
                 invweight0,
             });
@@ -607,7 +613,7 @@ impl PlanarBody {
     /// The forces then hold for the pipeline step, as MuJoCo's hold for its
     /// step.
     fn apply_mujoco_constraints(&mut self) {
-        let Some(floor) = &self.pyramid_floor else {
+        let Some(floor) = &self.mujoco_constraints else {
             return;
         };
         let MujocoContact { soft, margin, .. } = floor.contact;
@@ -797,7 +803,7 @@ impl PlanarBody {
             }
             // The constraint forces change every pipeline step, so with
             // them the applied forces are rebuilt every pipeline step.
-            if self.pyramid_floor.is_some() {
+            if self.mujoco_constraints.is_some() {
                 self.apply_torques(ctrl);
                 self.apply_mujoco_constraints();
             } else if self.mujoco_limit.is_some() {
@@ -1151,7 +1157,7 @@ mod tests {
         let contact = model.softness.mujoco_contact.expect("soft floor");
         model.softness.mujoco_contact = Some(contact.pyramidal());
         let body = PlanarBody::new(&model);
-        let got = &body.pyramid_floor.as_ref().expect("floor").invweight0;
+        let got = &body.mujoco_constraints.as_ref().expect("floor").invweight0;
         for (w, want) in got.iter().zip([0.08492, 0.05192, 0.04960, 0.06690]) {
             assert!((w - want).abs() < 1e-3 * want + 1e-4, "{got:?}");
         }
