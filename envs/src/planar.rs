@@ -1017,10 +1017,19 @@ mod tests {
                 v[1]
             })
         };
-        // MuJoCo's measured velocities (0.318 is not 1/pi).
+        let hooked = |mut model: Model| {
+            model.softness.mujoco_contact = model.softness.mujoco_contact.map(|c| MujocoContact {
+                pyramid: false,
+                ..c
+            });
+            model
+        };
+        // MuJoCo's measured velocities (0.318 is not 1/pi). The pyramidal
+        // floor to 0.04 (the hopper) and 0.05 (the walker) over six steps,
+        // the rebound included; rapier's contact with MuJoCo's separation
+        // (the half-cheetah's floor) to 0.1 over the first four, as it
+        // cannot push out.
         #[allow(clippy::approx_constant)]
-        // The pyramidal floor to 0.04 (the hopper) and 0.05 (the walker)
-        // over six steps, the rebound included.
         let cases = [
             (
                 crate::hopper::model(),
@@ -1035,6 +1044,20 @@ mod tests {
                 [-0.636, -0.318, -0.104, 0.030, 0.107, 0.144],
                 6,
                 0.05,
+            ),
+            (
+                hooked(crate::hopper::model()),
+                -0.037,
+                [-0.706, -0.429, -0.219, -0.067, 0.037, 0.103],
+                4,
+                0.1,
+            ),
+            (
+                hooked(crate::walker2d::model()),
+                -0.039,
+                [-0.636, -0.318, -0.104, 0.030, 0.107, 0.144],
+                4,
+                0.1,
             ),
         ];
         for (model, offset, mujoco, steps, tolerance) in cases {
