@@ -640,7 +640,7 @@ impl PlanarBody {
             }
         }
         // (hinge, rapier dof, +1 at the lower stop / -1 at the upper, r < 0)
-        let mut limits = Vec::new();
+        let mut limits: Vec<(usize, usize, f64, f32)> = Vec::new();
         if self.mujoco_limit.is_some() {
             let (mb, _) = self
                 .world
@@ -662,44 +662,45 @@ impl PlanarBody {
         }
         let free = self.free_dynamics();
         let n = free.qvel.len();
-        let mut jac = Vec::new();
+        // Every row's Jacobian, n numbers each, one after the other.
+        let mut jac: Vec<f64> = Vec::with_capacity((4 * contacts.len() + limits.len()) * n);
         let (mut reg, mut rhs) = (Vec::new(), Vec::new());
-        let mut row = |j: DMatrix<f64>, r: f32, soft: &MujocoSoft, regulariser: f32| {
-            let (b_gain, k_gain) = soft.reference_gains();
-            let d = soft.impedance(-r);
-            let vel = (&j * &free.qvel)[0];
-            let a_ref = -(b_gain as f64) * vel - (k_gain * d * r) as f64;
-            rhs.push(a_ref - (&j * &free.qacc)[0]);
-            reg.push(regulariser as f64);
-            jac.push(j);
-        };
+        let mut row =
+            |j: &mut dyn Iterator<Item = f64>, r: f32, soft: &MujocoSoft, regulariser: f32| {
+                let start = jac.len();
+                jac.extend(j);
+                let j = &jac[start..];
+                let dot =
+                    |x: &DVector<f64>| j.iter().zip(x.iter()).map(|(a, b)| a * b).sum::<f64>();
+                rhs.push(soft.reference(r, dot(&free.qvel) as f32) as f64 - dot(&free.qacc));
+                reg.push(regulariser as f64);
+            };
         for c in &contacts {
             let j = &free.jacobians[c.body];
             let rel = c.at - self.world.bodies[self.bodies[c.body]].center_of_mass();
             // Velocity along +y: vy + omega r_x; along +x: vx - omega r_y.
-            let normal: DMatrix<f64> = j.rows(1, 1) + j.rows(2, 1) * rel.x as f64;
-            let tangent: DMatrix<f64> = j.rows(0, 1) - j.rows(2, 1) * rel.y as f64;
-            let mu = c.mu as f64;
+            let normal = |k: usize| j[(1, k)] + j[(2, k)] * rel.x as f64;
+            let tangent = |k: usize| j[(0, k)] - j[(2, k)] * rel.y as f64;
             let edge_reg = soft.pyramid_edge_regulariser(-c.r, floor.invweight0[c.body], c.mu, 1.0);
-            for edge in [
-                &normal + &tangent * mu,
-                &normal - &tangent * mu,
-                normal.clone(),
-                normal,
-            ] {
-                row(edge, c.r, &soft, edge_reg);
+            // n + mu t, n - mu t, and n twice for the lateral tangent.
+            for side in [1.0, -1.0, 0.0, 0.0] {
+                let mu = side * c.mu as f64;
+                row(
+                    &mut (0..n).map(|k| normal(k) + mu * tangent(k)),
+                    c.r,
+                    &soft,
+                    edge_reg,
+                );
             }
         }
         if let Some(limit) = &self.mujoco_limit {
             for &(i, dof, sign, r) in &limits {
-                let mut j = DMatrix::<f64>::zeros(1, n);
-                j[(0, dof)] = sign;
-                let d = limit.impedance(-r);
-                // MuJoCo's R for a limit: (1 - d) / d dof_invweight0.
-                row(j, r, limit, (1.0 - d) / d * self.invweight0[i]);
+                let regulariser = limit.regulariser(-r, self.invweight0[i]);
+                let mut j = (0..n).map(|k| if k == dof { sign } else { 0.0 });
+                row(&mut j, r, limit, regulariser);
             }
         }
-        let j = DMatrix::from_fn(jac.len(), n, |r, c| jac[r][(0, c)]);
+        let j = DMatrix::from_row_slice(reg.len(), n, &jac);
         let a = &j * free.mass.solve(&j.transpose());
         let f = projected_gauss_seidel(&a, &reg, &rhs);
         for (k, c) in contacts.iter().enumerate() {
@@ -798,13 +799,13 @@ impl PlanarBody {
         for rep in 0..self.reps {
             // Motor torques hold for the whole step; springs follow the
             // angles at the start of each pipeline step.
-            if rep == 0 || springs {
-                self.apply_torques(ctrl);
-            }
             // The constraint forces change every pipeline step, so with
             // them the applied forces are rebuilt every pipeline step.
-            if self.mujoco_constraints.is_some() {
+            let constraints = self.mujoco_constraints.is_some();
+            if rep == 0 || springs || constraints {
                 self.apply_torques(ctrl);
+            }
+            if constraints {
                 self.apply_mujoco_constraints();
             } else if self.mujoco_limit.is_some() {
                 self.set_limit_motors(ctrl);
@@ -938,6 +939,16 @@ impl PlanarBody {
 mod tests {
     use super::*;
 
+    /// `model` with its floor through rapier's contact and the hook, and
+    /// joint motors for its limits (`MujocoContact::pyramid` off).
+    fn hooked(mut model: Model) -> Model {
+        model.softness.mujoco_contact = model.softness.mujoco_contact.map(|c| MujocoContact {
+            pyramid: false,
+            ..c
+        });
+        model
+    }
+
     /// The walker lifted clear of the floor, its right thigh (range [-150, 0]
     /// deg) set past its upper stop at (angle, rate, control): its rate after
     /// one env step against MuJoCo 4.1.0's Walker2d-v5 from the same state
@@ -1016,13 +1027,6 @@ mod tests {
                 body.qvel(&mut v);
                 v[1]
             })
-        };
-        let hooked = |mut model: Model| {
-            model.softness.mujoco_contact = model.softness.mujoco_contact.map(|c| MujocoContact {
-                pyramid: false,
-                ..c
-            });
-            model
         };
         // MuJoCo's measured velocities (0.318 is not 1/pi). The pyramidal
         // floor to 0.04 (the hopper) and 0.05 (the walker) over six steps,
@@ -1161,12 +1165,7 @@ mod tests {
         let pyramid = relative_errors(&model);
         let mean = pyramid.iter().sum::<f32>() / pyramid.len() as f32;
         assert!(mean < 0.1 && pyramid[1] < 0.05, "{pyramid:?}");
-        let mut hooked = model.clone();
-        hooked.softness.mujoco_contact = model.softness.mujoco_contact.map(|c| MujocoContact {
-            pyramid: false,
-            ..c
-        });
-        let old = relative_errors(&hooked);
+        let old = relative_errors(&hooked(model));
         assert!(old[1] > 0.5, "{old:?}");
     }
 

@@ -94,11 +94,27 @@ impl Default for MujocoSoft {
 impl MujocoSoft {
     /// a_ref's damping and stiffness, `b = 2 / (dmax timeconst)` and
     /// `k = 1 / (dmax timeconst dampratio)^2`.
-    pub fn reference_gains(&self) -> (f32, f32) {
+    fn reference_gains(&self) -> (f32, f32) {
         let dmax = self.solimp[1];
         let b = 2.0 / (dmax * self.timeconst);
         let k = 1.0 / (dmax * self.timeconst * self.dampratio).powi(2);
         (b, k)
+    }
+
+    /// The reference acceleration a_ref = -b v - k d r of a row at signed
+    /// distance `r` from its constraint (< 0: past it) moving at `v`, with d
+    /// the impedance at `-r`.
+    pub fn reference(&self, r: f32, v: f32) -> f32 {
+        let (b, k) = self.reference_gains();
+        -b * v - k * self.impedance((-r).max(0.0)) * r
+    }
+
+    /// MuJoCo's regulariser R = (1 - d) / d w of a row `depth` past its
+    /// constraint, w its approximate inverse inertia (`diagApprox`: a dof's
+    /// or a body's `invweight0`, times the pyramid's factor for a contact).
+    pub fn regulariser(&self, depth: f32, w: f32) -> f32 {
+        let d = self.impedance(depth);
+        (1.0 - d) / d * w
     }
 
     /// The impedance d at distance `depth` (>= 0) past the limit.
@@ -139,15 +155,13 @@ impl MujocoSoft {
         if r >= 0.0 {
             return None;
         }
-        let d = self.impedance(-r);
-        let (b, k) = self.reference_gains();
-        let a_ref = -b * (n * v) - k * d * r;
+        let a_ref = self.reference(r, n * v);
         // A limit only pushes: none where the joint already heads into its
         // range faster than the reference asks.
         if n * a_free >= a_ref {
             return None;
         }
-        let regulariser = (1.0 - d) / d * invweight0;
+        let regulariser = self.regulariser(-r, invweight0);
         Some((v + n * h * a_ref, 1.0 / (h * regulariser)))
     }
 
@@ -181,7 +195,7 @@ impl MujocoSoft {
         let r0 = n * (q - limit);
         let u_h = self.integrate(r0, n * v, n * a_free, h, substeps)?;
         let d = self.impedance((-r0).max(0.0));
-        let regulariser = (1.0 - d) / d * invweight0;
+        let regulariser = self.regulariser((-r0).max(0.0), invweight0);
         let target = (n * u_h - (1.0 - d) * (v + h * a_free)) / d;
         Some((target, 1.0 / (h * regulariser)))
     }
@@ -239,8 +253,7 @@ impl MujocoSoft {
             return dist + CONTACT_FREE;
         }
         let d = self.impedance(-dist);
-        let (b, k) = self.reference_gains();
-        let a_ref = -b * vn - k * d * dist;
+        let a_ref = self.reference(dist, vn);
         // A contact only pushes.
         if a_ref <= a_free {
             return CONTACT_FREE;
@@ -267,8 +280,10 @@ impl MujocoSoft {
     ) -> f32 {
         // MuJoCo's floor on friction coefficients (mjMINMU).
         let mu = mu.max(1e-5);
-        let d = self.impedance(depth);
-        (1.0 - d) / d * invweight0 * (1.0 + mu * mu) * 2.0 * mu * mu / impratio
+        self.regulariser(
+            depth,
+            invweight0 * (1.0 + mu * mu) * 2.0 * mu * mu / impratio,
+        )
     }
 }
 
