@@ -21,7 +21,8 @@
 //! floor friction times this), `SAFERL_PYRAMID=1` or `0` (the planar bodies'
 //! floor contacts as MuJoCo's pyramidal cone, soft friction included, or
 //! the impedance alone with rigid friction). The ant takes
-//! the last two ("1": its own defaults, MuJoCo's with margin 0.02).
+//! the last three ("1": its own defaults, MuJoCo's with margin 0.02) and
+//! `SAFERL_SUBSTEPS` (rapier pipeline steps per MuJoCo timestep).
 
 use std::io::{BufRead, BufWriter, Write};
 
@@ -104,6 +105,17 @@ fn main() {
         if let Some(contact) = mujoco_contacts_override(softness.contacts.unwrap_or_default()) {
             softness.contacts = contact;
         }
+        pyramid_override(softness.contacts.as_mut());
+        // Rapier pipeline steps per MuJoCo timestep (`AntSoftness::substeps`).
+        if let Ok(text) = std::env::var("SAFERL_SUBSTEPS") {
+            match text.trim().parse::<usize>() {
+                Ok(k) if k > 0 => softness.substeps = k,
+                _ => {
+                    eprintln!("SAFERL_SUBSTEPS: want a positive integer, got {text:?}");
+                    std::process::exit(2);
+                }
+            }
+        }
         Box::new(Ant::with_softness(false, softness))
     } else {
         Box::new(planar(&name))
@@ -182,19 +194,7 @@ fn planar(name: &str) -> PlanarBody {
     {
         model.softness.mujoco_contact = contact;
     }
-    // MuJoCo's pyramidal cone on the floor contacts, or the impedance alone
-    // with rigid friction (`MujocoContact::pyramid`).
-    let pyramid = std::env::var("SAFERL_PYRAMID");
-    if let (Ok(text), Some(contact)) = (&pyramid, model.softness.mujoco_contact.as_mut()) {
-        contact.pyramid = match text.trim() {
-            "1" => true,
-            "0" => false,
-            _ => {
-                eprintln!("SAFERL_PYRAMID: want 0 or 1, got {text:?}");
-                std::process::exit(2);
-            }
-        };
-    }
+    pyramid_override(model.softness.mujoco_contact.as_mut());
     if let Ok(text) = std::env::var("SAFERL_FRICTION_SCALE") {
         let Ok(scale) = text.trim().parse::<f32>() else {
             eprintln!("SAFERL_FRICTION_SCALE: want a number, got {text:?}");
@@ -228,6 +228,23 @@ fn planar(name: &str) -> PlanarBody {
         model.substeps = substeps;
     }
     PlanarBody::new(&model)
+}
+
+/// `SAFERL_PYRAMID`: MuJoCo's pyramidal cone on the floor contacts, solved
+/// by the body (1), or the impedance alone through rapier's contact with
+/// rigid friction (0) (`MujocoContact::pyramid`).
+fn pyramid_override(contact: Option<&mut MujocoContact>) {
+    let (Ok(text), Some(contact)) = (std::env::var("SAFERL_PYRAMID"), contact) else {
+        return;
+    };
+    contact.pyramid = match text.trim() {
+        "1" => true,
+        "0" => false,
+        _ => {
+            eprintln!("SAFERL_PYRAMID: want 0 or 1, got {text:?}");
+            std::process::exit(2);
+        }
+    };
 }
 
 /// `SAFERL_MUJOCO_CONTACTS`: MuJoCo's soft floor contacts

@@ -10,28 +10,33 @@
 //! hip) and 0.4 sqrt 2 (ankle); density 5; armature 1 and damping 1 on every
 //! hinge; motors with gear 150 in Gymnasium's actuator order (hip 4, ankle
 //! 4, hip 1, ankle 1, hip 2, ankle 2, hip 3, ankle 3); friction 1; timestep
-//! 0.01 with frame skip 5 (an env step is 0.05 s: [`REPS`] rapier pipeline
-//! steps of 0.01 s). One rapier multibody: a 6-DoF free joint from the world
-//! to the torso and the eight hinges, with MuJoCo's per-DoF armature and
+//! 0.01 with frame skip 5 (an env step is 0.05 s: [`REPS`] MuJoCo
+//! timesteps). One rapier multibody: a 6-DoF free joint from the world to
+//! the torso and the eight hinges, with MuJoCo's per-DoF armature and
 //! damping; the geoms collide with the floor only.
 //!
-//! Joint limits and floor contacts are MuJoCo's soft ones by default
-//! ([`AntSoftness`], the math in [`crate::soft`]): ant.xml keeps MuJoCo's
-//! default solref (0.02, 1) and solimp (0.9, 0.95, 0.001) for both, and its
-//! geoms' margins of 0.01 make every floor contact act from 0.02 apart (the
-//! pair's `includemargin`). A limit is a joint motor set before each pipeline
-//! step where it acts within the step, its target the velocity MuJoCo's
-//! limit equation reaches over the step, followed by RK4 as ant.xml's
-//! integrator follows it ([`MujocoSoft::motor_integrated`]), its damping from
-//! MuJoCo's regulariser at the hinge's `dof_invweight0`; a floor contact
-//! point gets, in a solver-contact hook, the separation at which rapier's
-//! rigid bound is MuJoCo's soft-contact velocity. Rapier's rigid limits
-//! stopped a hinge at its range in one step where MuJoCo's take several, and
-//! the ankles, which start outside their ranges, stayed there: in 99 % of the
-//! states the ant visits a hinge is within 0.05 rad of a range end, and
-//! lifted clear of the floor and of every limit the one-step velocity error
-//! was 1.2 % against 17 % with a limit engaged
-//! (`scripts/compare_mujoco_dynamics.py --env ant`).
+//! Joint limits and floor contacts are MuJoCo's own constraint problem by
+//! default ([`AntSoftness`], [`MujocoContact::pyramid`]): before every
+//! pipeline step the ant finds each sphere (the torso, every capsule end)
+//! within the pair margin (0.02: ant.xml's geom margins of 0.01, summed) of
+//! the floor and each hinge past a stop, makes MuJoCo's rows for them (a
+//! contact is the pyramid's four edges n +- mu t, its first tangent the
+//! capsule's axis in the plane as MuJoCo's capsule-plane test sets it; a
+//! limit one row; the default solref (0.02, 1) and solimp (0.9, 0.95,
+//! 0.001) that ant.xml keeps), solves MuJoCo's primal problem over them
+//! with the mass matrix, Jacobians and free acceleration assembled from the
+//! bodies ([`crate::soft::ConstraintRows`]), and applies the forces; rapier
+//! integrates, four pipeline steps per MuJoCo timestep, as RK4 solves
+//! MuJoCo's constraints four times a step. At 40 states the ant visits
+//! the free and the constrained accelerations are MuJoCo's to 1e-3
+//! (`testdata/ant-qacc.txt`); one env step's velocity error relative to
+//! MuJoCo's change is 0.076 in contact, 0.061 without, 0.028 in the air
+//! (`scripts/compare_mujoco_dynamics.py --env ant --policy ...`), against
+//! 0.214, 0.179 and 0.062 for the construction it replaced, which
+//! [`AntSoftness`] still offers: the limits as joint motors set before each
+//! pipeline step ([`MujocoSoft::motor_integrated`]) and the floor as
+//! rapier's contact with MuJoCo's soft-contact velocity as its separation
+//! (a solver-contact hook, rigid friction).
 //!
 //! Observation (27): `qpos[2..]` (torso height, orientation quaternion w x y
 //! z, eight hinge angles in MuJoCo's joint order hip 1, ankle 1, ..., ankle 4)
@@ -50,23 +55,26 @@
 //! Where it differs from MuJoCo: the observation leaves out Ant-v5's 78
 //! clipped external contact forces (`include_cfrc_ext_in_observation=False`,
 //! the 27-dimensional ant of model-based RL); the contact cost 5e-4 sum of
-//! squared clipped contact forces is computed from rapier's normal contact
-//! impulses on each body (force and torque about its centre of mass, friction
-//! left out); friction is rapier's rigid Coulomb cone where MuJoCo's is soft;
-//! rapier steps symplectic Euler ([`REPS`] steps of 0.01 s) where MuJoCo
-//! steps RK4 at 0.01 s. AIRL's crippled ant also uses friction 1.5, a
+//! squared clipped contact forces takes each MuJoCo body's floor forces of
+//! the last pipeline step with their torque about the ant's centre of mass
+//! (MuJoCo's `cfrc_ext`, from its last RK4 stage); the constraint forces
+//! hold through a pipeline step (symplectic Euler, 2.5 ms) where MuJoCo
+//! integrates RK4 at 0.01 s. AIRL's crippled ant also uses friction 1.5, a
 //! different reward and no termination; here it keeps Ant-v5's.
 
+use rapier3d::na::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Matrix6, Vector3, Vector6};
 use rapier3d::prelude::*;
 use saferl_num::rng::Rng;
 
 use crate::scene::{Color, Scene};
-use crate::soft::{MujocoContact, MujocoSoft};
+use crate::soft::{pyramid_force, ConstraintRows, MujocoContact, MujocoSoft};
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.01 * 5.0;
-/// Pipeline steps per env step: MuJoCo's 0.01 s timestep, each one solver
-/// substep, so that limit motors and contact targets follow every step.
+/// MuJoCo timesteps (0.01 s) per env step; each is
+/// [`AntSoftness::substeps`] rapier pipeline steps of one solver iteration,
+/// so that the constraint forces, limit motors and contact targets follow
+/// every step.
 pub const REPS: usize = 5;
 const GRAVITY: f32 = -9.81;
 /// ant.xml's armature and damping on every hinge.
@@ -141,6 +149,13 @@ impl World {
 pub struct AntSoftness {
     pub limits: Option<MujocoSoft>,
     pub contacts: Option<MujocoContact>,
+    /// Rapier pipeline steps per MuJoCo timestep (0.01 s). MuJoCo's RK4
+    /// solves its constraints four times a step; held for a whole step, a
+    /// limit's force (the ant's hinges sit at a stop in most states)
+    /// overshoots: with [`MujocoContact::pyramid`], one substep left a
+    /// one-step velocity error of 0.10 in the air, 2 0.042, 4 0.028, 8
+    /// 0.027 (0.062 with the limits as integrated joint motors).
+    pub substeps: usize,
 }
 
 impl Default for AntSoftness {
@@ -150,8 +165,9 @@ impl Default for AntSoftness {
             contacts: Some(MujocoContact {
                 soft: MujocoSoft::default(),
                 margin: CONTACT_MARGIN,
-                pyramid: false,
+                pyramid: true,
             }),
+            substeps: 4,
         }
     }
 }
@@ -162,6 +178,7 @@ impl AntSoftness {
         AntSoftness {
             limits: None,
             contacts: None,
+            substeps: 1,
         }
     }
 }
@@ -196,6 +213,69 @@ impl PhysicsHooks for SoftFloor {
     }
 }
 
+/// A sphere that touches the floor: the torso, or one end of a capsule.
+#[derive(Clone, Copy)]
+struct ContactSphere {
+    /// Index into [`Ant::bodies`].
+    body: usize,
+    /// Its centre in the body's frame.
+    centre: Vector,
+    radius: f32,
+    /// A capsule's axis in the body's frame (`None`: the torso's sphere).
+    axis: Option<Vector>,
+    /// The MuJoCo body of its geom (0 torso, 1-4 the legs' fixed upper
+    /// segments, then hip and ankle of legs 1..4), which MuJoCo's
+    /// `body_invweight0` and `cfrc_ext` are of.
+    mujoco_body: usize,
+}
+
+/// MuJoCo's floor contacts (pyramidal cone) and joint limits as its own
+/// constraint problem, made and solved by [`Ant`] before every pipeline
+/// step ([`Ant::apply_mujoco_constraints`]); rapier's solver never sees them.
+struct MujocoConstraints {
+    contact: MujocoContact,
+    spheres: Vec<ContactSphere>,
+    /// MuJoCo's translational `body_invweight0` of each MuJoCo body (the
+    /// mean of the diagonal of J M^-1 J' at its centre of mass, qpos0).
+    invweight0: [f32; MUJOCO_BODIES],
+    /// The floor's forces of the last pipeline step: (MuJoCo body, point,
+    /// force), for the contact cost.
+    forces: Vec<(usize, Vector, Vector)>,
+}
+
+/// The torso, four fixed upper leg segments, four hips, four ankles.
+const MUJOCO_BODIES: usize = 13;
+
+/// The multibody's smooth dynamics at the current state, as MuJoCo's
+/// constraint solver takes them.
+struct FreeDynamics {
+    /// Each body's centre-of-mass Jacobian (rows v, omega; 6 x nv).
+    jacobians: Vec<DMatrix<f64>>,
+    /// Each body's centre of mass (world).
+    coms: Vec<Vector>,
+    mass: Cholesky<f64, Dyn>,
+    /// M^-1 (applied + passive forces - bias): MuJoCo's `qacc_smooth`.
+    qacc: DVector<f64>,
+    qvel: DVector<f64>,
+}
+
+fn na3(v: Vector) -> Vector3<f64> {
+    Vector3::new(v.x as f64, v.y as f64, v.z as f64)
+}
+
+/// The row of a point's velocity along `dir` (world), the point `rel` from
+/// its body's centre of mass: dir . v + (rel x dir) . omega.
+fn point_row(jacobian: &DMatrix<f64>, rel: Vector, dir: Vector) -> Vec<f64> {
+    let w = na3(rel.cross(dir));
+    let d = na3(dir);
+    (0..jacobian.ncols())
+        .map(|k| {
+            let c = jacobian.column(k);
+            d.x * c[0] + d.y * c[1] + d.z * c[2] + w.x * c[3] + w.y * c[4] + w.z * c[5]
+        })
+        .collect()
+}
+
 /// A quadruped on a plane (MuJoCo Ant-v5, optionally disabled).
 pub struct Ant {
     spec: EnvSpec,
@@ -216,6 +296,12 @@ pub struct Ant {
     /// MuJoCo's soft limits, with each hinge's inverse inertia at qpos0.
     limits: Option<(MujocoSoft, [f32; 8])>,
     soft_floor: Option<SoftFloor>,
+    /// With [`MujocoContact::pyramid`]: MuJoCo's floor and limits, solved here.
+    mujoco_constraints: Option<MujocoConstraints>,
+    /// Rapier pipeline steps per env step.
+    reps: usize,
+    /// Each body's mass properties in its own frame (from its colliders).
+    mprops: Vec<MassProperties>,
     /// Every capsule as (body index, end points in the body's frame), for drawing.
     capsules: Vec<(usize, Vector, Vector)>,
     x_before: f32,
@@ -232,9 +318,11 @@ impl Ant {
     /// With MuJoCo's soft limits and contacts, or rapier's rigid ones.
     pub fn with_softness(disabled: bool, softness: AntSoftness) -> Self {
         let margin = softness.contacts.map_or(0.0, |c| c.margin);
+        let pyramid = softness.contacts.is_some_and(|c| c.pyramid);
+        let reps = REPS * softness.substeps;
         let mut world = World {
             params: IntegrationParameters {
-                dt: DT / REPS as f32,
+                dt: DT / reps as f32,
                 num_solver_iterations: 1,
                 // Contacts must be found from MuJoCo's margin on.
                 normalized_prediction_distance: (margin + 0.01).max(0.02),
@@ -250,8 +338,10 @@ impl Ant {
             soft_bodies: SoftBodySet::new(),
             ccd: CCDSolver::new(),
         };
+        // The pyramidal floor is not rapier's to solve.
+        let robot_filter = if pyramid { Group::NONE } else { Group::GROUP_2 };
         let robot_groups =
-            InteractionGroups::new(Group::GROUP_1, Group::GROUP_2, InteractionTestMode::And);
+            InteractionGroups::new(Group::GROUP_1, robot_filter, InteractionTestMode::And);
         let floor_groups =
             InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
         let ground = world.bodies.insert(RigidBodyBuilder::fixed());
@@ -262,7 +352,7 @@ impl Ant {
             ground,
             &mut world.bodies,
         );
-        let hooks = if softness.contacts.is_some() {
+        let hooks = if softness.contacts.is_some() && !pyramid {
             ActiveHooks::MODIFY_SOLVER_CONTACTS
         } else {
             ActiveHooks::empty()
@@ -313,6 +403,13 @@ impl Ant {
             .expect("root");
         let mut bodies = vec![torso];
         let mut capsules = vec![];
+        let mut spheres = vec![ContactSphere {
+            body: 0,
+            centre: Vector::ZERO,
+            radius: 0.25,
+            axis: None,
+            mujoco_body: 0,
+        }];
         let mut axes = vec![];
         let mut gears = [GEAR; 8];
         let mut ranges = [[0.0f32; 2]; 8];
@@ -380,6 +477,18 @@ impl Ant {
                 .expect("ankle");
             capsules.push((bodies.len(), Vector::ZERO, 0.2 * shrink * d));
             capsules.push((bodies.len() + 1, Vector::ZERO, 0.4 * shrink * d));
+            // MuJoCo's bodies leg by leg: the fixed segment, hip, ankle.
+            for (k, &(body, a, b)) in capsules[capsules.len() - 3..].iter().enumerate() {
+                for centre in [a, b] {
+                    spheres.push(ContactSphere {
+                        body,
+                        centre,
+                        radius: RADIUS,
+                        axis: Some((b - a).normalize()),
+                        mujoco_body: 1 + 3 * leg + k,
+                    });
+                }
+            }
             bodies.push(hip);
             bodies.push(ankle);
             axes.push(Vector::Z);
@@ -395,10 +504,22 @@ impl Ant {
             .iter()
             .map(|b| world.multibody_joints.rigid_body_link(*b).expect("link").id)
             .collect();
+        // The links' masses from their colliders now (rapier would fold
+        // them in at the first step), so that the Jacobians and mass matrix
+        // of MuJoCo's constraint problem hold from the first step of every
+        // episode on.
+        for b in &bodies {
+            world.bodies[*b].recompute_mass_properties_from_colliders(&world.colliders);
+        }
+        let mprops: Vec<MassProperties> = bodies
+            .iter()
+            .map(|b| world.bodies[*b].mass_properties().local_mprops)
+            .collect();
         let mut invweight0 = [0.0f32; 8];
         {
             let (mb, _) = world.multibody_joints.get_mut(root).expect("multibody");
             mb.forward_kinematics(&world.bodies, true);
+            mb.update_rigid_bodies(&mut world.bodies, true);
             assert_eq!(mb.ndofs(), 14);
             mb.damping_mut().fill(0.0);
             mb.armature_mut().fill(0.0);
@@ -408,14 +529,8 @@ impl Ant {
                 mb.armature_mut()[dof] = HINGE_ARMATURE;
             }
             if softness.limits.is_some() {
-                // At qpos0, as MuJoCo's dof_invweight0; the links' masses come
-                // from their colliders, which rapier otherwise folds in at the
-                // first step (a scratch copy keeps the world as built).
-                let mut scratch = world.bodies.clone();
-                for b in &bodies {
-                    scratch[*b].recompute_mass_properties_from_colliders(&world.colliders);
-                }
-                let diag = mb.dof_inverse_inertia(&scratch);
+                // At qpos0, as MuJoCo's dof_invweight0.
+                let diag = mb.dof_inverse_inertia(&world.bodies);
                 for (j, &id) in link_ids[1..].iter().enumerate() {
                     invweight0[j] = diag[mb.link(id).expect("link").assembly_id()];
                 }
@@ -423,7 +538,7 @@ impl Ant {
         }
         let inf = f32::INFINITY;
         let name = if disabled { "ant-disabled" } else { "ant" };
-        Ant {
+        let mut ant = Ant {
             spec: EnvSpec {
                 name: name.into(),
                 obs_dim: 27,
@@ -446,16 +561,266 @@ impl Ant {
             gears,
             ranges,
             limits: softness.limits.map(|l| (l, invweight0)),
-            soft_floor: softness.contacts.map(|contact| SoftFloor {
-                contact,
-                floor: ground,
-                h: DT / REPS as f32,
-            }),
+            soft_floor: softness
+                .contacts
+                .filter(|c| !c.pyramid)
+                .map(|contact| SoftFloor {
+                    contact,
+                    floor: ground,
+                    h: DT / reps as f32,
+                }),
+            mujoco_constraints: None,
+            reps,
+            mprops,
             capsules,
             x_before: 0.0,
             steps: 0,
             rng: Rng::new(0),
+        };
+        if let Some(contact) = softness.contacts.filter(|c| c.pyramid) {
+            // MuJoCo's body_invweight0, at qpos0 as built: each MuJoCo
+            // body's centre of mass is its geom's centre.
+            let free = ant.free_dynamics();
+            let mut invweight0 = [0.0f32; MUJOCO_BODIES];
+            for s in &spheres {
+                let pose = ant.world.bodies[ant.bodies[s.body]].position();
+                let centre = match s.mujoco_body {
+                    0 => Vector::ZERO,
+                    _ => {
+                        let (_, a, b) = ant.capsules[s.mujoco_body - 1];
+                        0.5 * (a + b)
+                    }
+                };
+                let rel = *pose * centre - free.coms[s.body];
+                let j = &free.jacobians[s.body];
+                let rows: Vec<f64> = [Vector::X, Vector::Y, Vector::Z]
+                    .into_iter()
+                    .flat_map(|dir| point_row(j, rel, dir))
+                    .collect();
+                let jp = DMatrix::from_row_slice(3, j.ncols(), &rows);
+                let g = &jp * free.mass.solve(&jp.transpose());
+                invweight0[s.mujoco_body] = (g.trace() / 3.0) as f32;
+            }
+            ant.mujoco_constraints = Some(MujocoConstraints {
+                contact,
+                spheres,
+                invweight0,
+                forces: Vec::new(),
+            });
         }
+        ant
+    }
+
+    /// [`FreeDynamics`] at the current state. M is assembled from the
+    /// bodies' Jacobians (the sum of J' diag(m, m, m, I) J plus the hinges'
+    /// armature) as MuJoCo's is; the forces are gravity, the bodies' applied
+    /// forces and torques (motors), the hinges' damping and the
+    /// velocity-product bias: each body's gyroscopic torque omega x I omega
+    /// and its accelerations at zero qacc, propagated down each leg from the
+    /// torso (at a hinge: alpha += omega_parent x omega_joint, and the
+    /// centripetal omega x (omega x r) of each lever).
+    fn free_dynamics(&self) -> FreeDynamics {
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get(self.root)
+            .expect("multibody");
+        let n = mb.ndofs();
+        let jacobians: Vec<DMatrix<f64>> = self
+            .link_ids
+            .iter()
+            .map(|id| {
+                mb.body_jacobian(*id)
+                    .clone()
+                    .cast::<f64>()
+                    .resize(6, n, 0.0)
+            })
+            .collect();
+        let qvel: DVector<f64> = mb.generalized_velocity().clone_owned().cast::<f64>();
+        let mut mass = DMatrix::<f64>::from_diagonal(&mb.armature().clone().cast::<f64>());
+        let mut force = DVector::<f64>::from_fn(n, |i, _| -(mb.damping()[i] as f64) * qvel[i]);
+        let poses: Vec<Pose> = self
+            .bodies
+            .iter()
+            .map(|b| *self.world.bodies[*b].position())
+            .collect();
+        let coms: Vec<Vector> = poses
+            .iter()
+            .zip(&self.mprops)
+            .map(|(p, m)| *p * m.local_com)
+            .collect();
+        let omegas: Vec<Vector3<f64>> = jacobians
+            .iter()
+            .map(|j| (j * &qvel).fixed_rows::<3>(3).into_owned())
+            .collect();
+        // Linear (centre of mass) and angular accelerations at zero qacc.
+        let mut bias = vec![(Vector3::<f64>::zeros(), Vector3::<f64>::zeros()); self.bodies.len()];
+        let lever = |w: &Vector3<f64>, alpha: &Vector3<f64>, r: Vector3<f64>| {
+            alpha.cross(&r) + w.cross(&w.cross(&r))
+        };
+        bias[0].0 = lever(
+            &omegas[0],
+            &Vector3::zeros(),
+            na3(coms[0] - poses[0].translation),
+        );
+        for i in 1..self.bodies.len() {
+            // Hips hang off the torso, ankles off their hips.
+            let p = if i % 2 == 1 { 0 } else { i - 1 };
+            let (a_p, alpha_p) = bias[p];
+            let (w_p, w) = (omegas[p], omegas[i]);
+            // The hinge sits at the child's origin.
+            let joint = poses[i].translation;
+            let alpha = alpha_p + w_p.cross(&(w - w_p));
+            let a_joint = a_p + lever(&w_p, &alpha_p, na3(joint - coms[p]));
+            bias[i] = (a_joint + lever(&w, &alpha, na3(coms[i] - joint)), alpha);
+        }
+        for i in 0..self.bodies.len() {
+            let rb = &self.world.bodies[self.bodies[i]];
+            let mp = &self.mprops[i];
+            let m = 1.0 / mp.inv_mass as f64;
+            let frame = poses[i].rotation * mp.principal_inertia_local_frame;
+            let principal = mp
+                .inv_principal_inertia
+                .map(|x| if x > 0.0 { 1.0 / x } else { 0.0 });
+            let inertia = Matrix3::from_columns(
+                &[Vector::X, Vector::Y, Vector::Z]
+                    .map(|e| na3(frame * (principal * (frame.inverse() * e)))),
+            );
+            let mut w6 = Matrix6::<f64>::zeros();
+            w6.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&(Matrix3::identity() * m));
+            w6.fixed_view_mut::<3, 3>(3, 3).copy_from(&inertia);
+            let j = &jacobians[i];
+            mass += j.transpose() * w6 * j;
+            let (a, alpha) = bias[i];
+            let w = omegas[i];
+            let gravity = Vector3::new(0.0, 0.0, GRAVITY as f64);
+            let linear = na3(rb.user_force()) + m * (gravity - a);
+            let angular = na3(rb.user_torque()) - inertia * alpha - w.cross(&(inertia * w));
+            let wrench = Vector6::new(
+                linear.x, linear.y, linear.z, angular.x, angular.y, angular.z,
+            );
+            force += j.transpose() * wrench;
+        }
+        let mass = mass
+            .cholesky()
+            .expect("the mass matrix is positive definite");
+        let qacc = mass.solve(&force);
+        FreeDynamics {
+            jacobians,
+            coms,
+            mass,
+            qacc,
+            qvel,
+        }
+    }
+
+    /// MuJoCo's floor contacts and joint limits for the next pipeline step,
+    /// made and solved the way MuJoCo makes and solves them (as
+    /// [`crate::planar::PlanarBody`]'s), and applied as forces at the
+    /// contact points and torques on the hinges:
+    /// 1. each sphere (the torso, a capsule's end) within the margin of the
+    ///    plane z = 0 is a contact at the middle of the gap (MuJoCo's
+    ///    sphere- and capsule-plane tests); each hinge past a stop a limit;
+    /// 2. a contact is MuJoCo's pyramid, n +- mu t for its frame's two
+    ///    tangents (a capsule's axis in the plane and the normal's cross
+    ///    product with it, as MuJoCo's capsule-plane test sets them), a
+    ///    limit one row;
+    /// 3. the forces solve MuJoCo's primal problem ([`ConstraintRows`]).
+    fn apply_mujoco_constraints(&mut self) {
+        let Some(constraints) = &self.mujoco_constraints else {
+            return;
+        };
+        let MujocoContact { soft, margin, .. } = constraints.contact;
+        // (sphere, contact point, r < 0 inside the margin, first tangent)
+        let mut contacts: Vec<(ContactSphere, Vector, f32, Vector)> = Vec::new();
+        for s in &constraints.spheres {
+            let pose = self.world.bodies[self.bodies[s.body]].position();
+            let centre = *pose * s.centre;
+            let dist = centre.z - s.radius;
+            if dist < margin {
+                // MuJoCo's frame: a capsule's first tangent is its axis in
+                // the plane; otherwise (a sphere, an upright capsule)
+                // mju_makeFrame's y for the normal z.
+                let tangent = s
+                    .axis
+                    .map(|a| pose.rotation * a)
+                    .map(|a| Vector::new(a.x, a.y, 0.0))
+                    .filter(|a| a.length() > 1e-6)
+                    .map_or(Vector::Y, |a| a.normalize());
+                let at = Vector::new(centre.x, centre.y, 0.5 * dist);
+                contacts.push((*s, at, dist - margin, tangent));
+            }
+        }
+        // (hinge, rapier dof, +1 at the lower stop / -1 at the upper, r < 0)
+        let mut limits: Vec<(usize, usize, f64, f32)> = Vec::new();
+        if self.limits.is_some() {
+            let (mb, _) = self
+                .world
+                .multibody_joints
+                .get(self.root)
+                .expect("multibody");
+            for (j, &[lo, hi]) in self.ranges.iter().enumerate() {
+                let link = mb.link(self.link_ids[j + 1]).expect("link");
+                let q = link.joint().coords()[3];
+                if q < lo {
+                    limits.push((j, link.assembly_id(), 1.0, q - lo));
+                } else if q > hi {
+                    limits.push((j, link.assembly_id(), -1.0, hi - q));
+                }
+            }
+        }
+        let mut forces = Vec::new();
+        if !contacts.is_empty() || !limits.is_empty() {
+            let free = self.free_dynamics();
+            let n = free.qvel.len();
+            let mut rows = ConstraintRows::new(&free.qvel, &free.qacc);
+            let (normal, mu) = (Vector::Z, 1.0);
+            for (s, at, r, t1) in &contacts {
+                let t2 = normal.cross(*t1);
+                let j = &free.jacobians[s.body];
+                let rel = *at - free.coms[s.body];
+                let [nr, t1r, t2r] = [normal, *t1, t2].map(|dir| point_row(j, rel, dir));
+                let w = constraints.invweight0[s.mujoco_body];
+                rows.push_pyramid(&nr, [&t1r, &t2r], mu, *r, w, &soft);
+            }
+            if let Some((limit, dof_invweight0)) = &self.limits {
+                for &(j, dof, sign, r) in &limits {
+                    let regulariser = limit.regulariser(-r, dof_invweight0[j]);
+                    let row = (0..n).map(|k| if k == dof { sign } else { 0.0 });
+                    rows.push(row, r, limit, regulariser);
+                }
+            }
+            let f = rows.solve(&free.mass);
+            for (k, (s, at, _, t1)) in contacts.iter().enumerate() {
+                let [fn_, f1, f2] = pyramid_force(&f.as_slice()[4 * k..], mu);
+                let t2 = normal.cross(*t1);
+                let force = normal * fn_ as f32 + *t1 * f1 as f32 + t2 * f2 as f32;
+                self.world.bodies[self.bodies[s.body]].add_force_at_point(force, *at, false);
+                forces.push((s.mujoco_body, *at, force));
+            }
+            for (k, &(j, _, sign, _)) in limits.iter().enumerate() {
+                let tau = (sign * f[4 * contacts.len() + k]) as f32;
+                let (child, parent) = self.hinge_bodies(j);
+                let axis = *self.world.bodies[child].rotation() * self.axes[j];
+                self.world.bodies[child].add_torque(axis * tau, false);
+                self.world.bodies[parent].add_torque(-axis * tau, false);
+            }
+        }
+        if let Some(c) = &mut self.mujoco_constraints {
+            c.forces = forces;
+        }
+    }
+
+    /// The child and parent body of MuJoCo joint `j` (hips hang off the
+    /// torso, ankles off their hips).
+    fn hinge_bodies(&self, j: usize) -> (RigidBodyHandle, RigidBodyHandle) {
+        let parent = if j & 1 == 0 {
+            self.bodies[0]
+        } else {
+            self.bodies[j]
+        };
+        (self.bodies[j + 1], parent)
     }
 
     fn torso_pose(&self) -> Pose {
@@ -554,12 +919,7 @@ impl Ant {
             // Actuator k drives MuJoCo joint j: body j + 1, its parent one
             // up the leg (hips hang off the torso).
             let j = ACTUATED_JOINT[k];
-            let child = self.bodies[j + 1];
-            let parent = if j & 1 == 0 {
-                self.bodies[0]
-            } else {
-                self.bodies[j]
-            };
+            let (child, parent) = self.hinge_bodies(j);
             let axis = *self.world.bodies[child].rotation() * self.axes[j];
             let tau = axis * (self.gears[k] * a.clamp(-1.0, 1.0));
             self.world.bodies[child].add_torque(tau, false);
@@ -574,7 +934,7 @@ impl Ant {
         let Some((limit, invweight0)) = self.limits else {
             return;
         };
-        let h = DT / REPS as f32;
+        let h = DT / self.reps as f32;
         let (mb, _) = self
             .world
             .multibody_joints
@@ -609,8 +969,38 @@ impl Ant {
         }
     }
 
-    /// Gymnasium's contact cost from the floor's normal impulses on each body.
+    /// Gymnasium's contact cost, 5e-4 |clip(cfrc_ext, -1, 1)|^2.
     fn contact_cost(&self) -> f32 {
+        let Some(constraints) = &self.mujoco_constraints else {
+            return self.rapier_contact_cost();
+        };
+        // MuJoCo's cfrc_ext: each body's contact wrench (torque about the
+        // ant's centre of mass, force) from the last solve.
+        let (mut total, mut com) = (0.0f32, Vector::ZERO);
+        for (b, m) in self.bodies.iter().zip(&self.mprops) {
+            let mass = 1.0 / m.inv_mass;
+            com += mass * (*self.world.bodies[*b].position() * m.local_com);
+            total += mass;
+        }
+        com /= total;
+        let mut wrench = [[0.0f32; 6]; MUJOCO_BODIES];
+        for (b, at, f) in &constraints.forces {
+            let t = (*at - com).cross(*f);
+            for (k, x) in [t.x, t.y, t.z, f.x, f.y, f.z].into_iter().enumerate() {
+                wrench[*b][k] += x;
+            }
+        }
+        CONTACT_COST
+            * wrench
+                .iter()
+                .flatten()
+                .map(|x| x.clamp(-1.0, 1.0).powi(2))
+                .sum::<f32>()
+    }
+
+    /// The contact cost from the floor's normal impulses on each body, when
+    /// rapier solves the floor (friction left out).
+    fn rapier_contact_cost(&self) -> f32 {
         let dt = self.world.params.dt / self.world.params.num_solver_iterations as f32;
         let mut wrench = vec![[0.0f32; 6]; self.bodies.len()];
         for pair in self.world.narrow_phase.contact_pairs_with(self.floor) {
@@ -678,10 +1068,14 @@ impl Env for Ant {
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Step {
         let ctrl_cost: f32 = action.iter().map(|a| a.clamp(-1.0, 1.0).powi(2)).sum();
-        for _ in 0..REPS {
+        for _ in 0..self.reps {
             // About each hinge's axis as it is at the start of the step.
             self.apply_torques(action);
-            self.set_limit_motors(action);
+            if self.mujoco_constraints.is_some() {
+                self.apply_mujoco_constraints();
+            } else {
+                self.set_limit_motors(action);
+            }
             match &self.soft_floor {
                 Some(hooks) => self.world.step(&mut self.pipeline, hooks),
                 None => self.world.step(&mut self.pipeline, &()),
@@ -872,5 +1266,135 @@ mod tests {
         for i in 0..14 {
             assert!((v[i] - v2[i]).abs() < 1e-5, "qvel {i}: {v:?} vs {v2:?}");
         }
+    }
+
+    /// A fixture's lines (`#` comments skipped) as their '|'-separated parts.
+    fn fixture(text: &str) -> Vec<Vec<Vec<f32>>> {
+        text.lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| {
+                l.split('|')
+                    .map(|p| {
+                        p.split_whitespace()
+                            .map(|x| x.parse::<f32>().expect("number"))
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn set_mujoco_state(env: &mut Ant, state: &[f32]) {
+        env.set_state(
+            state[..15].try_into().expect("qpos"),
+            state[15..29].try_into().expect("qvel"),
+        );
+    }
+
+    /// Generalized accelerations in MuJoCo's coordinates (the torso's
+    /// angular acceleration in its own frame).
+    fn mujoco_qacc(env: &Ant, qacc: &DVector<f64>) -> Vec<f64> {
+        let (mb, _) = env.world.multibody_joints.get(env.root).expect("multibody");
+        let r = mb.link(env.link_ids[0]).expect("torso").assembly_id();
+        let alpha = env.torso_pose().rotation.inverse()
+            * Vector::new(qacc[r + 3] as f32, qacc[r + 4] as f32, qacc[r + 5] as f32);
+        let mut out = vec![qacc[r], qacc[r + 1], qacc[r + 2]];
+        out.extend([alpha.x as f64, alpha.y as f64, alpha.z as f64]);
+        for j in 0..8 {
+            out.push(qacc[mb.link(env.link_ids[j + 1]).expect("link").assembly_id()]);
+        }
+        out
+    }
+
+    /// MuJoCo's Ant-v5 at 40 states it visits (20 with a floor contact):
+    /// the free acceleration (`qacc_smooth`: mass matrix, gravity, motors,
+    /// damping, Coriolis and gyroscopic terms) to 1e-3, and the
+    /// acceleration under the constraint forces (`qacc`: every limit and
+    /// floor contact, the pyramid's edges solved by projected Gauss-Seidel
+    /// where MuJoCo runs Newton) to 1e-3 of MuJoCo's change, both before
+    /// any integration. With the floor's tangents world y and -x instead of
+    /// MuJoCo's capsule-aligned frame, the second was off by 2 %.
+    #[test]
+    fn the_ants_accelerations_are_mujocos() {
+        let rows = fixture(include_str!("../testdata/ant-qacc.txt"));
+        assert_eq!(rows.len(), 40);
+        let mut env = Ant::new(false);
+        let (mut err, mut scale) = (0.0f64, 0.0f64);
+        for row in &rows {
+            set_mujoco_state(&mut env, &row[0]);
+            env.apply_torques(&row[1]);
+            let smooth = mujoco_qacc(&env, &env.free_dynamics().qacc);
+            for (got, want) in smooth.iter().zip(&row[2]) {
+                let want = *want as f64;
+                assert!(
+                    (got - want).abs() < 1e-3 * (1.0 + want.abs()),
+                    "{smooth:?} vs {:?}",
+                    row[2]
+                );
+            }
+            env.apply_mujoco_constraints();
+            let total = mujoco_qacc(&env, &env.free_dynamics().qacc);
+            for ((got, want), free) in total.iter().zip(&row[3]).zip(&row[2]) {
+                err += (got - *want as f64).powi(2);
+                scale += (*want as f64 - *free as f64).powi(2);
+            }
+        }
+        let relative = (err / scale).sqrt();
+        assert!(
+            relative < 1e-3,
+            "constraint accelerations off by {relative}"
+        );
+    }
+
+    /// MuJoCo's regulariser scale, `body_invweight0` (translation) of
+    /// Ant-v5's torso and of each leg's fixed segment, hip and ankle
+    /// (MuJoCo 4.2.0).
+    #[test]
+    fn the_pyramidal_floor_knows_mujocos_body_invweight0() {
+        let env = Ant::new(false);
+        let got = env.mujoco_constraints.as_ref().expect("floor").invweight0;
+        let leg = [1.180472f32, 1.808776, 3.984413];
+        for (b, w) in got.iter().enumerate() {
+            let want = if b == 0 { 1.101437 } else { leg[(b - 1) % 3] };
+            assert!((w - want).abs() < 1e-3 * want, "{got:?}");
+        }
+    }
+
+    /// One env step from 20 states that MuJoCo's Ant-v5 visits with a floor
+    /// contact (`testdata/ant-contact-onestep.txt`): the velocity error
+    /// relative to MuJoCo's own change, per DoF over the states. MuJoCo's
+    /// constraint problem solved here, four pipeline steps a timestep,
+    /// keeps it near a tenth on average; rapier's contact with MuJoCo's
+    /// separation and the limits as joint motors (the ant before) were
+    /// twice as far off.
+    #[test]
+    fn the_pyramidal_floor_steps_as_mujoco_does_in_contact() {
+        let rows = fixture(include_str!("../testdata/ant-contact-onestep.txt"));
+        assert_eq!(rows.len(), 20);
+        let mean_error = |softness: AntSoftness| {
+            let mut env = Ant::with_softness(false, softness);
+            let (mut err, mut change) = ([0.0f32; 14], [0.0f32; 14]);
+            let mut obs = [0.0f32; 27];
+            for row in &rows {
+                set_mujoco_state(&mut env, &row[0]);
+                env.step(&row[1], &mut obs);
+                let v = env.qvel();
+                for i in 0..14 {
+                    err[i] += (v[i] - row[2][15 + i]).powi(2);
+                    change[i] += (row[2][15 + i] - row[0][15 + i]).powi(2);
+                }
+            }
+            (0..14).map(|i| (err[i] / change[i]).sqrt()).sum::<f32>() / 14.0
+        };
+        let now = mean_error(AntSoftness::default());
+        let mut before = AntSoftness::default();
+        before.contacts = before.contacts.map(|c| MujocoContact {
+            pyramid: false,
+            ..c
+        });
+        before.substeps = 1;
+        let before = mean_error(before);
+        eprintln!("relative one-step velocity error: {now} now, {before} before");
+        assert!(now < 0.12 && before > 1.5 * now, "{now} vs {before}");
     }
 }

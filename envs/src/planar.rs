@@ -35,6 +35,7 @@ use rapier2d::prelude::*;
 use crate::mjcf::Planar;
 use crate::scene::{Color, Scene};
 use crate::sim2d::World;
+use crate::soft::{pyramid_force, ConstraintRows};
 pub use crate::soft::{MujocoContact, MujocoSoft};
 
 /// A capsule geom in its body's frame, in MuJoCo's (x, z) coordinates.
@@ -220,31 +221,6 @@ impl Softness {
 }
 
 const GRAVITY: f32 = -9.81;
-
-/// Projected Gauss-Seidel sweeps at most, for MuJoCo's constraint forces.
-const PGS_SWEEPS: usize = 200;
-
-/// The f >= 0 minimising 1/2 f'(A + diag(reg)) f - f' rhs (MuJoCo's primal
-/// problem over the constraint rows, rhs = a_ref - a_free), by projected
-/// Gauss-Seidel: each f_i in turn set to its minimiser given the others and
-/// clipped at 0, until no f_i moves by more than 1e-9 of the largest.
-fn projected_gauss_seidel(a: &DMatrix<f64>, reg: &[f64], rhs: &[f64]) -> DVector<f64> {
-    let m = rhs.len();
-    let mut f = DVector::<f64>::zeros(m);
-    for _ in 0..PGS_SWEEPS {
-        let mut change = 0.0f64;
-        for i in 0..m {
-            let residual = (a.row(i) * &f)[0] + reg[i] * f[i] - rhs[i];
-            let next = (f[i] - residual / (a[(i, i)] + reg[i])).max(0.0);
-            change = change.max((next - f[i]).abs());
-            f[i] = next;
-        }
-        if change <= 1e-9 * (1.0 + f.amax()) {
-            break;
-        }
-    }
-    f
-}
 
 /// Floor and robot collision groups: robot geoms touch the floor only.
 const ROBOT: Group = Group::GROUP_1;
@@ -662,51 +638,31 @@ impl PlanarBody {
         }
         let free = self.free_dynamics();
         let n = free.qvel.len();
-        // Every row's Jacobian, n numbers each, one after the other.
-        let mut jac: Vec<f64> = Vec::with_capacity((4 * contacts.len() + limits.len()) * n);
-        let (mut reg, mut rhs) = (Vec::new(), Vec::new());
-        let mut row =
-            |j: &mut dyn Iterator<Item = f64>, r: f32, soft: &MujocoSoft, regulariser: f32| {
-                let start = jac.len();
-                jac.extend(j);
-                let j = &jac[start..];
-                let dot =
-                    |x: &DVector<f64>| j.iter().zip(x.iter()).map(|(a, b)| a * b).sum::<f64>();
-                rhs.push(soft.reference(r, dot(&free.qvel) as f32) as f64 - dot(&free.qacc));
-                reg.push(regulariser as f64);
-            };
+        let mut rows = ConstraintRows::new(&free.qvel, &free.qacc);
         for c in &contacts {
             let j = &free.jacobians[c.body];
             let rel = c.at - self.world.bodies[self.bodies[c.body]].center_of_mass();
             // Velocity along +y: vy + omega r_x; along +x: vx - omega r_y.
-            let normal = |k: usize| j[(1, k)] + j[(2, k)] * rel.x as f64;
-            let tangent = |k: usize| j[(0, k)] - j[(2, k)] * rel.y as f64;
-            let edge_reg = soft.pyramid_edge_regulariser(-c.r, floor.invweight0[c.body], c.mu, 1.0);
-            // n + mu t, n - mu t, and n twice for the lateral tangent.
-            for side in [1.0, -1.0, 0.0, 0.0] {
-                let mu = side * c.mu as f64;
-                row(
-                    &mut (0..n).map(|k| normal(k) + mu * tangent(k)),
-                    c.r,
-                    &soft,
-                    edge_reg,
-                );
-            }
+            let normal: Vec<f64> = (0..n)
+                .map(|k| j[(1, k)] + j[(2, k)] * rel.x as f64)
+                .collect();
+            let tangent: Vec<f64> = (0..n)
+                .map(|k| j[(0, k)] - j[(2, k)] * rel.y as f64)
+                .collect();
+            let lateral = vec![0.0; n];
+            let invweight0 = floor.invweight0[c.body];
+            rows.push_pyramid(&normal, [&tangent, &lateral], c.mu, c.r, invweight0, &soft);
         }
         if let Some(limit) = &self.mujoco_limit {
             for &(i, dof, sign, r) in &limits {
                 let regulariser = limit.regulariser(-r, self.invweight0[i]);
-                let mut j = (0..n).map(|k| if k == dof { sign } else { 0.0 });
-                row(&mut j, r, limit, regulariser);
+                let j = (0..n).map(|k| if k == dof { sign } else { 0.0 });
+                rows.push(j, r, limit, regulariser);
             }
         }
-        let j = DMatrix::from_row_slice(reg.len(), n, &jac);
-        let a = &j * free.mass.solve(&j.transpose());
-        let f = projected_gauss_seidel(&a, &reg, &rhs);
+        let f = rows.solve(&free.mass);
         for (k, c) in contacts.iter().enumerate() {
-            let e = &f.as_slice()[4 * k..4 * k + 4];
-            let normal = e.iter().sum::<f64>();
-            let tangent = c.mu as f64 * (e[0] - e[1]);
+            let [normal, tangent, _] = pyramid_force(&f.as_slice()[4 * k..], c.mu);
             let force = Vector::new(tangent as f32, normal as f32);
             self.world.bodies[self.bodies[c.body]].add_force_at_point(force, c.at, false);
         }
@@ -1077,47 +1033,6 @@ mod tests {
             rigid.softness.mujoco_contact = None;
             let stopped = landing(&rigid, offset);
             assert!(stopped[0].abs() < 0.05, "rigid: {stopped:?}");
-        }
-    }
-
-    /// Projected Gauss-Seidel against the exact answer of a small problem:
-    /// the active set whose equality solution satisfies the KKT conditions
-    /// (f >= 0; gradient 0 where f > 0 and >= 0 where f = 0), found by
-    /// trying all 2^m of them.
-    #[test]
-    fn projected_gauss_seidel_finds_the_constrained_minimum() {
-        let mut rng = saferl_num::rng::Rng::new(3);
-        for _ in 0..50 {
-            let m = 5;
-            let b = DMatrix::<f64>::from_fn(m, 3, |_, _| rng.normal());
-            // Rank 3 (as pyramid edges' A is rank-deficient), R makes it definite.
-            let a = &b * b.transpose();
-            let reg: Vec<f64> = (0..m).map(|_| 0.05 + rng.uniform()).collect();
-            let rhs: Vec<f64> = (0..m).map(|_| rng.normal()).collect();
-            let h = &a + DMatrix::from_diagonal(&DVector::from_vec(reg.clone()));
-            let rhs_v = DVector::from_vec(rhs.clone());
-            let mut exact = None;
-            for set in 0..(1u32 << m) {
-                let on: Vec<usize> = (0..m).filter(|i| set >> i & 1 == 1).collect();
-                let mut f = DVector::<f64>::zeros(m);
-                if !on.is_empty() {
-                    let sub = DMatrix::from_fn(on.len(), on.len(), |r, c| h[(on[r], on[c])]);
-                    let r = DVector::from_fn(on.len(), |r, _| rhs_v[on[r]]);
-                    let x = sub.lu().solve(&r).expect("definite");
-                    for (k, i) in on.iter().enumerate() {
-                        f[*i] = x[k];
-                    }
-                }
-                let grad = &h * &f - &rhs_v;
-                let kkt = (0..m).all(|i| f[i] >= -1e-12 && (f[i] > 1e-12 || grad[i] >= -1e-9));
-                if kkt {
-                    exact = Some(f);
-                    break;
-                }
-            }
-            let exact = exact.expect("a convex problem has a KKT point");
-            let f = projected_gauss_seidel(&a, &reg, &rhs);
-            assert!((&f - &exact).amax() < 1e-6, "{f} vs {exact}");
         }
     }
 

@@ -1,7 +1,10 @@
-//! MuJoCo's soft constraints (`solref`, `solimp`, contact margins) as the
-//! targets and motor settings rapier's rigid solver takes: the math alone,
-//! shared by the planar bodies (rapier2d) and the ant (rapier3d), each of
-//! which applies it through its own joint motors and contact hook.
+//! MuJoCo's soft constraints (`solref`, `solimp`, contact margins): the math
+//! shared by the planar bodies (rapier2d) and the ant (rapier3d), both as
+//! the targets and motor settings rapier's rigid solver takes (joint motors,
+//! a contact hook) and as MuJoCo's own constraint problem ([`ConstraintRows`]),
+//! which a body makes from its Jacobians and solves itself.
+
+use rapier3d::na::{Cholesky, DMatrix, DVector, Dyn};
 
 /// A contact separation far enough that rapier's rigid contact does not bind
 /// within a step.
@@ -287,9 +290,178 @@ impl MujocoSoft {
     }
 }
 
+/// Projected Gauss-Seidel sweeps at most, for MuJoCo's constraint forces.
+const PGS_SWEEPS: usize = 200;
+
+/// MuJoCo's constraint problem over a body's nv DoFs for one step: each
+/// row's Jacobian, regulariser R and right-hand side a_ref - a_free, with
+/// the reference a_ref = -b (J v) - k d r of [`MujocoSoft::reference`] and
+/// the free acceleration a_free = J qacc_smooth. [`Self::solve`] finds the
+/// row forces f >= 0 minimising 1/2 f'(A + R) f + f'(a_free - a_ref),
+/// A = J M^-1 J' (MuJoCo's primal problem).
+pub struct ConstraintRows<'a> {
+    qvel: &'a DVector<f64>,
+    qacc: &'a DVector<f64>,
+    /// Every row's Jacobian, nv numbers each, one after the other.
+    jac: Vec<f64>,
+    reg: Vec<f64>,
+    rhs: Vec<f64>,
+}
+
+impl<'a> ConstraintRows<'a> {
+    /// No rows yet, at generalized velocity `qvel` and `qacc_smooth`.
+    pub fn new(qvel: &'a DVector<f64>, qacc: &'a DVector<f64>) -> Self {
+        ConstraintRows {
+            qvel,
+            qacc,
+            jac: Vec::new(),
+            reg: Vec::new(),
+            rhs: Vec::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.reg.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.reg.is_empty()
+    }
+
+    /// One row: its Jacobian `j` (nv numbers), its signed distance `r`
+    /// (< 0: past the constraint), its softness and regulariser.
+    pub fn push(
+        &mut self,
+        j: impl IntoIterator<Item = f64>,
+        r: f32,
+        soft: &MujocoSoft,
+        regulariser: f32,
+    ) {
+        let start = self.jac.len();
+        self.jac.extend(j);
+        let j = &self.jac[start..];
+        assert_eq!(j.len(), self.qvel.len(), "a row has one entry per DoF");
+        let dot = |x: &DVector<f64>| j.iter().zip(x.iter()).map(|(a, b)| a * b).sum::<f64>();
+        self.rhs
+            .push(soft.reference(r, dot(self.qvel) as f32) as f64 - dot(self.qacc));
+        self.reg.push(regulariser as f64);
+    }
+
+    /// A contact `r` from its surface as MuJoCo's pyramidal cone (condim
+    /// 3): the four edges n + mu t1, n - mu t1, n + mu t2, n - mu t2 (rows
+    /// of the contact point's velocity along the normal and the two
+    /// tangents), each with [`MujocoSoft::pyramid_edge_regulariser`] at the
+    /// geom's body's `invweight0`. A planar body passes a zero second
+    /// tangent (MuJoCo's lateral one, which no planar DoF moves): two of
+    /// its edges are then the normal alone, as in MuJoCo.
+    /// [`pyramid_force`] reads the contact's force from the edges' forces.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push_pyramid(
+        &mut self,
+        normal: &[f64],
+        tangents: [&[f64]; 2],
+        mu: f32,
+        r: f32,
+        invweight0: f32,
+        soft: &MujocoSoft,
+    ) {
+        let regulariser = soft.pyramid_edge_regulariser(-r, invweight0, mu, 1.0);
+        for t in tangents {
+            for side in [1.0, -1.0] {
+                let mu = side * mu as f64;
+                let edge = normal.iter().zip(t).map(|(n, t)| n + mu * t);
+                self.push(edge, r, soft, regulariser);
+            }
+        }
+    }
+
+    /// The rows' forces f >= 0 (in the order pushed), given the Cholesky
+    /// factor of the mass matrix M.
+    pub fn solve(&self, mass: &Cholesky<f64, Dyn>) -> DVector<f64> {
+        let j = DMatrix::from_row_slice(self.len(), self.qvel.len(), &self.jac);
+        let a = &j * mass.solve(&j.transpose());
+        projected_gauss_seidel(&a, &self.reg, &self.rhs)
+    }
+}
+
+/// A pyramid contact's force from its four edges' forces (in
+/// [`ConstraintRows::push_pyramid`]'s order): along the normal, the first
+/// tangent and the second.
+pub fn pyramid_force(edges: &[f64], mu: f32) -> [f64; 3] {
+    let mu = mu as f64;
+    [
+        edges[..4].iter().sum::<f64>(),
+        mu * (edges[0] - edges[1]),
+        mu * (edges[2] - edges[3]),
+    ]
+}
+
+/// The f >= 0 minimising 1/2 f'(A + diag(reg)) f - f' rhs (MuJoCo's primal
+/// problem over the constraint rows, rhs = a_ref - a_free), by projected
+/// Gauss-Seidel: each f_i in turn set to its minimiser given the others and
+/// clipped at 0, until no f_i moves by more than 1e-9 of the largest.
+fn projected_gauss_seidel(a: &DMatrix<f64>, reg: &[f64], rhs: &[f64]) -> DVector<f64> {
+    let m = rhs.len();
+    let mut f = DVector::<f64>::zeros(m);
+    for _ in 0..PGS_SWEEPS {
+        let mut change = 0.0f64;
+        for i in 0..m {
+            let residual = (a.row(i) * &f)[0] + reg[i] * f[i] - rhs[i];
+            let next = (f[i] - residual / (a[(i, i)] + reg[i])).max(0.0);
+            change = change.max((next - f[i]).abs());
+            f[i] = next;
+        }
+        if change <= 1e-9 * (1.0 + f.amax()) {
+            break;
+        }
+    }
+    f
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Projected Gauss-Seidel against the exact answer of a small problem:
+    /// the active set whose equality solution satisfies the KKT conditions
+    /// (f >= 0; gradient 0 where f > 0 and >= 0 where f = 0), found by
+    /// trying all 2^m of them.
+    #[test]
+    fn projected_gauss_seidel_finds_the_constrained_minimum() {
+        let mut rng = saferl_num::rng::Rng::new(3);
+        for _ in 0..50 {
+            let m = 5;
+            let b = DMatrix::<f64>::from_fn(m, 3, |_, _| rng.normal());
+            // Rank 3 (as pyramid edges' A is rank-deficient), R makes it definite.
+            let a = &b * b.transpose();
+            let reg: Vec<f64> = (0..m).map(|_| 0.05 + rng.uniform()).collect();
+            let rhs: Vec<f64> = (0..m).map(|_| rng.normal()).collect();
+            let h = &a + DMatrix::from_diagonal(&DVector::from_vec(reg.clone()));
+            let rhs_v = DVector::from_vec(rhs.clone());
+            let mut exact = None;
+            for set in 0..(1u32 << m) {
+                let on: Vec<usize> = (0..m).filter(|i| set >> i & 1 == 1).collect();
+                let mut f = DVector::<f64>::zeros(m);
+                if !on.is_empty() {
+                    let sub = DMatrix::from_fn(on.len(), on.len(), |r, c| h[(on[r], on[c])]);
+                    let r = DVector::from_fn(on.len(), |r, _| rhs_v[on[r]]);
+                    let x = sub.lu().solve(&r).expect("definite");
+                    for (k, i) in on.iter().enumerate() {
+                        f[*i] = x[k];
+                    }
+                }
+                let grad = &h * &f - &rhs_v;
+                let kkt = (0..m).all(|i| f[i] >= -1e-12 && (f[i] > 1e-12 || grad[i] >= -1e-9));
+                if kkt {
+                    exact = Some(f);
+                    break;
+                }
+            }
+            let exact = exact.expect("a convex problem has a KKT point");
+            let f = projected_gauss_seidel(&a, &reg, &rhs);
+            assert!((&f - &exact).amax() < 1e-6, "{f} vs {exact}");
+        }
+    }
 
     /// Deep past a limit (d = dmax), with no free acceleration, the limit is
     /// a critically damped spring of rate omega = 1 / timeconst: from rest at
