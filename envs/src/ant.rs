@@ -1160,17 +1160,17 @@ mod tests {
         env.reset(Some(0), &mut obs);
         let q = rest(&mut env, 200);
         eprintln!("ant after 200 zero-action steps: {q:?}");
-        // MuJoCo (Ant-v5, no noise): height 0.49, ankles pushed into range
-        // (1.17 rad after 6 steps, 0.77 after 200 as its soft friction lets
-        // the feet slide out); upright, not moving off. Rapier's rigid
-        // friction holds the feet: height 0.62, ankles 1.1-1.22, and its
-        // sequential solver lets even a symmetric start drift 0.1 m in the
-        // 10 s (MuJoCo's stays put).
-        assert!(q[2] > 0.3 && q[2] < 0.7, "{q:?}");
+        // MuJoCo 4.2.0 (Ant-v5, no noise): height 0.493, ankles pushed into
+        // range and then 0.768 rad as its soft friction lets the feet slide
+        // out; upright, not moving off. With MuJoCo's constraint problem:
+        // 0.523 and 0.846, the feet creeping out less far, no drift. (With
+        // rapier's rigid friction: 0.62, ankles 1.1-1.22, and a symmetric
+        // start drifting 0.1 m in the 10 s.)
+        assert!(q[2] > 0.45 && q[2] < 0.6, "{q:?}");
         assert!((q[3] - 1.0).abs() < 0.01, "upright: {q:?}");
-        assert!(q[0].abs() < 0.15 && q[1].abs() < 0.15, "{q:?}");
+        assert!(q[0].abs() < 0.01 && q[1].abs() < 0.01, "{q:?}");
         for ankle in [q[8], -q[10], -q[12], q[14]] {
-            assert!(ankle > 0.5 && ankle < 1.25, "{q:?}");
+            assert!(ankle > 0.7 && ankle < 0.95, "{q:?}");
         }
     }
 
