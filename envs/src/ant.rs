@@ -62,7 +62,7 @@
 //! integrates RK4 at 0.01 s. AIRL's crippled ant also uses friction 1.5, a
 //! different reward and no termination; here it keeps Ant-v5's.
 
-use rapier3d::na::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Matrix6, Vector3, Vector6};
+use rapier3d::na::{Cholesky, DMatrix, DVector, Dyn, Matrix3, SMatrix, SVector, Vector3};
 use rapier3d::prelude::*;
 use saferl_num::rng::Rng;
 
@@ -246,11 +246,19 @@ struct MujocoConstraints {
 /// The torso, four fixed upper leg segments, four hips, four ankles.
 const MUJOCO_BODIES: usize = 13;
 
+/// The ant's degrees of freedom: the free root's six and eight hinges.
+const NV: usize = 14;
+
+/// A body's centre-of-mass Jacobian (rows v, omega): fixed-size, so that
+/// the mass matrix's small products run unrolled, without allocation or
+/// a GEMM kernel's packing (they were a tenth of the ant's step).
+type BodyJacobian = SMatrix<f64, 6, NV>;
+
 /// The multibody's smooth dynamics at the current state, as MuJoCo's
 /// constraint solver takes them.
 struct FreeDynamics {
-    /// Each body's centre-of-mass Jacobian (rows v, omega; 6 x nv).
-    jacobians: Vec<DMatrix<f64>>,
+    /// Each body's centre-of-mass Jacobian.
+    jacobians: Vec<BodyJacobian>,
     /// Each body's centre of mass (world).
     coms: Vec<Vector>,
     mass: Cholesky<f64, Dyn>,
@@ -265,10 +273,10 @@ fn na3(v: Vector) -> Vector3<f64> {
 
 /// The row of a point's velocity along `dir` (world), the point `rel` from
 /// its body's centre of mass: dir . v + (rel x dir) . omega.
-fn point_row(jacobian: &DMatrix<f64>, rel: Vector, dir: Vector) -> Vec<f64> {
+fn point_row(jacobian: &BodyJacobian, rel: Vector, dir: Vector) -> Vec<f64> {
     let w = na3(rel.cross(dir));
     let d = na3(dir);
-    (0..jacobian.ncols())
+    (0..NV)
         .map(|k| {
             let c = jacobian.column(k);
             d.x * c[0] + d.y * c[1] + d.z * c[2] + w.x * c[3] + w.y * c[4] + w.z * c[5]
@@ -520,7 +528,7 @@ impl Ant {
             let (mb, _) = world.multibody_joints.get_mut(root).expect("multibody");
             mb.forward_kinematics(&world.bodies, true);
             mb.update_rigid_bodies(&mut world.bodies, true);
-            assert_eq!(mb.ndofs(), 14);
+            assert_eq!(mb.ndofs(), NV);
             mb.damping_mut().fill(0.0);
             mb.armature_mut().fill(0.0);
             for &id in &link_ids[1..] {
@@ -597,7 +605,7 @@ impl Ant {
                     .into_iter()
                     .flat_map(|dir| point_row(j, rel, dir))
                     .collect();
-                let jp = DMatrix::from_row_slice(3, j.ncols(), &rows);
+                let jp = DMatrix::from_row_slice(3, NV, &rows);
                 let g = &jp * free.mass.solve(&jp.transpose());
                 invweight0[s.mujoco_body] = (g.trace() / 3.0) as f32;
             }
@@ -625,20 +633,27 @@ impl Ant {
             .multibody_joints
             .get(self.root)
             .expect("multibody");
-        let n = mb.ndofs();
-        let jacobians: Vec<DMatrix<f64>> = self
+        let jacobians: Vec<BodyJacobian> = self
             .link_ids
             .iter()
             .map(|id| {
-                mb.body_jacobian(*id)
-                    .clone()
-                    .cast::<f64>()
-                    .resize(6, n, 0.0)
+                let j = mb.body_jacobian(*id);
+                BodyJacobian::from_fn(|r, c| if c < j.ncols() { j[(r, c)] as f64 } else { 0.0 })
             })
             .collect();
-        let qvel: DVector<f64> = mb.generalized_velocity().clone_owned().cast::<f64>();
-        let mut mass = DMatrix::<f64>::from_diagonal(&mb.armature().clone().cast::<f64>());
-        let mut force = DVector::<f64>::from_fn(n, |i, _| -(mb.damping()[i] as f64) * qvel[i]);
+        let v = mb.generalized_velocity();
+        let qvel = SVector::<f64, NV>::from_fn(|i, _| v[i] as f64);
+        let mut mass =
+            SMatrix::<f64, NV, NV>::from_fn(
+                |r, c| {
+                    if r == c {
+                        mb.armature()[r] as f64
+                    } else {
+                        0.0
+                    }
+                },
+            );
+        let mut force = SVector::<f64, NV>::from_fn(|i, _| -(mb.damping()[i] as f64) * qvel[i]);
         let poses: Vec<Pose> = self
             .bodies
             .iter()
@@ -651,7 +666,7 @@ impl Ant {
             .collect();
         let omegas: Vec<Vector3<f64>> = jacobians
             .iter()
-            .map(|j| (j * &qvel).fixed_rows::<3>(3).into_owned())
+            .map(|j| j.fixed_rows::<3>(3) * qvel)
             .collect();
         // Linear (centre of mass) and angular accelerations at zero qacc.
         let mut bias = vec![(Vector3::<f64>::zeros(), Vector3::<f64>::zeros()); self.bodies.len()];
@@ -686,32 +701,30 @@ impl Ant {
                 &[Vector::X, Vector::Y, Vector::Z]
                     .map(|e| na3(frame * (principal * (frame.inverse() * e)))),
             );
-            let mut w6 = Matrix6::<f64>::zeros();
-            w6.fixed_view_mut::<3, 3>(0, 0)
-                .copy_from(&(Matrix3::identity() * m));
-            w6.fixed_view_mut::<3, 3>(3, 3).copy_from(&inertia);
-            let j = &jacobians[i];
-            mass += j.transpose() * w6 * j;
+            // J' diag(m, m, m, I) J, by its two blocks.
+            let (jv, jw) = (
+                jacobians[i].fixed_rows::<3>(0),
+                jacobians[i].fixed_rows::<3>(3),
+            );
+            mass += jv.transpose() * jv * m + jw.transpose() * (inertia * jw);
             let (a, alpha) = bias[i];
             let w = omegas[i];
             let gravity = Vector3::new(0.0, 0.0, GRAVITY as f64);
             let linear = na3(rb.user_force()) + m * (gravity - a);
             let angular = na3(rb.user_torque()) - inertia * alpha - w.cross(&(inertia * w));
-            let wrench = Vector6::new(
-                linear.x, linear.y, linear.z, angular.x, angular.y, angular.z,
-            );
-            force += j.transpose() * wrench;
+            force += jv.transpose() * linear + jw.transpose() * angular;
         }
-        let mass = mass
+        // Dynamic from here on: the constraint rows are as many as touch.
+        let mass = DMatrix::from_column_slice(NV, NV, mass.as_slice())
             .cholesky()
             .expect("the mass matrix is positive definite");
-        let qacc = mass.solve(&force);
+        let qacc = mass.solve(&DVector::from_column_slice(force.as_slice()));
         FreeDynamics {
             jacobians,
             coms,
             mass,
             qacc,
-            qvel,
+            qvel: DVector::from_column_slice(qvel.as_slice()),
         }
     }
 
