@@ -663,9 +663,9 @@ impl Config {
         positive("agent.publish_every", a.publish_every as f64)?;
         positive("agent.reward_clamp", a.reward_clamp as f64)?;
         positive("actor.batch_steps", self.actor.batch_steps as f64)?;
-        positive("actor.wait_timeout_s", self.actor.wait_timeout_s)?;
+        duration("actor.wait_timeout_s", self.actor.wait_timeout_s, 1.0)?;
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;
-        positive("record.flush_every_s", self.record.flush_every_s)?;
+        duration("record.flush_every_s", self.record.flush_every_s, 1.0)?;
         positive("record.weights_every", self.record.weights_every as f64)?;
         if let Some(d) = &self.expert.density {
             if self.expert.path.is_some() {
@@ -682,9 +682,11 @@ impl Config {
             None => {}
             Some(l) => {
                 positive("loop.model_train_every", l.model_train_every as f64)?;
-                positive("loop.plan_timeout_ms", l.plan_timeout_ms)?;
+                duration("loop.plan_timeout_ms", l.plan_timeout_ms, 1e-3)?;
                 non_negative("loop.explore_noise", l.explore_noise as f64)?;
-                non_negative("loop.linger_ms", l.linger_ms)?;
+                if l.linger_ms != 0.0 {
+                    duration("loop.linger_ms", l.linger_ms, 1e-3)?;
+                }
                 positive("loop.augment_capacity", l.augment_capacity as f64)?;
                 in_range("loop.augment_fraction", l.augment_fraction, "[0, 1)", |p| {
                     (0.0..1.0).contains(&p)
@@ -786,6 +788,25 @@ pub fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
         Ok(())
     } else {
         err(format!("config key `{key}`: {v} must be a positive number"))
+    }
+}
+
+/// The longest time a config key may name: a year. Roles wait twice some
+/// of them, and `Duration::from_secs_f64` panics past about 5.8e11 years.
+pub const MAX_DURATION_S: f64 = 365.0 * 24.0 * 3600.0;
+
+/// A positive time of at most [`MAX_DURATION_S`], `v` in units of `unit_s`
+/// seconds (1e-3 for a key in milliseconds).
+pub fn duration(key: &str, v: f64, unit_s: f64) -> Result<(), ConfigError> {
+    positive(key, v)?;
+    if v * unit_s <= MAX_DURATION_S {
+        Ok(())
+    } else {
+        err(format!(
+            "config key `{key}`: {v} is longer than a year ({} {})",
+            MAX_DURATION_S / unit_s,
+            if unit_s == 1.0 { "s" } else { "ms" }
+        ))
     }
 }
 
@@ -996,6 +1017,18 @@ mod tests {
         assert!(e.contains("planner.optimizer") && e.contains("mppi"), "{e}");
         let e = load(&text, &["loop.plan_timeout_ms=0"]).unwrap_err().0;
         assert!(e.contains("loop.plan_timeout_ms"), "{e}");
+        // Times past a year are errors that name the key, not panics in
+        // the roles' `Duration::from_secs_f64` (1e20 s overflows it).
+        for key in [
+            "loop.plan_timeout_ms",
+            "loop.linger_ms",
+            "actor.wait_timeout_s",
+            "record.flush_every_s",
+        ] {
+            let e = load(&text, &[&format!("{key}=1e20")]).unwrap_err().0;
+            assert!(e.contains(key) && e.contains("longer than a year"), "{e}");
+        }
+        assert!(load(&text, &["loop.linger_ms=0", "actor.wait_timeout_s=3600"]).is_ok());
         let e = load(&text, &["loop.bogus=1"]).unwrap_err().0;
         assert!(e.contains("bogus"), "{e}");
     }

@@ -567,6 +567,9 @@ pub struct ModelState {
     pub fit_s: f64,
 }
 
+/// The longest fitting time a [`ModelState`] may claim: a century.
+const MAX_FIT_S: f64 = 100.0 * 365.0 * 24.0 * 3600.0;
+
 impl Message for ModelState {
     const KIND: Kind = Kind::State;
     fn validate(&self) -> Result<(), WireError> {
@@ -579,6 +582,11 @@ impl Message for ModelState {
         }
         if !self.fit_s.is_finite() || self.metrics.iter().any(|(_, v)| !v.is_finite()) {
             return Err(WireError::NonFinite("metrics"));
+        }
+        // A time a follower turns into a `Duration`: negative or past a
+        // century would panic there or mean nothing.
+        if !(0.0..=MAX_FIT_S).contains(&self.fit_s) {
+            return Err(WireError::Dimensions(format!("fit_s {}", self.fit_s)));
         }
         Ok(())
     }
@@ -1059,7 +1067,11 @@ mod tests {
         short.nets[0].params.pop();
         let mut metric = ok.clone();
         metric.metrics[0].1 = f64::INFINITY;
-        for bad in [nan, short, metric] {
+        let mut negative = ok.clone();
+        negative.fit_s = -1.0;
+        let mut huge = ok.clone();
+        huge.fit_s = 1e300;
+        for bad in [nan, short, metric, negative, huge] {
             assert!(decode::<ModelState>(&encode(&bad)).is_err(), "{bad:?}");
         }
     }
