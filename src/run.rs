@@ -19,11 +19,14 @@ use saferl_wire::{EpisodeSummary, Metrics};
 use serde_json::json;
 use zenoh::{Session, Wait};
 
-use crate::common::{load_config, net_options, resume_from, run_dir, stop_flag, write_json};
+use crate::common::{load_config, net_options, pin, resume_from, run_dir, stop_flag, write_json};
 use crate::roles::{RoleContext, RoleReport, ROLES};
 use crate::{ExperimentArgs, NetArgs};
 
 pub fn run(exp: &ExperimentArgs, net: &NetArgs, summary: Option<&Path>, quiet: bool) -> Result<()> {
+    // Before any thread starts, so that every role's thread (and zenoh's)
+    // inherits the pinning.
+    pin(net.cpu);
     let config = load_config(exp)?;
     let dir = run_dir(&config, exp);
     let resume = resume_from(exp, &config)?;

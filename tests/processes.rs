@@ -233,6 +233,58 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_completes_the_run() {
     assert!(ret >= KILLED_RUN_FLOOR, "final return {ret}");
 }
 
+/// `saferl run --cpu 0` pins every thread of the run (the roles', zenoh's),
+/// as the README's long learning runs assume: each thread seen while the
+/// run goes on may run on CPU 0 alone.
+#[cfg(target_os = "linux")]
+#[test]
+fn run_with_cpu_pins_every_thread_of_the_process() {
+    let dir = scratch("pinned-run");
+    let config = dir.join("pinned.toml");
+    std::fs::write(&config, KILL_RESUME_CONFIG.replace("kill-resume", "pinned")).unwrap();
+    let mut child = saferl()
+        .args([
+            "run",
+            config.to_str().unwrap(),
+            "--cpu",
+            "0",
+            "--steps",
+            "3000",
+        ])
+        .args(["--out", dir.join("run").to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start saferl");
+    let tasks = format!("/proc/{}/task", child.id());
+    let mut seen = std::collections::BTreeMap::new();
+    let comm = format!("/proc/{}/comm", child.id());
+    while child.try_wait().unwrap().is_none() {
+        // Until the exec, the child is the test's own fork.
+        if std::fs::read_to_string(&comm).unwrap_or_default().trim() != "saferl" {
+            continue;
+        }
+        for task in std::fs::read_dir(&tasks).into_iter().flatten().flatten() {
+            let read = |f: &str| std::fs::read_to_string(task.path().join(f)).unwrap_or_default();
+            let allowed = read("status").lines().find_map(|l| {
+                l.strip_prefix("Cpus_allowed_list:")
+                    .map(|v| v.trim().to_string())
+            });
+            if let Some(allowed) = allowed {
+                seen.insert(read("comm").trim().to_string(), allowed);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(child.wait().unwrap().success());
+    assert!(seen.len() > 3, "threads seen: {seen:?}");
+    assert!(seen.contains_key("learner-0"), "threads seen: {seen:?}");
+    assert!(
+        seen.values().all(|a| a == "0"),
+        "not all on CPU 0: {seen:?}"
+    );
+}
+
 /// SAC on pendulum, small enough for CI (3 to 6 s a run on 2 cores).
 const KILL_RESUME_CONFIG: &str = r#"
 [run]
