@@ -684,7 +684,8 @@ impl Config {
                 positive("loop.model_train_every", l.model_train_every as f64)?;
                 duration("loop.plan_timeout_ms", l.plan_timeout_ms, 1e-3)?;
                 non_negative("loop.explore_noise", l.explore_noise as f64)?;
-                if l.linger_ms != 0.0 {
+                non_negative("loop.linger_ms", l.linger_ms)?;
+                if l.linger_ms > 0.0 {
                     duration("loop.linger_ms", l.linger_ms, 1e-3)?;
                 }
                 positive("loop.augment_capacity", l.augment_capacity as f64)?;

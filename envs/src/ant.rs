@@ -628,11 +628,7 @@ impl Ant {
     /// torso (at a hinge: alpha += omega_parent x omega_joint, and the
     /// centripetal omega x (omega x r) of each lever).
     fn free_dynamics(&self) -> FreeDynamics {
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get(self.root)
-            .expect("multibody");
+        let mb = self.multibody();
         let jacobians: Vec<BodyJacobian> = self
             .link_ids
             .iter()
@@ -741,6 +737,13 @@ impl Ant {
     ///    limit one row;
     /// 3. the forces solve MuJoCo's primal problem ([`ConstraintRows`]).
     fn apply_mujoco_constraints(&mut self) {
+        // The last step's force buffer, refilled (this runs twenty times an
+        // env step).
+        let mut forces = match &mut self.mujoco_constraints {
+            Some(c) => std::mem::take(&mut c.forces),
+            None => return,
+        };
+        forces.clear();
         let Some(constraints) = &self.mujoco_constraints else {
             return;
         };
@@ -768,11 +771,7 @@ impl Ant {
         // (hinge, rapier dof, +1 at the lower stop / -1 at the upper, r < 0)
         let mut limits: Vec<(usize, usize, f64, f32)> = Vec::new();
         if self.limits.is_some() {
-            let (mb, _) = self
-                .world
-                .multibody_joints
-                .get(self.root)
-                .expect("multibody");
+            let mb = self.multibody();
             for (j, &[lo, hi]) in self.ranges.iter().enumerate() {
                 let link = mb.link(self.link_ids[j + 1]).expect("link");
                 let q = link.joint().coords()[3];
@@ -783,7 +782,6 @@ impl Ant {
                 }
             }
         }
-        let mut forces = Vec::new();
         if !contacts.is_empty() || !limits.is_empty() {
             let free = self.free_dynamics();
             let n = free.qvel.len();
@@ -825,6 +823,15 @@ impl Ant {
         }
     }
 
+    /// The ant's one multibody (the free root and the eight hinges).
+    fn multibody(&self) -> &Multibody {
+        self.world
+            .multibody_joints
+            .get(self.root)
+            .expect("multibody")
+            .0
+    }
+
     /// The child and parent body of MuJoCo joint `j` (hips hang off the
     /// torso, ankles off their hips).
     fn hinge_bodies(&self, j: usize) -> (RigidBodyHandle, RigidBodyHandle) {
@@ -843,11 +850,7 @@ impl Ant {
     /// MuJoCo's `qpos`: x y z, quaternion (w x y z), eight hinge angles.
     pub fn qpos(&self) -> [f32; 15] {
         let p = self.torso_pose();
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get(self.root)
-            .expect("multibody");
+        let mb = self.multibody();
         let mut q = [0.0; 15];
         q[0] = p.translation.x;
         q[1] = p.translation.y;
@@ -866,11 +869,7 @@ impl Ant {
 
     /// MuJoCo's `qvel`: linear velocity (world), angular velocity (torso frame), hinge rates.
     pub fn qvel(&self) -> [f32; 14] {
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get(self.root)
-            .expect("multibody");
+        let mb = self.multibody();
         let v = mb.generalized_velocity();
         let r = mb.link(self.link_ids[0]).expect("torso").assembly_id();
         let w_local =
@@ -1307,7 +1306,7 @@ mod tests {
     /// Generalized accelerations in MuJoCo's coordinates (the torso's
     /// angular acceleration in its own frame).
     fn mujoco_qacc(env: &Ant, qacc: &DVector<f64>) -> Vec<f64> {
-        let (mb, _) = env.world.multibody_joints.get(env.root).expect("multibody");
+        let mb = env.multibody();
         let r = mb.link(env.link_ids[0]).expect("torso").assembly_id();
         let alpha = env.torso_pose().rotation.inverse()
             * Vector::new(qacc[r + 3] as f32, qacc[r + 4] as f32, qacc[r + 5] as f32);
