@@ -538,7 +538,7 @@ mod tests {
                 .iter()
                 .map(|(states, p)| p * states.iter().map(|&s| h(s)).sum::<f64>())
                 .sum();
-            let mut exact = vec![0.0; CHAIN_STATES];
+            let mut exact = [0.0; CHAIN_STATES];
             for (states, p) in &paths {
                 let t1: f64 = states.iter().map(|&s| h(s)).sum();
                 for &s in states {

@@ -192,7 +192,9 @@ mod tests {
     /// measured with this module and with numpy's brute force alike.)
     #[test]
     fn knn_kl_matches_the_gaussian_closed_form_within_5_percent_at_10k_samples() {
-        let cases: [(&[f64], &[f64], &[f64], &[f64]); 7] = [
+        // (mean of p, std of p, mean of q, std of q), one entry a dimension.
+        type Gaussians<'a> = (&'a [f64], &'a [f64], &'a [f64], &'a [f64]);
+        let cases: [Gaussians; 7] = [
             (&[0.0], &[1.0], &[1.0], &[1.0]),
             (&[1.0], &[1.0], &[0.0], &[1.0]),
             (&[0.0], &[1.0], &[2.0], &[1.0]),
