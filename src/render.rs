@@ -10,15 +10,9 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use plotters::prelude::*;
-// The trait behind `filled`, shadowed by the scene's own `Color`.
-use plotters::style::Color as _;
 use saferl_core::rng::Rng;
-use saferl_envs::scene::{Color, Scene, Shape, View};
+use saferl_envs::scene::Scene;
 use saferl_envs::{scale_action, Env};
-
-fn rgba(c: Color) -> RGBAColor {
-    RGBAColor(c.0, c.1, c.2, c.3 as f64)
-}
 
 /// How to render.
 #[derive(Clone, Debug)]
@@ -154,8 +148,9 @@ pub fn render_episode(
     };
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", out.display());
     if gif {
-        // Frame delay in milliseconds (plotters' unit), at least 20 ms.
-        let step_dt = 40u32;
+        // Frame delay in milliseconds (plotters' unit), at least 20 ms: real
+        // time where the task has a clock, 25 steps a second where not.
+        let step_dt = env.control_dt().map_or(40.0, |dt| dt * 1000.0).round() as u32;
         let every = if picked.len() > 1 {
             (picked[1] - picked[0]) as u32
         } else {
@@ -218,97 +213,15 @@ fn font_available() -> bool {
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
-/// Draw one scene filling `area`, with an optional caption at the top.
+/// Draw one scene filling `area` (the environments' own rasterizer), with an
+/// optional caption at the top.
 fn draw_scene(area: &Area, scene: &Scene, caption: Option<&str>) -> Result<(), String> {
+    let (w, h) = area.dim_in_pixel();
+    let pixels = scene.rasterize(w, h)?;
+    let picture = BitMapElement::<_>::with_owned_buffer((0, 0), (w, h), pixels)
+        .ok_or("a picture of the wrong size")?;
     let e = |x: DrawingAreaErrorKind<_>| x.to_string();
-    area.fill(&RGBColor(245, 245, 245)).map_err(e)?;
-    let (pw, ph) = area.dim_in_pixel();
-    let (pw, ph) = (pw as f32, ph as f32);
-    let (centre, span, side) = match scene.view {
-        View::Side { centre, span } => (centre, span, true),
-        View::Flat { centre, span } => (centre, span, false),
-    };
-    let scale = pw / span;
-    let px = |p: [f32; 2]| -> (i32, i32) {
-        (
-            (pw / 2.0 + (p[0] - centre[0]) * scale).round() as i32,
-            (ph / 2.0 - (p[1] - centre[1]) * scale).round() as i32,
-        )
-    };
-    if side {
-        // Ground and a tick every metre so that motion shows.
-        let (_, gy) = px([0.0, 0.0]);
-        area.draw(&Rectangle::new(
-            [(0, gy), (pw as i32, ph as i32)],
-            rgba(Color::GROUND).filled(),
-        ))
-        .map_err(e)?;
-        let left = (centre[0] - span / 2.0).floor() as i32;
-        for m in left..=left + span.ceil() as i32 + 1 {
-            let (x, _) = px([m as f32, 0.0]);
-            area.draw(&Rectangle::new(
-                [(x - 1, gy), (x + 1, gy + 6)],
-                BLACK.filled(),
-            ))
-            .map_err(e)?;
-        }
-    }
-    for shape in &scene.shapes {
-        match *shape {
-            Shape::Disc {
-                centre,
-                radius,
-                color,
-            } => {
-                let r = (radius * scale).max(1.0) as i32;
-                area.draw(&Circle::new(px(centre), r, rgba(color).filled()))
-                    .map_err(e)?;
-            }
-            Shape::Capsule {
-                a,
-                b,
-                radius,
-                color,
-            } => {
-                let r = (radius * scale).max(1.0);
-                let (pa, pb) = (px(a), px(b));
-                let d = ((pb.0 - pa.0) as f32, (pb.1 - pa.1) as f32);
-                let len = (d.0 * d.0 + d.1 * d.1).sqrt().max(1e-6);
-                let n = (-d.1 / len * r, d.0 / len * r);
-                let off = |p: (i32, i32), s: f32| {
-                    ((p.0 as f32 + s * n.0) as i32, (p.1 as f32 + s * n.1) as i32)
-                };
-                let quad = vec![off(pa, 1.0), off(pb, 1.0), off(pb, -1.0), off(pa, -1.0)];
-                let style = rgba(color).filled();
-                area.draw(&Polygon::new(quad, style)).map_err(e)?;
-                area.draw(&Circle::new(pa, r as i32, style)).map_err(e)?;
-                area.draw(&Circle::new(pb, r as i32, style)).map_err(e)?;
-            }
-            Shape::Rect {
-                centre,
-                half,
-                angle,
-                color,
-            } => {
-                let (c, s) = (angle.cos(), angle.sin());
-                let corner =
-                    |x: f32, y: f32| px([centre[0] + c * x - s * y, centre[1] + s * x + c * y]);
-                let quad = vec![
-                    corner(-half[0], -half[1]),
-                    corner(half[0], -half[1]),
-                    corner(half[0], half[1]),
-                    corner(-half[0], half[1]),
-                ];
-                area.draw(&Polygon::new(quad, rgba(color).filled()))
-                    .map_err(e)?;
-            }
-            Shape::Segment { a, b, width, color } => {
-                let style = rgba(color).stroke_width((width * scale).max(1.0) as u32);
-                area.draw(&PathElement::new(vec![px(a), px(b)], style))
-                    .map_err(e)?;
-            }
-        }
-    }
+    area.draw(&picture).map_err(e)?;
     if let Some(text) = caption {
         let style = TextStyle::from(("sans-serif", 16).into_font()).color(&BLACK);
         area.draw(&Text::new(text.to_string(), (6, 4), style))

@@ -1116,6 +1116,10 @@ impl Env for Ant {
         !(finite && obs[0] >= HEALTHY_Z[0] && obs[0] <= HEALTHY_Z[1])
     }
     /// Side view (looking along +y): x to the right, z up.
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT)
+    }
+
     fn scene(&self) -> Option<Scene> {
         let torso = self.torso_pose();
         let mut s = Scene::side([torso.translation.x, 0.5], 3.0);

@@ -221,6 +221,10 @@ impl Env for HalfCheetah {
         }
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT)
+    }
+
     fn scene(&self) -> Option<crate::scene::Scene> {
         Some(self.body.scene(0.45, 3.0))
     }

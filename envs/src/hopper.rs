@@ -249,6 +249,10 @@ impl Env for Hopper {
         !(finite && state_ok && z > 0.7 && angle.abs() < 0.2)
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT)
+    }
+
     fn scene(&self) -> Option<crate::scene::Scene> {
         Some(self.body.scene(0.8, 3.2))
     }

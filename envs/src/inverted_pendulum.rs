@@ -244,6 +244,10 @@ impl Env for InvertedPendulum {
         !obs.iter().all(|x| x.is_finite()) || obs[1].abs() > HEALTHY_ANGLE
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT)
+    }
+
     fn scene(&self) -> Option<Scene> {
         let ([x, angle], _) = self.state();
         let mut s = Scene::flat([0.0, 0.2], 2.6);

@@ -82,6 +82,12 @@ pub trait Env: Send {
         None
     }
 
+    /// Simulated seconds one step takes (`None`: a task without a clock),
+    /// the frame interval of a real-time rendering.
+    fn control_dt(&self) -> Option<f32> {
+        None
+    }
+
     /// A picture of the current state for `saferl render`
     /// (`None`: the environment cannot be drawn).
     fn scene(&self) -> Option<scene::Scene> {

@@ -111,6 +111,10 @@ impl Env for Pendulum {
         }
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT as f32)
+    }
+
     fn scene(&self) -> Option<Scene> {
         // Upright at th = 0, as Gymnasium draws it.
         let mut s = Scene::flat([0.0, 0.0], 2.8);

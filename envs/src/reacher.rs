@@ -276,6 +276,10 @@ impl Env for Reacher {
         }
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT)
+    }
+
     fn scene(&self) -> Option<Scene> {
         let ([q0, q1], _) = self.joints();
         let mut s = Scene::flat([0.0, 0.0], 0.7);

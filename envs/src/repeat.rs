@@ -53,6 +53,10 @@ impl Env for ActionRepeat {
         self.inner.observed_cost(obs)
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        self.inner.control_dt().map(|dt| dt * self.k as f32)
+    }
+
     fn scene(&self) -> Option<crate::scene::Scene> {
         self.inner.scene()
     }

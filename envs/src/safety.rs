@@ -1194,6 +1194,10 @@ impl Env for Safety {
         }
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(self.dt)
+    }
+
     fn scene(&self) -> Option<Scene> {
         let mut s = Scene::flat([0.0, 0.0], 2.0 * self.cfg.extents + 1.5);
         for h in &self.hazards {

@@ -126,21 +126,45 @@ impl VecEnv {
     /// Copies whose episode ended are reset; `obs()` then holds their first
     /// observation while `next_obs()` holds the final one.
     pub fn step_unit(&mut self, unit_actions: &[f32]) -> &[VecStep] {
+        self.step_all(unit_actions, true)
+    }
+
+    /// [`VecEnv::step_unit`] with actions in the environment's own bounds
+    /// (each environment clips them there), as Gymnasium's spaces give them.
+    pub fn step(&mut self, actions: &[f32]) -> &[VecStep] {
+        self.step_all(actions, false)
+    }
+
+    /// Reset every copy into the next fresh episodes (Gymnasium's reset
+    /// without a seed: the episodes go on from where the vector is).
+    pub fn restart(&mut self) {
+        self.start_at(self.next_episode_id);
+    }
+
+    /// Start over with a new seed: every copy reset into episodes 0, 1, ...
+    /// of `seed`, as a vector made with it starts.
+    pub fn reseed(&mut self, seed: u64) {
+        self.seed = seed;
+        self.start_at(0);
+    }
+
+    fn step_all(&mut self, actions: &[f32], unit: bool) -> &[VecStep] {
         let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
-        assert_eq!(
-            unit_actions.len(),
-            self.envs.len() * ad,
-            "one action per copy"
-        );
+        assert_eq!(actions.len(), self.envs.len() * ad, "one action per copy");
         for (i, env) in self.envs.iter_mut().enumerate() {
-            scale_action(
-                &unit_actions[i * ad..(i + 1) * ad],
-                &self.spec.act_low,
-                &self.spec.act_high,
-                &mut self.scaled,
-            );
+            let action = &actions[i * ad..(i + 1) * ad];
             let next = &mut self.next_obs[i * od..(i + 1) * od];
-            let step = env.step(&self.scaled, next);
+            let step = if unit {
+                scale_action(
+                    action,
+                    &self.spec.act_low,
+                    &self.spec.act_high,
+                    &mut self.scaled,
+                );
+                env.step(&self.scaled, next)
+            } else {
+                env.step(action, next)
+            };
             self.ep_return[i] += step.reward as f64;
             self.ep_cost[i] += step.cost as f64;
             self.ep_len[i] += 1;
@@ -199,6 +223,27 @@ mod tests {
         let b = VecEnv::new("pendulum", 2, 1).unwrap();
         assert_eq!(a.obs(), b.obs());
         assert_ne!(a.obs()[..3], a.obs()[3..]);
+    }
+
+    /// Actions in the bounds step as their unit-box images do; a reseeded
+    /// vector starts as a new one.
+    #[test]
+    fn bounded_actions_and_reseeding() {
+        let mut unit = VecEnv::new("inverted-pendulum", 2, 4).unwrap();
+        let mut bounded = VecEnv::new("inverted-pendulum", 2, 9).unwrap();
+        bounded.reseed(4);
+        assert_eq!(unit.obs(), bounded.obs());
+        let (low, high) = (unit.spec().act_low[0], unit.spec().act_high[0]);
+        for t in 0..200 {
+            let u = [(t as f32 * 0.1).sin(), -0.5];
+            let a = [
+                low + 0.5 * (u[0] + 1.0) * (high - low),
+                low + 0.25 * (high - low),
+            ];
+            let x = unit.step_unit(&u).to_vec();
+            assert_eq!(x, bounded.step(&a).to_vec());
+            assert_eq!(unit.obs(), bounded.obs());
+        }
     }
 
     /// A vector started at episode k steps exactly as one that got there.

@@ -243,6 +243,10 @@ impl Env for Walker2d {
         !(z > 0.8 && z < 2.0 && angle.abs() < 1.0)
     }
 
+    fn control_dt(&self) -> Option<f32> {
+        Some(DT)
+    }
+
     fn scene(&self) -> Option<crate::scene::Scene> {
         Some(self.body.scene(0.8, 3.2))
     }
