@@ -9,7 +9,12 @@ measures the rapier environments. Prints one JSON object:
     {"machine": {...}, "envs": {"inverted-pendulum": {"gym_id": ...,
      "steps_per_s": ..., "vec": {"n": 8, "steps_per_s": ...}}, ...}}
 
-Usage: bench_gym_envs.py [--steps N] [--vec N] [--cpu K] [--only NAME ...]
+Usage: bench_gym_envs.py [--steps N] [--vec N] [--cpu K] [--only NAME ...] [--saferl]
+
+--saferl measures saferl's own tasks from Python instead, through the
+package in python/ (`pip install ./python`): `gymnasium.make("saferl/...")`
+single, `gymnasium.make_vec` (one Rust call a step) vectorised, every
+task saferl has; the same loop, actions and resets as the originals get.
 (needs `pip install gymnasium mujoco`; Safety-Gymnasium tasks are measured
 when `safety_gymnasium` imports, and reported as unavailable otherwise.
 Safety-Gymnasium 1.0.0 pins gymnasium 0.28.1, mujoco 2.3.3 and a pygame
@@ -84,6 +89,11 @@ def allow_array_defaults_in_dataclasses():
 
 
 def make(package, gym_id):
+    if package == "saferl_envs":
+        import gymnasium
+        import saferl_envs  # noqa: F401 - registers the saferl/ ids
+
+        return gymnasium.make(gym_id)
     if package == "safety_gymnasium":
         import safety_gymnasium
 
@@ -149,7 +159,12 @@ def bench_vec(package, gym_id, steps, seed, n):
         return bench_vec_loop(package, gym_id, steps, seed, n)
     import gymnasium
 
-    venv = gymnasium.vector.SyncVectorEnv([lambda: make(package, gym_id) for _ in range(n)])
+    if package == "saferl_envs":
+        import saferl_envs  # noqa: F401
+
+        venv = gymnasium.make_vec(gym_id, num_envs=n)
+    else:
+        venv = gymnasium.vector.SyncVectorEnv([lambda: make(package, gym_id) for _ in range(n)])
     per_copy = max(1, steps // n)
     actions = random_actions(venv.single_action_space, per_copy * n, seed).reshape(
         (per_copy, n) + venv.single_action_space.shape
@@ -172,7 +187,13 @@ def main():
     ap.add_argument("--cpu", type=int, default=0, help="the core to pin to")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", nargs="*", help="saferl names to measure (default: all)")
+    ap.add_argument("--saferl", action="store_true", help="saferl's tasks through its Python package")
     args = ap.parse_args()
+    counterparts = COUNTERPARTS
+    if args.saferl:
+        import saferl_envs
+
+        counterparts = {name: ("saferl_envs", saferl_envs.env_id(name)) for name in saferl_envs.names()}
 
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {args.cpu})
@@ -180,14 +201,14 @@ def main():
     if sys.version_info >= (3, 11):
         allow_array_defaults_in_dataclasses()
     versions = {}
-    for mod in ("gymnasium", "mujoco", "safety_gymnasium", "numpy"):
+    for mod in ("gymnasium", "mujoco", "safety_gymnasium", "numpy") + (("saferl_envs",) if args.saferl else ()):
         try:
             versions[mod] = __import__(mod).__version__
         except Exception as e:  # noqa: BLE001 - report whatever failed
             versions[mod] = f"unavailable: {type(e).__name__}: {e}"
 
     results = {}
-    for name, (package, gym_id) in COUNTERPARTS.items():
+    for name, (package, gym_id) in counterparts.items():
         if args.only and name not in args.only:
             continue
         entry = {"gym_id": gym_id, "package": package}

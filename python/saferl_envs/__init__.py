@@ -24,6 +24,7 @@ Rust and from Python. Truncation at the horizon is part of each task.
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
 from typing import Any, Optional
 
 import gymnasium as gym
@@ -33,6 +34,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import _native
+
+try:
+    __version__ = version("saferl-envs")
+except PackageNotFoundError:  # imported from a source tree
+    __version__ = "unknown"
 
 __all__ = [
     "SaferlEnv",
