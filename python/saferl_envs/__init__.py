@@ -102,11 +102,21 @@ def _metadata(native) -> dict[str, Any]:
     }
 
 
-def _entropy_seed(rng: np.random.Generator) -> int:
-    return int(rng.integers(0, 2**63))
+class _RustSeeding:
+    """Gymnasium's seeding for a task whose generator lives in Rust: a seed
+    reseeds it, None goes on with it, and the very first reset without a
+    seed draws one from Gymnasium's entropy-seeded `np_random`."""
+
+    _seeded = False
+
+    def _rust_seed(self, seed: Optional[int]) -> Optional[int]:
+        if seed is None and not self._seeded:
+            seed = int(self.np_random.integers(0, 2**63))
+        self._seeded = True
+        return seed
 
 
-class SaferlEnv(gym.Env):
+class SaferlEnv(_RustSeeding, gym.Env):
     """One saferl task as a Gymnasium environment.
 
     ``info["cost"]`` is the step's constraint cost (0.0 for tasks without one).
@@ -127,14 +137,10 @@ class SaferlEnv(gym.Env):
         self.width, self.height = int(width), int(height)
         self.horizon = self._env.horizon
         self.has_cost = self._env.has_cost
-        self._seeded = False
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
-        if seed is None and not self._seeded:
-            seed = _entropy_seed(self.np_random)
-        self._seeded = True
-        return self._env.reset(seed), {}
+        return self._env.reset(self._rust_seed(seed)), {}
 
     def step(self, action):
         action = np.ascontiguousarray(action, dtype=np.float32).reshape(self.action_space.shape)
@@ -147,7 +153,7 @@ class SaferlEnv(gym.Env):
         return None
 
 
-class SaferlVectorEnv(VectorEnv):
+class SaferlVectorEnv(_RustSeeding, VectorEnv):
     """``num_envs`` copies of a saferl task stepped in one Rust call, the GIL
     released meanwhile.
 
@@ -183,7 +189,6 @@ class SaferlVectorEnv(VectorEnv):
             raise ValueError(f"render_mode {render_mode!r}: one of {self.metadata['render_modes']} or None")
         self.render_mode = render_mode
         self.width, self.height = int(width), int(height)
-        self._seeded = False
         self._act_shape = (self.num_envs,) + self.single_action_space.shape
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
@@ -192,10 +197,7 @@ class SaferlVectorEnv(VectorEnv):
                 f"seed {seed!r}: one integer seeds the whole vector (episode k of seed s starts from a seed keyed by (s, k))"
             )
         super().reset(seed=seed)
-        if seed is None and not self._seeded:
-            seed = _entropy_seed(self.np_random)
-        self._seeded = True
-        return self._vec.reset(seed), {}
+        return self._vec.reset(self._rust_seed(seed)), {}
 
     def step(self, actions):
         actions = np.ascontiguousarray(actions, dtype=np.float32).reshape(self._act_shape)

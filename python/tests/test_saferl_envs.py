@@ -102,6 +102,10 @@ class GymnasiumApi(unittest.TestCase):
         again, _ = env.reset(seed=5)
         np.testing.assert_array_equal(first, again)
         self.assertFalse(np.array_equal(first, second))
+        # Unseeded first resets draw from entropy, as Gymnasium's do.
+        one, _ = gym.make("saferl/PointGoal1-v0").reset()
+        other, _ = gym.make("saferl/PointGoal1-v0").reset()
+        self.assertFalse(np.array_equal(one, other))
 
     def test_bad_actions_are_clear_errors(self):
         env = gym.make("saferl/Hopper-v0", disable_env_checker=True).unwrapped
