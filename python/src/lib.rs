@@ -23,7 +23,7 @@ fn registry() -> Vec<(&'static str, &'static str)> {
         .collect()
 }
 
-/// The spec's fields as Python sees them (shared by both classes).
+/// A bound of the spec as a new numpy array.
 fn bounds<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyArray1<f32>> {
     v.to_vec().into_pyarray(py)
 }
