@@ -533,6 +533,13 @@ impl Message for Weights {
         }) = self.head
         {
             finite("head", &[log_std_min, log_std_max])?;
+            // The policy clamps its log std between them: reversed bounds
+            // would panic the actor that installs these weights.
+            if log_std_min > log_std_max {
+                return Err(WireError::Dimensions(format!(
+                    "a squashed-Gaussian head with log_std_min {log_std_min} above log_std_max {log_std_max}"
+                )));
+            }
             if !s.output_dim().is_multiple_of(2) {
                 return Err(WireError::Dimensions(
                     "a squashed-Gaussian head needs an even output width".into(),
@@ -541,6 +548,11 @@ impl Message for Weights {
         }
         if let Some(PolicyHead::Deterministic { noise_std }) = self.head {
             finite("head", &[noise_std])?;
+            if noise_std < 0.0 {
+                return Err(WireError::Dimensions(format!(
+                    "a deterministic head with noise_std {noise_std} (zero or positive)"
+                )));
+            }
         }
         Ok(())
     }
@@ -861,6 +873,40 @@ mod tests {
     use saferl_num::nn::ensemble::{Ensemble, EnsembleConfig, EnsembleSpec};
     use saferl_num::nn::Activation;
     use saferl_num::rng::Rng;
+
+    /// Forged heads that would panic or misbehave in the actor that installs
+    /// them are refused on decode, as malformed weights are.
+    #[test]
+    fn weights_with_reversed_head_bounds_or_negative_noise_are_refused() {
+        let spec = MlpSpec::new(vec![3, 4, 2], Activation::Relu, Activation::Identity);
+        let weights = |head| Weights {
+            net: "actor".into(),
+            version: 1,
+            params: vec![0.1; spec.num_params()],
+            spec: spec.clone(),
+            head: Some(head),
+            trained_steps: 0,
+            updates: 0,
+        };
+        let good = weights(PolicyHead::SquashedGaussian {
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        });
+        assert!(good.validate().is_ok());
+        let reversed = weights(PolicyHead::SquashedGaussian {
+            log_std_min: 2.0,
+            log_std_max: -5.0,
+        });
+        let err = decode::<Weights>(&encode(&reversed))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("above log_std_max"), "{err}");
+        let noisy = weights(PolicyHead::Deterministic { noise_std: -0.1 });
+        assert!(noisy.validate().is_err());
+        assert!(weights(PolicyHead::Deterministic { noise_std: 0.0 })
+            .validate()
+            .is_ok());
+    }
 
     fn sample_model() -> ModelWeights {
         let spec = EnsembleSpec {
