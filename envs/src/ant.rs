@@ -639,16 +639,9 @@ impl Ant {
             .collect();
         let v = mb.generalized_velocity();
         let qvel = SVector::<f64, NV>::from_fn(|i, _| v[i] as f64);
-        let mut mass =
-            SMatrix::<f64, NV, NV>::from_fn(
-                |r, c| {
-                    if r == c {
-                        mb.armature()[r] as f64
-                    } else {
-                        0.0
-                    }
-                },
-            );
+        let mut mass = SMatrix::<f64, NV, NV>::from_diagonal(&SVector::from_fn(|i, _| {
+            mb.armature()[i] as f64
+        }));
         let mut force = SVector::<f64, NV>::from_fn(|i, _| -(mb.damping()[i] as f64) * qvel[i]);
         let poses: Vec<Pose> = self
             .bodies
@@ -744,9 +737,7 @@ impl Ant {
             None => return,
         };
         forces.clear();
-        let Some(constraints) = &self.mujoco_constraints else {
-            return;
-        };
+        let constraints = self.mujoco_constraints.as_ref().expect("matched above");
         let MujocoContact { soft, margin, .. } = constraints.contact;
         // (sphere, contact point, r < 0 inside the margin, first tangent)
         let mut contacts: Vec<(ContactSphere, Vector, f32, Vector)> = Vec::new();
@@ -1115,11 +1106,11 @@ impl Env for Ant {
         let finite = obs.iter().all(|x| x.is_finite());
         !(finite && obs[0] >= HEALTHY_Z[0] && obs[0] <= HEALTHY_Z[1])
     }
-    /// Side view (looking along +y): x to the right, z up.
     fn control_dt(&self) -> Option<f32> {
         Some(DT)
     }
 
+    /// Side view (looking along +y): x to the right, z up.
     fn scene(&self) -> Option<Scene> {
         let torso = self.torso_pose();
         let mut s = Scene::side([torso.translation.x, 0.5], 3.0);

@@ -228,7 +228,7 @@ impl VecEnv {
             Some(seed) => envs.reseed(seed),
             None => envs.restart(),
         }
-        Ok(self.rows(py, envs.obs()))
+        Ok(self.rows(py, envs.obs().to_vec()))
     }
 
     /// One step of every copy with actions (N x act_dim float32, in the bounds).
@@ -239,26 +239,27 @@ impl VecEnv {
         check_actions(&self.spec, &actions, self.copies)?;
         let (obs, final_obs, rewards, costs, terminated, truncated) = py.detach(|| {
             let mut envs = locked(&self.envs)?;
-            let results = envs.step(&actions).to_vec();
+            let results = envs.step(&actions);
+            let rewards: Vec<f32> = results.iter().map(|r| r.step.reward).collect();
+            let costs: Vec<f32> = results.iter().map(|r| r.step.cost).collect();
+            let terminated: Vec<bool> = results.iter().map(|r| r.step.terminated).collect();
+            let truncated: Vec<bool> = results.iter().map(|r| r.step.truncated).collect();
             PyResult::Ok((
                 envs.obs().to_vec(),
                 envs.next_obs().to_vec(),
-                results.iter().map(|r| r.step.reward).collect::<Vec<_>>(),
-                results.iter().map(|r| r.step.cost).collect::<Vec<_>>(),
-                results
-                    .iter()
-                    .map(|r| r.step.terminated)
-                    .collect::<Vec<_>>(),
-                results.iter().map(|r| r.step.truncated).collect::<Vec<_>>(),
+                rewards,
+                costs,
+                terminated,
+                truncated,
             ))
         })?;
         Ok((
-            self.rows(py, &obs),
+            self.rows(py, obs),
             rewards.into_pyarray(py).unbind(),
             costs.into_pyarray(py).unbind(),
             terminated.into_pyarray(py).unbind(),
             truncated.into_pyarray(py).unbind(),
-            self.rows(py, &final_obs),
+            self.rows(py, final_obs),
         ))
     }
 
@@ -284,8 +285,9 @@ impl VecEnv {
 }
 
 impl VecEnv {
-    fn rows(&self, py: Python<'_>, flat: &[f32]) -> Py<PyArray2<f32>> {
-        Array2::from_shape_vec((self.copies, self.spec.obs_dim), flat.to_vec())
+    /// One observation a row, the buffer moved into numpy without a copy.
+    fn rows(&self, py: Python<'_>, flat: Vec<f32>) -> Py<PyArray2<f32>> {
+        Array2::from_shape_vec((self.copies, self.spec.obs_dim), flat)
             .expect("one observation per copy")
             .into_pyarray(py)
             .unbind()
