@@ -170,6 +170,17 @@ fn plan_counts(actors: &[ActorReport]) -> (u64, u64) {
     (sum(|a| a.planned), sum(|a| a.fallbacks))
 }
 
+/// Rejected payloads by cause, summed over the roles' reports.
+fn rejected_by_cause<'a>(
+    reports: impl Iterator<Item = &'a std::collections::BTreeMap<&'static str, u64>>,
+) -> std::collections::BTreeMap<&'static str, u64> {
+    let mut total = std::collections::BTreeMap::new();
+    for (cause, n) in reports.flatten() {
+        *total.entry(*cause).or_default() += n;
+    }
+    total
+}
+
 /// The summary JSON of a run (keys documented in the README); fields that
 /// only other roles know are left out when their reports are absent.
 pub fn summary_json(
@@ -221,6 +232,13 @@ pub fn summary_json(
         "recovery_updates": learner.recovery_updates,
         "rejected": learner.rejected + actors.iter().map(|a| a.rejected).sum::<u64>()
             + recorder.map_or(0, |r| r.rejected) + planner.map_or(0, |p| p.rejected),
+        "rejected_by_cause": rejected_by_cause(
+            [&learner.rejected_by_cause]
+                .into_iter()
+                .chain(actors.iter().map(|a| &a.rejected_by_cause))
+                .chain(recorder.map(|r| &r.rejected_by_cause))
+                .chain(planner.map(|p| &p.rejected_by_cause)),
+        ),
     });
     if !actors.is_empty() {
         value["actor_env_steps"] = json!(actors.iter().map(|a| a.env_steps).collect::<Vec<_>>());

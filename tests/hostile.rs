@@ -215,3 +215,127 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
         "forged messages changed what the split run learnt"
     );
 }
+
+/// Control messages that are not the run's learner's are rejected and
+/// counted, never obeyed: a genuine acknowledgement captured from the run and
+/// republished on `control/stop` (which once ended a run early), a stop that
+/// names a learner that never joined (a stop recorded in another run), a
+/// collection request on the stop key, an acknowledgement of more steps
+/// than the actor sent (which once switched lockstep off) and a stop on the
+/// acknowledgement key. The lockstep run finishes its budget and learns bit
+/// for bit what it learns alone.
+#[test]
+fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
+    let dir = scratch("hostile-control");
+    let cfg = small_config(&dir, "hostile-control", "sac", 20_000);
+    let common = ["--lockstep", "--quiet"];
+    let one = dir.join("one");
+    run_ok(
+        saferl()
+            .arg("run")
+            .arg(&cfg)
+            .args(common)
+            .arg("--out")
+            .arg(&one),
+    );
+    let summary = dir.join("summary.json");
+    let endpoint = free_endpoint();
+    let attacked = dir.join("attacked");
+    let mut run = Proc::spawn(
+        "run",
+        saferl()
+            .arg("run")
+            .arg(&cfg)
+            .args(common)
+            .args(["--listen", &endpoint, "--out"])
+            .arg(&attacked)
+            .arg("--summary")
+            .arg(&summary),
+    );
+    let session = hostile_peer(&endpoint, "hostile-control");
+    // The learner's incarnation, from its liveliness token.
+    let token = session
+        .liveliness()
+        .get("saferl/hostile-control/alive/learner/*")
+        .wait()
+        .unwrap()
+        .recv_timeout(Duration::from_secs(5))
+        .unwrap()
+        .unwrap()
+        .into_result()
+        .unwrap();
+    let learner: u32 = token
+        .key_expr()
+        .as_str()
+        .rsplit('/')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let captured = session
+        .declare_subscriber("saferl/hostile-control/control/ack/0")
+        .wait()
+        .unwrap()
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap()
+        .expect("a genuine acknowledgement to capture")
+        .payload()
+        .to_bytes()
+        .into_owned();
+    // All at once, early in the run (it takes a few seconds).
+    let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
+    let stop_key = "saferl/hostile-control/control/stop";
+    let ack_key = "saferl/hostile-control/control/ack/0";
+    let rounds = 20u64;
+    for i in 0..rounds {
+        put(stop_key, captured.clone());
+        put(
+            stop_key,
+            wire::encode(&wire::Control::Stop {
+                reason: "replayed".into(),
+                learner: learner.wrapping_add(1 + i as u32),
+            }),
+        );
+        put(
+            stop_key,
+            wire::encode(&wire::Control::Collect {
+                weights_version: 1,
+                steps: 50,
+            }),
+        );
+        put(
+            ack_key,
+            wire::encode(&wire::Control::Ack {
+                actor: 0,
+                consumed_steps: u64::MAX,
+                weights_version: 0,
+                learner,
+            }),
+        );
+        put(
+            ack_key,
+            wire::encode(&wire::Control::Stop {
+                reason: "misrouted".into(),
+                learner,
+            }),
+        );
+    }
+    run.wait_ok(Duration::from_secs(180));
+    let s: serde_json::Value = read_json(&summary);
+    assert_eq!(s["env_steps"], 20_000, "the run finished its budget: {s}");
+    // The actor rejects all five (three on the stop key, two on its
+    // acknowledgement key), the recorder at least the four stop-key and
+    // misrouted ones.
+    let unauthorised = s["rejected_by_cause"]["unauthorised"].as_u64().unwrap_or(0);
+    assert!(unauthorised >= 9 * rounds, "rejections by cause: {s}");
+    let model =
+        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
+    assert!(
+        model(&one) == model(&attacked),
+        "forged control messages changed what the run learnt"
+    );
+    // Nothing forged was recorded.
+    let rec = Recording::read(std::path::Path::new(s["recording"].as_str().unwrap())).unwrap();
+    let stops = rec.messages.iter().filter(|m| m.topic == stop_key).count();
+    assert_eq!(stops, 1, "only the learner's own stop is recorded");
+}

@@ -112,7 +112,8 @@ fn replay_republishes_a_recording_under_a_new_run_name() {
     let copy = dir.join("copy.mcap");
     let endpoint = &free_endpoint();
     // The recorder of the new run stops by itself on the replayed control/stop
-    // (control messages are replayed with --with-control only).
+    // (control messages are replayed with --with-control only, the replay
+    // then holding the recorded learner's liveliness token under the new name).
     let mut rec = Proc::spawn(
         "recorder",
         saferl().args([
@@ -176,6 +177,7 @@ fn replay_sends_no_control_messages_unless_asked() {
             actor: 0,
             consumed_steps: i,
             weights_version: i,
+            learner: 7,
         };
         rec.write(
             "saferl/live/control/ack/0",
@@ -197,6 +199,7 @@ fn replay_sends_no_control_messages_unless_asked() {
             "saferl/live/control/stop",
             Control::Stop {
                 reason: "budget".into(),
+                learner: 7,
             },
         ),
     ];

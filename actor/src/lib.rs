@@ -15,12 +15,12 @@
 //!   steps of version V): the actor acts with exactly V for its share of N,
 //!   sends its batch and waits for the next request, so no step is stale.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Latest, Outbox, Rejects};
+use saferl_bus::{declare_alive, wait_for_liveliness, Board, Latest, Learners, Outbox, Rejects};
 use saferl_core::checkpoint::ActorPoint;
 use saferl_core::config::planner::Optimizer;
 use saferl_core::config::Config;
@@ -60,6 +60,7 @@ pub struct ActorReport {
     pub wall_s: f64,
     pub batches: u64,
     pub rejected: u64,
+    pub rejected_by_cause: std::collections::BTreeMap<&'static str, u64>,
     /// LOOP: steps acted with the planner's answer, and steps that fell back
     /// to the actor's own policy (no planner, or no reply in time).
     pub planned: u64,
@@ -141,11 +142,43 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         move |_, w: &Weights| w.check_policy(od, ad),
         |old, new| new.version > old.version,
     )?;
+    // The run's learners, by their liveliness tokens: stops and
+    // acknowledgements come from them or are rejected.
+    let learner_alive = keys.alive_any(Role::Learner);
+    let learners = Learners::watch(session, &learner_alive)?;
+    // Env steps published so far: an acknowledgement of more was not
+    // sent by a learner that heard this actor.
+    let sent = Arc::new(AtomicU64::new(at.env_steps));
+    let ack_check = {
+        let (learners, sent) = (learners.clone(), sent.clone());
+        move |_: &str, m: &Control| match m {
+            Control::Ack {
+                actor,
+                consumed_steps,
+                learner,
+                ..
+            } => {
+                learners.check(*learner)?;
+                let sent = sent.load(Ordering::SeqCst);
+                if *actor != id || *consumed_steps > sent {
+                    return Err(WireError::Unauthorised(format!(
+                        "an acknowledgement of {consumed_steps} steps of actor {actor}, \
+                         where actor {id} has sent {sent}"
+                    )));
+                }
+                Ok(())
+            }
+            other => Err(WireError::Unauthorised(format!(
+                "{} on the acknowledgement key",
+                other.name()
+            ))),
+        }
+    };
     let ack: Latest<Control> = Latest::new(
         session,
         keys.ack(id),
         rejects.clone(),
-        any,
+        ack_check,
         |old, new| match (old, new) {
             (
                 Control::Ack {
@@ -158,8 +191,13 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             _ => false,
         },
     )?;
-    let stop_msg: Latest<Control> =
-        Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
+    let stop_msg: Latest<Control> = Latest::new(
+        session,
+        keys.stop(),
+        rejects.clone(),
+        learners.stop_check(),
+        |_, _| true,
+    )?;
     // An on-policy learner's collection requests; newer versions replace older.
     let collect: Latest<Control> = Latest::new(
         session,
@@ -173,7 +211,6 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     )?;
     // A learner that leaves takes its versions with it: its successor
     // (restarted, or resumed from a checkpoint) is heard whatever they are.
-    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
     let _forget = [
         weights.forget_when_gone(&learner_alive)?,
         ack.forget_when_gone(&learner_alive)?,
@@ -374,6 +411,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         if batch.len() as u64 >= batch_steps || steps >= budget || request_met(acted) {
             batch.seq = seq;
             batch.env_steps = steps;
+            sent.store(steps, Ordering::SeqCst);
             exp_out.send(&batch)?;
             batch.clear();
             batch_exact = true;
@@ -427,6 +465,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     if !batch.is_empty() {
         batch.seq = seq;
         batch.env_steps = steps;
+        sent.store(steps, Ordering::SeqCst);
         exp_out.send(&batch)?;
     }
     Ok(ActorReport {
@@ -435,6 +474,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         wall_s: start.elapsed().as_secs_f64(),
         batches: seq,
         rejected: rejects.total(),
+        rejected_by_cause: rejects.by_cause(),
         planned: planning.as_ref().map_or(0, |p| p.client.answered),
         fallbacks: planning.as_ref().map_or(0, |p| p.client.fallbacks),
     })

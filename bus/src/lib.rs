@@ -469,6 +469,75 @@ pub fn wait_for_liveliness(session: &Session, key_expr: &str, timeout: Duration)
     Ok(false)
 }
 
+/// The learners of a run, known by the incarnation that ends their
+/// liveliness tokens (`<prefix>/alive/learner/<incarnation>`): every one
+/// seen since this role joined, gone or not (a learner's stop may overtake
+/// the end of its token). Stops and acknowledgements are taken only from
+/// them: a stop recorded in another run, an acknowledgement republished on
+/// `control/stop` or a message naming a learner that never joined is
+/// rejected. (Against a peer that copies a live learner's incarnation the
+/// guard must be zenoh's own TLS and access control.)
+#[derive(Clone)]
+pub struct Learners {
+    seen: Arc<Mutex<std::collections::BTreeSet<u32>>>,
+    _sub: Arc<Subscriber<()>>,
+}
+
+impl Learners {
+    /// Watch the learners' tokens under `alive_expr` (`<prefix>/alive/learner/*`).
+    pub fn watch(session: &Session, alive_expr: &str) -> Result<Self> {
+        let seen: Arc<Mutex<std::collections::BTreeSet<u32>>> = Default::default();
+        let s = seen.clone();
+        let sub = session
+            .liveliness()
+            .declare_subscriber(alive_expr)
+            .history(true)
+            .callback(move |sample| {
+                if sample.kind() == zenoh::sample::SampleKind::Put {
+                    if let Some(id) = wire::keys::Keys::actor_of(sample.key_expr().as_str()) {
+                        s.lock().unwrap().insert(id);
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("liveliness subscriber {alive_expr}: {e}"))?;
+        Ok(Learners {
+            seen,
+            _sub: Arc::new(sub),
+        })
+    }
+
+    /// Whether a learner of this incarnation has been seen in the run.
+    pub fn knows(&self, learner: u32) -> bool {
+        self.seen.lock().unwrap().contains(&learner)
+    }
+
+    /// Accept `learner` only if it is one of the run's.
+    pub fn check(&self, learner: u32) -> Result<(), WireError> {
+        if self.knows(learner) {
+            Ok(())
+        } else {
+            Err(WireError::Unauthorised(format!(
+                "from learner {learner}, which never joined this run"
+            )))
+        }
+    }
+
+    /// The check for `control/stop`: a stop, from one of the run's learners.
+    pub fn stop_check(
+        &self,
+    ) -> impl Fn(&str, &wire::Control) -> Result<(), WireError> + Send + Sync + 'static {
+        let learners = self.clone();
+        move |_, msg| match msg {
+            wire::Control::Stop { learner, .. } => learners.check(*learner),
+            other => Err(WireError::Unauthorised(format!(
+                "{} on the stop key",
+                other.name()
+            ))),
+        }
+    }
+}
+
 /// Declare this process's liveliness token for `key`; it lives as long as the returned value.
 pub fn declare_alive(session: &Session, key: String) -> Result<zenoh::liveliness::LivelinessToken> {
     session

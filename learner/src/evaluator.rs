@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_bus::{any, declare_alive, wait_for_liveliness, Inbox, Latest, Outbox, Rejects};
+use saferl_bus::{declare_alive, wait_for_liveliness, Inbox, Latest, Learners, Outbox, Rejects};
 use saferl_core::config::Config;
 use saferl_core::planning::{PlanClient, PlannedPolicy};
 use saferl_core::policy::Policy;
@@ -156,8 +156,14 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
         rejects.clone(),
         move |_, r: &EvalRequest| r.weights.check_policy(od, ad),
     )?;
-    let stop_msg: Latest<Control> =
-        Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
+    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
+    let stop_msg: Latest<Control> = Latest::new(
+        session,
+        keys.stop(),
+        rejects.clone(),
+        learners.stop_check(),
+        |_, _| true,
+    )?;
     let answers: Outbox<Evaluation> = Outbox::new(session, keys.evaluation(opts.id))?;
     let metrics_out: Outbox<Metrics> =
         Outbox::new(session, keys.metrics(Role::Evaluator, opts.id))?;
@@ -170,7 +176,7 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
     // The learner's stop can be lost when its process exits right after
     // sending it: an evaluator left idle that long also asks whether the
     // learner is still there, as an actor does (a resumed one comes back).
-    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+    let learner_alive = keys.alive_any(Role::Learner);
     let patience = Duration::from_secs_f64(cfg.actor.wait_timeout_s);
     let mut idle_since = Instant::now();
     loop {

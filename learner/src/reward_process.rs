@@ -30,7 +30,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Latest, Rejects};
+use saferl_bus::{declare_alive, wait_for_liveliness, Board, Inbox, Latest, Learners, Rejects};
 use saferl_core::checkpoint::{Checkpoint, ResumePoint};
 use saferl_core::config::{Config, RewardLearnerPlace};
 use saferl_core::nn::Mlp;
@@ -127,7 +127,7 @@ impl RewardFollower {
         )?;
         let next_due = replica.every();
         // Nothing is forwarded before the reward learner listens.
-        let alive = format!("{}/alive/{}/*", keys.prefix(), Role::RewardLearner);
+        let alive = keys.alive_any(Role::RewardLearner);
         let patience = Duration::from_secs_f64(cfg.actor.wait_timeout_s * 2.0);
         if !wait_for_liveliness(session, &alive, patience)? {
             return Err(anyhow!(
@@ -368,7 +368,14 @@ pub fn run_reward_learner(
         rejects.clone(),
         move |_, b: &TransitionBatch| b.check_dims(od, ad),
     )?;
-    let stops: Inbox<Control> = Inbox::new(session, keys.stop(), 16, rejects.clone(), any)?;
+    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
+    let stops: Inbox<Control> = Inbox::new(
+        session,
+        keys.stop(),
+        16,
+        rejects.clone(),
+        learners.stop_check(),
+    )?;
     let policies: Latest<Weights> = Latest::new(
         session,
         keys.weights(POLICY_NET),

@@ -110,6 +110,7 @@ pub struct LearnerReport {
     pub eval: EvalResult,
     pub checkpoint: PathBuf,
     pub rejected: u64,
+    pub rejected_by_cause: std::collections::BTreeMap<&'static str, u64>,
     /// Achieved GFLOP/s of the update work (GEMM FLOPs over update time).
     pub update_gflops: f64,
     /// With LOOP: the actor alone (`eval` is then the MPC policy's).
@@ -248,7 +249,8 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     // Alive once the first weights (and an on-policy request) are out.
     // A token of its own, so that receivers see this learner leave even
     // when a successor's token is already there (they forget its versions).
-    let _alive = declare_alive(session, keys.alive(Role::Learner, incarnation()))?;
+    let me = incarnation();
+    let _alive = declare_alive(session, keys.alive(Role::Learner, me))?;
     let evaluations = Evaluations {
         session,
         opts: &opts,
@@ -330,6 +332,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
                 actor: b.actor,
                 consumed_steps: b.env_steps,
                 weights_version: t.published.version,
+                learner: me,
             })?;
         }
         if now_consumed >= next_eval && now_consumed < budget {
@@ -391,6 +394,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     metrics_out.send(&m)?;
     stop_out.send(&Control::Stop {
         reason: "learner finished".into(),
+        learner: me,
     })?;
     while let Some(ep) = episodes.try_recv() {
         stats.episode(&ep.msg);
@@ -405,6 +409,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         eval: evals.main,
         checkpoint: ck_dir,
         rejected: stats.rejects.total(),
+        rejected_by_cause: stats.rejects.by_cause(),
         update_gflops: stats.gflops(&t),
         eval_actor: evals.actor_only,
         eval_fallbacks: evals.fallbacks,
@@ -585,7 +590,8 @@ fn incarnation() -> u32 {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.subsec_nanos() ^ d.as_secs() as u32);
-    nanos ^ std::process::id().rotate_left(16)
+    // Never 0: schema-3 control messages are read as from learner 0.
+    (nanos ^ std::process::id().rotate_left(16)).max(1)
 }
 
 /// The checkpoint tensor holding the last published actor parameters
@@ -702,7 +708,7 @@ struct Evaluations<'a> {
 
 impl Evaluations<'_> {
     fn evaluator_alive(&self) -> Result<bool> {
-        let key = format!("{}/alive/{}/*", self.opts.keys.prefix(), Role::Evaluator);
+        let key = self.opts.keys.alive_any(Role::Evaluator);
         wait_for_liveliness(self.session, &key, Duration::from_millis(200))
     }
 

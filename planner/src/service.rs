@@ -15,13 +15,14 @@
 //! - A malformed or wrong-sized request, a full queue, or weights that do
 //!   not fit the environment are counted and dropped, never fatal.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_bus::{any, declare_alive, decode_counted, Latest, Outbox, Rejects};
+use saferl_bus::{declare_alive, decode_counted, Latest, Learners, Outbox, Rejects};
 use saferl_core::nn::ensemble::PackedEnsemble;
 use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{
@@ -64,6 +65,7 @@ pub struct PlannerReport {
     pub dropped: u64,
     /// Payloads (queries or weights) that did not decode or fit.
     pub rejected: u64,
+    pub rejected_by_cause: BTreeMap<&'static str, u64>,
     pub model_version: u64,
     pub policy_version: u64,
     pub value_version: u64,
@@ -160,7 +162,7 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     };
     // A learner that leaves takes its versions with it: its successor
     // (restarted, or resumed from a checkpoint) is heard whatever they are.
-    let learner_alive = format!("{}/alive/{}/*", keys.prefix(), Role::Learner);
+    let learner_alive = keys.alive_any(Role::Learner);
     let _forget = (
         model.forget_when_gone(&learner_alive)?,
         actor.forget_when_gone(&learner_alive)?,
@@ -202,8 +204,14 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         })
         .wait()
         .map_err(|e| anyhow!("declare the plan queryable: {e}"))?;
-    let stop_msg: Latest<Control> =
-        Latest::new(session, keys.stop(), rejects.clone(), any, |_, _| true)?;
+    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
+    let stop_msg: Latest<Control> = Latest::new(
+        session,
+        keys.stop(),
+        rejects.clone(),
+        learners.stop_check(),
+        |_, _| true,
+    )?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Planner, opts.id))?;
     let imagined_out = match cfg.imagined_per_iteration {
         0 => None,
@@ -450,6 +458,7 @@ fn serve(
     }
     report.dropped = dropped.load(Ordering::Relaxed);
     report.rejected = rejects.total();
+    report.rejected_by_cause = rejects.by_cause();
     report.wall_s = start.elapsed().as_secs_f64();
     report.gflops = planner.stats().flops / report.plan_s.max(1e-9) / 1e9;
     let planned = planner.stats().queries.max(1) as f64;

@@ -31,7 +31,7 @@ use zenoh::{Session, Wait};
 
 use saferl_bus::Rejects;
 use saferl_core::config::{Compression, RecordConfig};
-use saferl_wire::keys::Keys;
+use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{self as wire, AnyMessage, Control, Kind};
 
 pub mod segments;
@@ -376,6 +376,7 @@ pub struct RecorderReport {
     pub path: PathBuf,
     pub messages: u64,
     pub rejected: u64,
+    pub rejected_by_cause: BTreeMap<&'static str, u64>,
     pub channels: BTreeMap<String, u64>,
 }
 
@@ -385,10 +386,24 @@ pub struct RecorderReport {
 /// recorder asks for the specs already out when it starts), so transitions
 /// from an actor without a spec are not the actor's: rejected. A planner's
 /// imagined transitions must fit the run's environment (any actor's spec).
+/// Stops and acknowledgements must come from one of the run's learners, a
+/// stop (and nothing else) on the stop key and an acknowledgement on its
+/// actor's key. An acknowledgement of more steps than the recorder has seen
+/// from its actor waits for them ([`Consistency::held`]): the actor's
+/// batch may come the long way round, and one that never comes was forged.
 struct Consistency {
     dims: HashMap<u32, (usize, usize)>,
     imagined: String,
+    learners: saferl_bus::Learners,
+    stop_key: String,
+    /// Env steps of each actor's recorded transitions.
+    steps: HashMap<u32, u64>,
+    /// Acknowledgements ahead of their actor's steps: (actor, steps, key, payload).
+    held: Vec<(u32, u64, String, Vec<u8>, AnyMessage)>,
 }
+
+/// Most acknowledgements held back at once; beyond, new ones are rejected.
+const MAX_HELD: usize = 4096;
 
 impl Consistency {
     fn check(&mut self, key: &str, msg: &AnyMessage) -> Result<(), wire::WireError> {
@@ -420,9 +435,74 @@ impl Consistency {
                 }
             }
             AnyMessage::Episode(e) => Keys::check_actor(key, e.actor)?,
+            AnyMessage::Control(Control::Stop { learner, .. }) => {
+                if key != self.stop_key {
+                    return Err(wire::WireError::Unauthorised(format!("a stop on {key}")));
+                }
+                self.learners.check(*learner)?
+            }
+            AnyMessage::Control(c) if key == self.stop_key => {
+                return Err(wire::WireError::Unauthorised(format!(
+                    "{} on the stop key",
+                    c.name()
+                )))
+            }
+            AnyMessage::Control(Control::Ack { actor, learner, .. }) => {
+                Keys::check_actor(key, *actor)?;
+                self.learners.check(*learner)?
+            }
             _ => {}
         }
         Ok(())
+    }
+}
+
+impl Consistency {
+    /// Whether `msg`, checked, must wait: an acknowledgement of steps not
+    /// yet recorded is held (or rejected when too many are).
+    fn hold(&mut self, key: &str, bytes: &[u8], msg: &AnyMessage) -> Result<bool, wire::WireError> {
+        let AnyMessage::Control(Control::Ack {
+            actor,
+            consumed_steps,
+            ..
+        }) = msg
+        else {
+            return Ok(false);
+        };
+        if *consumed_steps <= self.steps.get(actor).copied().unwrap_or(0) {
+            return Ok(false);
+        }
+        if self.held.len() >= MAX_HELD {
+            return Err(wire::WireError::Unauthorised(format!(
+                "an acknowledgement of {consumed_steps} steps of actor {actor}, never sent"
+            )));
+        }
+        self.held.push((
+            *actor,
+            *consumed_steps,
+            key.to_string(),
+            bytes.to_vec(),
+            msg.clone(),
+        ));
+        Ok(true)
+    }
+
+    /// After `msg` was recorded: the held acknowledgements its steps cover.
+    fn release(&mut self, key: &str, msg: &AnyMessage) -> Vec<(String, Vec<u8>, AnyMessage)> {
+        let AnyMessage::Transitions(b) = msg else {
+            return vec![];
+        };
+        if key.starts_with(&self.imagined) {
+            return vec![];
+        }
+        let steps = self.steps.entry(b.actor).or_default();
+        *steps = (*steps).max(b.env_steps);
+        let steps = *steps;
+        let (ready, wait): (Vec<_>, Vec<_>) = std::mem::take(&mut self.held)
+            .into_iter()
+            .partition(|h| h.0 == b.actor && h.1 <= steps);
+        self.held = wait;
+        ready.into_iter().map(|(_, _, k, p, m)| (k, p, m)).collect()
     }
 }
 
@@ -472,6 +552,8 @@ pub fn run_recorder(
     stop: Arc<AtomicBool>,
     ready: Option<mpsc::Sender<()>>,
 ) -> Result<RecorderReport> {
+    // Before the subscription, so that the learner is known by its first stop.
+    let learners = saferl_bus::Learners::watch(session, &keys.alive_any(Role::Learner))?;
     let (tx, rx) = mpsc::channel::<(String, Vec<u8>, u64)>();
     let specs_tx = tx.clone();
     let copies = keys.consumed();
@@ -514,30 +596,51 @@ pub fn run_recorder(
     let mut consistency = Consistency {
         dims: HashMap::new(),
         imagined: keys.all_imagined().trim_end_matches('*').to_string(),
+        learners,
+        stop_key: keys.stop(),
+        steps: HashMap::new(),
+        held: Vec::new(),
     };
     let mut thinning = WeightsThinning::new(cfg.weights_every);
     let mut messages = 0u64;
     let stop_key = keys.stop();
+    // Decode, check, record; whether it was the learner's stop.
+    let mut take = |recorder: &mut McapRecorder, key: &str, bytes: &[u8], t: u64| -> Result<bool> {
+        let msg = match wire::decode_any(bytes).and_then(|m| {
+            consistency.check(key, &m)?;
+            Ok(m)
+        }) {
+            Ok(msg) => msg,
+            Err(e) => {
+                rejects.reject(key, &e);
+                return Ok(false);
+            }
+        };
+        match consistency.hold(key, bytes, &msg) {
+            Ok(true) => return Ok(false),
+            Ok(false) => {}
+            Err(e) => {
+                rejects.reject(key, &e);
+                return Ok(false);
+            }
+        }
+        if !thinning.keep(key, &msg) {
+            return Ok(false);
+        }
+        recorder.write(key, bytes, &msg, t)?;
+        messages += 1;
+        for (k, b, m) in consistency.release(key, &msg) {
+            recorder.write(&k, &b, &m, t)?;
+            messages += 1;
+        }
+        Ok(key == stop_key && matches!(msg, AnyMessage::Control(Control::Stop { .. })))
+    };
     let mut stopping_since: Option<Instant> = None;
     let quiet = Duration::from_millis(500);
     loop {
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok((key, bytes, t)) => {
-                match wire::decode_any(&bytes).and_then(|m| consistency.check(&key, &m).map(|_| m))
-                {
-                    Ok(msg) if !thinning.keep(&key, &msg) => {}
-                    Ok(msg) => {
-                        recorder.write(&key, &bytes, &msg, t)?;
-                        messages += 1;
-                        if key == stop_key
-                            && matches!(msg, AnyMessage::Control(Control::Stop { .. }))
-                        {
-                            stopping_since = Some(Instant::now());
-                        }
-                    }
-                    Err(e) => rejects.reject(&key, &e),
-                }
-                if stopping_since.is_some() {
+                if take(&mut recorder, &key, &bytes, t)? || stopping_since.is_some() {
                     stopping_since = Some(Instant::now());
                 }
             }
@@ -551,22 +654,22 @@ pub fn run_recorder(
                 if stop.load(Ordering::Relaxed) {
                     // Drain what already arrived, then stop.
                     while let Ok((key, bytes, t)) = rx.try_recv() {
-                        match wire::decode_any(&bytes)
-                            .and_then(|m| consistency.check(&key, &m).map(|_| m))
-                        {
-                            Ok(msg) if !thinning.keep(&key, &msg) => {}
-                            Ok(msg) => {
-                                recorder.write(&key, &bytes, &msg, t)?;
-                                messages += 1;
-                            }
-                            Err(e) => rejects.reject(&key, &e),
-                        }
+                        take(&mut recorder, &key, &bytes, t)?;
                     }
                     break;
                 }
             }
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
+    }
+    // Acknowledgements of steps that never came were not the learner's.
+    for (actor, steps, key, _, _) in std::mem::take(&mut consistency.held) {
+        rejects.reject(
+            &key,
+            &wire::WireError::Unauthorised(format!(
+                "an acknowledgement of {steps} steps of actor {actor}, never sent"
+            )),
+        );
     }
     drop(sub);
     let path = recorder.path().to_path_buf();
@@ -575,6 +678,7 @@ pub fn run_recorder(
         path,
         messages,
         rejected: rejects.total(),
+        rejected_by_cause: rejects.by_cause(),
         channels,
     })
 }
@@ -627,7 +731,10 @@ pub struct ReplayCounts {
 /// by `speed` (None: as fast as possible). `rename` maps the recorded run
 /// prefix to another (replay into a new run name). Control messages (stop,
 /// acknowledgements, collection and evaluation requests) are left out unless
-/// `with_control`, so that a replay never stops or steers a live run.
+/// `with_control`, so that a replay never stops or steers a live run. With
+/// them the replay stands in for the recorded learners: it holds a liveliness
+/// token for each one its control messages name, since the roles of a run
+/// take stops and acknowledgements only from learners they have seen join.
 pub fn replay(
     session: &Session,
     recording: &Recording,
@@ -639,6 +746,27 @@ pub fn replay(
     let start = Instant::now();
     let first = recording.messages.first().map(|m| m.log_time).unwrap_or(0);
     let (messages, control_dropped) = replayed_messages(recording, with_control);
+    let renamed = |topic: &str| match &rename {
+        Some((from, to)) if topic.starts_with(from.as_str()) => {
+            format!("{to}{}", &topic[from.len()..])
+        }
+        _ => topic.to_string(),
+    };
+    let mut learners = std::collections::BTreeSet::new();
+    for m in &messages {
+        if let (Some((prefix, _)), Ok(c)) = (
+            m.topic.split_once("/control/"),
+            wire::decode::<Control>(&m.data),
+        ) {
+            if let Control::Stop { learner, .. } | Control::Ack { learner, .. } = c {
+                learners.insert(renamed(&format!("{prefix}/alive/learner/{learner}")));
+            }
+        }
+    }
+    let _tokens = learners
+        .into_iter()
+        .map(|key| saferl_bus::declare_alive(session, key))
+        .collect::<Result<Vec<_>>>()?;
     let mut sent = 0;
     for m in messages {
         if stop.load(Ordering::Relaxed) {
@@ -652,12 +780,7 @@ pub fn replay(
                 std::thread::sleep(due - now);
             }
         }
-        let topic = match &rename {
-            Some((from, to)) if m.topic.starts_with(from.as_str()) => {
-                format!("{to}{}", &m.topic[from.len()..])
-            }
-            _ => m.topic.clone(),
-        };
+        let topic = renamed(&m.topic);
         session
             .put(topic.clone(), m.data.clone())
             .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -744,6 +867,7 @@ mod tests {
                 "saferl/t/control/stop",
                 Control::Stop {
                     reason: "done".into(),
+                    learner: 7,
                 },
             ),
             (
@@ -752,6 +876,7 @@ mod tests {
                     actor: 0,
                     consumed_steps: 50,
                     weights_version: 1,
+                    learner: 7,
                 },
             ),
             (
@@ -766,6 +891,7 @@ mod tests {
                 "saferl/t/misc",
                 Control::Stop {
                     reason: "odd".into(),
+                    learner: 7,
                 },
             ),
         ];

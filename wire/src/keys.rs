@@ -133,6 +133,10 @@ impl Keys {
     pub fn alive(&self, role: Role, id: u32) -> String {
         format!("{}/alive/{role}/{id}", self.prefix)
     }
+    /// Every liveliness token of one role.
+    pub fn alive_any(&self, role: Role) -> String {
+        format!("{}/alive/{role}/*", self.prefix)
+    }
     /// The actor id at the end of an actor's key (`.../exp/3` -> 3).
     pub fn actor_of(key: &str) -> Option<u32> {
         key.rsplit('/').next()?.parse().ok()

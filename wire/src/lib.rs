@@ -16,8 +16,13 @@ use saferl_num::nn::MlpSpec;
 
 /// Bumped whenever a message's layout changes (2: `Weights` lost the
 /// observation normaliser no producer ever set; 3: transitions carry the
-/// behaviour policy's log-density, `Control::Collect`).
-pub const SCHEMA_VERSION: u16 = 3;
+/// behaviour policy's log-density, `Control::Collect`; 4: stops and
+/// acknowledgements name the learner's incarnation).
+pub const SCHEMA_VERSION: u16 = 4;
+/// The oldest schema this build still reads (recordings made before the
+/// last bump stay readable): a message kind whose layout has not changed
+/// since decodes as it is, one that has by its [`Message::decode_older`].
+pub const OLDEST_READABLE: u16 = 3;
 
 /// Largest dimension or count any message may declare (hostile-size guard).
 pub use saferl_num::spec::{EnvSpec, SpecError, MAX_DIM};
@@ -87,6 +92,10 @@ pub enum WireError {
     Dimensions(String),
     #[error("non-finite value in `{0}`")]
     NonFinite(&'static str),
+    /// Well formed, but not from whom it must come (a stop from no learner
+    /// of this run, an acknowledgement of steps never sent).
+    #[error("unauthorised: {0}")]
+    Unauthorised(String),
 }
 
 impl From<SpecError> for WireError {
@@ -107,6 +116,7 @@ impl WireError {
             WireError::WrongKind { .. } => "kind",
             WireError::Dimensions(_) => "dimensions",
             WireError::NonFinite(_) => "non_finite",
+            WireError::Unauthorised(_) => "unauthorised",
         }
     }
 }
@@ -116,6 +126,12 @@ pub trait Message: Serialize + DeserializeOwned {
     const KIND: Kind;
     /// Shapes consistent, sizes sane, floats finite.
     fn validate(&self) -> Result<(), WireError>;
+    /// The body of a message written by schema `schema` (between
+    /// [`OLDEST_READABLE`] and the current one): by default its layout is
+    /// unchanged since.
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        codec::decode_exact(body).map_err(WireError::Malformed)
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -141,26 +157,34 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
 
 /// Read the envelope header: the message kind and where the body starts.
 pub fn peek_kind(bytes: &[u8]) -> Result<(Kind, usize), WireError> {
+    peek_header(bytes).map(|(h, at)| (h.kind, at))
+}
+
+fn peek_header(bytes: &[u8]) -> Result<(Header, usize), WireError> {
     let (h, used): (Header, usize) = codec::decode_prefix(bytes).map_err(WireError::Malformed)?;
-    if h.schema != SCHEMA_VERSION {
+    if !(OLDEST_READABLE..=SCHEMA_VERSION).contains(&h.schema) {
         return Err(WireError::Schema {
             got: h.schema,
             want: SCHEMA_VERSION,
         });
     }
-    Ok((h.kind, used))
+    Ok((h, used))
 }
 
 /// Decode and validate a message of type `M`.
 pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, WireError> {
-    let (kind, at) = peek_kind(bytes)?;
-    if kind != M::KIND {
+    let (h, at) = peek_header(bytes)?;
+    if h.kind != M::KIND {
         return Err(WireError::WrongKind {
-            got: kind,
+            got: h.kind,
             want: M::KIND,
         });
     }
-    let msg: M = codec::decode_exact(&bytes[at..]).map_err(WireError::Malformed)?;
+    let msg: M = if h.schema == SCHEMA_VERSION {
+        codec::decode_exact(&bytes[at..]).map_err(WireError::Malformed)?
+    } else {
+        M::decode_older(h.schema, &bytes[at..])?
+    };
     msg.validate()?;
     Ok(msg)
 }
@@ -727,13 +751,15 @@ impl Message for Metrics {
 pub enum Control {
     /// The learner has consumed `consumed_steps` of `actor`'s steps and, if it
     /// published weights for them, their version is `weights_version`.
+    /// `learner` is the learner's incarnation (its liveliness token's id).
     Ack {
         actor: u32,
         consumed_steps: u64,
         weights_version: u64,
+        learner: u32,
     },
-    /// Every role should finish up.
-    Stop { reason: String },
+    /// Every role should finish up: from the learner of incarnation `learner`.
+    Stop { reason: String, learner: u32 },
     /// An on-policy learner (`control/collect`) wants `steps` env steps of
     /// the policy of `weights_version`, over all actors: each actor acts
     /// with exactly that version for its share, then waits for the next
@@ -741,8 +767,67 @@ pub enum Control {
     Collect { weights_version: u64, steps: u64 },
 }
 
+impl Control {
+    /// What the message is, for errors and logs.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Control::Ack { .. } => "an acknowledgement",
+            Control::Stop { .. } => "a stop",
+            Control::Collect { .. } => "a collection request",
+        }
+    }
+}
+
+/// `Control` as schema 3 wrote it: no learner incarnation.
+#[derive(Serialize, Deserialize)]
+enum ControlV3 {
+    Ack {
+        actor: u32,
+        consumed_steps: u64,
+        weights_version: u64,
+    },
+    Stop {
+        reason: String,
+    },
+    Collect {
+        weights_version: u64,
+        steps: u64,
+    },
+}
+
+/// The learner a schema-3 stop or acknowledgement is taken to be from: none
+/// that a live run knows (incarnations are drawn from the clock).
+pub const UNKNOWN_LEARNER: u32 = 0;
+
 impl Message for Control {
     const KIND: Kind = Kind::Control;
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        Ok(
+            match codec::decode_exact::<ControlV3>(body).map_err(WireError::Malformed)? {
+                ControlV3::Ack {
+                    actor,
+                    consumed_steps,
+                    weights_version,
+                } => Control::Ack {
+                    actor,
+                    consumed_steps,
+                    weights_version,
+                    learner: UNKNOWN_LEARNER,
+                },
+                ControlV3::Stop { reason } => Control::Stop {
+                    reason,
+                    learner: UNKNOWN_LEARNER,
+                },
+                ControlV3::Collect {
+                    weights_version,
+                    steps,
+                } => Control::Collect {
+                    weights_version,
+                    steps,
+                },
+            },
+        )
+    }
     fn validate(&self) -> Result<(), WireError> {
         match self {
             Control::Collect { steps, .. } if *steps == 0 || *steps > MAX_STEPS => Err(
@@ -1027,6 +1112,7 @@ mod tests {
                 actor: 0,
                 consumed_steps: 50,
                 weights_version: 1,
+                learner: 7,
             }),
             encode(&PlanRequest {
                 actor: 0,
@@ -1177,6 +1263,55 @@ mod tests {
         assert!(matches!(
             decode::<Weights>(&msgs[1]),
             Err(WireError::WrongKind { .. })
+        ));
+        // Schema 3 (the recordings before 4): read, control messages from
+        // no learner; older than that, refused.
+        fn v3<T: Serialize>(kind: Kind, body: &T) -> Vec<u8> {
+            let mut out = Vec::new();
+            codec::encode_into(&Header { schema: 3, kind }, &mut out).unwrap();
+            codec::encode_into(body, &mut out).unwrap();
+            out
+        }
+        let stop = v3(
+            Kind::Control,
+            &ControlV3::Stop {
+                reason: "old".into(),
+            },
+        );
+        assert_eq!(
+            decode::<Control>(&stop).unwrap(),
+            Control::Stop {
+                reason: "old".into(),
+                learner: UNKNOWN_LEARNER
+            }
+        );
+        let ack = v3(
+            Kind::Control,
+            &ControlV3::Ack {
+                actor: 2,
+                consumed_steps: 50,
+                weights_version: 3,
+            },
+        );
+        assert!(matches!(
+            decode_any(&ack).unwrap(),
+            AnyMessage::Control(Control::Ack {
+                actor: 2,
+                consumed_steps: 50,
+                learner: UNKNOWN_LEARNER,
+                ..
+            })
+        ));
+        let mut old_batch = msgs[1].clone();
+        old_batch[0] = 3;
+        assert_eq!(
+            decode::<TransitionBatch>(&old_batch).unwrap(),
+            decode::<TransitionBatch>(&msgs[1]).unwrap()
+        );
+        old_batch[0] = 2;
+        assert!(matches!(
+            decode::<TransitionBatch>(&old_batch),
+            Err(WireError::Schema { got: 2, .. })
         ));
         let mut future = msgs[1].clone();
         future[0] = SCHEMA_VERSION as u8 + 1; // the next schema version (one varint byte)
