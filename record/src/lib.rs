@@ -754,13 +754,14 @@ pub fn replay(
     };
     let mut learners = std::collections::BTreeSet::new();
     for m in &messages {
-        if let (Some((prefix, _)), Ok(c)) = (
+        if let (
+            Some((prefix, _)),
+            Ok(Control::Stop { learner, .. } | Control::Ack { learner, .. }),
+        ) = (
             m.topic.split_once("/control/"),
             wire::decode::<Control>(&m.data),
         ) {
-            if let Control::Stop { learner, .. } | Control::Ack { learner, .. } = c {
-                learners.insert(renamed(&format!("{prefix}/alive/learner/{learner}")));
-            }
+            learners.insert(renamed(&format!("{prefix}/alive/learner/{learner}")));
         }
     }
     let _tokens = learners
