@@ -910,16 +910,20 @@ mod tests {
     /// one env step against MuJoCo 4.1.0's Walker2d-v5 from the same state
     /// (the other hinges clear of their limits but the right leg's and the
     /// left thigh's and leg's at -0.5 rad). The limit is MuJoCo's row of the
-    /// constraint problem, its force held for each 2 ms pipeline step (Euler)
-    /// where MuJoCo integrates by RK4: within 15 % of MuJoCo's change at
-    /// 2 ms, and within 3 % at 0.25 ms, where the integrators agree.
+    /// constraint problem, its force held for each pipeline step (Euler)
+    /// where MuJoCo integrates by RK4 at 2 ms: within 15 % of MuJoCo's change
+    /// at 2 ms, 5 % at the walker's 1 ms, and within 3 % at 0.125 ms, where
+    /// the integrators agree.
     #[test]
     fn mujoco_limits_give_mujocos_one_step_response_at_a_stop() {
         let model = crate::walker2d::model();
         assert!(model.softness.mujoco_limit.is_some());
+        assert_eq!(model.reps, 8, "the walker steps at 1 ms");
+        let mut coarse = model.clone();
+        coarse.reps = 4;
         let mut fine = model.clone();
         fine.reps *= 8;
-        for (model, tolerance) in [(model, 0.15), (fine, 0.03)] {
+        for (model, tolerance) in [(coarse, 0.15), (model, 0.05), (fine, 0.03)] {
             let mut body = PlanarBody::new(&model);
             // MuJoCo's dof_invweight0 of the thigh, leg and foot.
             for (w, want) in body.invweight0.iter().zip([12.106, 9.595, 18.211]) {

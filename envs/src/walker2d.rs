@@ -20,8 +20,8 @@
 //! rigid Coulomb where MuJoCo's is soft too, and a contact's push back out
 //! after a landing is rapier's penetration correction, without MuJoCo's
 //! rebound velocity; rapier steps
-//! symplectic Euler ([`REPS`] pipeline steps of 2 ms) where MuJoCo steps RK4
-//! at 2 ms.
+//! symplectic Euler ([`REPS`] pipeline steps of 1 ms, two per MuJoCo step)
+//! where MuJoCo steps RK4 at 2 ms.
 
 use saferl_num::rng::Rng;
 
@@ -29,9 +29,15 @@ use crate::planar::{Capsule, Hinge, Link, Model, MujocoContact, MujocoSoft, Plan
 use crate::{Env, EnvSpec, Step};
 
 pub const DT: f32 = 0.002 * 4.0;
-/// Pipeline steps of 2 ms per env step (one solver substep each): the limit
-/// motors are set from the state at every 2 ms, as MuJoCo's solver sees it.
-pub const REPS: usize = 4;
+/// Pipeline steps of 1 ms per env step (one solver substep each), two per
+/// 2 ms MuJoCo step, the constraint problem solved before each: Euler with
+/// the forces held over 1 ms comes nearer MuJoCo's RK4 than over 2 ms.
+/// Mean relative one-step velocity error against Walker2d-v5
+/// (`compare_mujoco_dynamics.py --env walker2d --only onestep --n 500`,
+/// floor contact / none): 0.097 / 0.083 at 2 ms, 0.044 / 0.037 at 1 ms
+/// (`results/envs/onestep-walker2d-constraints{,-reps8}.json`), for about
+/// half the env's steps/s (issue 12).
+pub const REPS: usize = 8;
 // In 96 % of the states the walker visits some hinge is within 0.05 rad of
 // the end of its range (thigh and leg rest at 0, their upper limit), so its
 // limits are most of its dynamics. Measured with `scripts/compare_mujoco_dynamics.py
