@@ -191,13 +191,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             _ => false,
         },
     )?;
-    let stop_msg: Latest<Control> = Latest::new(
-        session,
-        keys.stop(),
-        rejects.clone(),
-        learners.stop_check(),
-        |_, _| true,
-    )?;
+    let stop_msg = learners.stop_latest(session, keys.stop(), rejects.clone())?;
     // An on-policy learner's collection requests; newer versions replace older.
     let collect: Latest<Control> = Latest::new(
         session,

@@ -523,6 +523,16 @@ impl Learners {
         }
     }
 
+    /// The run's stop on `stop_key`, taken only from these learners.
+    pub fn stop_latest(
+        &self,
+        session: &Session,
+        stop_key: String,
+        rejects: Arc<Rejects>,
+    ) -> Result<Latest<wire::Control>> {
+        Latest::new(session, stop_key, rejects, self.stop_check(), |_, _| true)
+    }
+
     /// The check for `control/stop`: a stop, from one of the run's learners.
     pub fn stop_check(
         &self,

@@ -14,12 +14,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_bus::{declare_alive, wait_for_liveliness, Inbox, Latest, Learners, Outbox, Rejects};
+use saferl_bus::{declare_alive, wait_for_liveliness, Inbox, Learners, Outbox, Rejects};
 use saferl_core::config::Config;
 use saferl_core::planning::{PlanClient, PlannedPolicy};
 use saferl_core::policy::Policy;
 use saferl_wire::keys::{Keys, Role};
-use saferl_wire::{Control, EvalRequest, Evaluation, Metrics};
+use saferl_wire::{EvalRequest, Evaluation, Metrics};
 use zenoh::Session;
 
 use crate::eval::{evaluate, EvalResult};
@@ -156,13 +156,10 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
         rejects.clone(),
         move |_, r: &EvalRequest| r.weights.check_policy(od, ad),
     )?;
-    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
-    let stop_msg: Latest<Control> = Latest::new(
+    let stop_msg = Learners::watch(session, &keys.alive_any(Role::Learner))?.stop_latest(
         session,
         keys.stop(),
         rejects.clone(),
-        learners.stop_check(),
-        |_, _| true,
     )?;
     let answers: Outbox<Evaluation> = Outbox::new(session, keys.evaluation(opts.id))?;
     let metrics_out: Outbox<Metrics> =

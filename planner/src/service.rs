@@ -204,13 +204,10 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         })
         .wait()
         .map_err(|e| anyhow!("declare the plan queryable: {e}"))?;
-    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
-    let stop_msg: Latest<Control> = Latest::new(
+    let stop_msg = Learners::watch(session, &keys.alive_any(Role::Learner))?.stop_latest(
         session,
         keys.stop(),
         rejects.clone(),
-        learners.stop_check(),
-        |_, _| true,
     )?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Planner, opts.id))?;
     let imagined_out = match cfg.imagined_per_iteration {
