@@ -493,8 +493,9 @@ impl Learners {
             .declare_subscriber(alive_expr)
             .history(true)
             .callback(move |sample| {
+                let incarnation = sample.key_expr().as_str().rsplit('/').next();
                 if sample.kind() == zenoh::sample::SampleKind::Put {
-                    if let Some(id) = wire::keys::Keys::actor_of(sample.key_expr().as_str()) {
+                    if let Some(id) = incarnation.and_then(|id| id.parse().ok()) {
                         s.lock().unwrap().insert(id);
                     }
                 }
@@ -507,14 +508,9 @@ impl Learners {
         })
     }
 
-    /// Whether a learner of this incarnation has been seen in the run.
-    pub fn knows(&self, learner: u32) -> bool {
-        self.seen.lock().unwrap().contains(&learner)
-    }
-
     /// Accept `learner` only if it is one of the run's.
     pub fn check(&self, learner: u32) -> Result<(), WireError> {
-        if self.knows(learner) {
+        if self.seen.lock().unwrap().contains(&learner) {
             Ok(())
         } else {
             Err(WireError::Unauthorised(format!(

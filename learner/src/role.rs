@@ -590,8 +590,8 @@ fn incarnation() -> u32 {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.subsec_nanos() ^ d.as_secs() as u32);
-    // Never 0: schema-3 control messages are read as from learner 0.
-    (nanos ^ std::process::id().rotate_left(16)).max(1)
+    // Never the learner that schema-3 control messages are read as from.
+    (nanos ^ std::process::id().rotate_left(16)).max(saferl_wire::UNKNOWN_LEARNER + 1)
 }
 
 /// The checkpoint tensor holding the last published actor parameters

@@ -398,8 +398,27 @@ struct Consistency {
     stop_key: String,
     /// Env steps of each actor's recorded transitions.
     steps: HashMap<u32, u64>,
-    /// Acknowledgements ahead of their actor's steps: (actor, steps, key, payload).
-    held: Vec<(u32, u64, String, Vec<u8>, AnyMessage)>,
+    /// Acknowledgements ahead of their actor's steps: (key, payload, message).
+    held: Vec<(String, Vec<u8>, AnyMessage)>,
+}
+
+/// The actor and steps an acknowledgement covers.
+fn acked(msg: &AnyMessage) -> Option<(u32, u64)> {
+    match msg {
+        AnyMessage::Control(Control::Ack {
+            actor,
+            consumed_steps,
+            ..
+        }) => Some((*actor, *consumed_steps)),
+        _ => None,
+    }
+}
+
+/// The rejection of an acknowledgement whose steps never came.
+fn never_sent(actor: u32, steps: u64) -> wire::WireError {
+    wire::WireError::Unauthorised(format!(
+        "an acknowledgement of {steps} steps of actor {actor}, never sent"
+    ))
 }
 
 /// Most acknowledgements held back at once; beyond, new ones are rejected.
@@ -461,29 +480,17 @@ impl Consistency {
     /// Whether `msg`, checked, must wait: an acknowledgement of steps not
     /// yet recorded is held (or rejected when too many are).
     fn hold(&mut self, key: &str, bytes: &[u8], msg: &AnyMessage) -> Result<bool, wire::WireError> {
-        let AnyMessage::Control(Control::Ack {
-            actor,
-            consumed_steps,
-            ..
-        }) = msg
-        else {
+        let Some((actor, steps)) = acked(msg) else {
             return Ok(false);
         };
-        if *consumed_steps <= self.steps.get(actor).copied().unwrap_or(0) {
+        if steps <= self.steps.get(&actor).copied().unwrap_or(0) {
             return Ok(false);
         }
         if self.held.len() >= MAX_HELD {
-            return Err(wire::WireError::Unauthorised(format!(
-                "an acknowledgement of {consumed_steps} steps of actor {actor}, never sent"
-            )));
+            return Err(never_sent(actor, steps));
         }
-        self.held.push((
-            *actor,
-            *consumed_steps,
-            key.to_string(),
-            bytes.to_vec(),
-            msg.clone(),
-        ));
+        self.held
+            .push((key.to_string(), bytes.to_vec(), msg.clone()));
         Ok(true)
     }
 
@@ -498,11 +505,14 @@ impl Consistency {
         let steps = self.steps.entry(b.actor).or_default();
         *steps = (*steps).max(b.env_steps);
         let steps = *steps;
-        let (ready, wait): (Vec<_>, Vec<_>) = std::mem::take(&mut self.held)
+        if self.held.is_empty() {
+            return vec![];
+        }
+        let (ready, wait) = std::mem::take(&mut self.held)
             .into_iter()
-            .partition(|h| h.0 == b.actor && h.1 <= steps);
+            .partition(|h| acked(&h.2).is_some_and(|(a, s)| a == b.actor && s <= steps));
         self.held = wait;
-        ready.into_iter().map(|(_, _, k, p, m)| (k, p, m)).collect()
+        ready
     }
 }
 
@@ -603,7 +613,6 @@ pub fn run_recorder(
     };
     let mut thinning = WeightsThinning::new(cfg.weights_every);
     let mut messages = 0u64;
-    let stop_key = keys.stop();
     // Decode, check, record; whether it was the learner's stop.
     let mut take = |recorder: &mut McapRecorder, key: &str, bytes: &[u8], t: u64| -> Result<bool> {
         let msg = match wire::decode_any(bytes).and_then(|m| {
@@ -633,7 +642,7 @@ pub fn run_recorder(
             recorder.write(&k, &b, &m, t)?;
             messages += 1;
         }
-        Ok(key == stop_key && matches!(msg, AnyMessage::Control(Control::Stop { .. })))
+        Ok(key == consistency.stop_key && matches!(msg, AnyMessage::Control(Control::Stop { .. })))
     };
     let mut stopping_since: Option<Instant> = None;
     let quiet = Duration::from_millis(500);
@@ -663,13 +672,10 @@ pub fn run_recorder(
         }
     }
     // Acknowledgements of steps that never came were not the learner's.
-    for (actor, steps, key, _, _) in std::mem::take(&mut consistency.held) {
-        rejects.reject(
-            &key,
-            &wire::WireError::Unauthorised(format!(
-                "an acknowledgement of {steps} steps of actor {actor}, never sent"
-            )),
-        );
+    for (key, _, msg) in std::mem::take(&mut consistency.held) {
+        if let Some((actor, steps)) = acked(&msg) {
+            rejects.reject(&key, &never_sent(actor, steps));
+        }
     }
     drop(sub);
     let path = recorder.path().to_path_buf();
@@ -754,13 +760,12 @@ pub fn replay(
     };
     let mut learners = std::collections::BTreeSet::new();
     for m in &messages {
-        if let (
-            Some((prefix, _)),
-            Ok(Control::Stop { learner, .. } | Control::Ack { learner, .. }),
-        ) = (
-            m.topic.split_once("/control/"),
-            wire::decode::<Control>(&m.data),
-        ) {
+        let Some((prefix, _)) = m.topic.split_once("/control/") else {
+            continue;
+        };
+        if let Ok(Control::Stop { learner, .. } | Control::Ack { learner, .. }) =
+            wire::decode::<Control>(&m.data)
+        {
             learners.insert(renamed(&format!("{prefix}/alive/learner/{learner}")));
         }
     }
