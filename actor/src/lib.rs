@@ -142,23 +142,23 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         move |_, w: &Weights| w.check_policy(od, ad),
         |old, new| new.version > old.version,
     )?;
-    // The run's learners, by their liveliness tokens: stops and
-    // acknowledgements come from them or are rejected.
+    // The run's learners, by their liveliness tokens: stops come from them
+    // or are rejected.
     let learner_alive = keys.alive_any(Role::Learner);
     let learners = Learners::watch(session, &learner_alive)?;
     // Env steps published so far: an acknowledgement of more was not
-    // sent by a learner that heard this actor.
+    // sent by a learner that heard this actor. (Not the learner's identity:
+    // its first acknowledgement can overtake its liveliness token, and an
+    // acknowledgement lost would stall a lockstep actor.)
     let sent = Arc::new(AtomicU64::new(at.env_steps));
     let ack_check = {
-        let (learners, sent) = (learners.clone(), sent.clone());
+        let sent = sent.clone();
         move |_: &str, m: &Control| match m {
             Control::Ack {
                 actor,
                 consumed_steps,
-                learner,
                 ..
             } => {
-                learners.check(*learner)?;
                 let sent = sent.load(Ordering::SeqCst);
                 if *actor != id || *consumed_steps > sent {
                     return Err(WireError::Unauthorised(format!(

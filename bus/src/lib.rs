@@ -472,10 +472,9 @@ pub fn wait_for_liveliness(session: &Session, key_expr: &str, timeout: Duration)
 /// The learners of a run, known by the incarnation that ends their
 /// liveliness tokens (`<prefix>/alive/learner/<incarnation>`): every one
 /// seen since this role joined, gone or not (a learner's stop may overtake
-/// the end of its token). Stops and acknowledgements are taken only from
-/// them: a stop recorded in another run, an acknowledgement republished on
-/// `control/stop` or a message naming a learner that never joined is
-/// rejected. (Against a peer that copies a live learner's incarnation the
+/// the end of its token). Stops are taken only from them: a stop recorded
+/// in another run, an acknowledgement republished on `control/stop` or a
+/// stop naming a learner that never joined is rejected. (Against a peer that copies a live learner's incarnation the
 /// guard must be zenoh's own TLS and access control.)
 #[derive(Clone)]
 pub struct Learners {

@@ -386,9 +386,8 @@ pub struct RecorderReport {
 /// recorder asks for the specs already out when it starts), so transitions
 /// from an actor without a spec are not the actor's: rejected. A planner's
 /// imagined transitions must fit the run's environment (any actor's spec).
-/// Stops and acknowledgements must come from one of the run's learners, a
-/// stop (and nothing else) on the stop key and an acknowledgement on its
-/// actor's key. An acknowledgement of more steps than the recorder has seen
+/// A stop must come from one of the run's learners, a stop (and nothing
+/// else) on the stop key, an acknowledgement on its actor's key. An acknowledgement of more steps than the recorder has seen
 /// from its actor waits for them ([`Consistency::held`]): the actor's
 /// batch may come the long way round, and one that never comes was forged.
 struct Consistency {
@@ -466,10 +465,7 @@ impl Consistency {
                     c.name()
                 )))
             }
-            AnyMessage::Control(Control::Ack { actor, learner, .. }) => {
-                Keys::check_actor(key, *actor)?;
-                self.learners.check(*learner)?
-            }
+            AnyMessage::Control(Control::Ack { actor, .. }) => Keys::check_actor(key, *actor)?,
             _ => {}
         }
         Ok(())
