@@ -86,6 +86,10 @@ impl NetOptions {
                 self.multicast.to_string(),
             )?;
         }
+        check_build_features(&c).map_err(|e| match &self.config_file {
+            Some(p) => anyhow!("zenoh config {}: {e}", p.display()),
+            None => e,
+        })?;
         Ok(c)
     }
 
@@ -95,6 +99,75 @@ impl NetOptions {
             .wait()
             .map_err(|e| anyhow!("cannot open a zenoh session: {e}"))
     }
+}
+
+/// The link protocols this build of zenoh has (the workspace's zenoh features).
+pub const LINK_PROTOCOLS: [&str; 2] = ["tcp", "tls"];
+
+/// A config that asks for something this build of zenoh lacks is an error,
+/// not a setting zenoh would silently ignore: a router that was meant to
+/// authenticate by public key, or to listen on QUIC, must not come up
+/// without it.
+fn check_build_features(c: &zenoh::Config) -> Result<()> {
+    let get = |key: &str| -> serde_json::Value {
+        c.get_json(key)
+            .ok()
+            .and_then(|j| serde_json::from_str(&j).ok())
+            .unwrap_or(serde_json::Value::Null)
+    };
+    let built = LINK_PROTOCOLS.join(", ");
+    for side in ["listen", "connect"] {
+        // A list, or a list per mode ({ router: [...], peer: [...] }).
+        let endpoints = get(&format!("{side}/endpoints"));
+        let mut all = Vec::new();
+        match &endpoints {
+            serde_json::Value::Array(v) => all.extend(v.iter().cloned()),
+            serde_json::Value::Object(m) => {
+                for v in m.values() {
+                    all.extend(v.as_array().into_iter().flatten().cloned());
+                }
+            }
+            _ => {}
+        }
+        for e in all.iter().filter_map(|e| e.as_str()) {
+            let protocol = e.split('/').next().unwrap_or_default();
+            if !LINK_PROTOCOLS.contains(&protocol) {
+                return Err(anyhow!(
+                    "{side}/endpoints: {e:?} needs zenoh's {protocol} transport, which this \
+                     build lacks (it has {built})"
+                ));
+            }
+        }
+    }
+    if let serde_json::Value::Array(v) = get("transport/link/protocols") {
+        for p in v.iter().filter_map(|p| p.as_str()) {
+            if !LINK_PROTOCOLS.contains(&p) {
+                return Err(anyhow!(
+                    "transport/link/protocols: {p:?} is not in this build (it has {built})"
+                ));
+            }
+        }
+    }
+    if let serde_json::Value::Object(m) = get("transport/auth/pubkey") {
+        if let Some((k, _)) = m.iter().find(|(_, v)| !v.is_null()) {
+            return Err(anyhow!(
+                "transport/auth/pubkey/{k}: public-key authentication (zenoh's auth_pubkey) \
+                 is not in this build; it has TLS client certificates and user/password \
+                 (transport/auth/usrpwd)"
+            ));
+        }
+    }
+    if get("transport/unicast/compression/enabled") == serde_json::Value::Bool(true) {
+        return Err(anyhow!(
+            "transport/unicast/compression/enabled: compression is not in this build"
+        ));
+    }
+    if get("plugins_loading/enabled") == serde_json::Value::Bool(true) {
+        return Err(anyhow!(
+            "plugins_loading/enabled: plugins are not in this build; run zenohd for them"
+        ));
+    }
+    Ok(())
 }
 
 /// Counts of rejected payloads by cause, shared by a role's subscribers.
@@ -479,32 +552,67 @@ pub fn wait_for_liveliness(session: &Session, key_expr: &str, timeout: Duration)
 #[derive(Clone)]
 pub struct Learners {
     seen: Arc<Mutex<std::collections::BTreeSet<u32>>>,
+    presence: Arc<Mutex<Presence>>,
     _sub: Arc<Subscriber<()>>,
+}
+
+/// Which learners hold a token now, and since when none does.
+#[derive(Default)]
+struct Presence {
+    alive: std::collections::BTreeSet<u32>,
+    none_since: Option<Instant>,
+    said: bool,
 }
 
 impl Learners {
     /// Watch the learners' tokens under `alive_expr` (`<prefix>/alive/learner/*`).
     pub fn watch(session: &Session, alive_expr: &str) -> Result<Self> {
         let seen: Arc<Mutex<std::collections::BTreeSet<u32>>> = Default::default();
-        let s = seen.clone();
+        let presence: Arc<Mutex<Presence>> = Default::default();
+        let (s, p) = (seen.clone(), presence.clone());
         let sub = session
             .liveliness()
             .declare_subscriber(alive_expr)
             .history(true)
             .callback(move |sample| {
                 let incarnation = sample.key_expr().as_str().rsplit('/').next();
+                let Some(id) = incarnation.and_then(|id| id.parse::<u32>().ok()) else {
+                    return;
+                };
+                let mut p = p.lock().unwrap();
                 if sample.kind() == zenoh::sample::SampleKind::Put {
-                    if let Some(id) = incarnation.and_then(|id| id.parse().ok()) {
-                        s.lock().unwrap().insert(id);
-                    }
+                    s.lock().unwrap().insert(id);
+                    p.alive.insert(id);
+                    p.none_since = None;
+                    p.said = false;
+                } else if p.alive.remove(&id) && p.alive.is_empty() {
+                    p.none_since = Some(Instant::now());
                 }
             })
             .wait()
             .map_err(|e| anyhow!("liveliness subscriber {alive_expr}: {e}"))?;
         Ok(Learners {
             seen,
+            presence,
             _sub: Arc::new(sub),
         })
+    }
+
+    /// Whether every learner this role saw has left the run more than
+    /// `grace` ago and none has come since (a learner killed, its host
+    /// gone): the role should end. Never before a learner has joined. Says
+    /// so once.
+    pub fn gone_for_longer_than(&self, grace: Duration) -> bool {
+        let mut p = self.presence.lock().unwrap();
+        let gone = p.none_since.is_some_and(|t| t.elapsed() > grace);
+        if gone && !p.said {
+            p.said = true;
+            tracing::warn!(
+                "the learner left the run without a stop and none came back within {grace:?}; \
+                 ending (--wait-for-learner waits for one)"
+            );
+        }
+        gone
     }
 
     /// Accept `learner` only if it is one of the run's.
@@ -638,6 +746,60 @@ mod tests {
         board.publish(&metrics(1)).unwrap();
         assert!(latest.wait_until(Duration::from_secs(5), |m| m
             .is_some_and(|m| m.env_steps == 1)));
+    }
+
+    #[test]
+    fn a_config_asking_for_what_the_build_lacks_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("saferl-bus-features-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cases = [
+            (
+                r#"{ listen: { endpoints: ["quic/0.0.0.0:7447"] } }"#,
+                "quic",
+            ),
+            (
+                r#"{ listen: { endpoints: { router: ["tcp/0.0.0.0:7447"], peer: ["ws/0.0.0.0:7448"] } } }"#,
+                "ws",
+            ),
+            (
+                r#"{ transport: { auth: { pubkey: { known_keys_file: "keys.txt" } } } }"#,
+                "auth_pubkey",
+            ),
+            (
+                r#"{ transport: { unicast: { compression: { enabled: true } } } }"#,
+                "compression",
+            ),
+        ];
+        for (i, (text, named)) in cases.iter().enumerate() {
+            let path = dir.join(format!("c{i}.json5"));
+            std::fs::write(&path, text).unwrap();
+            let e = NetOptions {
+                config_file: Some(path.clone()),
+                ..Default::default()
+            }
+            .zenoh_config()
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.contains(named) && e.contains(&format!("c{i}.json5")),
+                "{e}"
+            );
+        }
+        // What the build has passes: TLS endpoints and user/password.
+        let path = dir.join("ok.json5");
+        std::fs::write(
+            &path,
+            r#"{ listen: { endpoints: ["tls/127.0.0.1:0", "tcp/127.0.0.1:0"] },
+                 transport: { auth: { usrpwd: { user: "a", password: "b" } } } }"#,
+        )
+        .unwrap();
+        NetOptions {
+            config_file: Some(path),
+            ..Default::default()
+        }
+        .zenoh_config()
+        .unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
