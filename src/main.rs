@@ -19,6 +19,7 @@ macro_rules! say_err {
 }
 
 mod bench;
+mod certs;
 mod common;
 mod export;
 mod inspect;
@@ -83,6 +84,10 @@ pub struct ExperimentArgs {
     /// (overrides agent.init).
     #[arg(long, value_name = "RUN_DIR|CHECKPOINT")]
     pub init: Option<PathBuf>,
+    /// Once the learner has left without a stop, wait for a restarted one
+    /// (a year) instead of ending after run.learner_gone_s.
+    #[arg(long)]
+    pub wait_for_learner: bool,
 }
 
 /// How a process joins zenoh.
@@ -340,6 +345,38 @@ enum Command {
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
     },
+    /// Make a secured cluster's credentials: a CA, a certificate and a
+    /// password per identity (router, learner, reward-learner, planner,
+    /// evaluator, recorder, actor-0..N-1) and each one's zenoh config
+    /// (TLS with client certificates, user/password, the router's access
+    /// control by identity).
+    Certs {
+        /// Folder to write into (the configs name the files under it as given).
+        #[arg(long)]
+        out: PathBuf,
+        /// Actors, one identity each.
+        #[arg(long, default_value_t = 2)]
+        actors: u32,
+        /// The router's endpoint as clients reach it.
+        #[arg(long, default_value = "tls/127.0.0.1:7447")]
+        router: String,
+        /// Another host name or IP address the certificates hold (repeatable;
+        /// localhost and 127.0.0.1 always).
+        #[arg(long = "host")]
+        hosts: Vec<String>,
+        /// Days the certificates are valid.
+        #[arg(long, default_value_t = 365)]
+        days: u32,
+        /// Replace the folder's existing authority.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Run a zenoh router (zenoh's own routing, access control and
+    /// authentication, as zenohd would) until Ctrl-C.
+    Router {
+        #[command(flatten)]
+        net: NetArgs,
+    },
 }
 
 fn main() {
@@ -474,6 +511,22 @@ fn main() {
             vec,
             seconds,
         } => bench::bench(&what, name.as_deref(), json, vec, seconds),
+        Command::Certs {
+            out,
+            actors,
+            router,
+            hosts,
+            days,
+            force,
+        } => certs::certs(&certs::CertsOptions {
+            out,
+            actors,
+            hosts,
+            router,
+            days,
+            force,
+        }),
+        Command::Router { net } => tools::router(&net),
     };
     if let Err(e) = result {
         say_err!("saferl: error: {e:#}");

@@ -389,3 +389,27 @@ pub fn load_expert(
     );
     Ok(Some(std::sync::Arc::new(expert)))
 }
+
+/// `saferl router`: a zenoh router session held until Ctrl-C or SIGTERM.
+pub fn router(net: &crate::NetArgs) -> Result<()> {
+    if net.mode.as_deref().is_some_and(|m| m != "router") {
+        return Err(anyhow!(
+            "saferl router --mode {:?}: a router runs in mode router",
+            net.mode.as_deref().unwrap_or_default()
+        ));
+    }
+    crate::common::pin(net.cpu);
+    let mut options = crate::common::net_options(net);
+    options.mode = Some("router".into());
+    let stop = crate::common::stop_flag();
+    let session = options.open()?;
+    say!("saferl router {} is up; Ctrl-C stops it", session.zid());
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    use zenoh::Wait as _;
+    session
+        .close()
+        .wait()
+        .map_err(|e| anyhow!("close the router session: {e}"))
+}
