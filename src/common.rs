@@ -57,6 +57,7 @@ pub fn planner_options(
         stop,
         linger: std::time::Duration::from_secs_f64(l.linger_ms / 1e3),
         ready,
+        learner_gone: std::time::Duration::from_secs_f64(config.run.learner_gone_s),
     })
 }
 
@@ -82,6 +83,12 @@ pub fn load_config(exp: &ExperimentArgs) -> Result<Config> {
     }
     if exp.lockstep {
         overrides.push("run.lockstep=true".into());
+    }
+    if exp.wait_for_learner {
+        overrides.push(format!(
+            "run.learner_gone_s={}",
+            saferl_core::config::MAX_DURATION_S
+        ));
     }
     if let Some(r) = &exp.run {
         overrides.push(format!("run.name=\"{r}\""));
@@ -242,6 +249,7 @@ const RESUMABLE_CHANGES: &[&str] = &[
     // Where the reward trains changes nothing it learns.
     "run.reward_learner",
     "actor.wait_timeout_s",
+    "run.learner_gone_s",
     "checkpoint.",
     "eval.",
     "record.",

@@ -42,6 +42,9 @@ fn forward_args(exp: &ExperimentArgs, dir: &Path) -> Vec<String> {
     if exp.lockstep {
         a.push("--lockstep".into());
     }
+    if exp.wait_for_learner {
+        a.push("--wait-for-learner".into());
+    }
     if let Some(r) = &exp.run {
         a.extend(["--run".into(), r.clone()]);
     }

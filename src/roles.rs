@@ -210,6 +210,7 @@ fn recorder(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
         metadata,
         ctx.stop,
         ctx.ready,
+        std::time::Duration::from_secs_f64(ctx.config.run.learner_gone_s),
     )?;
     Ok(RoleReport::Recorder(r))
 }

@@ -3,7 +3,11 @@
 
 mod common;
 
-use std::time::Duration;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use zenoh::Wait as _;
 
 use common::*;
 use saferl_record::Recording;
@@ -55,6 +59,89 @@ fn actor_learner_and_recorder_as_separate_processes() {
     let summary: serde_json::Value = read_json(dir.join("learner.json"));
     assert_eq!(summary["env_steps"], 1500);
     assert_eq!(summary["updates"], 1300);
+}
+
+/// The learner killed (SIGKILL: no stop, no checkpoint on the way out): the
+/// other roles see its liveliness token go and end within
+/// `run.learner_gone_s` (10 s, the default) of it, so within twice zenoh's
+/// lease (10 s) of the kill even on a host that vanished; the recorder
+/// finishes its file, which reads whole. An actor told `--wait-for-learner`
+/// waits on.
+#[test]
+fn a_killed_learners_run_ends_and_its_recording_is_finished() {
+    let dir = scratch("learner-killed");
+    let cfg = small_config(&dir, "learner-killed", "td3", 1_000_000);
+    let rendezvous = &free_endpoint();
+    let two = ["--set", "run.actors=2"];
+    let learner = role("learner", &cfg, &dir, rendezvous, &two);
+    let mut recorder = role("record", &cfg, &dir, rendezvous, &two);
+    let mut evaluator = role("evaluator", &cfg, &dir, rendezvous, &two);
+    let mut actor = role(
+        "actor",
+        &cfg,
+        &dir,
+        rendezvous,
+        &[&two[..], &["--id", "0"]].concat(),
+    );
+    let mut patient = role(
+        "actor",
+        &cfg,
+        &dir,
+        rendezvous,
+        &[&two[..], &["--id", "1", "--wait-for-learner"]].concat(),
+    );
+    // Learning: episodes (200 steps) on the recording's channels.
+    let session = saferl_bus::NetOptions {
+        connect: vec![rendezvous.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let episodes = Arc::new(AtomicU64::new(0));
+    let e = episodes.clone();
+    let _sub = session
+        .declare_subscriber("saferl/learner-killed/episode/*")
+        .callback(move |_| {
+            e.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .unwrap();
+    let start = Instant::now();
+    while episodes.load(Ordering::Relaxed) < 4 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no episodes");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    learner.signal(libc::SIGKILL);
+    let killed = Instant::now();
+    let bound = Duration::from_secs(20);
+    for p in [&mut actor, &mut recorder, &mut evaluator] {
+        let left = bound.saturating_sub(killed.elapsed());
+        p.wait_ok(left);
+    }
+    let ended = killed.elapsed();
+    assert!(
+        ended >= Duration::from_secs(10),
+        "ended {ended:?} after the kill: before run.learner_gone_s"
+    );
+    assert!(
+        patient
+            .child
+            .as_mut()
+            .unwrap()
+            .try_wait()
+            .unwrap()
+            .is_none(),
+        "the actor told --wait-for-learner has ended too"
+    );
+    patient.signal(libc::SIGINT);
+    patient.wait_ok(Duration::from_secs(30));
+    let rec = Recording::read(&dir.join("recording.mcap")).unwrap();
+    assert!(rec.truncated.is_none(), "{:?}", rec.truncated);
+    let recorded = rec
+        .decoded()
+        .filter(|(_, m)| matches!(m, Ok(AnyMessage::Episode(_))))
+        .count();
+    assert!(recorded >= 4, "{recorded} episodes recorded");
 }
 
 /// Ctrl-C and SIGTERM (a cluster scheduler's pre-emption) stop a launched
@@ -440,6 +527,7 @@ fn no_test_names_a_fixed_port() {
         ("planning.rs", include_str!("planning.rs")),
         ("processes.rs", include_str!("processes.rs")),
         ("recording.rs", include_str!("recording.rs")),
+        ("secure.rs", include_str!("secure.rs")),
         (
             "planner/tests/service.rs",
             include_str!("../planner/tests/service.rs"),

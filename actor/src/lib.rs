@@ -97,12 +97,11 @@ fn wait_or_stop(
     collect: &Latest<Control>,
     mut ready: impl FnMut(Option<&Control>) -> bool,
     timeout: Duration,
-    stop: &AtomicBool,
-    stop_msg: &Latest<Control>,
+    over: &dyn Fn() -> bool,
 ) -> Result<bool> {
     let mut deadline = Instant::now() + timeout;
     loop {
-        if stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+        if over() {
             return Ok(false);
         }
         if collect.wait_until(Duration::from_millis(100), &mut ready) {
@@ -146,6 +145,7 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     // or are rejected.
     let learner_alive = keys.alive_any(Role::Learner);
     let learners = Learners::watch(session, &learner_alive)?;
+    let learner_gone = Duration::from_secs_f64(cfg.run.learner_gone_s);
     // Env steps published so far: an acknowledgement of more was not
     // sent by a learner that heard this actor. (Not the learner's identity:
     // its first acknowledgement can overtake its liveliness token, and an
@@ -291,8 +291,15 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     let start = Instant::now();
     let mut last_metrics = Instant::now();
 
+    // The run is over for this actor: Ctrl-C, the learner's stop, or every
+    // learner gone too long.
+    let over = || {
+        opts.stop.load(Ordering::Relaxed)
+            || stop_msg.with(|m| m.is_some())
+            || learners.gone_for_longer_than(learner_gone)
+    };
     while steps < budget {
-        if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+        if over() {
             break;
         }
         // An on-policy learner's request: exactly its version, for this
@@ -300,24 +307,21 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         if let Some((version, _)) = collect.with(request) {
             if request_met(acted) {
                 let newer = |c: Option<&Control>| request(c).is_some_and(|r| r.0 > version);
-                let go_on = wait_or_stop(
-                    session,
-                    &learner_alive,
-                    &collect,
-                    newer,
-                    timeout,
-                    &opts.stop,
-                    &stop_msg,
-                )?;
+                let go_on = wait_or_stop(session, &learner_alive, &collect, newer, timeout, &over)?;
                 if !go_on {
                     break;
                 }
                 continue;
             }
-            if policy.as_ref().map_or(0, |p| p.version) < version
-                && !weights.wait_until(timeout, |w| w.is_some_and(|w| w.version >= version))
-            {
-                bail!("actor {id}: weights version {version} did not arrive within {timeout:?}");
+            if policy.as_ref().map_or(0, |p| p.version) < version {
+                let newer = |w: Option<&Weights>| w.is_some_and(|w| w.version >= version);
+                match wait_for_weights(&weights, timeout, newer, &over) {
+                    Some(true) => {}
+                    Some(false) => break,
+                    None => bail!(
+                        "actor {id}: weights version {version} did not arrive within {timeout:?}"
+                    ),
+                }
             }
         }
         // Swap in newer weights between steps.
@@ -343,12 +347,11 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         } else {
             let p = match policy.as_mut() {
                 Some(p) => p,
-                None => {
-                    if !weights.wait_until(timeout, |w| w.is_some()) {
-                        bail!("actor {id}: no policy weights within {timeout:?}");
-                    }
-                    continue;
-                }
+                None => match wait_for_weights(&weights, timeout, |w| w.is_some(), &over) {
+                    Some(true) => continue,
+                    Some(false) => break,
+                    None => bail!("actor {id}: no policy weights within {timeout:?}"),
+                },
             };
             let exact = p.act_logp(&obs_before, &mut rng, &mut actions, &mut logp);
             match planning.as_mut() {
@@ -411,20 +414,17 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
             batch_exact = true;
             seq += 1;
             rng = action_stream(seq);
-            let acked = wait_for_learner(
-                session,
-                &learner_alive,
-                &ack,
-                cfg,
-                steps,
-                timeout,
-                &opts.stop,
-            )
-            .map_err(|e| anyhow!("actor {id}: {e}"))?;
+            let acked = wait_for_learner(session, &learner_alive, &ack, cfg, steps, timeout, &over)
+                .map_err(|e| anyhow!("actor {id}: {e}"))?;
             if cfg.run.lockstep && policy.as_ref().map_or(0, |p| p.version) < acked {
                 // Act with exactly the weights the learner acknowledged.
-                if !weights.wait_until(timeout, |w| w.is_some_and(|w| w.version >= acked)) {
-                    bail!("actor {id}: weights version {acked} did not arrive within {timeout:?}");
+                let acked_weights = |w: Option<&Weights>| w.is_some_and(|w| w.version >= acked);
+                match wait_for_weights(&weights, timeout, acked_weights, &over) {
+                    Some(true) => {}
+                    Some(false) => break,
+                    None => bail!(
+                        "actor {id}: weights version {acked} did not arrive within {timeout:?}"
+                    ),
                 }
                 weights.with(|w| -> Result<()> {
                     match (w, policy.as_mut()) {
@@ -553,6 +553,29 @@ impl Planning {
     }
 }
 
+/// Wait up to `timeout` for weights that are `ready`, in slices so that the
+/// run's end is seen: `Some(true)` when they came, `Some(false)` when the
+/// run ended first, `None` when neither happened in time.
+fn wait_for_weights(
+    weights: &Latest<Weights>,
+    timeout: Duration,
+    mut ready: impl FnMut(Option<&Weights>) -> bool,
+    over: &dyn Fn() -> bool,
+) -> Option<bool> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if weights.wait_until(Duration::from_millis(200), &mut ready) {
+            return Some(true);
+        }
+        if over() {
+            return Some(false);
+        }
+        if Instant::now() >= deadline {
+            return None;
+        }
+    }
+}
+
 /// Block until the learner has consumed enough: all of `steps` in lockstep,
 /// all but `max_lag_steps` otherwise. Returns the weights version the
 /// learner acknowledged with. Gives up after `timeout` only if the learner's
@@ -565,7 +588,7 @@ fn wait_for_learner(
     cfg: &Config,
     steps: u64,
     timeout: Duration,
-    stop: &AtomicBool,
+    over: &dyn Fn() -> bool,
 ) -> Result<u64> {
     let lag = if cfg.run.lockstep {
         0
@@ -593,7 +616,7 @@ fn wait_for_learner(
         if ok {
             return Ok(acked_version);
         }
-        if stop.load(Ordering::Relaxed) {
+        if over() {
             return Ok(0);
         }
         // The learner left and another came (restarted or resumed): it

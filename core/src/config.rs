@@ -117,6 +117,12 @@ pub struct RunConfig {
     /// learner has consumed (async mode); keeps the updates-to-data ratio honest.
     #[serde(default = "default_max_lag")]
     pub max_lag_steps: u64,
+    /// Once every learner a role saw has left without a stop (killed, its
+    /// host gone), the other roles wait this long for one to come back
+    /// (a restarted learner) and then end, the recorder finishing its
+    /// file. `--wait-for-learner` waits a year.
+    #[serde(default = "default_learner_gone")]
+    pub learner_gone_s: f64,
     /// Where run folders (recording, checkpoints, summary) are created.
     #[serde(default = "default_out_dir")]
     pub out_dir: String,
@@ -461,6 +467,10 @@ fn one_u32() -> u32 {
 fn one_usize() -> usize {
     1
 }
+fn default_learner_gone() -> f64 {
+    10.0
+}
+
 fn default_max_lag() -> u64 {
     1000
 }
@@ -664,6 +674,7 @@ impl Config {
         positive("agent.reward_clamp", a.reward_clamp as f64)?;
         positive("actor.batch_steps", self.actor.batch_steps as f64)?;
         duration("actor.wait_timeout_s", self.actor.wait_timeout_s, 1.0)?;
+        duration("run.learner_gone_s", self.run.learner_gone_s, 1.0)?;
         positive("record.chunk_kib", self.record.chunk_kib as f64)?;
         duration("record.flush_every_s", self.record.flush_every_s, 1.0)?;
         positive("record.weights_every", self.record.weights_every as f64)?;

@@ -156,11 +156,9 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
         rejects.clone(),
         move |_, r: &EvalRequest| r.weights.check_policy(od, ad),
     )?;
-    let stop_msg = Learners::watch(session, &keys.alive_any(Role::Learner))?.stop_latest(
-        session,
-        keys.stop(),
-        rejects.clone(),
-    )?;
+    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
+    let stop_msg = learners.stop_latest(session, keys.stop(), rejects.clone())?;
+    let learner_gone = Duration::from_secs_f64(cfg.run.learner_gone_s);
     let answers: Outbox<Evaluation> = Outbox::new(session, keys.evaluation(opts.id))?;
     let metrics_out: Outbox<Metrics> =
         Outbox::new(session, keys.metrics(Role::Evaluator, opts.id))?;
@@ -177,7 +175,10 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
     let patience = Duration::from_secs_f64(cfg.actor.wait_timeout_s);
     let mut idle_since = Instant::now();
     loop {
-        if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+        if opts.stop.load(Ordering::Relaxed)
+            || stop_msg.with(|m| m.is_some())
+            || learners.gone_for_longer_than(learner_gone)
+        {
             break;
         }
         let Some(req) = requests.recv_timeout(Duration::from_millis(50)) else {

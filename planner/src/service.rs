@@ -26,8 +26,8 @@ use saferl_bus::{declare_alive, decode_counted, Latest, Learners, Outbox, Reject
 use saferl_core::nn::ensemble::PackedEnsemble;
 use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{
-    self as wire, Control, Message, Metrics, ModelWeights, PlanReply, PlanRequest, TransitionBatch,
-    Weights, WireError,
+    self as wire, Message, Metrics, ModelWeights, PlanReply, PlanRequest, TransitionBatch, Weights,
+    WireError,
 };
 use serde::Serialize;
 use zenoh::query::Query as ZQuery;
@@ -51,6 +51,8 @@ pub struct PlannerOptions {
     pub linger: Duration,
     /// Sent once every subscription and the queryable are declared.
     pub ready: Option<std::sync::mpsc::Sender<()>>,
+    /// End once every learner has been gone this long (`run.learner_gone_s`).
+    pub learner_gone: Duration,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -204,11 +206,8 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         })
         .wait()
         .map_err(|e| anyhow!("declare the plan queryable: {e}"))?;
-    let stop_msg = Learners::watch(session, &keys.alive_any(Role::Learner))?.stop_latest(
-        session,
-        keys.stop(),
-        rejects.clone(),
-    )?;
+    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
+    let stop_msg = learners.stop_latest(session, keys.stop(), rejects.clone())?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Planner, opts.id))?;
     let imagined_out = match cfg.imagined_per_iteration {
         0 => None,
@@ -238,7 +237,7 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         &metrics_out,
         &rejects,
         &dropped,
-        &stop_msg,
+        &|| stop_msg.with(|m| m.is_some()) || learners.gone_for_longer_than(opts.learner_gone),
         imagined_out,
         start,
     );
@@ -328,7 +327,8 @@ fn serve(
     metrics_out: &Outbox<Metrics>,
     rejects: &Rejects,
     dropped: &AtomicU64,
-    stop_msg: &Latest<Control>,
+    // The learner's stop came, or every learner has been gone too long.
+    run_over: &dyn Fn() -> bool,
     mut imagined: Option<Imagined>,
     start: Instant,
 ) -> Result<PlannerReport> {
@@ -339,7 +339,7 @@ fn serve(
     let mut window = Window::default();
     let (mut safe_sum, mut cost_sum) = (0.0, 0.0);
     loop {
-        if opts.stop.load(Ordering::Relaxed) || stop_msg.with(|m| m.is_some()) {
+        if opts.stop.load(Ordering::Relaxed) || run_over() {
             break;
         }
         let Ok(first) = rx.recv_timeout(Duration::from_millis(50)) else {

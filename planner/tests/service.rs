@@ -82,6 +82,7 @@ fn the_service_answers_and_batches_concurrent_queries() {
         stop: stop.clone(),
         linger: Duration::from_millis(400),
         ready: Some(ready_tx),
+        learner_gone: Duration::from_secs(10),
     };
     let s = session.clone();
     let planner = std::thread::spawn(move || run_planner(&s, opts));

@@ -549,6 +549,8 @@ impl WeightsThinning {
     }
 }
 
+// One role's whole setup, called from one place (src/roles.rs).
+#[allow(clippy::too_many_arguments)]
 pub fn run_recorder(
     session: &Session,
     keys: &Keys,
@@ -557,9 +559,11 @@ pub fn run_recorder(
     metadata: BTreeMap<String, String>,
     stop: Arc<AtomicBool>,
     ready: Option<mpsc::Sender<()>>,
+    learner_gone: Duration,
 ) -> Result<RecorderReport> {
     // Before the subscription, so that the learner is known by its first stop.
     let learners = saferl_bus::Learners::watch(session, &keys.alive_any(Role::Learner))?;
+    let presence = learners.clone();
     let (tx, rx) = mpsc::channel::<(String, Vec<u8>, u64)>();
     let specs_tx = tx.clone();
     let copies = keys.consumed();
@@ -656,7 +660,8 @@ pub fn run_recorder(
                 if stopping_since.is_some_and(|s| s.elapsed() >= quiet) {
                     break;
                 }
-                if stop.load(Ordering::Relaxed) {
+                // A learner killed sends no stop: its token's end is the run's.
+                if stop.load(Ordering::Relaxed) || presence.gone_for_longer_than(learner_gone) {
                     // Drain what already arrived, then stop.
                     while let Ok((key, bytes, t)) = rx.try_recv() {
                         take(&mut recorder, &key, &bytes, t)?;
