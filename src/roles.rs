@@ -208,9 +208,13 @@ fn recorder(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
         &ctx.config.record,
         &path,
         metadata,
-        ctx.stop,
-        ctx.ready,
-        std::time::Duration::from_secs_f64(ctx.config.run.learner_gone_s),
+        saferl_record::RecorderRun {
+            stop: ctx.stop,
+            ready: ctx.ready,
+            learner_gone: std::time::Duration::from_secs_f64(ctx.config.run.learner_gone_s),
+            actors: ctx.config.run.actors,
+            max_batch: ctx.config.max_batch_len(),
+        },
     )?;
     Ok(RoleReport::Recorder(r))
 }

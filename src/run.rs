@@ -222,6 +222,8 @@ pub fn summary_json(
         "model_fit_s": learner.model_fit_s,
         "imagined_transitions": learner.imagined,
         "stale_transitions": learner.stale,
+        "lost_batches": learner.lost_batches,
+        "lost_env_steps": learner.lost_env_steps,
         // Over training: the episodes the actors finished while it learnt.
         "return_mean": learner.training.return_mean,
         "cost_mean": learner.training.cost_mean,

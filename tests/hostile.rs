@@ -80,6 +80,50 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         trained_steps: 0,
         updates: 0,
     };
+    // Well formed, but not the actor's next batch: none claiming the run's
+    // budget (which once ended a run early) or 10^15 steps (which once
+    // looped the learner for ever), one from an actor the run lacks, a
+    // genuine batch captured and replayed.
+    let empty_budget = {
+        let mut b = TransitionBatch::new(0, 3, 1);
+        b.seq = 1;
+        b.env_steps = 30_000;
+        b
+    };
+    let mut huge = TransitionBatch::new(0, 3, 1);
+    huge.push(
+        &[0.0, 1.0, 0.0],
+        &[0.1],
+        1.0,
+        0.0,
+        &[0.0, 1.0, 0.0],
+        false,
+        false,
+        0,
+        0,
+    );
+    huge.seq = 1;
+    huge.env_steps = 1_000_000_000_000_000;
+    let mut stranger = huge.clone();
+    stranger.actor = 7;
+    stranger.env_steps = 1;
+    stranger.seq = 0;
+    let captured = session
+        .declare_subscriber("saferl/hostile/exp/0")
+        .wait()
+        .unwrap()
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap()
+        .expect("a genuine batch to capture")
+        .payload()
+        .to_bytes()
+        .into_owned();
+    for _ in 0..20 {
+        put("saferl/hostile/exp/0", wire::encode(&empty_budget));
+        put("saferl/hostile/exp/0", wire::encode(&huge));
+        put("saferl/hostile/exp/7", wire::encode(&stranger));
+        put("saferl/hostile/exp/0", captured.clone());
+    }
     for i in 0..20u8 {
         put("saferl/hostile/exp/0", vec![i; 7 + i as usize]);
         put("saferl/hostile/exp/0", wire::encode(&nan));
@@ -91,12 +135,22 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     run.wait_ok(Duration::from_secs(180));
     let s: serde_json::Value = read_json(&summary);
     assert_eq!(s["env_steps"], 30_000, "the run finished its budget");
+    // Its actor's own steps, not a forged batch's claim, made the budget.
+    let acted: u64 = s["actor_env_steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(acted, 30_000, "{s}");
     assert!(s["eval_return_mean"].as_f64().unwrap().is_finite());
-    // learner: 60 exp payloads; actor: 20 weights; recorder: all 100.
+    // learner: 60 exp payloads; actor: 20 weights; recorder: all 100;
+    // and the 80 forged batches, each by learner and recorder.
     assert!(
-        s["rejected"].as_u64().unwrap() >= 80,
+        s["rejected"].as_u64().unwrap() >= 80 + 2 * 80,
         "rejections counted: {s}"
     );
+    assert_eq!(s["lost_batches"], 0, "{s}");
     // Nothing hostile was recorded: every stored message decodes and validates.
     let rec = Recording::read(std::path::Path::new(s["recording"].as_str().unwrap())).unwrap();
     for (m, msg) in rec.decoded() {

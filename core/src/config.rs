@@ -552,6 +552,12 @@ pub fn parse_table<T: serde::de::DeserializeOwned>(
 }
 
 impl Config {
+    /// The most transitions an actor's batch can hold: it is sent once it
+    /// holds `actor.batch_steps`, and grows by one per env copy.
+    pub fn max_batch_len(&self) -> usize {
+        (self.actor.batch_steps as usize).saturating_add(self.env.num_envs)
+    }
+
     /// Parse TOML text, apply `key=value` overrides, check every value.
     pub fn from_toml(
         text: &str,

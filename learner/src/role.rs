@@ -29,6 +29,7 @@ use saferl_core::policy::Policy;
 use saferl_core::rng::Rng;
 use saferl_core::state::{StateRestorer, StateSaver, StateVisitor};
 use saferl_wire::keys::{Keys, Role};
+use saferl_wire::stream::{ActorStreams, StreamPoint};
 use saferl_wire::{
     Control, EnvSpec, EpisodeSummary, EvalRequest, Evaluation, Metrics, PolicyHead,
     TransitionBatch, Weights,
@@ -127,6 +128,9 @@ pub struct LearnerReport {
     /// A safe agent's updates that only lowered the cost (`None` for
     /// agents without recovery).
     pub recovery_updates: Option<u64>,
+    /// Actors' batches that never arrived (sequence gaps), and their env steps.
+    pub lost_batches: u64,
+    pub lost_env_steps: u64,
 }
 
 /// A batch as the agent learns from it: `agent.objective` may put the
@@ -182,6 +186,18 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         tracing::info!("policy starts from {}", newest.0.display());
     }
 
+    // Each actor's batches must follow one another from where the run stands.
+    let mut streams = ActorStreams::new(cfg.run.actors, cfg.max_batch_len(), true);
+    for (&actor, p) in &point.actors {
+        let (env_steps, next_seq) = (p.env_steps, p.next_seq);
+        streams.resume(
+            actor,
+            StreamPoint {
+                env_steps,
+                next_seq,
+            },
+        );
+    }
     let rejects = Rejects::new();
     let exp: Inbox<TransitionBatch> = Inbox::new(
         session,
@@ -296,7 +312,16 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
                 Some(b) if point.env_steps() < budget => Some(b),
                 _ => break,
             },
-            None => exp.recv_timeout(Duration::from_millis(50)).map(|r| r.msg),
+            None => match exp.recv_timeout(Duration::from_millis(50)) {
+                Some(r) => match streams.admit(&r.msg) {
+                    Ok(()) => Some(r.msg),
+                    Err(e) => {
+                        rejects.reject(&r.key, &e);
+                        continue;
+                    }
+                },
+                None => None,
+            },
         };
         let Some(b) = next else {
             if point.env_steps() >= budget {
@@ -414,6 +439,8 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         eval_actor: evals.actor_only,
         eval_fallbacks: evals.fallbacks,
         recovery_updates: t.last.recovery.map(|_| t.recovery_updates),
+        lost_batches: streams.lost().0,
+        lost_env_steps: streams.lost().1,
         ..Default::default()
     };
     schedule.report(&mut report);

@@ -395,6 +395,8 @@ struct Consistency {
     imagined: String,
     learners: saferl_bus::Learners,
     stop_key: String,
+    /// Each actor's batches following one another.
+    streams: saferl_wire::stream::ActorStreams,
     /// Env steps of each actor's recorded transitions.
     steps: HashMap<u32, u64>,
     /// Acknowledgements ahead of their actor's steps: (key, payload, message).
@@ -451,6 +453,7 @@ impl Consistency {
                         )))
                     }
                 }
+                self.streams.admit(b)?;
             }
             AnyMessage::Episode(e) => Keys::check_actor(key, e.actor)?,
             AnyMessage::Control(Control::Stop { learner, .. }) => {
@@ -549,18 +552,34 @@ impl WeightsThinning {
     }
 }
 
-// One role's whole setup, called from one place (src/roles.rs).
-#[allow(clippy::too_many_arguments)]
+/// What the recorder knows of the run besides its `record` table.
+pub struct RecorderRun {
+    /// Set to stop (Ctrl-C); the learner's stop stops it too.
+    pub stop: Arc<AtomicBool>,
+    /// Told once it listens.
+    pub ready: Option<mpsc::Sender<()>>,
+    /// `run.learner_gone_s`: the learner gone this long ends the recording.
+    pub learner_gone: Duration,
+    /// `run.actors`, and the most transitions a batch holds (`Config::max_batch_len`).
+    pub actors: u32,
+    pub max_batch: usize,
+}
+
 pub fn run_recorder(
     session: &Session,
     keys: &Keys,
     cfg: &RecordConfig,
     path: &Path,
     metadata: BTreeMap<String, String>,
-    stop: Arc<AtomicBool>,
-    ready: Option<mpsc::Sender<()>>,
-    learner_gone: Duration,
+    run: RecorderRun,
 ) -> Result<RecorderReport> {
+    let RecorderRun {
+        stop,
+        ready,
+        learner_gone,
+        actors,
+        max_batch,
+    } = run;
     // Before the subscription, so that the learner is known by its first stop.
     let learners = saferl_bus::Learners::watch(session, &keys.alive_any(Role::Learner))?;
     let presence = learners.clone();
@@ -608,6 +627,8 @@ pub fn run_recorder(
         imagined: keys.all_imagined().trim_end_matches('*').to_string(),
         learners,
         stop_key: keys.stop(),
+        // A recorder may join a resumed run: each stream starts where its first batch is.
+        streams: saferl_wire::stream::ActorStreams::new(actors, max_batch, false),
         steps: HashMap::new(),
         held: Vec::new(),
     };

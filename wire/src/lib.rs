@@ -11,6 +11,7 @@ use thiserror::Error;
 
 pub mod codec;
 pub mod keys;
+pub mod stream;
 pub use saferl_num::nn::ensemble::{MemberWeights, ModelWeights};
 use saferl_num::nn::MlpSpec;
 
