@@ -30,14 +30,45 @@ impl std::io::Write for LossyStderr {
 }
 
 pub fn init_tracing() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_env("SAFERL_LOG")
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
+    use tracing_subscriber::{filter, EnvFilter, Layer as _};
+    let levels = EnvFilter::try_from_env("SAFERL_LOG")
         .unwrap_or_else(|_| EnvFilter::new("warn,saferl=info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    let fmt = tracing_subscriber::fmt::layer()
         .with_writer(|| LossyStderr)
         .with_target(false)
-        .try_init();
+        .with_filter(levels)
+        .with_filter(filter::filter_fn(|meta| {
+            !meta.is_event() || under_rate(meta)
+        }));
+    let _ = tracing_subscriber::registry().with(fmt).try_init();
+}
+
+/// Most lines one log statement writes per second.
+const LINES_PER_SECOND: u32 = 20;
+
+/// Whether an event of this log statement is within its rate: a peer that
+/// makes some line be written per message it sends (zenoh logs an error
+/// per message on a key it cannot resolve) must neither fill the disk nor,
+/// through a full stderr pipe, block the zenoh thread that logs it.
+fn under_rate(meta: &tracing::Metadata<'_>) -> bool {
+    use std::collections::HashMap;
+    static SEEN: std::sync::Mutex<Option<HashMap<tracing::callsite::Identifier, (u64, u32)>>> =
+        std::sync::Mutex::new(None);
+    let second = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
+    let entry = seen
+        .get_or_insert_with(HashMap::new)
+        .entry(meta.callsite())
+        .or_insert((second, 0));
+    if entry.0 != second {
+        *entry = (second, 0);
+    }
+    entry.1 += 1;
+    entry.1 <= LINES_PER_SECOND
 }
 
 /// The planner role's options for a LOOP run (`None` for a model-free one).

@@ -393,3 +393,207 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     let stops = rec.messages.iter().filter(|m| m.topic == stop_key).count();
     assert_eq!(stops, 1, "only the learner's own stop is recorded");
 }
+
+/// The resident-set peak of process `pid` so far (VmHWM), in bytes.
+fn peak_rss(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// A million hostile messages into a live lockstep run, random bytes and
+/// well-formed forgeries mixed over the run's keys and ten thousand others,
+/// with 600 MB of large payloads among them: the run finishes its budget,
+/// learns bit for bit what it learns alone (nothing forged was learnt
+/// from), records nothing forged, and its memory stays bounded (the
+/// recorder drops what exceeds its queue, counted).
+#[test]
+fn a_million_message_flood_is_rejected_and_bounded() {
+    let dir = scratch("hostile-flood");
+    // Long enough (about 14 s alone) to outlast the flood (about 7 s).
+    let steps = 150_000u64;
+    let cfg = small_config(&dir, "hostile-flood", "sac", steps);
+    let common = ["--lockstep", "--quiet"];
+    let alone = dir.join("alone");
+    run_ok(
+        saferl()
+            .arg("run")
+            .arg(&cfg)
+            .args(common)
+            .arg("--out")
+            .arg(&alone),
+    );
+    let summary = dir.join("summary.json");
+    let endpoint = free_endpoint();
+    let flooded = dir.join("flooded");
+    let mut run = Proc::spawn(
+        "run",
+        saferl()
+            .arg("run")
+            .arg(&cfg)
+            .args(common)
+            .args(["--listen", &endpoint, "--out"])
+            .arg(&flooded)
+            .arg("--summary")
+            .arg(&summary),
+    );
+    let pid = run.child.as_ref().unwrap().id();
+    let peak = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let watch = {
+        let peak = peak.clone();
+        std::thread::spawn(move || {
+            while let Some(p) = peak_rss(pid) {
+                peak.fetch_max(p, std::sync::atomic::Ordering::Relaxed);
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        })
+    };
+    let run_name = "hostile-flood";
+    let session = hostile_peer(&endpoint, run_name);
+    let key = |k: &str| format!("saferl/{run_name}/{k}");
+    let captured = session
+        .declare_subscriber(key("exp/0"))
+        .wait()
+        .unwrap()
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap()
+        .expect("a genuine batch to capture")
+        .payload()
+        .to_bytes()
+        .into_owned();
+    let mut budget_claim = TransitionBatch::new(0, 3, 1);
+    budget_claim.push(
+        &[0.0, 1.0, 0.0],
+        &[0.1],
+        1.0,
+        0.0,
+        &[0.0, 1.0, 0.0],
+        false,
+        false,
+        0,
+        0,
+    );
+    budget_claim.seq = 1;
+    budget_claim.env_steps = steps;
+    let mut stranger = budget_claim.clone();
+    stranger.actor = 7;
+    stranger.seq = 0;
+    stranger.env_steps = 1;
+    let stranger_episode = wire::EpisodeSummary {
+        actor: 7,
+        episode: 0,
+        env_index: 0,
+        ret: 1e9,
+        cost: 0.0,
+        length: 200,
+        env_steps: 200,
+        policy_version: 0,
+        terminated: false,
+    };
+    let forgeries: Vec<(String, Vec<u8>)> = vec![
+        (key("exp/0"), captured),
+        (key("exp/0"), wire::encode(&budget_claim)),
+        (key("exp/7"), wire::encode(&stranger)),
+        (key("episode/7"), wire::encode(&stranger_episode)),
+        (
+            key("control/stop"),
+            wire::encode(&wire::Control::Stop {
+                reason: "forged".into(),
+                learner: 0,
+            }),
+        ),
+        (
+            key("control/ack/0"),
+            wire::encode(&wire::Control::Ack {
+                actor: 0,
+                consumed_steps: u64::MAX,
+                weights_version: 0,
+                learner: 0,
+            }),
+        ),
+    ];
+    let known = [
+        "exp/0",
+        "episode/0",
+        "spec/0",
+        "weights/actor",
+        "control/stop",
+        "control/ack/0",
+    ];
+    let mut rng = saferl_core::rng::Rng::new(11);
+    let total = 1_000_000u64;
+    let big = vec![0xA5u8; 2 << 20];
+    // Blocking, so that every message reaches the run (zenoh drops a put
+    // its link cannot take at once by default).
+    let put = |k: String, bytes: Vec<u8>| {
+        session
+            .put(k, bytes)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap()
+    };
+    let start = std::time::Instant::now();
+    for i in 0..total {
+        match i % 10 {
+            0..=4 => {
+                let n = 1 + (rng.next_u64() % 64) as usize;
+                let bytes: Vec<u8> = (0..n).map(|_| rng.next_u64() as u8).collect();
+                let k = known[(rng.next_u64() % known.len() as u64) as usize];
+                put(key(k), bytes);
+            }
+            5 => {
+                let junk = key(&format!("junk/{}", i % 10_000));
+                put(junk, vec![i as u8; 16]);
+            }
+            _ => {
+                let (k, bytes) = &forgeries[(i % forgeries.len() as u64) as usize];
+                put(k.clone(), bytes.clone());
+            }
+        }
+        if i % 3_333 == 0 {
+            put(key("junk/big"), big.clone());
+        }
+    }
+    let sent_s = start.elapsed().as_secs_f64();
+    assert!(
+        run.child.as_mut().unwrap().try_wait().unwrap().is_none(),
+        "the run ended before the flood did: make it longer"
+    );
+    run.wait_ok(Duration::from_secs(300));
+    watch.join().unwrap();
+    let s: serde_json::Value = read_json(&summary);
+    assert_eq!(s["env_steps"], steps, "{s}");
+    // The recorder alone saw and rejected every one of them.
+    assert!(s["rejected"].as_u64().unwrap() >= total, "{s}");
+    let model =
+        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
+    assert!(
+        model(&alone) == model(&flooded),
+        "the flood changed what the run learnt"
+    );
+    let rec = Recording::read(std::path::Path::new(s["recording"].as_str().unwrap())).unwrap();
+    for (m, msg) in rec.decoded() {
+        assert!(msg.is_ok(), "{} holds an invalid message", m.topic);
+        assert!(
+            !m.topic.contains("/junk") && !m.topic.ends_with("/7"),
+            "{} was recorded",
+            m.topic
+        );
+    }
+    let topic_count = |t: &str| rec.messages.iter().filter(|m| m.topic == key(t)).count();
+    assert_eq!(
+        topic_count("exp/0"),
+        steps as usize / 50,
+        "only the actor's batches"
+    );
+    assert_eq!(topic_count("control/stop"), 1, "only the learner's stop");
+    let peak = peak.load(std::sync::atomic::Ordering::Relaxed);
+    assert!(peak < 2 << 30, "the run's memory peaked at {peak} bytes");
+    eprintln!(
+        "flood: {total} messages in {sent_s:.1} s; the run rejected {} ({}), peak RSS {} MB",
+        s["rejected"],
+        s["rejected_by_cause"],
+        peak >> 20
+    );
+}

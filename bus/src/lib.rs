@@ -86,6 +86,19 @@ impl NetOptions {
                 self.multicast.to_string(),
             )?;
         }
+        // zenoh takes messages of up to 1 GiB unless told otherwise; saferl's
+        // largest (a LOOP ensemble's weights) are a few MB.
+        if c.get_json("transport/link/rx/max_message_size")
+            .ok()
+            .as_deref()
+            == Some(&ZENOH_DEFAULT_MAX_MESSAGE.to_string())
+        {
+            set(
+                &mut c,
+                "transport/link/rx/max_message_size",
+                MAX_MESSAGE_BYTES.to_string(),
+            )?;
+        }
         check_build_features(&c).map_err(|e| match &self.config_file {
             Some(p) => anyhow!("zenoh config {}: {e}", p.display()),
             None => e,
@@ -100,6 +113,13 @@ impl NetOptions {
             .map_err(|e| anyhow!("cannot open a zenoh session: {e}"))
     }
 }
+
+/// The largest message a saferl session receives (zenoh's own default, left
+/// in a config file, is 1 GiB; a config that sets another value keeps it).
+/// A LOOP ensemble's weights, the largest messages saferl sends, are about
+/// 4 MB; a 3 x 256 policy 0.6 MB.
+pub const MAX_MESSAGE_BYTES: usize = 128 << 20;
+const ZENOH_DEFAULT_MAX_MESSAGE: usize = 1 << 30;
 
 /// The link protocols this build of zenoh has (the workspace's zenoh features).
 pub const LINK_PROTOCOLS: [&str; 2] = ["tcp", "tls"];

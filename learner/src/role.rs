@@ -209,12 +209,16 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
             b.check_dims(od, ad)
         },
     )?;
+    let actors = cfg.run.actors;
     let episodes: Inbox<EpisodeSummary> = Inbox::new(
         session,
         keys.episodes(),
         4096,
         rejects.clone(),
-        |key, e: &EpisodeSummary| Keys::check_actor(key, e.actor),
+        move |key, e: &EpisodeSummary| {
+            Keys::check_actor(key, e.actor)?;
+            saferl_wire::stream::check_actor(e.actor, actors)
+        },
     )?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Learner, 0))?;
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;

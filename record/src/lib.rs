@@ -163,6 +163,15 @@ impl McapRecorder {
         &self.path
     }
 
+    /// Channels so far (MCAP numbers them with 16 bits).
+    pub fn channel_count(&self) -> usize {
+        self.channels.len()
+    }
+
+    pub fn has_channel(&self, topic: &str) -> bool {
+        self.channels.contains_key(topic)
+    }
+
     fn channel(&mut self, topic: &str, kind: Kind, json: bool) -> Result<u16> {
         if let Some(&id) = self.channels.get(topic) {
             return Ok(id);
@@ -422,6 +431,13 @@ fn never_sent(actor: u32, steps: u64) -> wire::WireError {
     ))
 }
 
+/// Most bytes of received messages waiting to be written.
+pub const MAX_QUEUED_BYTES: usize = 512 << 20;
+
+/// Most channels in one recording (MCAP's ids are 16 bits; a run uses
+/// about eight per actor).
+pub const MAX_CHANNELS: usize = 16_384;
+
 /// Most acknowledgements held back at once; beyond, new ones are rejected.
 const MAX_HELD: usize = 4096;
 
@@ -430,6 +446,7 @@ impl Consistency {
         match msg {
             AnyMessage::Spec(s) => {
                 Keys::check_actor(key, s.actor)?;
+                self.streams.check_actor(s.actor)?;
                 self.dims.insert(s.actor, (s.env.obs_dim, s.env.act_dim));
             }
             AnyMessage::Transitions(b) if key.starts_with(&self.imagined) => {
@@ -455,7 +472,10 @@ impl Consistency {
                 }
                 self.streams.admit(b)?;
             }
-            AnyMessage::Episode(e) => Keys::check_actor(key, e.actor)?,
+            AnyMessage::Episode(e) => {
+                Keys::check_actor(key, e.actor)?;
+                self.streams.check_actor(e.actor)?;
+            }
             AnyMessage::Control(Control::Stop { learner, .. }) => {
                 if key != self.stop_key {
                     return Err(wire::WireError::Unauthorised(format!("a stop on {key}")));
@@ -586,14 +606,32 @@ pub fn run_recorder(
     let (tx, rx) = mpsc::channel::<(String, Vec<u8>, u64)>();
     let specs_tx = tx.clone();
     let copies = keys.consumed();
+    let rejects = Rejects::new();
+    // What waits to be written, in bytes: beyond MAX_QUEUED_BYTES a flood
+    // is dropped and counted, not held in memory.
+    let queued = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let (q, r) = (queued.clone(), rejects.clone());
+    let specs_queued = queued.clone();
     let sub = session
         .declare_subscriber(keys.all())
         .callback(move |sample| {
-            if sample.key_expr().as_str() == copies {
+            let key = sample.key_expr().as_str();
+            if key == copies {
                 return; // the actors' batches, recorded as they came
             }
+            let n = sample.payload().len();
+            if q.fetch_add(n, Ordering::SeqCst) + n > MAX_QUEUED_BYTES {
+                q.fetch_sub(n, Ordering::SeqCst);
+                r.reject(
+                    key,
+                    &wire::WireError::Overload(format!(
+                        "the recorder's queue holds {MAX_QUEUED_BYTES} bytes"
+                    )),
+                );
+                return;
+            }
             let _ = tx.send((
-                sample.key_expr().as_str().to_string(),
+                key.to_string(),
                 sample.payload().to_bytes().into_owned(),
                 now_ns(),
             ));
@@ -605,6 +643,8 @@ pub fn run_recorder(
         .get(keys.specs())
         .callback(move |reply| {
             if let Ok(sample) = reply.result() {
+                // Counted as the subscriber's are (a few specs: never over the bound).
+                specs_queued.fetch_add(sample.payload().len(), Ordering::SeqCst);
                 let _ = specs_tx.send((
                     sample.key_expr().as_str().to_string(),
                     sample.payload().to_bytes().into_owned(),
@@ -621,7 +661,6 @@ pub fn run_recorder(
     if let Some(r) = ready {
         let _ = r.send(());
     }
-    let rejects = Rejects::new();
     let mut consistency = Consistency {
         dims: HashMap::new(),
         imagined: keys.all_imagined().trim_end_matches('*').to_string(),
@@ -636,6 +675,13 @@ pub fn run_recorder(
     let mut messages = 0u64;
     // Decode, check, record; whether it was the learner's stop.
     let mut take = |recorder: &mut McapRecorder, key: &str, bytes: &[u8], t: u64| -> Result<bool> {
+        queued.fetch_sub(bytes.len(), Ordering::SeqCst);
+        // A message and its JSON mirror may open two channels.
+        if !recorder.has_channel(key) && recorder.channel_count() + 2 > MAX_CHANNELS {
+            let e = wire::WireError::Overload(format!("{MAX_CHANNELS} channels recorded"));
+            rejects.reject(key, &e);
+            return Ok(false);
+        }
         let msg = match wire::decode_any(bytes).and_then(|m| {
             consistency.check(key, &m)?;
             Ok(m)

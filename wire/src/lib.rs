@@ -97,6 +97,9 @@ pub enum WireError {
     /// of this run, an acknowledgement of steps never sent).
     #[error("unauthorised: {0}")]
     Unauthorised(String),
+    /// More than a receiver holds: its queue full, its topics all taken.
+    #[error("over a limit: {0}")]
+    Overload(String),
 }
 
 impl From<SpecError> for WireError {
@@ -118,6 +121,7 @@ impl WireError {
             WireError::Dimensions(_) => "dimensions",
             WireError::NonFinite(_) => "non_finite",
             WireError::Unauthorised(_) => "unauthorised",
+            WireError::Overload(_) => "overload",
         }
     }
 }

@@ -31,6 +31,17 @@ pub struct StreamPoint {
     pub next_seq: u64,
 }
 
+/// Whether `actor` is one of a run's `actors` (ids 0..actors).
+pub fn check_actor(actor: u32, actors: u32) -> Result<(), WireError> {
+    if actor < actors {
+        Ok(())
+    } else {
+        Err(WireError::Unauthorised(format!(
+            "actor {actor}; the run has actors 0..{actors}"
+        )))
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct ActorStreams {
     actors: u32,
@@ -67,14 +78,14 @@ impl ActorStreams {
         (self.lost_batches, self.lost_steps)
     }
 
+    /// Whether `actor` is one of the run's.
+    pub fn check_actor(&self, actor: u32) -> Result<(), WireError> {
+        check_actor(actor, self.actors)
+    }
+
     /// Check `b` and, if it is its actor's next batch, move its stream on.
     pub fn admit(&mut self, b: &TransitionBatch) -> Result<(), WireError> {
-        if b.actor >= self.actors {
-            return Err(WireError::Unauthorised(format!(
-                "transitions from actor {}; the run has actors 0..{}",
-                b.actor, self.actors
-            )));
-        }
+        self.check_actor(b.actor)?;
         let len = b.len();
         if len == 0 || len > self.max_batch {
             return Err(WireError::Dimensions(format!(
