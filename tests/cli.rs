@@ -717,3 +717,57 @@ fn launch_prints_one_command_per_role_instance_from_the_role_table() {
         ["learner", "record", "evaluator", "actor"]
     );
 }
+
+/// A learner whose parameters stop being finite (here by a learning rate of
+/// 1e30) publishes none of them and writes no checkpoint of them: the run
+/// stops with an error that says so, and every checkpoint it left holds
+/// finite numbers.
+#[test]
+fn a_diverged_learner_stops_and_checkpoints_nothing_non_finite() {
+    let dir = scratch("diverged");
+    let cfg = small_config(&dir, "diverged", "sac", 3000);
+    let out = saferl()
+        .args([
+            "run",
+            cfg.to_str().unwrap(),
+            "--quiet",
+            "--lockstep",
+            "--out",
+        ])
+        .arg(dir.join("run"))
+        .args([
+            "--set",
+            "agent.actor_lr=1e30",
+            "--set",
+            "agent.critic_lr=1e30",
+            "--set",
+            "checkpoint.every_steps=100",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "the diverged run reported success:\n{err}"
+    );
+    assert!(err.contains("no longer finite"), "{err}");
+    let checkpoints = dir.join("run/checkpoints");
+    assert!(!checkpoints.join("final").exists());
+    let mut finite = 0;
+    for entry in std::fs::read_dir(&checkpoints)
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let ck = saferl_core::checkpoint::Checkpoint::load(&entry.path()).unwrap();
+        for (name, net) in &ck.nets {
+            assert!(
+                net.params().iter().all(|x| x.is_finite()),
+                "{}: {name} is not finite",
+                entry.path().display()
+            );
+        }
+        finite += 1;
+    }
+    assert!(finite >= 1, "no checkpoint before the divergence:\n{err}");
+}

@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Result};
 use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
 use saferl_core::checkpoint::{rotate, Checkpoint, CheckpointMeta, ResumePoint};
 use saferl_core::config::{Config, Objective};
@@ -584,6 +584,15 @@ impl<'a> Trainee<'a> {
 
     /// Publish the actor and, for LOOP, the critics under its version.
     fn publish_weights(&mut self, actor: Weights) -> Result<()> {
+        // Non-finite weights are refused by every receiver; a learner that
+        // produced them has diverged: it stops rather than go on unheard.
+        if actor.params.iter().any(|x| !x.is_finite()) {
+            bail!(
+                "the policy's parameters are no longer finite at update {}: not published; \
+                 the run stops (its newest checkpoint holds the last finite state)",
+                self.updates
+            );
+        }
         self.actor_out.publish(&actor)?;
         if let Some(boards) = &self.critics_out {
             let critics = self
@@ -664,6 +673,21 @@ impl Checkpoints {
             .and_then(|_| state.rng("learner", &mut t.rng))
             .and_then(|_| schedule.visit_state(&mut state))
             .map_err(|e| anyhow!("checkpoint: {e}"))?;
+        // A diverged learner's state is not written over the last finite one.
+        let bad = state
+            .nets
+            .iter()
+            .map(|(n, m)| (n, m.params()))
+            .chain(state.tensors.iter().map(|(n, v)| (n, v.as_slice())))
+            .find(|(_, v)| v.iter().any(|x| !x.is_finite()));
+        if let Some((what, _)) = bad {
+            bail!(
+                "the learner's state is no longer finite at update {} (`{what}`): checkpoint \
+                 {name} not written; the newest one under {} holds its last finite state",
+                t.updates,
+                t.opts.run_dir.join("checkpoints").display()
+            );
+        }
         state
             .tensors
             .insert(PUBLISHED.into(), t.published.params.clone());
