@@ -112,6 +112,7 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
             "segments": segments.paths,
             "superseded": segments.superseded,
             "truncated": rec.truncated,
+            "skipped": rec.skipped,
             "metadata": rec.metadata.iter().filter(|(k, _)| *k != "config").collect::<BTreeMap<_, _>>(),
             "channels": channels.iter().map(|(k, n)| json!({
                 "key": k,
@@ -147,6 +148,9 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
     }
     if let Some(t) = &rec.truncated {
         say!("  note: the file ends early ({t}); read up to its last complete chunk");
+    }
+    for s in &rec.skipped {
+        say!("  note: skipped an unreadable part ({s}) and read on past it");
     }
     for (k, v) in rec.metadata.iter().filter(|(k, _)| *k != "config") {
         say!("  {k}: {v}");
@@ -190,6 +194,9 @@ pub fn replay(
     let rec = Recording::read_run(file)?;
     if let Some(t) = &rec.truncated {
         say_err!("replay: the file ends early ({t}); replaying what it holds");
+    }
+    for s in &rec.skipped {
+        say_err!("replay: skipped an unreadable part ({s}); replaying what follows");
     }
     let rename = match run {
         Some(new) => {

@@ -771,3 +771,45 @@ fn a_diverged_learner_stops_and_checkpoints_nothing_non_finite() {
     }
     assert!(finite >= 1, "no checkpoint before the divergence:\n{err}");
 }
+
+/// A recording with a chunk broken in its middle: `inspect` says so and
+/// reads what follows it (the run's last episodes are there).
+#[test]
+fn inspect_reads_past_a_corrupt_chunk() {
+    let dir = scratch("corrupt-chunk");
+    let cfg = small_config(&dir, "corrupt-chunk", "sac", 2000);
+    run_ok(
+        saferl()
+            .args(["run", cfg.to_str().unwrap(), "--quiet", "--out"])
+            .arg(dir.join("run"))
+            .args(["--set", "record.chunk_kib=4"]),
+    );
+    let path = dir.join("run/recording.mcap");
+    let inspect = |p: &std::path::Path| {
+        json_of(&run_ok(
+            saferl()
+                .args(["inspect", p.to_str().unwrap(), "--json", "--plot"])
+                .arg(dir.join("p.svg")),
+        ))
+    };
+    let whole = inspect(&path);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let middle = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
+    let end = (middle.chunk_start_offset + middle.chunk_length) as usize;
+    for b in &mut bytes[end - 12..end - 4] {
+        *b ^= 0x5a;
+    }
+    let broken = dir.join("broken.mcap");
+    std::fs::write(&broken, &bytes).unwrap();
+    let read = inspect(&broken);
+    assert_eq!(read["skipped"].as_array().unwrap().len(), 1, "{read}");
+    let returns = |v: &Value| v["episode_returns"].as_array().unwrap().clone();
+    let (all, some) = (returns(&whole), returns(&read));
+    assert!(some.len() <= all.len());
+    assert_eq!(
+        some.last(),
+        all.last(),
+        "the last episode, after the broken chunk"
+    );
+}

@@ -289,12 +289,16 @@ pub struct RecordedMessage {
 }
 
 /// A recording read back; a file cut off mid-write yields every message up
-/// to its last complete chunk, and `truncated` says what was wrong at the end.
+/// to its last complete chunk, and `truncated` says what was wrong at the
+/// end; a corrupt chunk in the middle is skipped (`skipped` says which) and
+/// what follows it is read.
 #[derive(Clone, Debug, Default)]
 pub struct Recording {
     pub messages: Vec<RecordedMessage>,
     pub metadata: BTreeMap<String, String>,
     pub truncated: Option<String>,
+    /// Parts skipped and read past: corrupt chunks in the middle of the file.
+    pub skipped: Vec<String>,
 }
 
 impl Recording {
@@ -304,46 +308,82 @@ impl Recording {
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        use mcap::records::Record;
         let mut rec = Recording::default();
-        let stream = mcap::MessageStream::new_with_options(
+        // Channels by id: from the summary when the file was finished (a
+        // chunk lost in the middle may have held a channel's record), and
+        // as the file declares them.
+        let mut schemas: HashMap<u16, String> = HashMap::new();
+        let mut channels: HashMap<u16, (String, String, String)> = HashMap::new();
+        if let Ok(Some(summary)) = mcap::Summary::read(bytes) {
+            for (id, c) in &summary.channels {
+                let schema = c
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default();
+                channels.insert(*id, (c.topic.clone(), c.message_encoding.clone(), schema));
+            }
+        }
+        let mut take = |r: Record<'_>, rec: &mut Recording| match r {
+            Record::Schema { header, .. } => {
+                schemas.insert(header.id, header.name);
+            }
+            Record::Channel(c) => {
+                let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                channels.insert(c.id, (c.topic, c.message_encoding, schema));
+            }
+            Record::Message { header, data } => match channels.get(&header.channel_id) {
+                Some((topic, encoding, schema)) => rec.messages.push(RecordedMessage {
+                    topic: topic.clone(),
+                    encoding: encoding.clone(),
+                    schema: schema.clone(),
+                    log_time: header.log_time,
+                    data: data.into_owned(),
+                }),
+                None => rec.skipped.push(format!(
+                    "a message on channel {}, whose record was lost",
+                    header.channel_id
+                )),
+            },
+            Record::Metadata(m) if m.name == "saferl" => rec.metadata = m.metadata,
+            _ => {}
+        };
+        let reader = mcap::read::LinearReader::new_with_options(
             bytes,
             mcap::read::Options::IgnoreEndMagic.into(),
         )
         .map_err(|e| anyhow!("not an MCAP file: {e}"))?;
-        for m in stream {
-            match m {
-                Ok(m) => rec.messages.push(RecordedMessage {
-                    topic: m.channel.topic.clone(),
-                    encoding: m.channel.message_encoding.clone(),
-                    schema: m
-                        .channel
-                        .schema
-                        .as_ref()
-                        .map(|s| s.name.clone())
-                        .unwrap_or_default(),
-                    log_time: m.log_time,
-                    data: m.data.into_owned(),
-                }),
+        for (i, r) in reader.enumerate() {
+            match r {
+                Ok(Record::Chunk { header, data }) => {
+                    // A chunk is read whole or skipped whole: a corrupt one
+                    // (its compression or checksum broken) costs its own
+                    // messages, not the ones after it.
+                    let records: Result<Vec<_>, _> =
+                        mcap::read::ChunkReader::new(header, &data).and_then(|c| c.collect());
+                    match records {
+                        Ok(records) => {
+                            for r in records {
+                                take(r, &mut rec);
+                            }
+                        }
+                        Err(e) => rec.skipped.push(format!("chunk (record {i}): {e}")),
+                    }
+                }
+                Ok(r) => take(r, &mut rec),
                 Err(e) => {
                     rec.truncated = Some(e.to_string());
                     break;
                 }
             }
         }
-        // Metadata records, read linearly so a truncated file still gives them.
-        for r in mcap::read::LinearReader::new_with_options(
-            bytes,
-            mcap::read::Options::IgnoreEndMagic.into(),
-        )
-        .map_err(|e| anyhow!("not an MCAP file: {e}"))?
-        {
-            match r {
-                Ok(mcap::records::Record::Metadata(m)) if m.name == "saferl" => {
-                    rec.metadata = m.metadata;
-                }
-                Ok(_) => {}
-                Err(_) => break,
-            }
+        if !rec.skipped.is_empty() {
+            tracing::warn!(
+                "{} unreadable parts skipped: {}",
+                rec.skipped.len(),
+                rec.skipped.join("; ")
+            );
         }
         Ok(rec)
     }
@@ -1073,6 +1113,37 @@ mod tests {
 
     /// Cut a file at every length: reading never fails outright, and yields
     /// a prefix of the messages that grows with the length.
+    /// A chunk broken in the middle of a finished file costs its own
+    /// messages: those before and after it are read, and the skip is said.
+    #[test]
+    fn a_corrupt_chunk_in_the_middle_is_skipped_and_what_follows_is_read() {
+        let dir = std::env::temp_dir().join(format!("saferl-corrupt-{}", std::process::id()));
+        let path = dir.join("full.mcap");
+        write_file(&path, 40, true);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let complete = Recording::from_bytes(&bytes).unwrap();
+        assert!(complete.skipped.is_empty());
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        let chunks = &summary.chunk_indexes;
+        assert!(chunks.len() >= 20, "{} chunks", chunks.len());
+        let middle = &chunks[chunks.len() / 2];
+        let lost = middle.message_index_offsets.len();
+        let end = (middle.chunk_start_offset + middle.chunk_length) as usize;
+        for b in &mut bytes[end - 12..end - 4] {
+            *b ^= 0x5a;
+        }
+        let rec = Recording::from_bytes(&bytes).unwrap();
+        assert_eq!(rec.skipped.len(), 1, "{:?}", rec.skipped);
+        assert!(rec.truncated.is_none(), "{:?}", rec.truncated);
+        assert!(rec.messages.len() < complete.messages.len());
+        assert!(rec.messages.len() >= complete.messages.len() - 4 * lost.max(1));
+        // The last episode, long after the broken chunk, is there.
+        let last = complete.messages.last().unwrap();
+        assert_eq!(rec.messages.last().unwrap().data, last.data);
+        assert_eq!(rec.metadata, complete.metadata);
+        std::fs::remove_dir_all(dir).ok();
+    }
+
     #[test]
     fn a_file_cut_off_mid_write_reads_up_to_its_last_complete_chunk() {
         let dir = std::env::temp_dir().join(format!("saferl-cut-{}", std::process::id()));

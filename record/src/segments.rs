@@ -330,6 +330,13 @@ fn merge(segments: Vec<(PathBuf, Recording)>) -> Result<(Recording, u64)> {
                 t
             });
         }
+        out.skipped.extend(rec.skipped.into_iter().map(|s| {
+            if many {
+                format!("{}: {s}", path.display())
+            } else {
+                s
+            }
+        }));
         if cutoff.is_empty() {
             out.messages.extend(rec.messages);
             continue;
