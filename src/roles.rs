@@ -214,6 +214,7 @@ fn recorder(session: &Session, ctx: RoleContext) -> Result<RoleReport> {
             learner_gone: std::time::Duration::from_secs_f64(ctx.config.run.learner_gone_s),
             actors: ctx.config.run.actors,
             max_batch: ctx.config.max_batch_len(),
+            budget: ctx.config.run.env_steps,
         },
     )?;
     Ok(RoleReport::Recorder(r))

@@ -32,6 +32,77 @@ fn hostile_peer(endpoint: &str, run: &str) -> zenoh::Session {
     session
 }
 
+/// A lockstep run of `cfg` alone, then its twin listening at an endpoint
+/// for a hostile peer: what the twin learns under attack is compared with
+/// what the first learnt.
+struct Twins {
+    alone: std::path::PathBuf,
+    attacked: std::path::PathBuf,
+    summary: std::path::PathBuf,
+    endpoint: String,
+    run: Proc,
+}
+
+fn twins(dir: &std::path::Path, cfg: &std::path::Path) -> Twins {
+    let common = ["--lockstep", "--quiet"];
+    let alone = dir.join("alone");
+    run_ok(
+        saferl()
+            .arg("run")
+            .arg(cfg)
+            .args(common)
+            .arg("--out")
+            .arg(&alone),
+    );
+    let (summary, endpoint, attacked) = (
+        dir.join("summary.json"),
+        free_endpoint(),
+        dir.join("attacked"),
+    );
+    let run = Proc::spawn(
+        "run",
+        saferl()
+            .arg("run")
+            .arg(cfg)
+            .args(common)
+            .args(["--listen", &endpoint, "--out"])
+            .arg(&attacked)
+            .arg("--summary")
+            .arg(&summary),
+    );
+    Twins {
+        alone,
+        attacked,
+        summary,
+        endpoint,
+        run,
+    }
+}
+
+impl Twins {
+    /// Whether the attacked run learnt bit for bit what the one alone did.
+    fn learnt_the_same(&self) -> bool {
+        let model = |d: &std::path::Path| {
+            std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap()
+        };
+        model(&self.alone) == model(&self.attacked)
+    }
+}
+
+/// The first message the run sends on `key`, as bytes to replay.
+fn capture(session: &zenoh::Session, key: &str) -> Vec<u8> {
+    session
+        .declare_subscriber(key)
+        .wait()
+        .unwrap()
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap()
+        .unwrap_or_else(|| panic!("nothing on {key} to capture"))
+        .payload()
+        .to_bytes()
+        .into_owned()
+}
+
 #[test]
 fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     let dir = scratch("hostile");
@@ -108,16 +179,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     stranger.actor = 7;
     stranger.env_steps = 1;
     stranger.seq = 0;
-    let captured = session
-        .declare_subscriber("saferl/hostile/exp/0")
-        .wait()
-        .unwrap()
-        .recv_timeout(Duration::from_secs(30))
-        .unwrap()
-        .expect("a genuine batch to capture")
-        .payload()
-        .to_bytes()
-        .into_owned();
+    let captured = capture(&session, "saferl/hostile/exp/0");
     for _ in 0..20 {
         put("saferl/hostile/exp/0", wire::encode(&empty_budget));
         put("saferl/hostile/exp/0", wire::encode(&huge));
@@ -282,31 +344,8 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
 fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     let dir = scratch("hostile-control");
     let cfg = small_config(&dir, "hostile-control", "sac", 20_000);
-    let common = ["--lockstep", "--quiet"];
-    let one = dir.join("one");
-    run_ok(
-        saferl()
-            .arg("run")
-            .arg(&cfg)
-            .args(common)
-            .arg("--out")
-            .arg(&one),
-    );
-    let summary = dir.join("summary.json");
-    let endpoint = free_endpoint();
-    let attacked = dir.join("attacked");
-    let mut run = Proc::spawn(
-        "run",
-        saferl()
-            .arg("run")
-            .arg(&cfg)
-            .args(common)
-            .args(["--listen", &endpoint, "--out"])
-            .arg(&attacked)
-            .arg("--summary")
-            .arg(&summary),
-    );
-    let session = hostile_peer(&endpoint, "hostile-control");
+    let mut twins = twins(&dir, &cfg);
+    let session = hostile_peer(&twins.endpoint, "hostile-control");
     // The learner's incarnation, from its liveliness token.
     let token = session
         .liveliness()
@@ -326,16 +365,7 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
         .unwrap()
         .parse()
         .unwrap();
-    let captured = session
-        .declare_subscriber("saferl/hostile-control/control/ack/0")
-        .wait()
-        .unwrap()
-        .recv_timeout(Duration::from_secs(30))
-        .unwrap()
-        .expect("a genuine acknowledgement to capture")
-        .payload()
-        .to_bytes()
-        .into_owned();
+    let captured = capture(&session, "saferl/hostile-control/control/ack/0");
     // All at once, early in the run (it takes a few seconds).
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let stop_key = "saferl/hostile-control/control/stop";
@@ -374,18 +404,16 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
             }),
         );
     }
-    run.wait_ok(Duration::from_secs(180));
-    let s: serde_json::Value = read_json(&summary);
+    twins.run.wait_ok(Duration::from_secs(180));
+    let s: serde_json::Value = read_json(&twins.summary);
     assert_eq!(s["env_steps"], 20_000, "the run finished its budget: {s}");
     // The actor rejects all five (three on the stop key, two on its
     // acknowledgement key), the recorder at least the four stop-key and
     // misrouted ones.
     let unauthorised = s["rejected_by_cause"]["unauthorised"].as_u64().unwrap_or(0);
     assert!(unauthorised >= 9 * rounds, "rejections by cause: {s}");
-    let model =
-        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
     assert!(
-        model(&one) == model(&attacked),
+        twins.learnt_the_same(),
         "forged control messages changed what the run learnt"
     );
     // Nothing forged was recorded.
@@ -414,31 +442,8 @@ fn a_million_message_flood_is_rejected_and_bounded() {
     // Long enough (about 14 s alone) to outlast the flood (about 7 s).
     let steps = 150_000u64;
     let cfg = small_config(&dir, "hostile-flood", "sac", steps);
-    let common = ["--lockstep", "--quiet"];
-    let alone = dir.join("alone");
-    run_ok(
-        saferl()
-            .arg("run")
-            .arg(&cfg)
-            .args(common)
-            .arg("--out")
-            .arg(&alone),
-    );
-    let summary = dir.join("summary.json");
-    let endpoint = free_endpoint();
-    let flooded = dir.join("flooded");
-    let mut run = Proc::spawn(
-        "run",
-        saferl()
-            .arg("run")
-            .arg(&cfg)
-            .args(common)
-            .args(["--listen", &endpoint, "--out"])
-            .arg(&flooded)
-            .arg("--summary")
-            .arg(&summary),
-    );
-    let pid = run.child.as_ref().unwrap().id();
+    let mut twins = twins(&dir, &cfg);
+    let pid = twins.run.child.as_ref().unwrap().id();
     let peak = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let watch = {
         let peak = peak.clone();
@@ -450,18 +455,9 @@ fn a_million_message_flood_is_rejected_and_bounded() {
         })
     };
     let run_name = "hostile-flood";
-    let session = hostile_peer(&endpoint, run_name);
+    let session = hostile_peer(&twins.endpoint, run_name);
     let key = |k: &str| format!("saferl/{run_name}/{k}");
-    let captured = session
-        .declare_subscriber(key("exp/0"))
-        .wait()
-        .unwrap()
-        .recv_timeout(Duration::from_secs(30))
-        .unwrap()
-        .expect("a genuine batch to capture")
-        .payload()
-        .to_bytes()
-        .into_owned();
+    let captured = capture(&session, &key("exp/0"));
     let mut budget_claim = TransitionBatch::new(0, 3, 1);
     budget_claim.push(
         &[0.0, 1.0, 0.0],
@@ -557,19 +553,24 @@ fn a_million_message_flood_is_rejected_and_bounded() {
     }
     let sent_s = start.elapsed().as_secs_f64();
     assert!(
-        run.child.as_mut().unwrap().try_wait().unwrap().is_none(),
+        twins
+            .run
+            .child
+            .as_mut()
+            .unwrap()
+            .try_wait()
+            .unwrap()
+            .is_none(),
         "the run ended before the flood did: make it longer"
     );
-    run.wait_ok(Duration::from_secs(300));
+    twins.run.wait_ok(Duration::from_secs(300));
     watch.join().unwrap();
-    let s: serde_json::Value = read_json(&summary);
+    let s: serde_json::Value = read_json(&twins.summary);
     assert_eq!(s["env_steps"], steps, "{s}");
     // The recorder alone saw and rejected every one of them.
     assert!(s["rejected"].as_u64().unwrap() >= total, "{s}");
-    let model =
-        |d: &std::path::Path| std::fs::read(d.join("checkpoints/final/model.safetensors")).unwrap();
     assert!(
-        model(&alone) == model(&flooded),
+        twins.learnt_the_same(),
         "the flood changed what the run learnt"
     );
     let rec = Recording::read(std::path::Path::new(s["recording"].as_str().unwrap())).unwrap();

@@ -112,6 +112,9 @@ fn a_restarted_learner_is_heard_by_the_actor_and_planner_that_ran_on() {
             "record.enabled=false",
             "--set",
             "actor.wait_timeout_s=60",
+            // The roles that run on wait for the restarted learner however
+            // long it takes to start and be seen (not run.learner_gone_s).
+            "--wait-for-learner",
         ])
         .args(extra);
         Proc::spawn(role, &mut cmd)

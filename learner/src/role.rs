@@ -186,8 +186,18 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         tracing::info!("policy starts from {}", newest.0.display());
     }
 
-    // Each actor's batches must follow one another from where the run stands.
-    let mut streams = ActorStreams::new(cfg.run.actors, cfg.max_batch_len(), true);
+    // Each actor's batches must follow one another from where the run
+    // stands: a resumed learner knows where each stream is; a fresh one
+    // may be a restarted learner that actors which ran on join, and takes
+    // each stream from its first batch (within the budget). (A forgery
+    // that comes before an actor's first batch can set where it stands:
+    // against that, zenoh's access control.)
+    let mut streams = ActorStreams::new(
+        cfg.run.actors,
+        cfg.max_batch_len(),
+        opts.resume.is_some(),
+        cfg.run.env_steps,
+    );
     for (&actor, p) in &point.actors {
         let (env_steps, next_seq) = (p.env_steps, p.next_seq);
         streams.resume(

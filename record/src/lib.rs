@@ -623,6 +623,8 @@ pub struct RecorderRun {
     /// `run.actors`, and the most transitions a batch holds (`Config::max_batch_len`).
     pub actors: u32,
     pub max_batch: usize,
+    /// `run.env_steps`.
+    pub budget: u64,
 }
 
 pub fn run_recorder(
@@ -639,6 +641,7 @@ pub fn run_recorder(
         learner_gone,
         actors,
         max_batch,
+        budget,
     } = run;
     // Before the subscription, so that the learner is known by its first stop.
     let learners = saferl_bus::Learners::watch(session, &keys.alive_any(Role::Learner))?;
@@ -707,7 +710,7 @@ pub fn run_recorder(
         learners,
         stop_key: keys.stop(),
         // A recorder may join a resumed run: each stream starts where its first batch is.
-        streams: saferl_wire::stream::ActorStreams::new(actors, max_batch, false),
+        streams: saferl_wire::stream::ActorStreams::new(actors, max_batch, false, budget),
         steps: HashMap::new(),
         held: Vec::new(),
     };

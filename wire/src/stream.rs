@@ -50,18 +50,23 @@ pub struct ActorStreams {
     /// learner that knows where every stream starts); otherwise its first
     /// batch sets where it stands (a recorder joining a resumed run).
     from_start: bool,
+    /// The run's env-step budget: no actor's stream goes past it (by more
+    /// than a batch).
+    budget: u64,
     at: BTreeMap<u32, StreamPoint>,
     lost_batches: u64,
     lost_steps: u64,
 }
 
 impl ActorStreams {
-    /// Streams of actors `0..actors`, batches of at most `max_batch` transitions.
-    pub fn new(actors: u32, max_batch: usize, from_start: bool) -> Self {
+    /// Streams of actors `0..actors`, batches of at most `max_batch`
+    /// transitions, in a run of `budget` env steps.
+    pub fn new(actors: u32, max_batch: usize, from_start: bool, budget: u64) -> Self {
         ActorStreams {
             actors,
             max_batch: max_batch.max(1),
             from_start,
+            budget,
             at: BTreeMap::new(),
             lost_batches: 0,
             lost_steps: 0,
@@ -104,13 +109,25 @@ impl ActorStreams {
             (None, true) => self.follow(b, StreamPoint::default(), len, max)?,
             (None, false) => {
                 // Where it stands is this batch's word, within what its
-                // sequence number allows.
-                let most = b.seq.saturating_add(1).saturating_mul(max);
+                // sequence number and the run's budget allow.
+                let most = b
+                    .seq
+                    .saturating_add(1)
+                    .saturating_mul(max)
+                    .min(self.budget.saturating_add(max));
                 if b.env_steps < len || b.env_steps > most {
                     return Err(WireError::Dimensions(format!(
                         "batch {} of actor {} at env step {}: {len} to {most} possible",
                         b.seq, b.actor, b.env_steps
                     )));
+                }
+                if b.seq > 0 {
+                    tracing::info!(
+                        "joining actor {}'s stream at its batch {} (env step {})",
+                        b.actor,
+                        b.seq,
+                        b.env_steps
+                    );
                 }
                 StreamPoint {
                     env_steps: b.env_steps,
@@ -192,7 +209,7 @@ mod tests {
 
     #[test]
     fn an_actors_batches_follow_one_another() {
-        let mut s = ActorStreams::new(2, 50, true);
+        let mut s = ActorStreams::new(2, 50, true, 1_000_000);
         s.admit(&batch(0, 0, 50, 50)).unwrap();
         s.admit(&batch(1, 0, 20, 20)).unwrap();
         s.admit(&batch(0, 1, 50, 100)).unwrap();
@@ -222,7 +239,7 @@ mod tests {
 
     #[test]
     fn a_gap_is_counted_as_lost_and_bounded() {
-        let mut s = ActorStreams::new(1, 50, true);
+        let mut s = ActorStreams::new(1, 50, true, 1_000_000);
         s.admit(&batch(0, 0, 50, 50)).unwrap();
         // Batches 1 and 2 (50 + 30 steps) lost.
         s.admit(&batch(0, 3, 50, 180)).unwrap();
@@ -239,13 +256,16 @@ mod tests {
 
     #[test]
     fn a_stream_joined_late_starts_where_its_first_batch_is() {
-        let mut s = ActorStreams::new(1, 50, false);
-        // At most (seq + 1) full batches can lie behind it.
+        let mut s = ActorStreams::new(1, 50, false, 100_000);
+        // At most (seq + 1) full batches can lie behind it, and no more than the budget.
         assert!(s.admit(&batch(0, 9, 50, 1_000_000)).is_err());
+        let mut late = ActorStreams::new(1, 50, false, 100_000);
+        assert!(late.admit(&batch(0, 1 << 40, 50, 100_051)).is_err());
+        late.admit(&batch(0, 1 << 40, 50, 100_000)).unwrap();
         s.admit(&batch(0, 9, 50, 500)).unwrap();
         s.admit(&batch(0, 10, 50, 550)).unwrap();
         assert!(s.admit(&batch(0, 11, 50, 550)).is_err());
-        let mut resumed = ActorStreams::new(1, 50, true);
+        let mut resumed = ActorStreams::new(1, 50, true, 1_000_000);
         resumed.resume(
             0,
             StreamPoint {
