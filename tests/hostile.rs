@@ -32,6 +32,23 @@ fn hostile_peer(endpoint: &str, run: &str) -> zenoh::Session {
     session
 }
 
+/// A batch of one pendulum transition from `actor`, to forge with.
+fn one_transition(actor: u32) -> TransitionBatch {
+    let mut b = TransitionBatch::new(actor, 3, 1);
+    b.push(
+        &[0.0, 1.0, 0.0],
+        &[0.1],
+        1.0,
+        0.0,
+        &[0.0, 1.0, 0.0],
+        false,
+        false,
+        0,
+        0,
+    );
+    b
+}
+
 /// A lockstep run of `cfg` alone, then its twin listening at an endpoint
 /// for a hostile peer: what the twin learns under attack is compared with
 /// what the first learnt.
@@ -161,18 +178,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
         b.env_steps = 30_000;
         b
     };
-    let mut huge = TransitionBatch::new(0, 3, 1);
-    huge.push(
-        &[0.0, 1.0, 0.0],
-        &[0.1],
-        1.0,
-        0.0,
-        &[0.0, 1.0, 0.0],
-        false,
-        false,
-        0,
-        0,
-    );
+    let mut huge = one_transition(0);
     huge.seq = 1;
     huge.env_steps = 1_000_000_000_000_000;
     let mut stranger = huge.clone();
@@ -458,18 +464,7 @@ fn a_million_message_flood_is_rejected_and_bounded() {
     let session = hostile_peer(&twins.endpoint, run_name);
     let key = |k: &str| format!("saferl/{run_name}/{k}");
     let captured = capture(&session, &key("exp/0"));
-    let mut budget_claim = TransitionBatch::new(0, 3, 1);
-    budget_claim.push(
-        &[0.0, 1.0, 0.0],
-        &[0.1],
-        1.0,
-        0.0,
-        &[0.0, 1.0, 0.0],
-        false,
-        false,
-        0,
-        0,
-    );
+    let mut budget_claim = one_transition(0);
     budget_claim.seq = 1;
     budget_claim.env_steps = steps;
     let mut stranger = budget_claim.clone();
@@ -553,14 +548,7 @@ fn a_million_message_flood_is_rejected_and_bounded() {
     }
     let sent_s = start.elapsed().as_secs_f64();
     assert!(
-        twins
-            .run
-            .child
-            .as_mut()
-            .unwrap()
-            .try_wait()
-            .unwrap()
-            .is_none(),
+        twins.run.running(),
         "the run ended before the flood did: make it longer"
     );
     twins.run.wait_ok(Duration::from_secs(300));

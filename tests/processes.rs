@@ -124,13 +124,7 @@ fn a_killed_learners_run_ends_and_its_recording_is_finished() {
         "ended {ended:?} after the kill: before run.learner_gone_s"
     );
     assert!(
-        patient
-            .child
-            .as_mut()
-            .unwrap()
-            .try_wait()
-            .unwrap()
-            .is_none(),
+        patient.running(),
         "the actor told --wait-for-learner has ended too"
     );
     patient.signal(libc::SIGINT);
