@@ -12,24 +12,60 @@ use saferl_record::Recording;
 use saferl_wire::{self as wire, TransitionBatch, Weights};
 use zenoh::Wait;
 
-/// A peer of the run at `endpoint`, once the run's learner is there.
-fn hostile_peer(endpoint: &str, run: &str) -> zenoh::Session {
+/// A hostile peer listening on a free loopback endpoint for a run to
+/// connect to: what it subscribes to before the run starts, it sees from
+/// the run's first message on (a peer joining a short run once found it
+/// over).
+fn hostile_peer() -> (zenoh::Session, String) {
+    let endpoint = free_endpoint();
     let session = NetOptions {
-        connect: vec![endpoint.to_string()],
+        listen: vec![endpoint.clone()],
         ..Default::default()
     }
     .open()
     .unwrap();
+    (session, endpoint)
+}
+
+/// Waits until the run's learner has joined the hostile peer.
+fn wait_for_learner(session: &zenoh::Session, run: &str) {
     assert!(
         saferl_bus::wait_for_liveliness(
-            &session,
+            session,
             &format!("saferl/{run}/alive/learner/*"),
             Duration::from_secs(30)
         )
         .unwrap(),
         "the run's learner never appeared"
     );
-    session
+}
+
+/// A subscription to `key`, declared before the run starts, whose first
+/// message `first` gives as bytes to replay (and ends: the peer's own puts
+/// on the key would fill it, and a full one blocks them).
+struct Capture {
+    key: String,
+    subscriber:
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+}
+
+fn capture(session: &zenoh::Session, key: &str) -> Capture {
+    Capture {
+        key: key.to_string(),
+        subscriber: session.declare_subscriber(key).wait().unwrap(),
+    }
+}
+
+impl Capture {
+    fn first(self) -> Vec<u8> {
+        self.subscriber
+            .recv_timeout(Duration::from_secs(60))
+            .unwrap()
+            .unwrap_or_else(|| panic!("nothing on {} to capture", self.key))
+            .payload()
+            .to_bytes()
+            .into_owned()
+    }
 }
 
 /// A batch of one pendulum transition from `actor`, to forge with.
@@ -49,18 +85,17 @@ fn one_transition(actor: u32) -> TransitionBatch {
     b
 }
 
-/// A lockstep run of `cfg` alone, then its twin listening at an endpoint
-/// for a hostile peer: what the twin learns under attack is compared with
+/// A lockstep run of `cfg` alone, then its twin connected to the hostile
+/// peer at `endpoint`: what the twin learns under attack is compared with
 /// what the first learnt.
 struct Twins {
     alone: std::path::PathBuf,
     attacked: std::path::PathBuf,
     summary: std::path::PathBuf,
-    endpoint: String,
     run: Proc,
 }
 
-fn twins(dir: &std::path::Path, cfg: &std::path::Path) -> Twins {
+fn twins(dir: &std::path::Path, cfg: &std::path::Path, endpoint: &str) -> Twins {
     let common = ["--lockstep", "--quiet"];
     let alone = dir.join("alone");
     run_ok(
@@ -71,18 +106,14 @@ fn twins(dir: &std::path::Path, cfg: &std::path::Path) -> Twins {
             .arg("--out")
             .arg(&alone),
     );
-    let (summary, endpoint, attacked) = (
-        dir.join("summary.json"),
-        free_endpoint(),
-        dir.join("attacked"),
-    );
+    let (summary, attacked) = (dir.join("summary.json"), dir.join("attacked"));
     let run = Proc::spawn(
         "run",
         saferl()
             .arg("run")
             .arg(cfg)
             .args(common)
-            .args(["--listen", &endpoint, "--out"])
+            .args(["--connect", endpoint, "--out"])
             .arg(&attacked)
             .arg("--summary")
             .arg(&summary),
@@ -91,7 +122,6 @@ fn twins(dir: &std::path::Path, cfg: &std::path::Path) -> Twins {
         alone,
         attacked,
         summary,
-        endpoint,
         run,
     }
 }
@@ -106,27 +136,14 @@ impl Twins {
     }
 }
 
-/// The first message the run sends on `key`, as bytes to replay.
-fn capture(session: &zenoh::Session, key: &str) -> Vec<u8> {
-    session
-        .declare_subscriber(key)
-        .wait()
-        .unwrap()
-        .recv_timeout(Duration::from_secs(30))
-        .unwrap()
-        .unwrap_or_else(|| panic!("nothing on {key} to capture"))
-        .payload()
-        .to_bytes()
-        .into_owned()
-}
-
 #[test]
 fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     let dir = scratch("hostile");
     // Long enough (several seconds) for the hostile peer to connect and send.
     let cfg = small_config(&dir, "hostile", "sac", 30_000);
     let summary = dir.join("summary.json");
-    let endpoint = free_endpoint();
+    let (session, endpoint) = hostile_peer();
+    let first_batch = capture(&session, "saferl/hostile/exp/0");
     let mut run = Proc::spawn(
         "run",
         saferl().args([
@@ -134,7 +151,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
             cfg.to_str().unwrap(),
             "--lockstep",
             "--quiet",
-            "--listen",
+            "--connect",
             &endpoint,
             "--out",
             dir.join("run").to_str().unwrap(),
@@ -142,7 +159,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
             summary.to_str().unwrap(),
         ]),
     );
-    let session = hostile_peer(&endpoint, "hostile");
+    wait_for_learner(&session, "hostile");
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let mut nan = TransitionBatch::new(0, 3, 1);
     nan.push(
@@ -185,7 +202,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     stranger.actor = 7;
     stranger.env_steps = 1;
     stranger.seq = 0;
-    let captured = capture(&session, "saferl/hostile/exp/0");
+    let captured = first_batch.first();
     for _ in 0..20 {
         put("saferl/hostile/exp/0", wire::encode(&empty_budget));
         put("saferl/hostile/exp/0", wire::encode(&huge));
@@ -260,7 +277,7 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
             .arg(&one),
     );
     let summary = dir.join("summary.json");
-    let endpoint = free_endpoint();
+    let (session, endpoint) = hostile_peer();
     let split = dir.join("split");
     let mut run = Proc::spawn(
         "run",
@@ -271,7 +288,7 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
             .args([
                 "--set",
                 "run.reward_learner=\"separate\"",
-                "--listen",
+                "--connect",
                 &endpoint,
             ])
             .arg("--out")
@@ -279,7 +296,7 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
             .arg("--summary")
             .arg(&summary),
     );
-    let session = hostile_peer(&endpoint, "hostile-reward");
+    wait_for_learner(&session, "hostile-reward");
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let spec = MlpSpec::new(vec![2, 4, 1], Activation::Relu, Activation::Identity);
     let net = |value: f32| Weights {
@@ -350,8 +367,10 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
 fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     let dir = scratch("hostile-control");
     let cfg = small_config(&dir, "hostile-control", "sac", 20_000);
-    let mut twins = twins(&dir, &cfg);
-    let session = hostile_peer(&twins.endpoint, "hostile-control");
+    let (session, endpoint) = hostile_peer();
+    let first_ack = capture(&session, "saferl/hostile-control/control/ack/0");
+    let mut twins = twins(&dir, &cfg, &endpoint);
+    wait_for_learner(&session, "hostile-control");
     // The learner's incarnation, from its liveliness token.
     let token = session
         .liveliness()
@@ -371,7 +390,7 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
         .unwrap()
         .parse()
         .unwrap();
-    let captured = capture(&session, "saferl/hostile-control/control/ack/0");
+    let captured = first_ack.first();
     // All at once, early in the run (it takes a few seconds).
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let stop_key = "saferl/hostile-control/control/stop";
@@ -445,10 +464,15 @@ fn peak_rss(pid: u32) -> Option<u64> {
 #[test]
 fn a_million_message_flood_is_rejected_and_bounded() {
     let dir = scratch("hostile-flood");
-    // Long enough (about 14 s alone) to outlast the flood (about 7 s).
-    let steps = 150_000u64;
+    // Long enough (about 13 s alone on a 2-core EPYC, twice the flood's 6 s)
+    // to outlast the flood on a machine whose other tests slow the sender.
+    let steps = 400_000u64;
     let cfg = small_config(&dir, "hostile-flood", "sac", steps);
-    let mut twins = twins(&dir, &cfg);
+    let run_name = "hostile-flood";
+    let key = |k: &str| format!("saferl/{run_name}/{k}");
+    let (session, endpoint) = hostile_peer();
+    let first_batch = capture(&session, &key("exp/0"));
+    let mut twins = twins(&dir, &cfg, &endpoint);
     let pid = twins.run.child.as_ref().unwrap().id();
     let peak = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let watch = {
@@ -460,10 +484,8 @@ fn a_million_message_flood_is_rejected_and_bounded() {
             }
         })
     };
-    let run_name = "hostile-flood";
-    let session = hostile_peer(&twins.endpoint, run_name);
-    let key = |k: &str| format!("saferl/{run_name}/{k}");
-    let captured = capture(&session, &key("exp/0"));
+    wait_for_learner(&session, run_name);
+    let captured = first_batch.first();
     let mut budget_claim = one_transition(0);
     budget_claim.seq = 1;
     budget_claim.env_steps = steps;
