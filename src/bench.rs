@@ -390,6 +390,7 @@ fn bench_codec(seconds: f64) -> Value {
     let w = Weights {
         net: "actor".into(),
         version: 1,
+        learner: 7,
         spec,
         params: net.params().to_vec(),
         head: None,

@@ -179,6 +179,7 @@ fn garbage_nan_and_wrong_dimensions_are_rejected_and_counted() {
     let poisoned = Weights {
         net: "actor".into(),
         version: 1_000_000,
+        learner: 7,
         params: vec![f32::INFINITY; spec.num_params()],
         spec,
         head: None,
@@ -302,6 +303,7 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
     let net = |value: f32| Weights {
         net: "reward".into(),
         version: 1_000_000,
+        learner: 7,
         params: vec![value; spec.num_params()],
         spec: spec.clone(),
         head: None,
@@ -360,11 +362,13 @@ fn forged_reward_states_and_forwarded_batches_are_rejected() {
 /// republished on `control/stop` (which once ended a run early), a stop that
 /// names a learner that never joined (a stop recorded in another run), a
 /// collection request on the stop key, an acknowledgement of more steps
-/// than the actor sent (which once switched lockstep off) and a stop on the
-/// acknowledgement key. The lockstep run finishes its budget and learns bit
-/// for bit what it learns alone.
+/// than the actor sent (which once switched lockstep off), a stop on the
+/// acknowledgement key and a policy of version `u64::MAX` from a learner
+/// that never joined (which a version alone once installed for good). The
+/// lockstep run finishes its budget and learns bit for bit what it learns
+/// alone.
 #[test]
-fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
+fn weights_stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     let dir = scratch("hostile-control");
     let cfg = small_config(&dir, "hostile-control", "sac", 20_000);
     let (session, endpoint) = hostile_peer();
@@ -395,8 +399,24 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     let put = |key: &str, bytes: Vec<u8>| session.put(key, bytes).wait().unwrap();
     let stop_key = "saferl/hostile-control/control/stop";
     let ack_key = "saferl/hostile-control/control/ack/0";
+    let weights_key = "saferl/hostile-control/weights/actor";
+    let spec = MlpSpec::new(vec![3, 4, 2], Activation::Relu, Activation::Identity);
+    let forged_policy = Weights {
+        net: "actor".into(),
+        version: u64::MAX,
+        learner: learner.wrapping_add(1),
+        params: vec![0.5; spec.num_params()],
+        spec,
+        head: Some(saferl_wire::PolicyHead::SquashedGaussian {
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        }),
+        trained_steps: 0,
+        updates: 0,
+    };
     let rounds = 20u64;
     for i in 0..rounds {
+        put(weights_key, wire::encode(&forged_policy));
         put(stop_key, captured.clone());
         put(
             stop_key,
@@ -432,11 +452,11 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     twins.run.wait_ok(Duration::from_secs(180));
     let s: serde_json::Value = read_json(&twins.summary);
     assert_eq!(s["env_steps"], 20_000, "the run finished its budget: {s}");
-    // The actor rejects all five (three on the stop key, two on its
-    // acknowledgement key), the recorder at least the four stop-key and
-    // misrouted ones.
+    // The actor rejects all six (three on the stop key, two on its
+    // acknowledgement key, the policy), the recorder at least the policy
+    // and the four stop-key and misrouted ones.
     let unauthorised = s["rejected_by_cause"]["unauthorised"].as_u64().unwrap_or(0);
-    assert!(unauthorised >= 9 * rounds, "rejections by cause: {s}");
+    assert!(unauthorised >= 11 * rounds, "rejections by cause: {s}");
     assert!(
         twins.learnt_the_same(),
         "forged control messages changed what the run learnt"
@@ -445,6 +465,15 @@ fn stops_and_acknowledgements_not_from_the_learner_are_rejected() {
     let rec = Recording::read(std::path::Path::new(s["recording"].as_str().unwrap())).unwrap();
     let stops = rec.messages.iter().filter(|m| m.topic == stop_key).count();
     assert_eq!(stops, 1, "only the learner's own stop is recorded");
+    for (m, msg) in rec.decoded() {
+        if let Ok(wire::AnyMessage::Weights(w)) = msg {
+            assert_eq!(
+                w.learner, learner,
+                "{} from another learner recorded",
+                m.topic
+            );
+        }
+    }
 }
 
 /// The resident-set peak of process `pid` so far (VmHWM), in bytes.

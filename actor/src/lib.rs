@@ -20,7 +20,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_bus::{declare_alive, wait_for_liveliness, Board, Latest, Learners, Outbox, Rejects};
+use saferl_bus::{
+    declare_alive, replaces, wait_for_liveliness, Board, Latest, Learners, Outbox, Rejects,
+};
 use saferl_core::checkpoint::ActorPoint;
 use saferl_core::config::planner::Optimizer;
 use saferl_core::config::Config;
@@ -134,17 +136,24 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
     let mut rng = action_stream(at.next_seq);
 
     let rejects = Rejects::new();
+    // The run's learners, by their liveliness tokens: weights and stops
+    // come from them or are rejected.
+    let learner_alive = keys.alive_any(Role::Learner);
+    let learners = Learners::watch(session, &learner_alive)?;
     let weights: Latest<Weights> = Latest::new(
         session,
         keys.weights("actor"),
         rejects.clone(),
-        move |_, w: &Weights| w.check_policy(od, ad),
-        |old, new| new.version > old.version,
+        {
+            let learners = learners.clone();
+            move |_, w: &Weights| {
+                learners.check(w.learner)?;
+                w.check_policy(od, ad)
+            }
+        },
+        |old, new| replaces((old.learner, old.version), (new.learner, new.version)),
     )?;
-    // The run's learners, by their liveliness tokens: stops come from them
-    // or are rejected.
-    let learner_alive = keys.alive_any(Role::Learner);
-    let learners = Learners::watch(session, &learner_alive)?;
+    learners.ask_on_join(&weights);
     let learner_gone = Duration::from_secs_f64(cfg.run.learner_gone_s);
     // Env steps published so far: an acknowledgement of more was not
     // sent by a learner that heard this actor. (Not the learner's identity:
@@ -250,23 +259,29 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
 
     // Latest::new already asked for the current weights (late joiners get them at once).
     let mut policy: Option<Policy> = None;
-    let mut planning = cfg.mpc.as_ref().map(|l| Planning {
-        client: PlanClient::new(
-            session,
-            keys.plan(),
-            Duration::from_secs_f64(l.plan_timeout_ms / 1e3),
-            ad,
-            rejects.clone(),
-        ),
-        // MPPI already samples the executed sequence: no noise on top of it.
-        noise: match cfg.planner().optimizer {
-            Optimizer::Mppi => 0.0,
-            Optimizer::Cem => l.explore_noise,
-        },
-        requests: Vec::with_capacity(n),
-        replies: Vec::with_capacity(n),
-        window: PlanWindow::default(),
-    });
+    let mut planning = cfg
+        .mpc
+        .as_ref()
+        .map(|l| -> Result<Planning> {
+            Ok(Planning {
+                client: PlanClient::new(
+                    session,
+                    keys,
+                    Duration::from_secs_f64(l.plan_timeout_ms / 1e3),
+                    ad,
+                    rejects.clone(),
+                )?,
+                // MPPI already samples the executed sequence: no noise on top of it.
+                noise: match cfg.planner().optimizer {
+                    Optimizer::Mppi => 0.0,
+                    Optimizer::Cem => l.explore_noise,
+                },
+                requests: Vec::with_capacity(n),
+                replies: Vec::with_capacity(n),
+                window: PlanWindow::default(),
+            })
+        })
+        .transpose()?;
 
     let budget = share(cfg.run.env_steps, cfg.run.actors, id);
     let warmup = share(cfg.agent.warmup_steps, cfg.run.actors, id);

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::marker::PhantomData;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -294,8 +294,17 @@ pub struct Received<M> {
     pub msg: M,
 }
 
-/// A bounded queue of decoded messages: a full queue blocks the sender
-/// (backpressure), it never drops.
+/// How long an [`Inbox`] that is full holds zenoh's callback (and so the
+/// link it came on) before it drops the message: well under the 5 s after
+/// which zenoh closes a link whose blocked messages wait (losing what was
+/// queued, uncounted).
+pub const INBOX_PATIENCE: Duration = Duration::from_secs(2);
+
+/// A bounded queue of decoded messages: a full queue holds the sender back
+/// (backpressure) for at most [`INBOX_PATIENCE`], then drops the message,
+/// counted (`overload`) and logged. Sized so that a run's own traffic
+/// never fills it (the actors' lag limit bounds theirs), a full one means
+/// a flood.
 pub struct Inbox<M> {
     rx: Receiver<Received<M>>,
     _sub: Subscriber<()>,
@@ -316,11 +325,28 @@ impl<M: Message + Send + 'static> Inbox<M> {
                 let key = sample.key_expr().as_str();
                 let bytes = sample.payload().to_bytes();
                 if let Some(msg) = decode_counted::<M>(key, &bytes, &rejects, &check) {
-                    // The receiver is gone only when the role is shutting down.
-                    let _ = tx.send(Received {
+                    let mut item = Received {
                         key: key.to_string(),
                         msg,
-                    });
+                    };
+                    let deadline = Instant::now() + INBOX_PATIENCE;
+                    loop {
+                        match tx.try_send(item) {
+                            // Disconnected: the role is shutting down.
+                            Ok(()) | Err(TrySendError::Disconnected(_)) => break,
+                            Err(TrySendError::Full(back)) if Instant::now() < deadline => {
+                                item = back;
+                                std::thread::sleep(Duration::from_millis(1));
+                            }
+                            Err(TrySendError::Full(_)) => {
+                                let e = WireError::Overload(format!(
+                                    "the inbox of {capacity} messages stayed full for {INBOX_PATIENCE:?}"
+                                ));
+                                rejects.reject(key, &e);
+                                break;
+                            }
+                        }
+                    }
                 }
             })
             .wait()
@@ -350,6 +376,63 @@ pub struct Latest<T> {
     session: Session,
     key_expr: String,
     offer: Arc<OnPayload>,
+}
+
+/// Asks a [`Latest`]'s publisher for its current message.
+struct Asker {
+    session: Session,
+    key_expr: String,
+    offer: Arc<OnPayload>,
+}
+
+impl Asker {
+    fn ask(&self) -> Result<()> {
+        let on_reply = self.offer.clone();
+        self.session
+            .get(self.key_expr.clone())
+            .callback(move |reply| {
+                if let Ok(sample) = reply.result() {
+                    on_reply(sample.key_expr().as_str(), &sample.payload().to_bytes());
+                }
+            })
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(|e| anyhow!("query {}: {e}", self.key_expr))?;
+        Ok(())
+    }
+}
+
+/// Whether weights stamped `new` = (learner, version) replace weights
+/// stamped `old`: a later version from the same learner, or any from
+/// another of the run's learners (a restarted one counts its versions
+/// anew). With weights taken only from the run's learners
+/// ([`Learners::check`]), a forged `u64::MAX` version from a stranger is
+/// rejected, never installed for good.
+pub fn replaces(old: (u32, u64), new: (u32, u64)) -> bool {
+    new.0 != old.0 || new.1 > old.1
+}
+
+/// A value made from a learner's weights, with the stamp that orders it
+/// ([`replaces`]).
+#[derive(Clone)]
+pub struct Stamped<T> {
+    pub learner: u32,
+    pub version: u64,
+    pub value: T,
+}
+
+impl<T> Stamped<T> {
+    /// Whether `new` replaces `old`.
+    pub fn replaces(old: &Self, new: &Self) -> bool {
+        replaces((old.learner, old.version), (new.learner, new.version))
+    }
+}
+
+impl<T: Clone + Send + 'static> Latest<Stamped<T>> {
+    /// A copy of the current value, without its stamp.
+    pub fn value(&self) -> Option<T> {
+        self.with(|v| v.map(|s| s.value.clone()))
+    }
 }
 
 impl<M: Message + Send + 'static> Latest<M> {
@@ -424,18 +507,16 @@ impl<T: Send + 'static> Latest<T> {
     /// seen to join (a query sent before routes to it exist finds nothing,
     /// and its first publication may have gone by).
     pub fn ask(&self) -> Result<()> {
-        let on_reply = self.offer.clone();
-        self.session
-            .get(self.key_expr.clone())
-            .callback(move |reply| {
-                if let Ok(sample) = reply.result() {
-                    on_reply(sample.key_expr().as_str(), &sample.payload().to_bytes());
-                }
-            })
-            .timeout(Duration::from_secs(2))
-            .wait()
-            .map_err(|e| anyhow!("query {}: {e}", self.key_expr))?;
-        Ok(())
+        self.asker().ask()
+    }
+
+    /// What asks for the current message, apart from this.
+    fn asker(&self) -> Asker {
+        Asker {
+            session: self.session.clone(),
+            key_expr: self.key_expr.clone(),
+            offer: self.offer.clone(),
+        }
     }
 
     /// Forget the current value whenever the publisher whose liveliness
@@ -562,34 +643,57 @@ pub fn wait_for_liveliness(session: &Session, key_expr: &str, timeout: Duration)
     Ok(false)
 }
 
-/// The learners of a run, known by the incarnation that ends their
-/// liveliness tokens (`<prefix>/alive/learner/<incarnation>`): every one
-/// seen since this role joined, gone or not (a learner's stop may overtake
-/// the end of its token). Stops are taken only from them: a stop recorded
-/// in another run, an acknowledgement republished on `control/stop` or a
-/// stop naming a learner that never joined is rejected. (Against a peer that copies a live learner's incarnation the
-/// guard must be zenoh's own TLS and access control.)
+/// The members of one role of a run (its learners, its planners), known
+/// by the id that ends their liveliness tokens (`<prefix>/alive/<role>/<id>`,
+/// a learner's incarnation): every one seen since this process joined,
+/// gone or not (a learner's stop may overtake the end of its token).
+/// Stops and weights are taken only from the run's learners, plans only
+/// from its planners: a stop recorded in another run, an acknowledgement
+/// republished on `control/stop`, a stop, weights or a plan naming one
+/// that never joined are rejected. (Against a peer that copies a live
+/// member's id the guard must be zenoh's own TLS and access control.)
 #[derive(Clone)]
-pub struct Learners {
-    seen: Arc<Mutex<std::collections::BTreeSet<u32>>>,
+pub struct Members {
+    /// The role, for what it says.
+    role: String,
     presence: Arc<Mutex<Presence>>,
+    /// Run (each on a thread of its own) whenever a member joins.
+    on_join: Arc<Mutex<Vec<Hook>>>,
     _sub: Arc<Subscriber<()>>,
 }
 
-/// Which learners hold a token now, and since when none does.
+/// A run's learners.
+pub type Learners = Members;
+
+/// What runs when a member joins.
+type Hook = Arc<dyn Fn() + Send + Sync>;
+
+/// The most ids a [`Members`] asks zenoh about.
+const MAX_ASKED: usize = 1024;
+
+/// Which members were ever seen and which hold a token now, and since
+/// when none does.
 #[derive(Default)]
 struct Presence {
+    seen: std::collections::BTreeSet<u32>,
+    /// Ids asked about ([`Members::check_asking`]), at most [`MAX_ASKED`].
+    asked: std::collections::BTreeSet<u32>,
     alive: std::collections::BTreeSet<u32>,
     none_since: Option<Instant>,
     said: bool,
 }
 
-impl Learners {
-    /// Watch the learners' tokens under `alive_expr` (`<prefix>/alive/learner/*`).
+impl Members {
+    /// Watch the tokens under `alive_expr` (`<prefix>/alive/<role>/*`).
     pub fn watch(session: &Session, alive_expr: &str) -> Result<Self> {
-        let seen: Arc<Mutex<std::collections::BTreeSet<u32>>> = Default::default();
+        let role = alive_expr
+            .rsplit('/')
+            .nth(1)
+            .unwrap_or("member")
+            .to_string();
         let presence: Arc<Mutex<Presence>> = Default::default();
-        let (s, p) = (seen.clone(), presence.clone());
+        let on_join: Arc<Mutex<Vec<Hook>>> = Default::default();
+        let (p, hooks) = (presence.clone(), on_join.clone());
         let sub = session
             .liveliness()
             .declare_subscriber(alive_expr)
@@ -601,49 +705,122 @@ impl Learners {
                 };
                 let mut p = p.lock().unwrap();
                 if sample.kind() == zenoh::sample::SampleKind::Put {
-                    s.lock().unwrap().insert(id);
+                    let new = p.seen.insert(id);
                     p.alive.insert(id);
                     p.none_since = None;
                     p.said = false;
+                    drop(p);
+                    if new {
+                        // Off zenoh's callback thread: a hook may query.
+                        for hook in hooks.lock().unwrap().iter().cloned() {
+                            std::thread::spawn(move || hook());
+                        }
+                    }
                 } else if p.alive.remove(&id) && p.alive.is_empty() {
                     p.none_since = Some(Instant::now());
                 }
             })
             .wait()
             .map_err(|e| anyhow!("liveliness subscriber {alive_expr}: {e}"))?;
-        Ok(Learners {
-            seen,
+        Ok(Members {
+            role,
             presence,
+            on_join,
             _sub: Arc::new(sub),
         })
     }
 
-    /// Whether every learner this role saw has left the run more than
+    /// Ask `latest` for its current message again whenever a member joins:
+    /// a learner's weights can overtake its liveliness token, and are then
+    /// rejected as a stranger's; its board answers again once it is known.
+    pub fn ask_on_join<T: Send + 'static>(&self, latest: &Latest<T>) {
+        let ask = latest.asker();
+        self.on_join.lock().unwrap().push(Arc::new(move || {
+            if let Err(e) = ask.ask() {
+                tracing::warn!("{e:#}");
+            }
+        }));
+    }
+
+    /// Whether every member this process saw has left the run more than
     /// `grace` ago and none has come since (a learner killed, its host
-    /// gone): the role should end. Never before a learner has joined. Says
-    /// so once.
+    /// gone): a role following a learner should end. Never before one has
+    /// joined. Says so once.
     pub fn gone_for_longer_than(&self, grace: Duration) -> bool {
         let mut p = self.presence.lock().unwrap();
         let gone = p.none_since.is_some_and(|t| t.elapsed() > grace);
         if gone && !p.said {
             p.said = true;
             tracing::warn!(
-                "the learner left the run without a stop and none came back within {grace:?}; \
-                 ending (--wait-for-learner waits for one)"
+                "the {} left the run without a stop and none came back within {grace:?}; \
+                 ending (--wait-for-learner waits for one)",
+                self.role
             );
         }
         gone
     }
 
-    /// Accept `learner` only if it is one of the run's.
-    pub fn check(&self, learner: u32) -> Result<(), WireError> {
-        if self.seen.lock().unwrap().contains(&learner) {
+    /// Accept `id` only if it is one of the run's.
+    pub fn check(&self, id: u32) -> Result<(), WireError> {
+        if self.presence.lock().unwrap().seen.contains(&id) {
             Ok(())
         } else {
             Err(WireError::Unauthorised(format!(
-                "from learner {learner}, which never joined this run"
+                "from {} {id}, which never joined this run",
+                self.role
             )))
         }
+    }
+
+    /// [`Members::check`], but accepting any id while none has been seen
+    /// (for a role that cannot ask again for what it rejects).
+    pub fn check_unless_none_seen(&self, id: u32) -> Result<(), WireError> {
+        if self.presence.lock().unwrap().seen.is_empty() {
+            return Ok(());
+        }
+        self.check(id)
+    }
+
+    /// [`Members::check`], asking zenoh (for up to `patience`) whether a
+    /// token of `id` is there when this process has not yet seen it (its
+    /// first message can overtake its token). Not in a zenoh callback.
+    pub fn check_asking(
+        &self,
+        session: &Session,
+        alive_expr: &str,
+        id: u32,
+        patience: Duration,
+    ) -> Result<(), WireError> {
+        let unseen = match self.check(id) {
+            Ok(()) => return Ok(()),
+            Err(e) => e,
+        };
+        // Asked once, and about a bounded number: a stranger's every
+        // message must not cost a query.
+        {
+            let mut p = self.presence.lock().unwrap();
+            if p.asked.len() >= MAX_ASKED || !p.asked.insert(id) {
+                return Err(unseen);
+            }
+        }
+        let key = format!("{}/{id}", alive_expr.trim_end_matches("/*"));
+        match wait_for_liveliness(session, &key, patience) {
+            Ok(true) => {
+                self.presence.lock().unwrap().seen.insert(id);
+                Ok(())
+            }
+            _ => Err(unseen),
+        }
+    }
+
+    /// `value`, made from weights of `learner`'s `version`, if `learner` is
+    /// one of the run's.
+    pub fn stamp<T>(&self, learner: u32, version: u64, value: T) -> Result<Stamped<T>, WireError> {
+        self.check(learner).map(|()| Stamped {
+            learner,
+            version,
+            value,
+        })
     }
 
     /// The run's stop on `stop_key`, taken only from these learners.
@@ -766,6 +943,31 @@ mod tests {
         board.publish(&metrics(1)).unwrap();
         assert!(latest.wait_until(Duration::from_secs(5), |m| m
             .is_some_and(|m| m.env_steps == 1)));
+    }
+
+    /// A full inbox holds zenoh's callback (here the publishing thread
+    /// itself, on one session) for at most its patience, then drops the
+    /// message, counted as an overload: the sender is never blocked for good.
+    #[test]
+    fn a_full_inbox_drops_after_its_patience_and_counts_it() {
+        let session = NetOptions::embedded().open().unwrap();
+        let key = "saferl/t3/metrics/x".to_string();
+        let rejects = Rejects::new();
+        let inbox: Inbox<Metrics> =
+            Inbox::new(&session, key.clone(), 1, rejects.clone(), any).unwrap();
+        let out: Outbox<Metrics> = Outbox::new(&session, key).unwrap();
+        let t = Instant::now();
+        for step in 1..=3 {
+            out.send(&metrics(step)).unwrap();
+        }
+        let waited = t.elapsed();
+        assert!(
+            waited >= 2 * INBOX_PATIENCE && waited < 2 * INBOX_PATIENCE + Duration::from_secs(2),
+            "{waited:?}"
+        );
+        assert_eq!(rejects.by_cause().get("overload"), Some(&2));
+        assert_eq!(inbox.try_recv().unwrap().msg.env_steps, 1);
+        assert!(inbox.try_recv().is_none());
     }
 
     #[test]

@@ -13,13 +13,17 @@ use std::time::{Duration, Instant};
 use crate::policy::Policy;
 use crate::rng::Rng;
 use anyhow::{anyhow, Result};
-use saferl_bus::{decode_counted, Rejects};
+use saferl_bus::{decode_counted, Members, Rejects};
+use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{self as wire, PlanReply, PlanRequest, WireError};
 use zenoh::{Session, Wait};
 
 pub struct PlanClient {
     session: Session,
     key: String,
+    /// The run's planners: plans come from them or are rejected.
+    planners: Members,
+    planner_alive: String,
     timeout: Duration,
     act_dim: usize,
     rejects: Arc<Rejects>,
@@ -32,20 +36,23 @@ pub struct PlanClient {
 impl PlanClient {
     pub fn new(
         session: &Session,
-        key: String,
+        keys: &Keys,
         timeout: Duration,
         act_dim: usize,
         rejects: Arc<Rejects>,
-    ) -> Self {
-        PlanClient {
+    ) -> Result<Self> {
+        let planner_alive = keys.alive_any(Role::Planner);
+        Ok(PlanClient {
             session: session.clone(),
-            key,
+            key: keys.plan(),
+            planners: Members::watch(session, &planner_alive)?,
+            planner_alive,
             timeout,
             act_dim,
             rejects,
             answered: 0,
             fallbacks: 0,
-        }
+        })
     }
 
     /// One reply (or `None`) per request, in order.
@@ -62,6 +69,9 @@ impl PlanClient {
                 .session
                 .get(self.key.as_str())
                 .payload(wire::encode(r))
+                // Every reply, as it comes: consolidated, a stranger's
+                // could be the one kept of the replies on `plan`.
+                .consolidation(zenoh::query::ConsolidationMode::None)
                 .timeout(self.timeout)
                 .wait()
                 .map_err(|e| anyhow!("plan query: {e}"))?;
@@ -84,13 +94,23 @@ impl PlanClient {
             // query (no planner) ends the wait at once.
             while let Ok(Some(reply)) = handler.recv_deadline(deadline) {
                 if let Ok(sample) = reply.result() {
-                    let bytes = sample.payload().to_bytes();
-                    got = decode_counted::<PlanReply>(
-                        sample.key_expr().as_str(),
-                        &bytes,
-                        &self.rejects,
-                        &check,
-                    );
+                    let (key, bytes) = (sample.key_expr().as_str(), sample.payload().to_bytes());
+                    got = decode_counted::<PlanReply>(key, &bytes, &self.rejects, &check);
+                    // Only a plan of one of the run's planners (asked
+                    // about here, off zenoh's callbacks, when not yet seen).
+                    if let Some(r) = &got {
+                        let patience = Duration::from_secs(1);
+                        let from = self.planners.check_asking(
+                            &self.session,
+                            &self.planner_alive,
+                            r.planner,
+                            patience,
+                        );
+                        if let Err(e) = from {
+                            self.rejects.reject(key, &e);
+                            got = None;
+                        }
+                    }
                 }
                 if got.is_some() {
                     break;
@@ -172,5 +192,73 @@ impl Act for PlannedPolicy {
     fn begin_episode(&mut self) {
         self.episode += 1;
         self.step = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use saferl_bus::{declare_alive, NetOptions};
+
+    fn plan(planner: u32, action: f32) -> Vec<u8> {
+        wire::encode(&PlanReply {
+            planner,
+            action: vec![action],
+            predicted_return: 0.0,
+            actor_elite_fraction: 0.0,
+            actor_distance: 0.0,
+            model_version: 1,
+            policy_version: 1,
+            value_version: 1,
+        })
+    }
+
+    /// A stranger answering every plan query first (no planner token of its
+    /// id) loses to the run's planner: its plan is rejected and counted,
+    /// the planner's is taken; asked about once, it costs no query again.
+    #[test]
+    fn plans_come_only_from_the_runs_planners() {
+        let session = NetOptions::embedded().open().unwrap();
+        let keys = Keys::new("plan-client-test").unwrap();
+        let _stranger = session
+            .declare_queryable(keys.plan())
+            .callback(|q| q.reply(q.key_expr().clone(), plan(9, 0.9)).wait().unwrap())
+            .wait()
+            .unwrap();
+        let _token = declare_alive(&session, keys.alive(Role::Planner, 0)).unwrap();
+        let _planner = session
+            .declare_queryable(keys.plan())
+            .callback(|q| {
+                std::thread::spawn(move || {
+                    std::thread::sleep(Duration::from_millis(100));
+                    q.reply(q.key_expr().clone(), plan(0, -0.5)).wait().unwrap()
+                });
+            })
+            .wait()
+            .unwrap();
+        let rejects = Rejects::new();
+        let timeout = Duration::from_secs(5);
+        let mut client = PlanClient::new(&session, &keys, timeout, 1, rejects.clone()).unwrap();
+        let request = PlanRequest {
+            actor: 0,
+            env_index: 0,
+            episode: 0,
+            step: 0,
+            obs: vec![0.0; 3],
+            explore: false,
+        };
+        let mut replies = Vec::new();
+        for round in 1..=3u64 {
+            let t = Instant::now();
+            client
+                .plan(std::slice::from_ref(&request), &mut replies)
+                .unwrap();
+            let got = replies[0].as_ref().expect("the planner's plan");
+            assert_eq!((got.planner, got.action[0]), (0, -0.5));
+            assert_eq!(rejects.total(), round, "the stranger's plan, rejected");
+            if round > 1 {
+                assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+            }
+        }
     }
 }

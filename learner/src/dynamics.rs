@@ -53,6 +53,8 @@ pub const MODEL_STREAM: u64 = 0xD1A6;
 /// `loop.model_train_every` consumed env steps from the end of warm-up,
 /// published on `weights/dynamics` with a new version.
 pub struct DynamicsFit {
+    /// The incarnation of the learner it belongs to, on every model it publishes.
+    learner: u32,
     ensemble: Ensemble,
     rng: Rng,
     out: Board<ModelWeights>,
@@ -65,7 +67,14 @@ pub struct DynamicsFit {
 }
 
 impl DynamicsFit {
-    pub fn new(session: &Session, keys: &Keys, cfg: &Config, spec: &EnvSpec) -> Result<Self> {
+    /// The model of the learner of incarnation `learner`.
+    pub fn new(
+        session: &Session,
+        keys: &Keys,
+        cfg: &Config,
+        spec: &EnvSpec,
+        learner: u32,
+    ) -> Result<Self> {
         let mut rng = Rng::derive(cfg.run.seed, MODEL_STREAM);
         let ensemble = Ensemble::new(
             spec.obs_dim,
@@ -75,6 +84,7 @@ impl DynamicsFit {
             &mut rng,
         );
         Ok(DynamicsFit {
+            learner,
             ensemble,
             rng,
             out: Board::new(session, keys.weights("dynamics"))?,
@@ -140,8 +150,10 @@ impl BesideModel for DynamicsFit {
 
     fn republish(&self) -> Result<()> {
         if self.version > 0 {
-            self.out
-                .publish(&self.ensemble.to_weights(self.version, self.trained_steps))?;
+            self.out.publish(&ModelWeights {
+                learner: self.learner,
+                ..self.ensemble.to_weights(self.version, self.trained_steps)
+            })?;
         }
         Ok(())
     }

@@ -96,32 +96,32 @@ pub fn evaluate_policy(
     cfg: &Config,
     mut policy: Policy,
     env: &mut dyn saferl_envs::Env,
-) -> Evals {
+) -> Result<Evals> {
     let (episodes, seed) = (cfg.eval.episodes, cfg.run.seed);
     let Some(l) = &cfg.mpc else {
-        return Evals {
+        return Ok(Evals {
             main: evaluate(env, &mut policy, episodes, seed),
             actor_only: None,
             fallbacks: 0,
             evaluator: None,
-        };
+        });
     };
     let actor_only = evaluate(env, &mut policy, episodes, seed);
     let client = PlanClient::new(
         session,
-        keys.plan(),
+        keys,
         Duration::from_secs_f64(l.plan_timeout_ms / 1e3),
         env.spec().act_dim,
         Rejects::new(),
-    );
+    )?;
     let mut planned = PlannedPolicy::new(client, policy, EVAL_ACTOR);
     let main = evaluate(env, &mut planned, episodes, seed);
-    Evals {
+    Ok(Evals {
         main,
         actor_only: Some(actor_only),
         fallbacks: planned.client.fallbacks,
         evaluator: None,
-    }
+    })
 }
 
 pub struct EvaluatorOptions {
@@ -197,7 +197,7 @@ pub fn run_evaluator(session: &Session, opts: EvaluatorOptions) -> Result<Evalua
         let req = req.msg;
         let policy = Policy::from_weights(&req.weights)?;
         let t = Instant::now();
-        let evals = evaluate_policy(session, keys, cfg, policy, env.as_mut());
+        let evals = evaluate_policy(session, keys, cfg, policy, env.as_mut())?;
         report.eval_s += t.elapsed().as_secs_f64();
         report.evaluations += 1;
         report.episodes += evals.main.returns.len() as u64;

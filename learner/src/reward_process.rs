@@ -361,10 +361,12 @@ pub fn run_reward_learner(
     let mut point = ResumePoint::default();
 
     let rejects = Rejects::new();
+    // The policy learner forwards what it consumes while this one updates
+    // its reward: room for a long update's worth.
     let exp: Inbox<TransitionBatch> = Inbox::new(
         session,
         keys.consumed(),
-        64,
+        4096,
         rejects.clone(),
         move |_, b: &TransitionBatch| b.check_dims(od, ad),
     )?;

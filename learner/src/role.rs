@@ -209,10 +209,14 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         );
     }
     let rejects = Rejects::new();
+    // Room for every actor's batches within its lag limit and one more: a
+    // run's own never fill it.
+    let lag_batches = cfg.run.max_lag_steps / cfg.actor.batch_steps.max(1) + 2;
+    let exp_capacity = (cfg.run.actors as u64 * lag_batches).clamp(64, 1 << 16) as usize;
     let exp: Inbox<TransitionBatch> = Inbox::new(
         session,
         keys.exps(),
-        64,
+        exp_capacity,
         rejects.clone(),
         move |key, b: &TransitionBatch| {
             Keys::check_actor(key, b.actor)?;
@@ -234,7 +238,9 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     let stop_out: Outbox<Control> = Outbox::new(session, keys.stop())?;
     let mut acks: HashMap<u32, Outbox<Control>> = HashMap::new();
 
-    let mut t = Trainee::new(session, &opts, &spec, learning, rng, restored)?;
+    // Drawn before the first weights go out: each carries it.
+    let me = incarnation();
+    let mut t = Trainee::new(session, &opts, &spec, learning, rng, restored, me)?;
     t.recovery_updates = point.recovery_updates;
     let mut schedule = schedule_for(
         kind,
@@ -279,7 +285,6 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     // Alive once the first weights (and an on-policy request) are out.
     // A token of its own, so that receivers see this learner leave even
     // when a successor's token is already there (they forget its versions).
-    let me = incarnation();
     let _alive = declare_alive(session, keys.alive(Role::Learner, me))?;
     let evaluations = Evaluations {
         session,
@@ -465,6 +470,8 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
 /// publishes its networks every `agent.publish_every` updates (every
 /// publication gives each network the same, new version).
 pub struct Trainee<'a> {
+    /// This learner's incarnation, stamped on every network it publishes.
+    pub learner: u32,
     pub learning: Learning,
     /// The learner's stream: minibatches, then the agent's own noise.
     pub rng: Rng,
@@ -491,6 +498,7 @@ impl<'a> Trainee<'a> {
         learning: Learning,
         rng: Rng,
         (updates, version): (u64, u64),
+        learner: u32,
     ) -> Result<Self> {
         let keys = &opts.keys;
         let critics_out = match opts.config.plans() {
@@ -510,6 +518,7 @@ impl<'a> Trainee<'a> {
             published.trained_steps = r.checkpoint.meta.env_steps;
         }
         let mut t = Trainee {
+            learner,
             published,
             learning,
             rng,
@@ -593,7 +602,8 @@ impl<'a> Trainee<'a> {
     }
 
     /// Publish the actor and, for LOOP, the critics under its version.
-    fn publish_weights(&mut self, actor: Weights) -> Result<()> {
+    fn publish_weights(&mut self, mut actor: Weights) -> Result<()> {
+        actor.learner = self.learner;
         // Non-finite weights are refused by every receiver; a learner that
         // produced them has diverged: it stops rather than go on unheard.
         if actor.params.iter().any(|x| !x.is_finite()) {
@@ -611,7 +621,7 @@ impl<'a> Trainee<'a> {
                 .critics()
                 .ok_or_else(|| anyhow!("LOOP needs an algorithm with twin critics"))?;
             for ((board, q), name) in boards.iter().zip(critics).zip(["q1", "q2"]) {
-                let w = weights(
+                let mut w = weights(
                     name,
                     actor.version,
                     q,
@@ -619,6 +629,7 @@ impl<'a> Trainee<'a> {
                     actor.trained_steps,
                     self.updates,
                 );
+                w.learner = self.learner;
                 board.publish(&w)?;
             }
         }
@@ -743,7 +754,7 @@ impl Checkpoints {
     }
 }
 
-/// A network as a weights message.
+/// A network as a weights message (its publisher stamps its incarnation).
 pub(crate) fn weights(
     name: &str,
     version: u64,
@@ -755,6 +766,7 @@ pub(crate) fn weights(
     Weights {
         net: name.into(),
         version,
+        learner: saferl_wire::UNKNOWN_LEARNER,
         spec: net.spec().clone(),
         params: net.params().to_vec(),
         head,
@@ -797,7 +809,7 @@ impl Evaluations<'_> {
                 cfg,
                 policy,
                 env,
-            )))
+            )?))
         };
         if !self.evaluator_alive()? {
             return inline(env);

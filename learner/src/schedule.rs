@@ -93,7 +93,9 @@ pub fn schedule_for(
         );
     }
     Ok(match kind {
-        Schedule::OffPolicy => Box::new(OffPolicy::new(session, keys, cfg, spec, rejects)?),
+        Schedule::OffPolicy => Box::new(OffPolicy::new(
+            session, keys, cfg, spec, rejects, t.learner,
+        )?),
         Schedule::RewardLearning => {
             let model = reward.ok_or_else(|| anyhow::anyhow!("no reward model to learn"))?;
             if offline && separate {
@@ -108,7 +110,7 @@ pub fn schedule_for(
                 false => Some(Board::new(session, keys.weights("reward"))?),
             };
             let learner = RewardLearner::new(model, expert, spec.obs_dim, cfg.run.seed, out)?;
-            let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
+            let mut s = OffPolicy::new(session, keys, cfg, spec, rejects, t.learner)?;
             match separate {
                 true => s.beside.push(Box::new(RewardFollower::new(
                     learner,
@@ -129,7 +131,7 @@ pub fn schedule_for(
                 )
             })?;
             let pairs = ExpertMinibatches::new(expert, spec.obs_dim, spec.act_dim, cfg.run.seed)?;
-            let mut s = OffPolicy::new(session, keys, cfg, spec, rejects)?;
+            let mut s = OffPolicy::new(session, keys, cfg, spec, rejects, t.learner)?;
             s.beside.push(Box::new(pairs));
             Box::new(s)
         }
@@ -162,12 +164,14 @@ struct Augmentation {
 }
 
 impl OffPolicy {
+    /// The schedule of the learner of incarnation `learner`.
     pub fn new(
         session: &Session,
         keys: &Keys,
         cfg: &Config,
         spec: &EnvSpec,
         rejects: &Arc<Rejects>,
+        learner: u32,
     ) -> Result<Self> {
         let (od, ad) = (spec.obs_dim, spec.act_dim);
         let augmentation = match cfg.mpc.as_ref().filter(|l| l.augment) {
@@ -187,7 +191,9 @@ impl OffPolicy {
         };
         let mut beside: Vec<Box<dyn BesideModel>> = Vec::new();
         if cfg.plans() {
-            beside.push(Box::new(DynamicsFit::new(session, keys, cfg, spec)?));
+            beside.push(Box::new(DynamicsFit::new(
+                session, keys, cfg, spec, learner,
+            )?));
         }
         if let Some(fixed) = FixedReward::load(cfg, od)? {
             beside.push(Box::new(fixed));

@@ -74,6 +74,7 @@ fn weights(net: &str, spec: MlpSpec, head: Option<PolicyHead>, rng: &mut Rng) ->
     Weights {
         net: net.into(),
         version: 1,
+        learner: 7,
         spec,
         params: mlp.params().to_vec(),
         head,

@@ -22,7 +22,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use saferl_bus::{declare_alive, decode_counted, Latest, Learners, Outbox, Rejects};
+use saferl_bus::{declare_alive, decode_counted, Latest, Learners, Outbox, Rejects, Stamped};
 use saferl_core::nn::ensemble::PackedEnsemble;
 use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{
@@ -96,6 +96,9 @@ fn dims(
     }
 }
 
+/// The newest network of a kind from the run's learners, packed.
+type Newest<N> = Latest<Stamped<Arc<N>>>;
+
 /// Run the planner role until `stop` (or a `control/stop` message).
 pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerReport> {
     let cfg = opts.planner.clone();
@@ -108,42 +111,51 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     let start = Instant::now();
 
     // The newest networks, packed in the subscribers' callbacks and swapped
-    // by pointer between batches (late joiners ask for the current ones).
+    // by pointer between batches (late joiners ask for the current ones),
+    // taken only from the run's learners.
+    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
     let model = Latest::built(
         session,
         keys.weights("dynamics"),
         rejects.clone(),
-        move |_, w: ModelWeights| {
-            dims(
-                "the dynamics model",
-                (w.spec.obs_dim, w.spec.act_dim),
-                (od, ad),
-            )?;
-            let m: Arc<dyn Dynamics> =
-                Arc::new(PackedEnsemble::from_weights(&w).map_err(WireError::Dimensions)?);
-            Ok(m)
+        {
+            let learners = learners.clone();
+            move |_, w: ModelWeights| {
+                dims(
+                    "the dynamics model",
+                    (w.spec.obs_dim, w.spec.act_dim),
+                    (od, ad),
+                )?;
+                let m: Arc<dyn Dynamics> =
+                    Arc::new(PackedEnsemble::from_weights(&w).map_err(WireError::Dimensions)?);
+                learners.stamp(w.learner, w.version, m)
+            }
         },
-        |old: &Arc<dyn Dynamics>, new: &Arc<dyn Dynamics>| new.version() > old.version(),
+        Stamped::replaces,
     )?;
     let sampling = cfg.actor_sampling;
     let actor = Latest::built(
         session,
         keys.weights("actor"),
         rejects.clone(),
-        move |_, w: Weights| {
-            let p = PackedPolicy::from_weights(&w, od, sampling)
-                .map_err(|e| WireError::Dimensions(e.to_string()))?;
-            if p.act_dim() != ad {
-                return Err(WireError::Dimensions(format!(
-                    "the actor acts in {} dims, the environment in {ad}",
-                    p.act_dim()
-                )));
+        {
+            let learners = learners.clone();
+            move |_, w: Weights| {
+                let p = PackedPolicy::from_weights(&w, od, sampling)
+                    .map_err(|e| WireError::Dimensions(e.to_string()))?;
+                if p.act_dim() != ad {
+                    return Err(WireError::Dimensions(format!(
+                        "the actor acts in {} dims, the environment in {ad}",
+                        p.act_dim()
+                    )));
+                }
+                learners.stamp(w.learner, w.version, Arc::new(p) as Arc<dyn ActorNet>)
             }
-            Ok(Arc::new(p) as Arc<dyn ActorNet>)
         },
-        |old: &Arc<dyn ActorNet>, new: &Arc<dyn ActorNet>| new.version() > old.version(),
+        Stamped::replaces,
     )?;
     let critic = |name: &str| {
+        let learners = learners.clone();
         Latest::built(
             session,
             keys.weights(name),
@@ -151,9 +163,9 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
             move |_, w: Weights| {
                 let v = PackedValue::from_weights(&w, od, ad)
                     .map_err(|e| WireError::Dimensions(e.to_string()))?;
-                Ok(Arc::new(v) as Arc<dyn ValueNet>)
+                learners.stamp(w.learner, w.version, Arc::new(v) as Arc<dyn ValueNet>)
             },
-            |old: &Arc<dyn ValueNet>, new: &Arc<dyn ValueNet>| new.version() > old.version(),
+            Stamped::replaces,
         )
     };
     let q1 = critic("q1")?;
@@ -162,6 +174,12 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
     } else {
         None
     };
+    learners.ask_on_join(&model);
+    learners.ask_on_join(&actor);
+    learners.ask_on_join(&q1);
+    if let Some(q2) = &q2 {
+        learners.ask_on_join(q2);
+    }
     // A learner that leaves takes its versions with it: its successor
     // (restarted, or resumed from a checkpoint) is heard whatever they are.
     let learner_alive = keys.alive_any(Role::Learner);
@@ -206,7 +224,6 @@ pub fn run_planner(session: &Session, opts: PlannerOptions) -> Result<PlannerRep
         })
         .wait()
         .map_err(|e| anyhow!("declare the plan queryable: {e}"))?;
-    let learners = Learners::watch(session, &keys.alive_any(Role::Learner))?;
     let stop_msg = learners.stop_latest(session, keys.stop(), rejects.clone())?;
     let metrics_out: Outbox<Metrics> = Outbox::new(session, keys.metrics(Role::Planner, opts.id))?;
     let imagined_out = match cfg.imagined_per_iteration {
@@ -321,9 +338,9 @@ fn serve(
     cfg: &PlannerConfig,
     rx: &Receiver<(ZQuery, PlanRequest)>,
     planner: &mut Planners,
-    model: &Latest<Arc<dyn Dynamics>>,
-    actor: &Latest<Arc<dyn ActorNet>>,
-    values: [Option<&Latest<Arc<dyn ValueNet>>>; 2],
+    model: &Newest<dyn Dynamics>,
+    actor: &Newest<dyn ActorNet>,
+    values: [Option<&Newest<dyn ValueNet>>; 2],
     metrics_out: &Outbox<Metrics>,
     rejects: &Rejects,
     dropped: &AtomicU64,
@@ -375,15 +392,15 @@ fn serve(
         }
         report.queries += batch.len() as u64;
         // The newest networks, by pointer (packed in the subscribers' callbacks).
-        let Some(m) = model.get() else {
+        let Some(m) = model.value() else {
             report.no_model += batch.len() as u64;
             batch.clear(); // dropping a query finalises it with no reply
             continue;
         };
         let nets = Nets {
             model: m,
-            actor: actor.get(),
-            values: values.map(|v| v.and_then(Latest::get)),
+            actor: actor.value(),
+            values: values.map(|v| v.and_then(Latest::value)),
         };
         let queries: Vec<Query> = batch
             .iter()
@@ -419,6 +436,7 @@ fn serve(
         for ((query, _), plan) in batch.drain(..).zip(plans.iter_mut()) {
             // The action vector travels in the reply and comes back (no copy).
             let mut reply = PlanReply {
+                planner: opts.id,
                 action: std::mem::take(&mut plan.action),
                 predicted_return: finite_or_zero(plan.predicted_return),
                 actor_elite_fraction: plan.actor_elite_fraction,

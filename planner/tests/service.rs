@@ -6,12 +6,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Barrier};
 use std::time::{Duration, Instant};
 
-use saferl_bus::{NetOptions, Outbox};
+use saferl_bus::{declare_alive, NetOptions, Outbox};
 use saferl_core::nn::ensemble::{Ensemble, EnsembleConfig};
 use saferl_core::nn::{Activation, Mlp, MlpSpec};
 use saferl_core::rng::Rng;
 use saferl_planner::{run_planner, PlannerConfig, PlannerOptions};
-use saferl_wire::keys::Keys;
+use saferl_wire::keys::{Keys, Role};
 use saferl_wire::{self as wire, ModelWeights, PlanReply, PlanRequest, PolicyHead, Weights};
 use zenoh::{Session, Wait};
 
@@ -51,6 +51,7 @@ fn mlp_weights(net: &str, sizes: Vec<usize>, head: Option<PolicyHead>, rng: &mut
     Weights {
         net: net.into(),
         version: 4,
+        learner: 7,
         spec,
         params: mlp.params().to_vec(),
         head,
@@ -113,27 +114,27 @@ fn the_service_answers_and_batches_concurrent_queries() {
         weight_decay: vec![0.0; 3],
         ..Default::default()
     };
-    let model: ModelWeights = Ensemble::new(3, 1, false, ens_cfg, &mut rng).to_weights(1, 0);
+    let model = ModelWeights {
+        learner: 7,
+        ..Ensemble::new(3, 1, false, ens_cfg, &mut rng).to_weights(1, 0)
+    };
     let head = PolicyHead::SquashedGaussian {
         log_std_min: -20.0,
         log_std_max: 2.0,
     };
     let actor = mlp_weights("actor", vec![3, 16, 16, 2], Some(head), &mut rng);
     let q1 = mlp_weights("q1", vec![4, 16, 16, 1], None, &mut rng);
-    Outbox::<ModelWeights>::new(&session, keys.weights("dynamics"))
-        .unwrap()
-        .send(&model)
-        .unwrap();
-    Outbox::<Weights>::new(&session, keys.weights("actor"))
-        .unwrap()
-        .send(&actor)
-        .unwrap();
-    Outbox::<Weights>::new(&session, keys.weights("q1"))
-        .unwrap()
-        .send(&q1)
-        .unwrap();
+    // Their learner, 7, is one of the run's: its liveliness token is there.
+    let _learner = declare_alive(&session, keys.alive(Role::Learner, 7)).unwrap();
+    let model_out = Outbox::<ModelWeights>::new(&session, keys.weights("dynamics")).unwrap();
+    let actor_out = Outbox::<Weights>::new(&session, keys.weights("actor")).unwrap();
+    let q1_out = Outbox::<Weights>::new(&session, keys.weights("q1")).unwrap();
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
+        // Again each time: weights that overtake their learner's token are a stranger's.
+        model_out.send(&model).unwrap();
+        actor_out.send(&actor).unwrap();
+        q1_out.send(&q1).unwrap();
         let r = ask(
             &session,
             &keys,
@@ -151,6 +152,23 @@ fn the_service_answers_and_batches_concurrent_queries() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+
+    // A policy of a higher version from a learner that never joined is
+    // rejected, not installed.
+    let stranger = Weights {
+        learner: 8,
+        version: 100,
+        ..actor.clone()
+    };
+    actor_out.send(&stranger).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let r = ask(
+        &session,
+        &keys,
+        &request(9, vec![1.0, 0.0, 0.0]),
+        Duration::from_secs(5),
+    );
+    assert_eq!(r[0].policy_version, 4, "a stranger's policy was installed");
 
     // Eight actors ask at once: all answered, in fewer batches than queries.
     let n = 8;

@@ -18,8 +18,9 @@ use saferl_num::nn::MlpSpec;
 /// Bumped whenever a message's layout changes (2: `Weights` lost the
 /// observation normaliser no producer ever set; 3: transitions carry the
 /// behaviour policy's log-density, `Control::Collect`; 4: stops and
-/// acknowledgements name the learner's incarnation).
-pub const SCHEMA_VERSION: u16 = 4;
+/// acknowledgements name the learner's incarnation; 5: so do weights and
+/// model weights, and plans their planner).
+pub const SCHEMA_VERSION: u16 = 5;
 /// The oldest schema this build still reads (recordings made before the
 /// last bump stay readable): a message kind whose layout has not changed
 /// since decodes as it is, one that has by its [`Message::decode_older`].
@@ -503,6 +504,9 @@ impl PolicyHead {
 pub struct Weights {
     pub net: String,
     pub version: u64,
+    /// The incarnation of the learner that made them (its liveliness
+    /// token's id): roles install weights only from a learner of the run.
+    pub learner: u32,
     pub spec: MlpSpec,
     pub params: Vec<f32>,
     pub head: Option<PolicyHead>,
@@ -534,8 +538,45 @@ impl Weights {
     }
 }
 
+/// `Weights` as schemas 3 and 4 wrote them: no learner incarnation.
+#[derive(Serialize, Deserialize)]
+struct WeightsV4 {
+    net: String,
+    version: u64,
+    spec: MlpSpec,
+    params: Vec<f32>,
+    head: Option<PolicyHead>,
+    trained_steps: u64,
+    updates: u64,
+}
+
+impl From<WeightsV4> for Weights {
+    fn from(w: WeightsV4) -> Self {
+        Weights {
+            net: w.net,
+            version: w.version,
+            learner: UNKNOWN_LEARNER,
+            spec: w.spec,
+            params: w.params,
+            head: w.head,
+            trained_steps: w.trained_steps,
+            updates: w.updates,
+        }
+    }
+}
+
+/// Decode a body of an older layout `Old` and convert it.
+fn decode_as<Old: DeserializeOwned, M: From<Old>>(body: &[u8]) -> Result<M, WireError> {
+    codec::decode_exact::<Old>(body)
+        .map(M::from)
+        .map_err(WireError::Malformed)
+}
+
 impl Message for Weights {
     const KIND: Kind = Kind::Weights;
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        decode_as::<WeightsV4, _>(body)
+    }
     fn validate(&self) -> Result<(), WireError> {
         let s = &self.spec;
         if s.sizes.len() < 2 || s.sizes.len() > 64 {
@@ -608,11 +649,40 @@ pub struct ModelState {
     pub fit_s: f64,
 }
 
+/// `ModelState` as schemas 3 and 4 wrote it (their `Weights`).
+#[derive(Serialize, Deserialize)]
+struct ModelStateV4 {
+    model: String,
+    version: u64,
+    trained_steps: u64,
+    nets: Vec<WeightsV4>,
+    tensors: Vec<(String, Vec<f32>)>,
+    metrics: Vec<(String, f64)>,
+    fit_s: f64,
+}
+
+impl From<ModelStateV4> for ModelState {
+    fn from(s: ModelStateV4) -> Self {
+        ModelState {
+            model: s.model,
+            version: s.version,
+            trained_steps: s.trained_steps,
+            nets: s.nets.into_iter().map(Weights::from).collect(),
+            tensors: s.tensors,
+            metrics: s.metrics,
+            fit_s: s.fit_s,
+        }
+    }
+}
+
 /// The longest fitting time a [`ModelState`] may claim: a century.
 const MAX_FIT_S: f64 = 100.0 * 365.0 * 24.0 * 3600.0;
 
 impl Message for ModelState {
     const KIND: Kind = Kind::State;
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        decode_as::<ModelStateV4, _>(body)
+    }
     fn validate(&self) -> Result<(), WireError> {
         for net in &self.nets {
             net.validate()?;
@@ -633,8 +703,48 @@ impl Message for ModelState {
     }
 }
 
+/// `ModelWeights` as schemas 3 and 4 wrote them: no learner incarnation.
+#[derive(Deserialize)]
+struct ModelWeightsV4 {
+    net: String,
+    version: u64,
+    spec: saferl_num::nn::ensemble::EnsembleSpec,
+    members: Vec<MemberWeights>,
+    input_mean: Vec<f32>,
+    input_std: Vec<f32>,
+    max_logvar: Vec<f32>,
+    min_logvar: Vec<f32>,
+    elites: Vec<u32>,
+    holdout_mse: Vec<f32>,
+    trained_steps: u64,
+    fits: u64,
+}
+
+impl From<ModelWeightsV4> for ModelWeights {
+    fn from(w: ModelWeightsV4) -> Self {
+        ModelWeights {
+            net: w.net,
+            version: w.version,
+            learner: UNKNOWN_LEARNER,
+            spec: w.spec,
+            members: w.members,
+            input_mean: w.input_mean,
+            input_std: w.input_std,
+            max_logvar: w.max_logvar,
+            min_logvar: w.min_logvar,
+            elites: w.elites,
+            holdout_mse: w.holdout_mse,
+            trained_steps: w.trained_steps,
+            fits: w.fits,
+        }
+    }
+}
+
 impl Message for ModelWeights {
     const KIND: Kind = Kind::Model;
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        decode_as::<ModelWeightsV4, _>(body)
+    }
     fn validate(&self) -> Result<(), WireError> {
         let s = &self.spec;
         dim("obs_dim", s.obs_dim)?;
@@ -806,7 +916,10 @@ pub const UNKNOWN_LEARNER: u32 = 0;
 
 impl Message for Control {
     const KIND: Kind = Kind::Control;
-    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+    fn decode_older(schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        if schema >= 4 {
+            return codec::decode_exact(body).map_err(WireError::Malformed);
+        }
         Ok(
             match codec::decode_exact::<ControlV3>(body).map_err(WireError::Malformed)? {
                 ControlV3::Ack {
@@ -858,8 +971,31 @@ pub struct EvalRequest {
     pub weights: Weights,
 }
 
+/// `EvalRequest` as schemas 3 and 4 wrote it (their `Weights`).
+#[derive(Deserialize)]
+struct EvalRequestV4 {
+    env_steps: u64,
+    updates: u64,
+    last: bool,
+    weights: WeightsV4,
+}
+
+impl From<EvalRequestV4> for EvalRequest {
+    fn from(r: EvalRequestV4) -> Self {
+        EvalRequest {
+            env_steps: r.env_steps,
+            updates: r.updates,
+            last: r.last,
+            weights: r.weights.into(),
+        }
+    }
+}
+
 impl Message for EvalRequest {
     const KIND: Kind = Kind::EvalRequest;
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        decode_as::<EvalRequestV4, _>(body)
+    }
     fn validate(&self) -> Result<(), WireError> {
         if self.weights.head.is_none() {
             return Err(WireError::Dimensions(
@@ -928,6 +1064,9 @@ impl Message for PlanRequest {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PlanReply {
+    /// The planner that made it (its liveliness token's id): actors take
+    /// plans only from the run's planners.
+    pub planner: u32,
     pub action: Vec<f32>,
     pub predicted_return: f32,
     /// Thesis figure 2.7: the fraction of the actor's own sequences that made
@@ -940,8 +1079,42 @@ pub struct PlanReply {
     pub value_version: u64,
 }
 
+/// `PlanReply` as schemas 3 and 4 wrote it: no planner.
+#[derive(Deserialize)]
+struct PlanReplyV4 {
+    action: Vec<f32>,
+    predicted_return: f32,
+    actor_elite_fraction: f32,
+    actor_distance: f32,
+    model_version: u64,
+    policy_version: u64,
+    value_version: u64,
+}
+
+/// The planner a schema-4 plan is taken to be from: none a live run knows
+/// (planner ids count from 0, so the largest id).
+pub const UNKNOWN_PLANNER: u32 = u32::MAX;
+
+impl From<PlanReplyV4> for PlanReply {
+    fn from(r: PlanReplyV4) -> Self {
+        PlanReply {
+            planner: UNKNOWN_PLANNER,
+            action: r.action,
+            predicted_return: r.predicted_return,
+            actor_elite_fraction: r.actor_elite_fraction,
+            actor_distance: r.actor_distance,
+            model_version: r.model_version,
+            policy_version: r.policy_version,
+            value_version: r.value_version,
+        }
+    }
+}
+
 impl Message for PlanReply {
     const KIND: Kind = Kind::PlanReply;
+    fn decode_older(_schema: u16, body: &[u8]) -> Result<Self, WireError> {
+        decode_as::<PlanReplyV4, _>(body)
+    }
     fn validate(&self) -> Result<(), WireError> {
         dim("action", self.action.len())?;
         finite("action", &self.action)?;
@@ -972,6 +1145,7 @@ mod tests {
         let weights = |head| Weights {
             net: "actor".into(),
             version: 1,
+            learner: 7,
             params: vec![0.1; spec.num_params()],
             spec: spec.clone(),
             head: Some(head),
@@ -1010,6 +1184,7 @@ mod tests {
         ModelWeights {
             net: "dynamics".into(),
             version: 2,
+            learner: 7,
             members: (0..2)
                 .map(|i| MemberWeights {
                     params: vec![0.01 * i as f32; ms.num_params()],
@@ -1058,6 +1233,7 @@ mod tests {
         let weights = Weights {
             net: "actor".into(),
             version: 3,
+            learner: 7,
             params: vec![0.1; spec.num_params()],
             spec,
             head: Some(PolicyHead::SquashedGaussian {
@@ -1141,6 +1317,7 @@ mod tests {
                 fit_s: 1.25,
             }),
             encode(&PlanReply {
+                planner: 0,
                 action: vec![0.1],
                 predicted_return: 1.0,
                 actor_elite_fraction: 0.5,
@@ -1182,6 +1359,7 @@ mod tests {
         let net = |v: f32| Weights {
             net: "reward".into(),
             version: 1,
+            learner: 7,
             params: vec![v; spec.num_params()],
             spec: spec.clone(),
             head: None,
@@ -1271,13 +1449,14 @@ mod tests {
         ));
         // Schema 3 (the recordings before 4): read, control messages from
         // no learner; older than that, refused.
-        fn v3<T: Serialize>(kind: Kind, body: &T) -> Vec<u8> {
+        fn older<T: Serialize>(schema: u16, kind: Kind, body: &T) -> Vec<u8> {
             let mut out = Vec::new();
-            codec::encode_into(&Header { schema: 3, kind }, &mut out).unwrap();
+            codec::encode_into(&Header { schema, kind }, &mut out).unwrap();
             codec::encode_into(body, &mut out).unwrap();
             out
         }
-        let stop = v3(
+        let stop = older(
+            3,
             Kind::Control,
             &ControlV3::Stop {
                 reason: "old".into(),
@@ -1290,7 +1469,8 @@ mod tests {
                 learner: UNKNOWN_LEARNER
             }
         );
-        let ack = v3(
+        let ack = older(
+            3,
             Kind::Control,
             &ControlV3::Ack {
                 actor: 2,
@@ -1307,6 +1487,46 @@ mod tests {
                 ..
             })
         ));
+        // Schema 4 (the recordings before 5): control messages as they are,
+        // weights (alone and in a model's state) from no learner.
+        let stop4 = older(
+            4,
+            Kind::Control,
+            &Control::Stop {
+                reason: "four".into(),
+                learner: 9,
+            },
+        );
+        assert_eq!(
+            decode::<Control>(&stop4).unwrap(),
+            Control::Stop {
+                reason: "four".into(),
+                learner: 9
+            }
+        );
+        let spec = MlpSpec::new(vec![2, 3, 1], Activation::Relu, Activation::Identity);
+        let net4 = || WeightsV4 {
+            net: "reward".into(),
+            version: 3,
+            params: vec![0.25; spec.num_params()],
+            spec: spec.clone(),
+            head: None,
+            trained_steps: 10,
+            updates: 3,
+        };
+        let w = decode::<Weights>(&older(4, Kind::Weights, &net4())).unwrap();
+        assert_eq!((w.learner, w.version, w.updates), (UNKNOWN_LEARNER, 3, 3));
+        let state4 = ModelStateV4 {
+            model: "reward".into(),
+            version: 3,
+            trained_steps: 10,
+            nets: vec![net4()],
+            tensors: vec![("m".into(), vec![1.0])],
+            metrics: vec![],
+            fit_s: 1.0,
+        };
+        let state = decode::<ModelState>(&older(4, Kind::State, &state4)).unwrap();
+        assert_eq!(state.nets, vec![w]);
         let mut old_batch = msgs[1].clone();
         old_batch[0] = 3;
         assert_eq!(

@@ -41,6 +41,9 @@ pub struct MemberWeights {
 pub struct ModelWeights {
     pub net: String,
     pub version: u64,
+    /// The incarnation of the learner that made them (its liveliness
+    /// token's id; 0 until the publisher stamps it).
+    pub learner: u32,
     pub spec: EnsembleSpec,
     pub members: Vec<MemberWeights>,
     /// Per model input ([obs; act]): x' = (x - mean) / std.
@@ -1020,6 +1023,7 @@ impl Ensemble {
         ModelWeights {
             net: "dynamics".into(),
             version,
+            learner: 0,
             spec: self.spec.clone(),
             members: self
                 .members
