@@ -9,7 +9,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Result};
 use saferl_actor::{run_actor, ActorOptions, ActorReport};
 use saferl_core::config::{Config, RewardLearnerPlace};
 use saferl_learner::{
@@ -426,5 +426,9 @@ pub fn alone(role: Role, exp: &ExperimentArgs, net: &NetArgs, args: AloneArgs) -
         write_json(path, &value)?;
     }
     session.close().wait().map_err(|e| anyhow!("{e}"))?;
+    // A recorder alone exists to record: its file stopping early is its failure.
+    if let RoleReport::Recorder(RecorderReport { error: Some(e), .. }) = &report {
+        bail!("the recording stopped before the run did: {e}");
+    }
     Ok(())
 }

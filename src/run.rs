@@ -213,6 +213,7 @@ pub fn summary_json(
         "eval_cost_mean": eval.cost_mean(),
         "eval_returns": eval.returns,
         "recording": recording,
+        "recording_error": recorder.and_then(|r| r.error.clone()),
         "checkpoint": learner.checkpoint,
         "weights_version": learner.weights_version,
         "update_gflops": learner.update_gflops,
@@ -293,6 +294,9 @@ pub fn report(
     say!("checkpoint: {}", learner.checkpoint.display());
     if let Some(r) = recorder {
         say!("recording: {} ({} messages)", r.path.display(), r.messages);
+        if let Some(e) = &r.error {
+            say!("recording stopped before the run did: {e}");
+        }
     }
     let (planned, fallbacks) = plan_counts(reports.actors);
     if let Some(p) = planner {

@@ -273,3 +273,63 @@ fn replay_sends_no_control_messages_unless_asked() {
         20
     );
 }
+
+/// A recording on a disk that fills up stops; the run does not: it
+/// finishes its budget, says so (stderr and `recording_error` in the
+/// summary), and the file reads up to its last complete chunk. The small
+/// disk is a 256 KiB tmpfs in a mount namespace of the test's own (CI runs
+/// as root); the file is copied out before the namespace ends.
+#[test]
+fn a_full_disk_stops_the_recording_not_the_run() {
+    let dir = scratch("recorder-disk-full");
+    let cfg = small_config(&dir, "disk-full", "sac", 20_000);
+    let (disk, summary, copy) = (
+        dir.join("disk"),
+        dir.join("summary.json"),
+        dir.join("copy.mcap"),
+    );
+    std::fs::create_dir_all(&disk).unwrap();
+    let rec = disk.join("recording.mcap");
+    let script = format!(
+        "mount -t tmpfs -o size=256k saferl-test '{disk}' || exit 90
+         '{bin}' run '{cfg}' --lockstep --quiet --out '{out}' --summary '{summary}' \
+           --set 'record.path=\"{rec}\"' --set record.flush_every_s=0.05 --set record.chunk_kib=16
+         rc=$?; cp '{rec}' '{copy}'; exit $rc",
+        disk = disk.display(),
+        bin = env!("CARGO_BIN_EXE_saferl"),
+        cfg = cfg.display(),
+        out = dir.join("run").display(),
+        summary = summary.display(),
+        rec = rec.display(),
+        copy = copy.display(),
+    );
+    let out = std::process::Command::new("unshare")
+        .args(["--mount", "--propagation", "private", "sh", "-c", &script])
+        .output()
+        .expect("unshare (util-linux)");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(
+        out.status.code(),
+        Some(90),
+        "no tmpfs could be mounted (root needed): {stderr}"
+    );
+    assert!(out.status.success(), "the run failed: {stderr}");
+    let s: serde_json::Value = read_json(&summary);
+    assert_eq!(s["env_steps"], 20_000, "the run finished its budget: {s}");
+    let error = s["recording_error"].as_str().unwrap_or_default();
+    assert!(error.contains("No space left"), "{s}");
+    assert!(stderr.contains("the run goes on unrecorded"), "{stderr}");
+    let size = std::fs::metadata(&copy).unwrap().len();
+    assert!(size <= 256 << 10, "{size} bytes on a 256 KiB disk");
+    let file = Recording::read(&copy).unwrap();
+    let batches = file
+        .messages
+        .iter()
+        .filter(|m| m.topic == "saferl/disk-full/exp/0")
+        .count();
+    assert!(
+        (1..400).contains(&batches),
+        "{batches} of the run's 400 batches read back"
+    );
+    run_ok(saferl().args(["inspect", copy.to_str().unwrap(), "--json"]));
+}

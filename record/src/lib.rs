@@ -139,13 +139,13 @@ impl McapRecorder {
             .profile("saferl")
             .library(concat!("saferl ", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::new(file))
-            .map_err(|e| anyhow!("start MCAP {}: {e}", path.display()))?;
+            .with_context(|| format!("start MCAP {}", path.display()))?;
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: "saferl".into(),
                 metadata,
             })
-            .map_err(|e| anyhow!("MCAP metadata: {e}"))?;
+            .context("MCAP metadata")?;
         Ok(McapRecorder {
             writer,
             path: path.to_path_buf(),
@@ -184,7 +184,7 @@ impl McapRecorder {
                     let s = self
                         .writer
                         .add_schema(kind.type_name(), "jsonschema", &data)
-                        .map_err(|e| anyhow!("MCAP schema: {e}"))?;
+                        .context("MCAP schema")?;
                     self.json_schemas.insert(kind, s);
                     s
                 }
@@ -200,7 +200,7 @@ impl McapRecorder {
                             SCHEMA_ENCODING,
                             schema_text(kind).as_bytes(),
                         )
-                        .map_err(|e| anyhow!("MCAP schema: {e}"))?;
+                        .context("MCAP schema")?;
                     self.schemas.insert(kind, s);
                     s
                 }
@@ -210,7 +210,7 @@ impl McapRecorder {
         let id = self
             .writer
             .add_channel(schema, topic, encoding, &BTreeMap::new())
-            .map_err(|e| anyhow!("MCAP channel {topic}: {e}"))?;
+            .with_context(|| format!("MCAP channel {topic}"))?;
         self.channels.insert(topic.to_string(), id);
         Ok(id)
     }
@@ -235,7 +235,7 @@ impl McapRecorder {
                 },
                 data,
             )
-            .map_err(|e| anyhow!("MCAP write {topic}: {e}"))?;
+            .with_context(|| format!("MCAP write {topic}"))?;
         *self.counts.entry(topic.to_string()).or_default() += 1;
         Ok(())
     }
@@ -262,18 +262,14 @@ impl McapRecorder {
 
     /// Close the current chunk and push it to the file.
     pub fn flush(&mut self) -> Result<()> {
-        self.writer
-            .flush()
-            .map_err(|e| anyhow!("MCAP flush: {e}"))?;
+        self.writer.flush().context("MCAP flush")?;
         self.last_flush = Instant::now();
         Ok(())
     }
 
     /// Write the summary and footer. Returns message counts per channel.
     pub fn finish(mut self) -> Result<BTreeMap<String, u64>> {
-        self.writer
-            .finish()
-            .map_err(|e| anyhow!("MCAP finish: {e}"))?;
+        self.writer.finish().context("MCAP finish")?;
         Ok(self.counts)
     }
 }
@@ -427,7 +423,13 @@ pub struct RecorderReport {
     pub rejected: u64,
     pub rejected_by_cause: BTreeMap<&'static str, u64>,
     pub channels: BTreeMap<String, u64>,
+    /// Why the recording stopped before the run did (a full disk), if it did.
+    pub error: Option<String>,
 }
+
+/// The networks the learner publishes for actors and planners to act on:
+/// recorded only from one of the run's learners.
+const LEARNER_NETS: [&str; 4] = ["actor", "q1", "q2", "dynamics"];
 
 /// What the recorder checks beyond a message's own validity: actor ids agree
 /// with their keys, and an actor's transitions have the dimensions its spec
@@ -436,14 +438,19 @@ pub struct RecorderReport {
 /// from an actor without a spec are not the actor's: rejected. A planner's
 /// imagined transitions must fit the run's environment (any actor's spec).
 /// A stop must come from one of the run's learners, a stop (and nothing
-/// else) on the stop key, an acknowledgement on its actor's key. An acknowledgement of more steps than the recorder has seen
-/// from its actor waits for them ([`Consistency::held`]): the actor's
+/// else) on the stop key, weights to act on from one of them too (or
+/// before any has been seen: a learner's first weights can overtake its
+/// token, and a recording keeps them), an acknowledgement on its actor's
+/// key. An acknowledgement of more steps than the recorder has seen from
+/// its actor waits for them ([`Consistency::held`]): the actor's
 /// batch may come the long way round, and one that never comes was forged.
 struct Consistency {
     dims: HashMap<u32, (usize, usize)>,
     imagined: String,
     learners: saferl_bus::Learners,
     stop_key: String,
+    /// The keys of the networks roles act on, stamped by the learner.
+    learner_weights: Vec<String>,
     /// Each actor's batches following one another.
     streams: saferl_wire::stream::ActorStreams,
     /// Env steps of each actor's recorded transitions.
@@ -529,6 +536,12 @@ impl Consistency {
                 )))
             }
             AnyMessage::Control(Control::Ack { actor, .. }) => Keys::check_actor(key, *actor)?,
+            AnyMessage::Weights(saferl_wire::Weights { learner, .. })
+            | AnyMessage::Model(saferl_wire::ModelWeights { learner, .. })
+                if self.learner_weights.iter().any(|k| k == key) =>
+            {
+                self.learners.check_unless_none_seen(*learner)?
+            }
             _ => {}
         }
         Ok(())
@@ -709,6 +722,7 @@ pub fn run_recorder(
         imagined: keys.all_imagined().trim_end_matches('*').to_string(),
         learners,
         stop_key: keys.stop(),
+        learner_weights: LEARNER_NETS.iter().map(|n| keys.weights(n)).collect(),
         // A recorder may join a resumed run: each stream starts where its first batch is.
         streams: saferl_wire::stream::ActorStreams::new(actors, max_batch, false, budget),
         steps: HashMap::new(),
@@ -756,32 +770,37 @@ pub fn run_recorder(
     };
     let mut stopping_since: Option<Instant> = None;
     let quiet = Duration::from_millis(500);
-    loop {
-        match rx.recv_timeout(Duration::from_millis(50)) {
-            Ok((key, bytes, t)) => {
-                if take(&mut recorder, &key, &bytes, t)? || stopping_since.is_some() {
-                    stopping_since = Some(Instant::now());
-                }
-            }
-            Err(mpsc::RecvTimeoutError::Timeout) => {
-                if recorder.last_flush.elapsed() >= recorder.flush_every {
-                    recorder.flush()?;
-                }
-                if stopping_since.is_some_and(|s| s.elapsed() >= quiet) {
-                    break;
-                }
-                // A learner killed sends no stop: its token's end is the run's.
-                if stop.load(Ordering::Relaxed) || presence.gone_for_longer_than(learner_gone) {
-                    // Drain what already arrived, then stop.
-                    while let Ok((key, bytes, t)) = rx.try_recv() {
-                        take(&mut recorder, &key, &bytes, t)?;
+    // Writing until the run's stop (or its learner's end); an error here is
+    // the file's (a full disk), not the run's.
+    let mut record = || -> Result<()> {
+        loop {
+            match rx.recv_timeout(Duration::from_millis(50)) {
+                Ok((key, bytes, t)) => {
+                    if take(&mut recorder, &key, &bytes, t)? || stopping_since.is_some() {
+                        stopping_since = Some(Instant::now());
                     }
-                    break;
                 }
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    if recorder.last_flush.elapsed() >= recorder.flush_every {
+                        recorder.flush()?;
+                    }
+                    if stopping_since.is_some_and(|s| s.elapsed() >= quiet) {
+                        return Ok(());
+                    }
+                    // A learner killed sends no stop: its token's end is the run's.
+                    if stop.load(Ordering::Relaxed) || presence.gone_for_longer_than(learner_gone) {
+                        // Drain what already arrived, then stop.
+                        while let Ok((key, bytes, t)) = rx.try_recv() {
+                            take(&mut recorder, &key, &bytes, t)?;
+                        }
+                        return Ok(());
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
             }
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
-    }
+    };
+    let recorded = record();
     // Acknowledgements of steps that never came were not the learner's.
     for (key, _, msg) in std::mem::take(&mut consistency.held) {
         if let Some((actor, steps)) = acked(&msg) {
@@ -790,13 +809,28 @@ pub fn run_recorder(
     }
     drop(sub);
     let path = recorder.path().to_path_buf();
-    let channels = recorder.finish()?;
+    let counts = recorder.counts.clone();
+    let (channels, error) = match recorded.and_then(|()| recorder.finish()) {
+        Ok(channels) => (channels, None),
+        Err(e) => {
+            // The run goes on without a recording; what the file holds
+            // reads up to its last complete chunk.
+            let error = format!("{e:#}");
+            tracing::error!(
+                "recording {}: {error}: the run goes on unrecorded; the file reads up to its \
+                 last complete chunk",
+                path.display()
+            );
+            (counts, Some(error))
+        }
+    };
     Ok(RecorderReport {
         path,
         messages,
         rejected: rejects.total(),
         rejected_by_cause: rejects.by_cause(),
         channels,
+        error,
     })
 }
 
@@ -1044,6 +1078,7 @@ mod tests {
             AnyMessage::Weights(saferl_wire::Weights {
                 net: "actor".into(),
                 version,
+                learner: 7,
                 spec: saferl_num::nn::MlpSpec::new(
                     vec![1, 1],
                     saferl_num::nn::Activation::Relu,
