@@ -461,3 +461,85 @@ fn loop_lockstep_runs_are_bit_identical_with_evaluations_on_the_way() {
     assert_eq!(sa["eval_returns"], sb["eval_returns"]);
     assert!(sa["planned_steps"].as_u64().unwrap() > 0);
 }
+
+/// A peer that answers every plan query at once with a plan of its own,
+/// as a planner that never joined (no liveliness token of its id): every
+/// such plan is rejected and counted, and the lockstep LOOP run learns bit
+/// for bit what it learns alone (the first reply once won).
+#[test]
+fn plans_from_a_planner_that_never_joined_are_rejected() {
+    use zenoh::Wait;
+    let dir = scratch("loop-forged-plans");
+    let cfg = loop_config(&dir, "loop-forged-plans", 600);
+    let run = |tag: &str, net: &[&str]| {
+        let (out, summary) = (dir.join(tag), dir.join(format!("{tag}.json")));
+        run_ok(
+            saferl()
+                .arg("run")
+                .arg(&cfg)
+                .args(["--lockstep", "--quiet", "--set", "loop.augment=false"])
+                // A planner that takes a few milliseconds: the forger answers first.
+                .args([
+                    "--set",
+                    "planner.population=400",
+                    "--set",
+                    "planner.horizon=10",
+                ])
+                .args(net)
+                .arg("--out")
+                .arg(&out)
+                .arg("--summary")
+                .arg(&summary),
+        );
+        let weights = std::fs::read(out.join("checkpoints/final/model.safetensors")).unwrap();
+        (weights, read_json(&summary))
+    };
+    let (alone, s_alone) = run("alone", &[]);
+    let endpoint = free_endpoint();
+    let peer = NetOptions {
+        listen: vec![endpoint.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let forged = saferl_wire::encode(&saferl_wire::PlanReply {
+        planner: 99,
+        action: vec![0.9],
+        predicted_return: 1e6,
+        actor_elite_fraction: 1.0,
+        actor_distance: 0.0,
+        model_version: u64::MAX,
+        policy_version: u64::MAX,
+        value_version: u64::MAX,
+    });
+    let answered = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let count = answered.clone();
+    let _queryable = peer
+        .declare_queryable("saferl/loop-forged-plans/plan")
+        .callback(move |q| {
+            count.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let _ = q.reply(q.key_expr().clone(), forged.clone()).wait();
+        })
+        .wait()
+        .unwrap();
+    let (attacked, s) = run("attacked", &["--connect", &endpoint]);
+    let answered = answered.load(std::sync::atomic::Ordering::Relaxed);
+    let planned = s["planned_steps"].as_u64().unwrap();
+    assert!(
+        planned > 0 && answered >= planned,
+        "{answered} forged answers, {s}"
+    );
+    let unauthorised = s["rejected_by_cause"]["unauthorised"].as_u64().unwrap_or(0);
+    // Most forged plans come first (338 of 400 on a 2-core EPYC); those
+    // after the planner's are never read.
+    assert!(
+        unauthorised >= planned / 4,
+        "{planned} plans, {unauthorised} rejected: {s}"
+    );
+    assert_eq!(s["planned_steps"], s_alone["planned_steps"]);
+    assert_eq!(s["eval_returns"], s_alone["eval_returns"]);
+    assert!(
+        alone == attacked,
+        "the forged plans changed what the run learnt"
+    );
+}
