@@ -333,3 +333,77 @@ fn a_full_disk_stops_the_recording_not_the_run() {
     );
     run_ok(saferl().args(["inspect", copy.to_str().unwrap(), "--json"]));
 }
+
+/// Valid messages on more keys than a recording may hold channels for
+/// (each key a binary and a JSON channel; MCAP numbers channels with 16
+/// bits, and 65,536 topics once killed the recorder before it finished its
+/// file): those beyond the bound are dropped and counted, and the recorder
+/// still finishes a whole file on SIGINT.
+#[test]
+fn a_recording_holds_a_bounded_number_of_channels() {
+    let dir = scratch("recorder-channels");
+    let cfg = small_config(&dir, "channels", "sac", 100);
+    let path = dir.join("rec.mcap");
+    let endpoint = free_endpoint();
+    let mut rec = Proc::spawn(
+        "recorder",
+        saferl().args([
+            "record",
+            cfg.to_str().unwrap(),
+            "--listen",
+            &endpoint,
+            "--path",
+            path.to_str().unwrap(),
+        ]),
+    );
+    let session = NetOptions {
+        connect: vec![endpoint.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    assert!(saferl_bus::wait_for_liveliness(
+        &session,
+        "saferl/channels/alive/recorder/*",
+        Duration::from_secs(30)
+    )
+    .unwrap());
+    let keys = saferl_record::MAX_CHANNELS / 2 + 1000;
+    for i in 0..keys {
+        let m = wire::Metrics {
+            role: "actor".into(),
+            id: i as u32,
+            env_steps: 1,
+            updates: 0,
+            wall_s: 0.0,
+            values: vec![("x".into(), 1.0)],
+        };
+        session
+            .put(
+                format!("saferl/channels/metrics/actor/{i}"),
+                wire::encode(&m),
+            )
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    rec.signal(libc::SIGINT);
+    let out = rec.wait_ok(Duration::from_secs(60));
+    let line = String::from_utf8_lossy(&out.stdout);
+    let file = Recording::read(&path).unwrap();
+    assert!(file.truncated.is_none(), "{:?}", file.truncated);
+    let channels = file.channel_counts().len();
+    assert!(
+        channels <= saferl_record::MAX_CHANNELS && channels >= saferl_record::MAX_CHANNELS - 16,
+        "{channels} channels"
+    );
+    // At least the thousand keys past the bound, rejected: "(N messages, M rejected)".
+    let rejected: u64 = line
+        .rsplit(", ")
+        .next()
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no rejection count in {line:?}"));
+    assert!(rejected >= 1000, "{line}");
+}
