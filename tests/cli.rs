@@ -4,6 +4,7 @@
 mod common;
 
 use common::*;
+use saferl_record::Recording;
 use serde_json::Value;
 
 fn json_of(out: &std::process::Output) -> Value {
@@ -812,4 +813,59 @@ fn inspect_reads_past_a_corrupt_chunk() {
         all.last(),
         "the last episode, after the broken chunk"
     );
+}
+
+/// A checkpoint that cannot be written (its disk, a 16 KiB tmpfs, is full)
+/// is an error message, not a dead learner: training goes on past each
+/// periodic one, the run finishes its budget (its recording, elsewhere,
+/// holds every batch), and the learner then fails saying its final state
+/// is not saved; no half-written checkpoint is left on the disk.
+#[test]
+fn a_checkpoint_that_cannot_be_written_does_not_end_the_learner() {
+    let dir = scratch("checkpoint-disk-full");
+    let cfg = small_config(&dir, "ck-full", "sac", 6000);
+    let (run_dir, rec, left) = (dir.join("run"), dir.join("rec.mcap"), dir.join("left.txt"));
+    let disk = run_dir.join("checkpoints");
+    let script = format!(
+        "'{bin}' run '{cfg}' --lockstep --quiet --out '{run}' --set checkpoint.every_steps=1000 \
+           --set 'record.path=\"{rec}\"'
+         rc=$?; ls -A '{disk}' > '{left}'; exit $rc",
+        bin = env!("CARGO_BIN_EXE_saferl"),
+        cfg = cfg.display(),
+        run = run_dir.display(),
+        rec = rec.display(),
+        disk = disk.display(),
+        left = left.display(),
+    );
+    let out = with_small_disk(&disk, 16, &script);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "a run whose final state is lost failed: {stderr}"
+    );
+    // One try at each mark (1000, 2000, ..., 6000 env steps; not one at
+    // every batch after the first failure), and the final one.
+    let periodic = stderr.matches("; learning goes on").count();
+    assert_eq!(periodic, 6, "{stderr}");
+    assert!(
+        stderr.contains("checkpoint final could not be written"),
+        "{stderr}"
+    );
+    assert!(
+        !stderr.contains("rejected a payload"),
+        "a clean run rejects nothing: {stderr}"
+    );
+    assert!(
+        stderr.contains("the run finished (6000 env steps"),
+        "{stderr}"
+    );
+    let batches = Recording::read(&rec)
+        .unwrap()
+        .messages
+        .iter()
+        .filter(|m| m.topic == "saferl/ck-full/exp/0")
+        .count();
+    assert_eq!(batches, 6000 / 50, "the run went on to its budget");
+    let left = std::fs::read_to_string(&left).unwrap();
+    assert!(left.trim().is_empty(), "left on the full disk: {left}");
 }

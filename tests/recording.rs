@@ -288,14 +288,11 @@ fn a_full_disk_stops_the_recording_not_the_run() {
         dir.join("summary.json"),
         dir.join("copy.mcap"),
     );
-    std::fs::create_dir_all(&disk).unwrap();
     let rec = disk.join("recording.mcap");
     let script = format!(
-        "mount -t tmpfs -o size=256k saferl-test '{disk}' || exit 90
-         '{bin}' run '{cfg}' --lockstep --quiet --out '{out}' --summary '{summary}' \
+        "'{bin}' run '{cfg}' --lockstep --quiet --out '{out}' --summary '{summary}' \
            --set 'record.path=\"{rec}\"' --set record.flush_every_s=0.05 --set record.chunk_kib=16
          rc=$?; cp '{rec}' '{copy}'; exit $rc",
-        disk = disk.display(),
         bin = env!("CARGO_BIN_EXE_saferl"),
         cfg = cfg.display(),
         out = dir.join("run").display(),
@@ -303,16 +300,8 @@ fn a_full_disk_stops_the_recording_not_the_run() {
         rec = rec.display(),
         copy = copy.display(),
     );
-    let out = std::process::Command::new("unshare")
-        .args(["--mount", "--propagation", "private", "sh", "-c", &script])
-        .output()
-        .expect("unshare (util-linux)");
+    let out = with_small_disk(&disk, 256, &script);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_ne!(
-        out.status.code(),
-        Some(90),
-        "no tmpfs could be mounted (root needed): {stderr}"
-    );
     assert!(out.status.success(), "the run failed: {stderr}");
     let s: serde_json::Value = read_json(&summary);
     assert_eq!(s["env_steps"], 20_000, "the run finished its budget: {s}");
@@ -395,7 +384,7 @@ fn a_recording_holds_a_bounded_number_of_channels() {
     assert!(file.truncated.is_none(), "{:?}", file.truncated);
     let channels = file.channel_counts().len();
     assert!(
-        channels <= saferl_record::MAX_CHANNELS && channels >= saferl_record::MAX_CHANNELS - 16,
+        (saferl_record::MAX_CHANNELS - 16..=saferl_record::MAX_CHANNELS).contains(&channels),
         "{channels} channels"
     );
     // At least the thousand keys past the bound, rejected: "(N messages, M rejected)".

@@ -147,8 +147,8 @@ pub fn run_actor(session: &Session, opts: ActorOptions) -> Result<ActorReport> {
         {
             let learners = learners.clone();
             move |_, w: &Weights| {
-                learners.check(w.learner)?;
-                w.check_policy(od, ad)
+                w.check_policy(od, ad)?;
+                learners.check_sender(w.learner)
             }
         },
         |old, new| replaces((old.learner, old.version), (new.learner, new.version)),

@@ -370,6 +370,9 @@ type OnPayload = dyn Fn(&str, &[u8]) + Send + Sync;
 
 pub struct Latest<T> {
     slot: Arc<(Mutex<Option<T>>, Condvar)>,
+    /// The last message held back as [`WireError::Early`], offered again
+    /// when its sender is known ([`Members::ask_on_join`]).
+    held: Held,
     /// How often the value was forgotten ([`Latest::forget_when_gone`]).
     forgotten: Arc<std::sync::atomic::AtomicU64>,
     _sub: Subscriber<()>,
@@ -378,15 +381,25 @@ pub struct Latest<T> {
     offer: Arc<OnPayload>,
 }
 
+/// A held (key, payload).
+type Held = Arc<Mutex<Option<(String, Vec<u8>)>>>;
+
 /// Asks a [`Latest`]'s publisher for its current message.
 struct Asker {
     session: Session,
     key_expr: String,
     offer: Arc<OnPayload>,
+    held: Held,
 }
 
 impl Asker {
+    /// The held message offered again, then the publisher asked.
     fn ask(&self) -> Result<()> {
+        // Taken first: offering it may hold it again.
+        let held = self.held.lock().unwrap().take();
+        if let Some((key, bytes)) = held {
+            (self.offer)(&key, &bytes);
+        }
         let on_reply = self.offer.clone();
         self.session
             .get(self.key_expr.clone())
@@ -465,8 +478,10 @@ impl<T: Send + 'static> Latest<T> {
         newer: impl Fn(&T, &T) -> bool + Send + Sync + 'static,
     ) -> Result<Self> {
         let slot: Arc<(Mutex<Option<T>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
+        let held: Held = Default::default();
         let offer: Arc<OnPayload> = {
             let s = slot.clone();
+            let held = held.clone();
             Arc::new(move |key: &str, bytes: &[u8]| {
                 let Some(msg) = decode_counted::<M>(key, bytes, &rejects, &any) else {
                     return;
@@ -478,6 +493,9 @@ impl<T: Send + 'static> Latest<T> {
                             *cur = Some(value);
                             s.1.notify_all();
                         }
+                    }
+                    Err(WireError::Early(_)) => {
+                        *held.lock().unwrap() = Some((key.to_string(), bytes.to_vec()));
                     }
                     Err(e) => rejects.reject(key, &e),
                 }
@@ -493,6 +511,7 @@ impl<T: Send + 'static> Latest<T> {
             .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
         let latest = Latest {
             slot,
+            held,
             forgotten: Default::default(),
             _sub: sub,
             session: session.clone(),
@@ -516,6 +535,7 @@ impl<T: Send + 'static> Latest<T> {
             session: self.session.clone(),
             key_expr: self.key_expr.clone(),
             offer: self.offer.clone(),
+            held: self.held.clone(),
         }
     }
 
@@ -772,6 +792,19 @@ impl Members {
         }
     }
 
+    /// [`Members::check`] for what a role acts on (weights): from an id not
+    /// seen while none has been, [`WireError::Early`] (a [`Latest`] holds
+    /// it until one joins); once one has, a stranger's is rejected.
+    pub fn check_sender(&self, id: u32) -> Result<(), WireError> {
+        if self.presence.lock().unwrap().seen.is_empty() {
+            return Err(WireError::Early(format!(
+                "from {} {id}, before any joined",
+                self.role
+            )));
+        }
+        self.check(id)
+    }
+
     /// [`Members::check`], but accepting any id while none has been seen
     /// (for a role that cannot ask again for what it rejects).
     pub fn check_unless_none_seen(&self, id: u32) -> Result<(), WireError> {
@@ -816,7 +849,7 @@ impl Members {
     /// `value`, made from weights of `learner`'s `version`, if `learner` is
     /// one of the run's.
     pub fn stamp<T>(&self, learner: u32, version: u64, value: T) -> Result<Stamped<T>, WireError> {
-        self.check(learner).map(|()| Stamped {
+        self.check_sender(learner).map(|()| Stamped {
             learner,
             version,
             value,

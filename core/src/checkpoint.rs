@@ -191,15 +191,22 @@ impl Checkpoint {
         std::fs::create_dir(&tmp).with_context(|| format!("create {}", tmp.display()))?;
         let model = self.model_bytes()?;
         self.meta.model_sha3_256 = Some(sha3_hex(&model));
-        write_synced(&tmp.join(MODEL_FILE), &model)?;
-        for (file, bytes) in files {
-            write_synced(&tmp.join(file), bytes)?;
+        let written = (|| -> Result<()> {
+            write_synced(&tmp.join(MODEL_FILE), &model)?;
+            for (file, bytes) in files {
+                write_synced(&tmp.join(file), bytes)?;
+            }
+            write_synced(
+                &tmp.join(META_FILE),
+                &serde_json::to_vec_pretty(&self.meta)?,
+            )?;
+            sync_dir(&tmp)
+        })();
+        if let Err(e) = written {
+            // What a full disk let through is no checkpoint: not left to fill it.
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
         }
-        write_synced(
-            &tmp.join(META_FILE),
-            &serde_json::to_vec_pretty(&self.meta)?,
-        )?;
-        sync_dir(&tmp)?;
         if dir.exists() {
             let old = parent.join(format!(".{name}.old-{}", std::process::id()));
             std::fs::rename(dir, &old)?;

@@ -404,12 +404,18 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
             .due(cfg, now_consumed, t.updates)
             .filter(|_| boundary)
         {
-            checkpoints.save(&mut t, schedule.as_mut(), &point, &name)?;
-            rotate(
-                &opts.run_dir.join("checkpoints"),
-                "update-",
-                cfg.checkpoint.keep,
-            )?;
+            match checkpoints.save(&mut t, schedule.as_mut(), &point, &name) {
+                Ok(_) => rotate(
+                    &opts.run_dir.join("checkpoints"),
+                    "update-",
+                    cfg.checkpoint.keep,
+                )?,
+                Err(e) => {
+                    if let Some(fatal) = unless_not_written(e) {
+                        return Err(fatal);
+                    }
+                }
+            }
         }
         if now_consumed >= budget && schedule.caught_up(now_consumed, t.updates) {
             break;
@@ -421,7 +427,18 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
     t.publish_if_moved(consumed_total)?;
     let last = if t.stopping() { "stopped" } else { "final" };
     schedule.settle()?;
-    let ck_dir = checkpoints.save(&mut t, schedule.as_mut(), &point, last)?;
+    // Not written, the run still finishes (evaluation, the stop) and then
+    // the learner fails with why.
+    let (ck_dir, not_written) = match checkpoints.save(&mut t, schedule.as_mut(), &point, last) {
+        Ok(dir) => (dir, None),
+        Err(e) => match e.downcast::<NotWritten>() {
+            Ok(w) => {
+                tracing::error!("{w}");
+                (PathBuf::new(), Some(w))
+            }
+            Err(fatal) => return Err(fatal),
+        },
+    };
     let evals = evaluations
         .evaluate(
             &t.published,
@@ -463,6 +480,13 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         ..Default::default()
     };
     schedule.report(&mut report);
+    if let Some(w) = not_written {
+        bail!(
+            "{w}: the run finished ({consumed_total} env steps, {} updates) but its final \
+             state is not saved",
+            t.updates
+        );
+    }
     Ok(report)
 }
 
@@ -747,10 +771,46 @@ impl Checkpoints {
             nets: state.nets,
             extra: state.tensors,
         };
-        ck.save(&dir, &files)?;
+        // Due again at the next mark, written or not (not at every batch).
         self.at = (env_steps, t.updates);
+        ck.save(&dir, &files).map_err(|e| NotWritten {
+            name: name.to_string(),
+            cause: format!("{e:#}"),
+        })?;
         tracing::info!("checkpoint {} at {env_steps} env steps", dir.display());
         Ok(dir)
+    }
+}
+
+/// A checkpoint whose files could not be written (a full disk, a folder
+/// gone): the learner says so and goes on; the last one written stands.
+#[derive(Debug)]
+struct NotWritten {
+    name: String,
+    cause: String,
+}
+
+impl std::fmt::Display for NotWritten {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "checkpoint {} could not be written: {}",
+            self.name, self.cause
+        )
+    }
+}
+
+impl std::error::Error for NotWritten {}
+
+/// The error of a checkpoint save that must end the learner (a state no
+/// longer finite, a bug), or `None` after saying that one was not written.
+fn unless_not_written(e: anyhow::Error) -> Option<anyhow::Error> {
+    match e.downcast_ref::<NotWritten>() {
+        Some(w) => {
+            tracing::error!("{w}; learning goes on (the newest checkpoint written stands)");
+            None
+        }
+        None => Some(e),
     }
 }
 

@@ -220,3 +220,25 @@ max_epochs = 2
 [eval]
 episodes = 1
 "#;
+
+/// Run `script` (sh) with a `kib`-KiB tmpfs mounted at `disk`, in a mount
+/// namespace of its own (root needed, as CI runs): a small disk to fill.
+/// The tmpfs ends with the script: copy out what is to be read after.
+pub fn with_small_disk(disk: &Path, kib: u64, script: &str) -> Output {
+    std::fs::create_dir_all(disk).unwrap();
+    let script = format!(
+        "mount -t tmpfs -o size={kib}k saferl-test '{}' || exit 90\n{script}",
+        disk.display()
+    );
+    let out = Command::new("unshare")
+        .args(["--mount", "--propagation", "private", "sh", "-c", &script])
+        .output()
+        .expect("unshare (util-linux)");
+    assert_ne!(
+        out.status.code(),
+        Some(90),
+        "no tmpfs could be mounted (root needed): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}

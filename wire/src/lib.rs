@@ -101,6 +101,11 @@ pub enum WireError {
     /// More than a receiver holds: its queue full, its topics all taken.
     #[error("over a limit: {0}")]
     Overload(String),
+    /// From a sender this receiver has not yet seen join, while it has seen
+    /// none: a learner's first weights can overtake its liveliness token.
+    /// Held until one joins, not counted.
+    #[error("before any sender joined: {0}")]
+    Early(String),
 }
 
 impl From<SpecError> for WireError {
@@ -123,6 +128,7 @@ impl WireError {
             WireError::NonFinite(_) => "non_finite",
             WireError::Unauthorised(_) => "unauthorised",
             WireError::Overload(_) => "overload",
+            WireError::Early(_) => "early",
         }
     }
 }
