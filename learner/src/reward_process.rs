@@ -84,6 +84,8 @@ const POLICY_NET: &str = "reward-policy";
 /// The policy learner's side: a replica of the reward learner that
 /// follows its states.
 pub struct RewardFollower {
+    /// The policy learner's incarnation, stamped on the policies it sends.
+    learner: u32,
     replica: RewardLearner,
     session: Session,
     keys: Keys,
@@ -114,6 +116,7 @@ impl RewardFollower {
         cfg: &Config,
         rejects: &Arc<Rejects>,
         stop: Arc<AtomicBool>,
+        learner: u32,
     ) -> Result<Self> {
         // Only a state of the replica's own shape is taken (every network
         // and vector by name and size), so that following never fails.
@@ -137,6 +140,7 @@ impl RewardFollower {
             ));
         }
         Ok(RewardFollower {
+            learner,
             replica,
             session: session.clone(),
             keys: keys.clone(),
@@ -224,7 +228,8 @@ impl BesideModel for RewardFollower {
             return Err(e.context("forwarding transitions to the reward learner"));
         }
         self.sent += 1;
-        let policy = weights(POLICY_NET, self.sent, net, Some(head), consumed, self.sent);
+        let mut policy = weights(POLICY_NET, self.sent, net, Some(head), consumed, self.sent);
+        policy.learner = self.learner;
         self.policy_out.publish(&policy)?;
         while self.next_due <= consumed {
             self.next_due += self.replica.every();
@@ -378,13 +383,23 @@ pub fn run_reward_learner(
         rejects.clone(),
         learners.stop_check(),
     )?;
+    // The policy learner's policies, only from a learner of the run.
     let policies: Latest<Weights> = Latest::new(
         session,
         keys.weights(POLICY_NET),
         rejects.clone(),
-        move |_, w: &Weights| w.check_policy(od, ad),
-        |old: &Weights, new: &Weights| new.version > old.version,
+        {
+            let learners = learners.clone();
+            move |_, w: &Weights| {
+                w.check_policy(od, ad)?;
+                learners.check_sender(w.learner)
+            }
+        },
+        |old: &Weights, new: &Weights| {
+            saferl_bus::replaces((old.learner, old.version), (new.learner, new.version))
+        },
     )?;
+    learners.ask_on_join(&policies);
     let states_out: Board<ModelState> = Board::new(session, keys.model_state("reward"))?;
     let metrics_out = saferl_bus::Outbox::new(session, keys.metrics(Role::RewardLearner, 0))?;
     let _alive = declare_alive(session, keys.alive(Role::RewardLearner, 0))?;

@@ -119,6 +119,7 @@ pub fn schedule_for(
                     cfg,
                     rejects,
                     t.stop_flag(),
+                    t.learner,
                 )?)),
                 false => s.beside.push(Box::new(learner)),
             }
