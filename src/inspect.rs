@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use crate::plot::{line_chart, smooth, Series};
 use anyhow::{anyhow, Result};
-use saferl_record::{replay as replay_recording, Recording};
+use saferl_record::{replay as replay_recording, RecordedMessage, Recording, BINARY_ENCODING};
 use saferl_wire::AnyMessage;
 use serde_json::json;
 use zenoh::Wait;
@@ -28,46 +28,84 @@ pub struct Curves {
     /// (env steps, mean evaluation return).
     pub evals: Vec<(f64, f64)>,
     pub undecodable: u64,
+    /// Each actor's env steps at its last episode.
+    actor_steps: BTreeMap<u32, u64>,
 }
 
 pub fn curves(rec: &Recording) -> Curves {
     let mut c = Curves::default();
-    let mut actor_steps: BTreeMap<u32, u64> = BTreeMap::new();
-    for (_, msg) in rec.decoded() {
-        match msg {
+    for m in &rec.messages {
+        c.add(m);
+    }
+    c
+}
+
+impl Curves {
+    /// One recorded message more, in recorded order (JSON mirrors ignored).
+    pub fn add(&mut self, m: &RecordedMessage) {
+        if m.encoding != BINARY_ENCODING {
+            return;
+        }
+        match saferl_wire::decode_any(&m.data) {
             Ok(AnyMessage::Episode(e)) => {
-                actor_steps.insert(e.actor, e.env_steps);
-                let total: u64 = actor_steps.values().sum();
-                c.episodes.push((total as f64, e.ret));
-                c.lengths.push(e.length);
-                c.costs.push(e.cost);
-                c.versions.push(e.policy_version);
+                self.actor_steps.insert(e.actor, e.env_steps);
+                let total: u64 = self.actor_steps.values().sum();
+                self.episodes.push((total as f64, e.ret));
+                self.lengths.push(e.length);
+                self.costs.push(e.cost);
+                self.versions.push(e.policy_version);
             }
             // Evaluations come from the evaluator, or from a learner that
             // evaluated inline (no evaluator in the run).
             Ok(AnyMessage::Metrics(m)) if m.role == "learner" || m.role == "evaluator" => {
                 if let Some(v) = m.get("eval_return_mean") {
-                    c.evals.push((m.env_steps as f64, v));
+                    self.evals.push((m.env_steps as f64, v));
                 }
             }
             Ok(_) => {}
-            Err(_) => c.undecodable += 1,
+            Err(_) => self.undecodable += 1,
         }
     }
-    c
+}
+
+/// What `inspect` counts of a recording, message by message: it never
+/// holds the recording, so a file of any size reads in a chunk's memory.
+#[derive(Default)]
+struct Tally {
+    /// Messages per channel, in first-seen order, with encoding and schema.
+    channels: Vec<(String, u64, String, String)>,
+    index: std::collections::HashMap<String, usize>,
+    transitions: usize,
+    curves: Curves,
+}
+
+impl Tally {
+    fn add(&mut self, m: RecordedMessage) {
+        let i = *self.index.entry(m.topic.clone()).or_insert_with(|| {
+            self.channels
+                .push((m.topic.clone(), 0, m.encoding.clone(), m.schema.clone()));
+            self.channels.len() - 1
+        });
+        self.channels[i].1 += 1;
+        if let Some(b) = m.actor_transitions() {
+            self.transitions += b.len();
+        }
+        self.curves.add(&m);
+    }
 }
 
 pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
-    let (rec, segments) = Recording::read_run_segments(file)?;
-    let transitions: usize = rec.transition_batches().iter().map(|b| b.len()).sum();
-    let channels = rec.channel_counts();
-    let mut encodings: BTreeMap<&str, (&str, &str)> = BTreeMap::new();
-    for m in &rec.messages {
-        encodings
-            .entry(&m.topic)
-            .or_insert((&m.encoding, &m.schema));
-    }
-    let c = curves(&rec);
+    let mut tally = Tally::default();
+    let (rec, segments) = Recording::scan_run(file, |m| {
+        tally.add(m);
+        std::ops::ControlFlow::Continue(())
+    })?;
+    let Tally {
+        channels,
+        transitions,
+        curves: c,
+        ..
+    } = tally;
     let plot_path: PathBuf = plot.map(Path::to_path_buf).unwrap_or_else(|| {
         // Next to the run's first segment.
         let first = &segments.paths[0];
@@ -114,11 +152,11 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
             "truncated": rec.truncated,
             "skipped": rec.skipped,
             "metadata": rec.metadata.iter().filter(|(k, _)| *k != "config").collect::<BTreeMap<_, _>>(),
-            "channels": channels.iter().map(|(k, n)| json!({
+            "channels": channels.iter().map(|(k, n, encoding, schema)| json!({
                 "key": k,
                 "messages": n,
-                "encoding": encodings.get(k.as_str()).map(|e| e.0),
-                "schema": encodings.get(k.as_str()).map(|e| e.1),
+                "encoding": encoding,
+                "schema": schema,
             })).collect::<Vec<_>>(),
             "transitions": transitions,
             "episodes": returns.len(),
@@ -156,8 +194,7 @@ pub fn inspect(file: &Path, json_out: bool, plot: Option<&Path>) -> Result<()> {
         say!("  {k}: {v}");
     }
     say!("  {:<48} {:>9}  encoding / schema", "channel", "messages");
-    for (k, n) in &channels {
-        let (e, s) = encodings.get(k.as_str()).copied().unwrap_or(("", ""));
+    for (k, n, e, s) in &channels {
         say!("  {k:<48} {n:>9}  {e} / {s}");
     }
     say!("  transitions: {transitions}");
@@ -191,18 +228,11 @@ pub fn replay(
             return Err(anyhow!("--speed {s}: must be a positive number"));
         }
     }
-    let rec = Recording::read_run(file)?;
-    if let Some(t) = &rec.truncated {
-        say_err!("replay: the file ends early ({t}); replaying what it holds");
-    }
-    for s in &rec.skipped {
-        say_err!("replay: skipped an unreadable part ({s}); replaying what follows");
-    }
+    let metadata = Recording::run_metadata(file)?;
     let rename = match run {
         Some(new) => {
             saferl_wire::keys::check_run_name(&new).map_err(|e| anyhow!("--run: {e}"))?;
-            let old = rec
-                .metadata
+            let old = metadata
                 .get("run")
                 .ok_or_else(|| anyhow!("the recording names no run; cannot rename it"))?;
             Some((format!("saferl/{old}/"), format!("saferl/{new}/")))
@@ -212,7 +242,14 @@ pub fn replay(
     let session = net_options(net).open()?;
     // Let subscribers that connect to us discover us before the first message.
     std::thread::sleep(std::time::Duration::from_millis(500));
-    let counts = replay_recording(&session, &rec, speed, rename, with_control, &stop_flag())?;
+    let (counts, scanned) =
+        replay_recording(&session, file, speed, rename, with_control, &stop_flag())?;
+    if let Some(t) = &scanned.truncated {
+        say_err!("replay: the file ends early ({t}); replayed what it holds");
+    }
+    for s in &scanned.skipped {
+        say_err!("replay: skipped an unreadable part ({s}); replayed what follows");
+    }
     let control = if with_control {
         "control messages included".to_string()
     } else {

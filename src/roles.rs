@@ -310,7 +310,7 @@ fn learner_resume(r: &ResumeFrom, ctx: &RoleContext) -> Result<LearnerResume> {
                     path.display()
                 ));
             }
-            Recording::read_run(&path)?.transition_batches()
+            Recording::run_transitions(&path)?
         }
     };
     Ok(LearnerResume { checkpoint, data })
@@ -322,7 +322,7 @@ fn recorded_transitions(paths: &[PathBuf]) -> Result<Vec<saferl_wire::Transition
     let mut ids: std::collections::BTreeMap<(usize, u32), u32> = Default::default();
     let mut out = Vec::new();
     for (k, path) in paths.iter().enumerate() {
-        let batches = Recording::read_run(path)?.transition_batches();
+        let batches = Recording::run_transitions(path)?;
         if batches.is_empty() {
             return Err(anyhow!(
                 "--from {}: no recorded transitions",

@@ -377,9 +377,8 @@ pub fn load_expert(
         return Ok(None);
     };
     // The same reading as `learner --from`: a recording or a run folder, all segments.
-    let batches = saferl_record::Recording::read_run(Path::new(path))
-        .with_context(|| format!("config key `expert.path`: read {path}"))?
-        .transition_batches();
+    let batches = saferl_record::Recording::run_transitions(Path::new(path))
+        .with_context(|| format!("config key `expert.path`: read {path}"))?;
     let expert = saferl_learner::Expert::from_batches(&batches, config.expert.trajectories)
         .map_err(|e| anyhow!("config key `expert.path` ({path}): {e}"))?;
     tracing::info!(

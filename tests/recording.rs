@@ -2,6 +2,7 @@
 
 mod common;
 
+use std::path::Path;
 use std::time::Duration;
 
 use common::*;
@@ -24,6 +25,35 @@ fn episode(i: u64) -> Vec<u8> {
     })
 }
 
+/// `saferl record` of run `run` into `path` (with `extra` arguments),
+/// listening for the test's own session, which it returns once the
+/// recorder is there.
+fn recorder(cfg: &Path, run: &str, path: &Path, extra: &[&str]) -> (Proc, zenoh::Session) {
+    let endpoint = free_endpoint();
+    let rec = Proc::spawn(
+        "recorder",
+        saferl()
+            .arg("record")
+            .arg(cfg)
+            .args(["--listen", &endpoint, "--path"])
+            .arg(path)
+            .args(extra),
+    );
+    let session = NetOptions {
+        connect: vec![endpoint],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    assert!(saferl_bus::wait_for_liveliness(
+        &session,
+        &format!("saferl/{run}/alive/recorder/*"),
+        Duration::from_secs(30)
+    )
+    .unwrap());
+    (rec, session)
+}
+
 /// A recorder killed with SIGKILL leaves a file that reads up to its last
 /// complete chunk; one stopped with SIGINT leaves a complete file.
 #[test]
@@ -32,33 +62,8 @@ fn a_killed_recorder_leaves_a_readable_recording() {
     let cfg = small_config(&dir, "crash", "sac", 100);
     for sig in [libc::SIGKILL, libc::SIGINT] {
         let path = dir.join(format!("rec-{sig}.mcap"));
-        let endpoint = free_endpoint();
-        let mut rec = Proc::spawn(
-            "recorder",
-            saferl().args([
-                "record",
-                cfg.to_str().unwrap(),
-                "--listen",
-                &endpoint,
-                "--path",
-                path.to_str().unwrap(),
-                "--set",
-                "record.flush_every_s=0.2",
-            ]),
-        );
-        let session = NetOptions {
-            connect: vec![endpoint.clone()],
-            listen: vec!["tcp/127.0.0.1:0".into()],
-            ..Default::default()
-        }
-        .open()
-        .unwrap();
-        assert!(saferl_bus::wait_for_liveliness(
-            &session,
-            "saferl/crash/alive/recorder/*",
-            Duration::from_secs(30)
-        )
-        .unwrap());
+        let (mut rec, session) =
+            recorder(&cfg, "crash", &path, &["--set", "record.flush_every_s=0.2"]);
         for i in 0..300 {
             session
                 .put("saferl/crash/episode/0", episode(i))
@@ -333,30 +338,7 @@ fn a_recording_holds_a_bounded_number_of_channels() {
     let dir = scratch("recorder-channels");
     let cfg = small_config(&dir, "channels", "sac", 100);
     let path = dir.join("rec.mcap");
-    let endpoint = free_endpoint();
-    let mut rec = Proc::spawn(
-        "recorder",
-        saferl().args([
-            "record",
-            cfg.to_str().unwrap(),
-            "--listen",
-            &endpoint,
-            "--path",
-            path.to_str().unwrap(),
-        ]),
-    );
-    let session = NetOptions {
-        connect: vec![endpoint.clone()],
-        ..Default::default()
-    }
-    .open()
-    .unwrap();
-    assert!(saferl_bus::wait_for_liveliness(
-        &session,
-        "saferl/channels/alive/recorder/*",
-        Duration::from_secs(30)
-    )
-    .unwrap());
+    let (mut rec, session) = recorder(&cfg, "channels", &path, &[]);
     let keys = saferl_record::MAX_CHANNELS / 2 + 1000;
     for i in 0..keys {
         let m = wire::Metrics {
@@ -395,4 +377,81 @@ fn a_recording_holds_a_bounded_number_of_channels() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("no rejection count in {line:?}"));
     assert!(rejected >= 1000, "{line}");
+}
+
+/// `inspect` streams a recording: a 270 MB file (75 policies of a million
+/// scarcely compressible parameters) is read with a peak memory far below its
+/// size (loading it whole took twice its size: its bytes, then its messages).
+#[test]
+fn inspect_streams_a_large_recording() {
+    let dir = scratch("recording-large");
+    let path = dir.join("large.mcap");
+    let cfg = saferl_core::config::RecordConfig::default();
+    let mut rec = saferl_record::McapRecorder::create(&path, &cfg, Default::default()).unwrap();
+    let spec = saferl_core::nn::MlpSpec::new(
+        vec![999, 1000],
+        saferl_core::nn::Activation::Relu,
+        saferl_core::nn::Activation::Identity,
+    );
+    let mut rng = saferl_core::rng::Rng::new(5);
+    let params: Vec<f32> = (0..spec.num_params())
+        .map(|_| rng.next_u64() as u32 as f32)
+        .collect();
+    for version in 1..=75 {
+        let w = wire::Weights {
+            net: "actor".into(),
+            version,
+            learner: 1,
+            spec: spec.clone(),
+            params: params.iter().map(|p| p + version as f32).collect(),
+            head: None,
+            trained_steps: 0,
+            updates: 0,
+        };
+        let bytes = wire::encode(&w);
+        rec.write(
+            "saferl/large/weights/actor",
+            &bytes,
+            &wire::AnyMessage::Weights(w),
+            version,
+        )
+        .unwrap();
+    }
+    rec.finish().unwrap();
+    let size = std::fs::metadata(&path).unwrap().len();
+    assert!(size > 250 << 20, "{size} bytes");
+    // Reaped by wait4 below, which also gives its peak memory.
+    #[allow(clippy::zombie_processes)]
+    let child = saferl()
+        .args(["inspect", path.to_str().unwrap(), "--json"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id() as libc::pid_t;
+    let out = {
+        let mut stdout = String::new();
+        std::io::Read::read_to_string(&mut child.stdout.unwrap(), &mut stdout).unwrap();
+        stdout
+    };
+    let (mut status, mut usage) = (0, unsafe { std::mem::zeroed::<libc::rusage>() });
+    // SAFETY: wait4(2) on our own child, into locals.
+    assert_eq!(unsafe { libc::wait4(pid, &mut status, 0, &mut usage) }, pid);
+    assert!(
+        libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0,
+        "{out}"
+    );
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["channels"][0]["messages"], 75, "{v}");
+    let peak = usage.ru_maxrss as u64 * 1024;
+    eprintln!(
+        "inspect: peak {} MB on a {} MB file",
+        peak >> 20,
+        size >> 20
+    );
+    assert!(
+        peak < size / 3,
+        "inspect peaked at {} MB on a {} MB file",
+        peak >> 20,
+        size >> 20
+    );
 }

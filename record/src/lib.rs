@@ -19,6 +19,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -297,54 +298,242 @@ pub struct Recording {
     pub skipped: Vec<String>,
 }
 
-impl Recording {
-    pub fn read(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
-        Self::from_bytes(&bytes)
+/// What a scan of a recording finds besides its messages: its metadata,
+/// what was wrong at the end of a file cut off mid-write, and the corrupt
+/// chunks it read past.
+#[derive(Clone, Debug, Default)]
+pub struct Scanned {
+    pub metadata: BTreeMap<String, String>,
+    pub truncated: Option<String>,
+    pub skipped: Vec<String>,
+}
+
+/// MCAP records to messages, whichever way the file is read: channels by
+/// id, from the summary when the file was finished (a chunk lost in the
+/// middle may have held a channel's record) and as the file declares them;
+/// a chunk read whole or skipped whole.
+struct Records<'v> {
+    /// Stop at the metadata (it comes first).
+    metadata_only: bool,
+    done: bool,
+    schemas: HashMap<u16, String>,
+    channels: HashMap<u16, (String, String, String)>,
+    scanned: Scanned,
+    visit: &'v mut dyn FnMut(RecordedMessage) -> ControlFlow<()>,
+}
+
+impl<'v> Records<'v> {
+    fn new(
+        visit: &'v mut dyn FnMut(RecordedMessage) -> ControlFlow<()>,
+        summary: Option<mcap::Summary>,
+    ) -> Self {
+        let mut channels = HashMap::new();
+        for (id, c) in summary.iter().flat_map(|s| &s.channels) {
+            let schema = c
+                .schema
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default();
+            channels.insert(*id, (c.topic.clone(), c.message_encoding.clone(), schema));
+        }
+        Records {
+            metadata_only: false,
+            done: false,
+            schemas: HashMap::new(),
+            channels,
+            scanned: Scanned::default(),
+            visit,
+        }
     }
 
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+    fn take(&mut self, r: mcap::records::Record<'_>) {
         use mcap::records::Record;
-        let mut rec = Recording::default();
-        // Channels by id: from the summary when the file was finished (a
-        // chunk lost in the middle may have held a channel's record), and
-        // as the file declares them.
-        let mut schemas: HashMap<u16, String> = HashMap::new();
-        let mut channels: HashMap<u16, (String, String, String)> = HashMap::new();
-        if let Ok(Some(summary)) = mcap::Summary::read(bytes) {
-            for (id, c) in &summary.channels {
-                let schema = c
-                    .schema
-                    .as_ref()
-                    .map(|s| s.name.clone())
-                    .unwrap_or_default();
-                channels.insert(*id, (c.topic.clone(), c.message_encoding.clone(), schema));
-            }
-        }
-        let mut take = |r: Record<'_>, rec: &mut Recording| match r {
+        match r {
             Record::Schema { header, .. } => {
-                schemas.insert(header.id, header.name);
+                self.schemas.insert(header.id, header.name);
             }
             Record::Channel(c) => {
-                let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                channels.insert(c.id, (c.topic, c.message_encoding, schema));
+                let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                self.channels
+                    .insert(c.id, (c.topic, c.message_encoding, schema));
             }
-            Record::Message { header, data } => match channels.get(&header.channel_id) {
-                Some((topic, encoding, schema)) => rec.messages.push(RecordedMessage {
-                    topic: topic.clone(),
-                    encoding: encoding.clone(),
-                    schema: schema.clone(),
-                    log_time: header.log_time,
-                    data: data.into_owned(),
-                }),
-                None => rec.skipped.push(format!(
+            Record::Message { header, data } => match self.channels.get(&header.channel_id) {
+                Some((topic, encoding, schema)) => {
+                    let m = RecordedMessage {
+                        topic: topic.clone(),
+                        encoding: encoding.clone(),
+                        schema: schema.clone(),
+                        log_time: header.log_time,
+                        data: data.into_owned(),
+                    };
+                    if (self.visit)(m).is_break() {
+                        self.done = true;
+                    }
+                }
+                None => self.scanned.skipped.push(format!(
                     "a message on channel {}, whose record was lost",
                     header.channel_id
                 )),
             },
-            Record::Metadata(m) if m.name == "saferl" => rec.metadata = m.metadata,
+            Record::Metadata(m) if m.name == "saferl" => {
+                self.scanned.metadata = m.metadata;
+                self.done = self.metadata_only;
+            }
             _ => {}
+        }
+    }
+
+    /// Record `i` of the data section.
+    fn top(&mut self, i: usize, r: mcap::records::Record<'_>) {
+        match r {
+            mcap::records::Record::Chunk { header, data } => {
+                // A corrupt chunk (its compression or checksum broken) costs
+                // its own messages, not the ones after it.
+                let records: Result<Vec<_>, _> =
+                    mcap::read::ChunkReader::new(header, &data).and_then(|c| c.collect());
+                match records {
+                    Ok(records) => {
+                        for r in records {
+                            if self.done {
+                                break;
+                            }
+                            self.take(r);
+                        }
+                    }
+                    Err(e) => self
+                        .scanned
+                        .skipped
+                        .push(format!("chunk (record {i}): {e}")),
+                }
+            }
+            r => self.take(r),
+        }
+    }
+
+    fn finish(self) -> Scanned {
+        let s = self.scanned;
+        if !s.skipped.is_empty() {
+            tracing::warn!(
+                "{} unreadable parts skipped: {}",
+                s.skipped.len(),
+                s.skipped.join("; ")
+            );
+        }
+        s
+    }
+}
+
+impl Recording {
+    /// The whole file in memory; [`Recording::scan`] streams it instead.
+    pub fn read(path: &Path) -> Result<Self> {
+        let mut messages = Vec::new();
+        let scanned = Self::scan(path, |m| {
+            messages.push(m);
+            ControlFlow::Continue(())
+        })?;
+        Ok(Recording::of(messages, scanned))
+    }
+
+    fn of(messages: Vec<RecordedMessage>, s: Scanned) -> Self {
+        Recording {
+            messages,
+            metadata: s.metadata,
+            truncated: s.truncated,
+            skipped: s.skipped,
+        }
+    }
+
+    /// Every message of the file at `path` to `visit`, in order, until it
+    /// breaks, read a chunk at a time (memory bounded by a chunk, whatever
+    /// the file's size); a file cut off mid-write yields every message up
+    /// to its last complete chunk, a corrupt chunk is skipped and what
+    /// follows is read.
+    pub fn scan(
+        path: &Path,
+        mut visit: impl FnMut(RecordedMessage) -> ControlFlow<()>,
+    ) -> Result<Scanned> {
+        Self::scan_inner(path, &mut visit, false)
+    }
+
+    /// The metadata of the file at `path`, reading only its first records.
+    pub fn scan_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
+        Ok(Self::scan_inner(path, &mut |_| ControlFlow::Continue(()), true)?.metadata)
+    }
+
+    fn scan_inner(
+        path: &Path,
+        visit: &mut dyn FnMut(RecordedMessage) -> ControlFlow<()>,
+        metadata_only: bool,
+    ) -> Result<Scanned> {
+        use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+        use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
+        use std::io::{Read, Seek};
+        let open = || File::open(path).with_context(|| format!("read {}", path.display()));
+        // The summary, when the file was finished (a failure to read one is none).
+        let summary = (!metadata_only).then(|| -> Result<Option<mcap::Summary>> {
+            let mut file = open()?;
+            let mut reader = SummaryReader::new();
+            while let Some(event) = reader.next_event() {
+                match event? {
+                    SummaryReadEvent::ReadRequest(n) => {
+                        let read = file.read(reader.insert(n))?;
+                        reader.notify_read(read);
+                    }
+                    SummaryReadEvent::SeekRequest(to) => reader.notify_seeked(file.seek(to)?),
+                }
+            }
+            Ok(reader.finish())
+        });
+        let summary = summary.and_then(|s| s.ok().flatten());
+        let mut file = std::io::BufReader::with_capacity(1 << 20, open()?);
+        let mut records = Records::new(visit, summary);
+        records.metadata_only = metadata_only;
+        // Chunks whole, to skip a corrupt one; no record over 1 GiB (a
+        // corrupt length must not allocate; saferl's messages are at most
+        // 128 MiB).
+        let mut reader = LinearReader::new_with_options(
+            LinearReaderOptions::default()
+                .with_emit_chunks(true)
+                .with_record_length_limit(1 << 30),
+        );
+        let mut i = 0;
+        while let Some(event) = reader.next_event().filter(|_| !records.done) {
+            match event {
+                Ok(LinearReadEvent::ReadRequest(n)) => {
+                    let read = file
+                        .read(reader.insert(n))
+                        .with_context(|| format!("read {}", path.display()))?;
+                    reader.notify_read(read);
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => {
+                    match mcap::parse_record(opcode, data) {
+                        Ok(r) => records.top(i, r),
+                        Err(e) => {
+                            records.scanned.truncated = Some(e.to_string());
+                            break;
+                        }
+                    }
+                    i += 1;
+                }
+                Err(e) if i == 0 => return Err(anyhow!("not an MCAP file: {e}")),
+                Err(e) => {
+                    records.scanned.truncated = Some(e.to_string());
+                    break;
+                }
+            }
+        }
+        Ok(records.finish())
+    }
+
+    /// A recording held in memory (what [`Recording::read`] gives for a file).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let mut messages = Vec::new();
+        let mut visit = |m| {
+            messages.push(m);
+            ControlFlow::Continue(())
         };
+        let summary = mcap::Summary::read(bytes).ok().flatten();
+        let mut records = Records::new(&mut visit, summary);
         let reader = mcap::read::LinearReader::new_with_options(
             bytes,
             mcap::read::Options::IgnoreEndMagic.into(),
@@ -352,36 +541,15 @@ impl Recording {
         .map_err(|e| anyhow!("not an MCAP file: {e}"))?;
         for (i, r) in reader.enumerate() {
             match r {
-                Ok(Record::Chunk { header, data }) => {
-                    // A chunk is read whole or skipped whole: a corrupt one
-                    // (its compression or checksum broken) costs its own
-                    // messages, not the ones after it.
-                    let records: Result<Vec<_>, _> =
-                        mcap::read::ChunkReader::new(header, &data).and_then(|c| c.collect());
-                    match records {
-                        Ok(records) => {
-                            for r in records {
-                                take(r, &mut rec);
-                            }
-                        }
-                        Err(e) => rec.skipped.push(format!("chunk (record {i}): {e}")),
-                    }
-                }
-                Ok(r) => take(r, &mut rec),
+                Ok(r) => records.top(i, r),
                 Err(e) => {
-                    rec.truncated = Some(e.to_string());
+                    records.scanned.truncated = Some(e.to_string());
                     break;
                 }
             }
         }
-        if !rec.skipped.is_empty() {
-            tracing::warn!(
-                "{} unreadable parts skipped: {}",
-                rec.skipped.len(),
-                rec.skipped.join("; ")
-            );
-        }
-        Ok(rec)
+        let scanned = records.finish();
+        Ok(Recording::of(messages, scanned))
     }
 
     /// The raw (wire) messages, decoded; JSON mirrors are skipped.
@@ -844,10 +1012,14 @@ pub fn is_control_topic(topic: &str) -> bool {
     )
 }
 
-/// What a replay republishes: the recording's wire messages (not the JSON
-/// mirrors), in order, without control messages (those on `control/` keys,
-/// or of the control kind anywhere) unless `with_control`. Returns them and
-/// how many control messages were left out.
+/// Whether a recorded message is a control message: on a `control/` key
+/// or of kind `Control`.
+fn is_control(m: &RecordedMessage) -> bool {
+    is_control_topic(&m.topic) || matches!(wire::peek_kind(&m.data), Ok((Kind::Control, _)))
+}
+
+/// The wire messages a replay republishes (the JSON mirrors never), and how
+/// many control messages it leaves out unless `with_control`.
 pub fn replayed_messages(
     recording: &Recording,
     with_control: bool,
@@ -858,8 +1030,7 @@ pub fn replayed_messages(
         .iter()
         .filter(|m| m.encoding == BINARY_ENCODING)
         .filter(|m| {
-            let control = is_control_topic(&m.topic)
-                || matches!(wire::peek_kind(&m.data), Ok((Kind::Control, _)));
+            let control = is_control(m);
             if control && !with_control {
                 dropped += 1;
             }
@@ -878,25 +1049,24 @@ pub struct ReplayCounts {
     pub control_dropped: u64,
 }
 
-/// Republish a recording's wire messages onto zenoh, at recorded pace scaled
-/// by `speed` (None: as fast as possible). `rename` maps the recorded run
-/// prefix to another (replay into a new run name). Control messages (stop,
-/// acknowledgements, collection and evaluation requests) are left out unless
-/// `with_control`, so that a replay never stops or steers a live run. With
-/// them the replay stands in for the recorded learners: it holds a liveliness
-/// token for each one its control messages name, since the roles of a run
-/// take stops and acknowledgements only from learners they have seen join.
+/// Republish a run's recorded wire messages (the run folder or segment at
+/// `path`, streamed: a chunk in memory at a time) onto zenoh, at recorded
+/// pace scaled by `speed` (None: as fast as possible). `rename` maps the
+/// recorded run prefix to another (replay into a new run name). Control
+/// messages (stop, acknowledgements, collection and evaluation requests)
+/// are left out unless `with_control`, so that a replay never stops or
+/// steers a live run. With them the replay stands in for the recorded
+/// learners: it holds a liveliness token for each one its control messages
+/// name (found by a first pass), since the roles of a run take stops and
+/// acknowledgements only from learners they have seen join.
 pub fn replay(
     session: &Session,
-    recording: &Recording,
+    path: &Path,
     speed: Option<f64>,
     rename: Option<(String, String)>,
     with_control: bool,
     stop: &AtomicBool,
-) -> Result<ReplayCounts> {
-    let start = Instant::now();
-    let first = recording.messages.first().map(|m| m.log_time).unwrap_or(0);
-    let (messages, control_dropped) = replayed_messages(recording, with_control);
+) -> Result<(ReplayCounts, Scanned)> {
     let renamed = |topic: &str| match &rename {
         Some((from, to)) if topic.starts_with(from.as_str()) => {
             format!("{to}{}", &topic[from.len()..])
@@ -904,25 +1074,38 @@ pub fn replay(
         _ => topic.to_string(),
     };
     let mut learners = std::collections::BTreeSet::new();
-    for m in &messages {
-        let Some((prefix, _)) = m.topic.split_once("/control/") else {
-            continue;
-        };
-        if let Ok(Control::Stop { learner, .. } | Control::Ack { learner, .. }) =
-            wire::decode::<Control>(&m.data)
-        {
-            learners.insert(renamed(&format!("{prefix}/alive/learner/{learner}")));
-        }
+    if with_control {
+        Recording::scan_run(path, |m| {
+            if let Some((prefix, _)) = m.topic.split_once("/control/") {
+                if let Ok(Control::Stop { learner, .. } | Control::Ack { learner, .. }) =
+                    wire::decode::<Control>(&m.data)
+                {
+                    learners.insert(renamed(&format!("{prefix}/alive/learner/{learner}")));
+                }
+            }
+            ControlFlow::Continue(())
+        })?;
     }
     let _tokens = learners
         .into_iter()
         .map(|key| saferl_bus::declare_alive(session, key))
         .collect::<Result<Vec<_>>>()?;
-    let mut sent = 0;
-    for m in messages {
+    let start = Instant::now();
+    let mut first = None;
+    let mut counts = ReplayCounts::default();
+    let mut failed = None;
+    let (scanned, _) = Recording::scan_run(path, |m| {
         if stop.load(Ordering::Relaxed) {
-            break;
+            return ControlFlow::Break(());
         }
+        if m.encoding != BINARY_ENCODING {
+            return ControlFlow::Continue(());
+        }
+        if !with_control && is_control(&m) {
+            counts.control_dropped += 1;
+            return ControlFlow::Continue(());
+        }
+        let first = *first.get_or_insert(m.log_time);
         if let Some(speed) = speed {
             let due =
                 Duration::from_nanos(((m.log_time.saturating_sub(first)) as f64 / speed) as u64);
@@ -932,17 +1115,21 @@ pub fn replay(
             }
         }
         let topic = renamed(&m.topic);
-        session
-            .put(topic.clone(), m.data.clone())
+        if let Err(e) = session
+            .put(topic.clone(), m.data)
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
-            .map_err(|e| anyhow!("replay put {topic}: {e}"))?;
-        sent += 1;
+        {
+            failed = Some(anyhow!("replay put {topic}: {e}"));
+            return ControlFlow::Break(());
+        }
+        counts.sent += 1;
+        ControlFlow::Continue(())
+    })?;
+    match failed {
+        Some(e) => Err(e),
+        None => Ok((counts, scanned)),
     }
-    Ok(ReplayCounts {
-        sent,
-        control_dropped,
-    })
 }
 
 #[cfg(test)]

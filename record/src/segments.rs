@@ -19,13 +19,14 @@
 //! `resumed_from`. Messages without a step count are kept.
 
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
 
 use saferl_wire::{self as wire, AnyMessage, Control, TransitionBatch};
 
-use crate::{RecordedMessage, Recording, BINARY_ENCODING, JSON_SUFFIX};
+use crate::{RecordedMessage, Recording, Scanned, BINARY_ENCODING, JSON_SUFFIX};
 
 /// Metadata key of a resumed segment: each actor's env steps at the checkpoint.
 pub const RESUMED_FROM: &str = "resumed_from";
@@ -304,57 +305,6 @@ pub struct RunSegments {
     pub superseded: u64,
 }
 
-/// Segments (in order, each with its path) as one recording; returns it and
-/// how many messages were superseded.
-fn merge(segments: Vec<(PathBuf, Recording)>) -> Result<(Recording, u64)> {
-    let resumes = segments
-        .iter()
-        .map(|(p, r)| resumed_from(&r.metadata).with_context(|| p.display().to_string()))
-        .collect::<Result<Vec<_>>>()?;
-    let many = segments.len() > 1;
-    let mut out = Recording::default();
-    let mut truncated = Vec::new();
-    let mut superseded = 0;
-    for (j, (path, rec)) in segments.into_iter().enumerate() {
-        let mut cutoff = Cutoff::default();
-        for r in resumes[j + 1..].iter().flatten() {
-            cutoff.add(r);
-        }
-        if j == 0 {
-            out.metadata = rec.metadata;
-        }
-        if let Some(t) = rec.truncated {
-            truncated.push(if many {
-                format!("{}: {t}", path.display())
-            } else {
-                t
-            });
-        }
-        out.skipped.extend(rec.skipped.into_iter().map(|s| {
-            if many {
-                format!("{}: {s}", path.display())
-            } else {
-                s
-            }
-        }));
-        if cutoff.is_empty() {
-            out.messages.extend(rec.messages);
-            continue;
-        }
-        for m in rec.messages {
-            if cutoff.supersedes(steps_of(&m)) {
-                superseded += 1;
-            } else {
-                out.messages.push(m);
-            }
-        }
-    }
-    if !truncated.is_empty() {
-        out.truncated = Some(truncated.join("; "));
-    }
-    Ok((out, superseded))
-}
-
 impl Recording {
     /// A run's segments read as one recording (path: a run folder holding
     /// recording.mcap, or a first segment file; a later segment file also
@@ -364,22 +314,91 @@ impl Recording {
         Ok(Self::read_run_segments(path)?.0)
     }
 
+    /// Every actor's transitions of a run (as [`Recording::transition_batches`]
+    /// of [`Recording::read_run`]), streamed: only the batches are held.
+    pub fn run_transitions(path: &Path) -> Result<Vec<TransitionBatch>> {
+        let mut batches = Vec::new();
+        Self::scan_run(path, |m| {
+            batches.extend(m.actor_transitions());
+            ControlFlow::Continue(())
+        })?;
+        Ok(batches)
+    }
+
+    /// The metadata of a run's first segment (its first records only).
+    pub fn run_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
+        Recording::scan_metadata(&first_segment(path))
+    }
+
     /// [`read_run`](Self::read_run), and which segments it read and how
     /// many messages it dropped as superseded.
     pub fn read_run_segments(path: &Path) -> Result<(Recording, RunSegments)> {
+        let mut messages = Vec::new();
+        let (scanned, segments) = Self::scan_run(path, |m| {
+            messages.push(m);
+            ControlFlow::Continue(())
+        })?;
+        Ok((Recording::of(messages, scanned), segments))
+    }
+
+    /// [`read_run_segments`](Self::read_run_segments) streamed: every
+    /// message of the run to `visit` (until it breaks), segment after
+    /// segment, what a later segment supersedes left out, a chunk in memory
+    /// at a time.
+    pub fn scan_run(
+        path: &Path,
+        mut visit: impl FnMut(RecordedMessage) -> ControlFlow<()>,
+    ) -> Result<(Scanned, RunSegments)> {
         let first = first_segment(path);
         let paths = segment_paths(&first);
         if paths.is_empty() {
             // The error names the file that is missing.
-            Recording::read(&first)?;
+            Recording::scan_metadata(&first)?;
             return Err(anyhow!("no recording at {}", first.display()));
         }
-        let segments = paths
+        // Where each later segment resumed, from its metadata (its first records).
+        let resumes = paths
             .iter()
-            .map(|p| Ok((p.clone(), Recording::read(p)?)))
+            .map(|p| {
+                resumed_from(&Recording::scan_metadata(p)?).with_context(|| p.display().to_string())
+            })
             .collect::<Result<Vec<_>>>()?;
-        let (rec, superseded) = merge(segments)?;
-        Ok((rec, RunSegments { paths, superseded }))
+        let many = paths.len() > 1;
+        let mut out = Scanned::default();
+        let mut truncated = Vec::new();
+        let mut superseded = 0;
+        let mut stopped = false;
+        for (j, path) in paths.iter().enumerate() {
+            if stopped {
+                break;
+            }
+            let mut cutoff = Cutoff::default();
+            for r in resumes[j + 1..].iter().flatten() {
+                cutoff.add(r);
+            }
+            let scanned = Recording::scan(path, |m| {
+                if !cutoff.is_empty() && cutoff.supersedes(steps_of(&m)) {
+                    superseded += 1;
+                    return ControlFlow::Continue(());
+                }
+                let flow = visit(m);
+                stopped = flow.is_break();
+                flow
+            })?;
+            if j == 0 {
+                out.metadata = scanned.metadata;
+            }
+            let named = |s: String| match many {
+                true => format!("{}: {s}", path.display()),
+                false => s,
+            };
+            truncated.extend(scanned.truncated.map(&named));
+            out.skipped.extend(scanned.skipped.into_iter().map(&named));
+        }
+        if !truncated.is_empty() {
+            out.truncated = Some(truncated.join("; "));
+        }
+        Ok((out, RunSegments { paths, superseded }))
     }
 
     /// Every TransitionBatch on an `exp/<actor>` topic (not `imagined`),
@@ -387,9 +406,18 @@ impl Recording {
     pub fn transition_batches(&self) -> Vec<TransitionBatch> {
         self.messages
             .iter()
-            .filter(|m| m.encoding == BINARY_ENCODING && exp_actor(&m.topic).is_some())
-            .filter_map(|m| wire::decode::<TransitionBatch>(&m.data).ok())
+            .filter_map(RecordedMessage::actor_transitions)
             .collect()
+    }
+}
+
+impl RecordedMessage {
+    /// An actor's transitions, if this is a batch on an `exp/<actor>` topic
+    /// (not `imagined`) that decodes.
+    pub fn actor_transitions(&self) -> Option<TransitionBatch> {
+        (self.encoding == BINARY_ENCODING && exp_actor(&self.topic).is_some())
+            .then(|| wire::decode::<TransitionBatch>(&self.data).ok())
+            .flatten()
     }
 }
 
