@@ -14,11 +14,12 @@
 
 use std::fs::File;
 use std::io::{BufWriter, Seek, Write};
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use anyhow::{anyhow, Context, Result};
 use npyz::WriterBuilder;
-use saferl_record::Recording;
+use saferl_record::{Recording, BINARY_ENCODING};
 use saferl_wire::{AnyMessage, TransitionBatch};
 
 /// How `saferl export` writes transitions.
@@ -225,24 +226,38 @@ struct Tables {
     metric_messages: u64,
 }
 
-fn write_tables(rec: &Recording, episodes: &Path, metrics: &Path) -> Result<Tables> {
-    let mut e = create(episodes)?;
-    let mut m = create(metrics)?;
-    writeln!(
-        e,
-        "actor,episode,env_index,env_steps,return,cost,length,policy_version,terminated"
-    )?;
-    writeln!(m, "role,id,env_steps,updates,wall_s,name,value")?;
-    let mut t = Tables {
-        episodes: 0,
-        metric_values: 0,
-        metric_messages: 0,
-    };
-    for (_, msg) in rec.decoded() {
+/// The episode and metric tables, written a message at a time.
+struct TableWriter {
+    episodes: BufWriter<File>,
+    metrics: BufWriter<File>,
+    counts: Tables,
+}
+
+impl TableWriter {
+    fn create(episodes: &Path, metrics: &Path) -> Result<Self> {
+        let (mut e, mut m) = (create(episodes)?, create(metrics)?);
+        writeln!(
+            e,
+            "actor,episode,env_index,env_steps,return,cost,length,policy_version,terminated"
+        )?;
+        writeln!(m, "role,id,env_steps,updates,wall_s,name,value")?;
+        Ok(TableWriter {
+            episodes: e,
+            metrics: m,
+            counts: Tables {
+                episodes: 0,
+                metric_values: 0,
+                metric_messages: 0,
+            },
+        })
+    }
+
+    fn add(&mut self, msg: &AnyMessage) -> Result<()> {
+        let t = &mut self.counts;
         match msg {
-            Ok(AnyMessage::Episode(x)) => {
+            AnyMessage::Episode(x) => {
                 writeln!(
-                    e,
+                    self.episodes,
                     "{},{},{},{},{},{},{},{},{}",
                     x.actor,
                     x.episode,
@@ -256,11 +271,11 @@ fn write_tables(rec: &Recording, episodes: &Path, metrics: &Path) -> Result<Tabl
                 )?;
                 t.episodes += 1;
             }
-            Ok(AnyMessage::Metrics(x)) => {
+            AnyMessage::Metrics(x) => {
                 let role = csv_field(&x.role);
                 for (name, value) in &x.values {
                     writeln!(
-                        m,
+                        self.metrics,
                         "{role},{},{},{},{},{},{value}",
                         x.id,
                         x.env_steps,
@@ -274,26 +289,54 @@ fn write_tables(rec: &Recording, episodes: &Path, metrics: &Path) -> Result<Tabl
             }
             _ => {}
         }
+        Ok(())
     }
-    e.flush()?;
-    m.flush()?;
-    Ok(t)
+
+    fn finish(mut self) -> Result<Tables> {
+        self.episodes.flush()?;
+        self.metrics.flush()?;
+        Ok(self.counts)
+    }
 }
 
+/// Streamed: the tables are written as the recording is read, and only the
+/// transitions are held (for their arrays).
 pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
-    let (rec, segments) = Recording::read_run_segments(file)?;
-    if let Some(t) = &rec.truncated {
-        say_err!("export: the recording ends early ({t}); exporting what it holds");
-    }
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
-    let dims = rec.decoded().find_map(|(_, m)| match m {
-        Ok(AnyMessage::Spec(s)) => Some((s.env.obs_dim, s.env.act_dim)),
-        _ => None,
-    });
-    let batches = match format {
-        Format::None => Vec::new(),
-        _ => rec.transition_batches(),
-    };
+    let (episodes, metrics) = (out.join("episodes.csv"), out.join("metrics.csv"));
+    let mut tables = TableWriter::create(&episodes, &metrics)?;
+    let (mut dims, mut batches, mut failed) = (None, Vec::new(), None);
+    let (scanned, segments) = Recording::scan_run(file, |m| {
+        if format != Format::None {
+            if let Some(b) = m.actor_transitions() {
+                batches.push(b);
+                return ControlFlow::Continue(());
+            }
+        }
+        if m.encoding != BINARY_ENCODING {
+            return ControlFlow::Continue(());
+        }
+        match saferl_wire::decode_any(&m.data) {
+            Ok(AnyMessage::Spec(s)) => {
+                dims.get_or_insert((s.env.obs_dim, s.env.act_dim));
+            }
+            Ok(msg) => {
+                if let Err(e) = tables.add(&msg) {
+                    failed = Some(e);
+                    return ControlFlow::Break(());
+                }
+            }
+            Err(_) => {}
+        }
+        ControlFlow::Continue(())
+    })?;
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    if let Some(t) = &scanned.truncated {
+        say_err!("export: the recording ends early ({t}); exported what it holds");
+    }
+    let tables = tables.finish()?;
     let t = Transitions::gather(&batches, dims)?;
     let transitions = match format {
         Format::Npz => {
@@ -308,8 +351,6 @@ pub fn export(file: &Path, out: &Path, format: Format) -> Result<()> {
         }
         Format::None => None,
     };
-    let (episodes, metrics) = (out.join("episodes.csv"), out.join("metrics.csv"));
-    let tables = write_tables(&rec, &episodes, &metrics)?;
     let mut actors: Vec<u32> = t.actor.clone();
     actors.sort_unstable();
     actors.dedup();

@@ -61,6 +61,66 @@ fn actor_learner_and_recorder_as_separate_processes() {
     assert_eq!(summary["updates"], 1300);
 }
 
+/// The recorder killed (SIGKILL) mid-run: the learner says so, the run goes
+/// on to its budget, and the file reads up to its last complete chunk (at
+/// least the ten batches it held when it was killed).
+#[test]
+fn a_killed_recorder_is_reported_and_the_run_goes_on() {
+    let dir = scratch("recorder-killed");
+    let steps = 60_000u64;
+    let cfg = small_config(&dir, "recorder-killed", "sac", steps);
+    let rendezvous = &free_endpoint();
+    let summary = dir.join("learner.json");
+    let mut learner = role(
+        "learner",
+        &cfg,
+        &dir,
+        rendezvous,
+        &["--summary", summary.to_str().unwrap()],
+    );
+    let mut recorder = role(
+        "record",
+        &cfg,
+        &dir,
+        rendezvous,
+        &["--set", "record.flush_every_s=0.1"],
+    );
+    let mut actor = role("actor", &cfg, &dir, rendezvous, &["--id", "0"]);
+    // Once its file holds ten of the actor's batches in complete chunks.
+    let path = dir.join("recording.mcap");
+    let exp = |rec: &Recording| {
+        rec.messages
+            .iter()
+            .filter(|m| m.topic == "saferl/recorder-killed/exp/0")
+            .count() as u64
+    };
+    let start = std::time::Instant::now();
+    while Recording::read(&path).map_or(0, |r| exp(&r)) < 10 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "nothing recorded"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    recorder.signal(libc::SIGKILL);
+    let _ = recorder.child.take().unwrap().wait();
+    assert!(
+        learner.running(),
+        "the run ended before the recorder was killed: make it longer"
+    );
+    actor.wait_ok(Duration::from_secs(180));
+    let out = learner.wait_ok(Duration::from_secs(180));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("the recorder left the run"), "{stderr}");
+    let s = read_json(&summary);
+    assert_eq!(s["env_steps"], steps, "the run went on to its budget: {s}");
+    let batches = exp(&Recording::read(&path).unwrap());
+    assert!(
+        (10..steps / 50).contains(&batches),
+        "{batches} batches recorded"
+    );
+}
+
 /// The learner killed (SIGKILL: no stop, no checkpoint on the way out): the
 /// other roles see its liveliness token go and end within
 /// `run.learner_gone_s` (10 s, the default) of it, so within twice zenoh's
@@ -111,6 +171,15 @@ fn a_killed_learners_run_ends_and_its_recording_is_finished() {
         assert!(start.elapsed() < Duration::from_secs(120), "no episodes");
         std::thread::sleep(Duration::from_millis(100));
     }
+    // Every role in the run (a role that never saw the learner join waits
+    // for one: on a loaded machine the evaluator once connected late), and
+    // a moment for their watches to see the learner.
+    for r in ["evaluator", "recorder", "actor"] {
+        let key = format!("saferl/learner-killed/alive/{r}/*");
+        let joined = saferl_bus::wait_for_liveliness(&session, &key, Duration::from_secs(60));
+        assert!(joined.unwrap(), "no {r} joined");
+    }
+    std::thread::sleep(Duration::from_millis(500));
     learner.signal(libc::SIGKILL);
     let killed = Instant::now();
     let bound = Duration::from_secs(20);

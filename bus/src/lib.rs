@@ -755,11 +755,17 @@ impl Members {
     /// rejected as a stranger's; its board answers again once it is known.
     pub fn ask_on_join<T: Send + 'static>(&self, latest: &Latest<T>) {
         let ask = latest.asker();
-        self.on_join.lock().unwrap().push(Arc::new(move || {
+        let hook: Hook = Arc::new(move || {
             if let Err(e) = ask.ask() {
                 tracing::warn!("{e:#}");
             }
-        }));
+        });
+        self.on_join.lock().unwrap().push(hook.clone());
+        // One that joined before the hook was there: what it sent may be
+        // held already (asking twice does no harm).
+        if !self.presence.lock().unwrap().seen.is_empty() {
+            std::thread::spawn(move || hook());
+        }
     }
 
     /// Whether every member this process saw has left the run more than
@@ -778,6 +784,11 @@ impl Members {
             );
         }
         gone
+    }
+
+    /// Whether every member this process saw has left (and one was seen).
+    pub fn all_left(&self) -> bool {
+        self.presence.lock().unwrap().none_since.is_some()
     }
 
     /// Accept `id` only if it is one of the run's.

@@ -22,7 +22,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Outbox, Rejects};
+use saferl_bus::{any, declare_alive, wait_for_liveliness, Board, Inbox, Members, Outbox, Rejects};
 use saferl_core::checkpoint::{rotate, Checkpoint, CheckpointMeta, ResumePoint};
 use saferl_core::config::{Config, Objective};
 use saferl_core::policy::Policy;
@@ -292,6 +292,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         requests: Outbox::new(session, keys.eval_requests())?,
     };
 
+    let mut recorders = RecorderWatch::new(session, keys)?;
     let start = Instant::now();
     let mut stats = Stats {
         start,
@@ -398,6 +399,7 @@ pub fn run_learner(session: &Session, mut opts: LearnerOptions) -> Result<Learne
         } else if last_metrics.elapsed() > Duration::from_secs(1) {
             last_metrics = Instant::now();
             metrics_out.send(&metrics(&stats, &t, schedule.as_ref(), now_consumed))?;
+            recorders.check();
         }
         let boundary = !cfg.checkpoint.at_episode_end || point.at_episode_end();
         if let Some(name) = checkpoints
@@ -779,6 +781,34 @@ impl Checkpoints {
         })?;
         tracing::info!("checkpoint {} at {env_steps} env steps", dir.display());
         Ok(dir)
+    }
+}
+
+/// The run's recorders, watched so that the learner says when the last
+/// one leaves mid-run (killed, its disk full): the run goes on unrecorded.
+struct RecorderWatch {
+    recorders: Members,
+    said: bool,
+}
+
+impl RecorderWatch {
+    fn new(session: &Session, keys: &Keys) -> Result<Self> {
+        Ok(RecorderWatch {
+            recorders: Members::watch(session, &keys.alive_any(Role::Recorder))?,
+            said: false,
+        })
+    }
+
+    /// Says so once each time every recorder has left.
+    fn check(&mut self) {
+        let left = self.recorders.all_left();
+        if left && !self.said {
+            tracing::error!(
+                "the recorder left the run: training goes on unrecorded (its file reads up to \
+                 its last complete chunk)"
+            );
+        }
+        self.said = left;
     }
 }
 
