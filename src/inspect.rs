@@ -81,16 +81,22 @@ struct Tally {
 
 impl Tally {
     fn add(&mut self, m: RecordedMessage) {
-        let i = *self.index.entry(m.topic.clone()).or_insert_with(|| {
-            self.channels
-                .push((m.topic.clone(), 0, m.encoding.clone(), m.schema.clone()));
-            self.channels.len() - 1
-        });
+        let i = match self.index.get(&m.topic) {
+            Some(&i) => i,
+            None => {
+                let i = self.channels.len();
+                self.index.insert(m.topic.clone(), i);
+                self.channels
+                    .push((m.topic.clone(), 0, m.encoding.clone(), m.schema.clone()));
+                i
+            }
+        };
         self.channels[i].1 += 1;
-        if let Some(b) = m.actor_transitions() {
-            self.transitions += b.len();
+        // Decoded once: a batch is no episode or metric for the curves.
+        match m.actor_transitions() {
+            Some(b) => self.transitions += b.len(),
+            None => self.curves.add(&m),
         }
-        self.curves.add(&m);
     }
 }
 

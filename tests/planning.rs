@@ -194,14 +194,7 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
     // Far more steps than the test needs: it ends the run with Ctrl-C.
     let cfg = loop_config(&dir, name, 1_000_000);
     let rendezvous = &free_endpoint();
-    let summary = dir.join("learner.json");
-    let mut learner = role(
-        "learner",
-        &cfg,
-        &dir,
-        rendezvous,
-        &["--summary", summary.to_str().unwrap()],
-    );
+    let (mut learner, summary) = learner_with_summary(&cfg, &dir, rendezvous);
     let mut recorder = role("record", &cfg, &dir, rendezvous, &[]);
     let mut first_planner = role("planner", &cfg, &dir, rendezvous, &[]);
     let mut actor = role("actor", &cfg, &dir, rendezvous, &[]);
@@ -281,7 +274,7 @@ fn killing_the_planner_makes_the_actor_fall_back_and_a_restart_resumes_planning(
             _ => {}
         }
     }
-    let summary: serde_json::Value = read_json(dir.join("learner.json"));
+    let summary: serde_json::Value = read_json(&summary);
     let consumed = summary["env_steps"].as_u64().unwrap();
     assert!(
         consumed as usize <= transitions,

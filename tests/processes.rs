@@ -18,14 +18,7 @@ fn actor_learner_and_recorder_as_separate_processes() {
     let dir = scratch("three-processes");
     let cfg = small_config(&dir, "three-procs", "sac", 1500);
     let rendezvous = &free_endpoint();
-    let summary = dir.join("learner.json");
-    let mut learner = role(
-        "learner",
-        &cfg,
-        &dir,
-        rendezvous,
-        &["--summary", summary.to_str().unwrap()],
-    );
+    let (mut learner, summary) = learner_with_summary(&cfg, &dir, rendezvous);
     let mut recorder = role("record", &cfg, &dir, rendezvous, &[]);
     let mut actor = role("actor", &cfg, &dir, rendezvous, &["--id", "0"]);
     actor.wait_ok(Duration::from_secs(180));
@@ -56,7 +49,7 @@ fn actor_learner_and_recorder_as_separate_processes() {
         versions.windows(2).all(|w| w[0] < w[1]),
         "weights versions increase: {versions:?}"
     );
-    let summary: serde_json::Value = read_json(dir.join("learner.json"));
+    let summary: serde_json::Value = read_json(&summary);
     assert_eq!(summary["env_steps"], 1500);
     assert_eq!(summary["updates"], 1300);
 }
@@ -70,14 +63,7 @@ fn a_killed_recorder_is_reported_and_the_run_goes_on() {
     let steps = 60_000u64;
     let cfg = small_config(&dir, "recorder-killed", "sac", steps);
     let rendezvous = &free_endpoint();
-    let summary = dir.join("learner.json");
-    let mut learner = role(
-        "learner",
-        &cfg,
-        &dir,
-        rendezvous,
-        &["--summary", summary.to_str().unwrap()],
-    );
+    let (mut learner, summary) = learner_with_summary(&cfg, &dir, rendezvous);
     let mut recorder = role(
         "record",
         &cfg,

@@ -370,15 +370,11 @@ type OnPayload = dyn Fn(&str, &[u8]) + Send + Sync;
 
 pub struct Latest<T> {
     slot: Arc<(Mutex<Option<T>>, Condvar)>,
-    /// The last message held back as [`WireError::Early`], offered again
-    /// when its sender is known ([`Members::ask_on_join`]).
-    held: Held,
     /// How often the value was forgotten ([`Latest::forget_when_gone`]).
     forgotten: Arc<std::sync::atomic::AtomicU64>,
     _sub: Subscriber<()>,
-    session: Session,
-    key_expr: String,
-    offer: Arc<OnPayload>,
+    /// What asks its publisher again (shared with [`Members::ask_on_join`]).
+    asker: Arc<Asker>,
 }
 
 /// A held (key, payload).
@@ -389,6 +385,8 @@ struct Asker {
     session: Session,
     key_expr: String,
     offer: Arc<OnPayload>,
+    /// The last message held back as [`WireError::Early`], offered again
+    /// when its sender is known ([`Members::ask_on_join`]).
     held: Held,
 }
 
@@ -511,12 +509,14 @@ impl<T: Send + 'static> Latest<T> {
             .map_err(|e| anyhow!("subscribe {key_expr}: {e}"))?;
         let latest = Latest {
             slot,
-            held,
             forgotten: Default::default(),
             _sub: sub,
-            session: session.clone(),
-            key_expr,
-            offer,
+            asker: Arc::new(Asker {
+                session: session.clone(),
+                key_expr,
+                offer,
+                held,
+            }),
         };
         latest.ask()?;
         Ok(latest)
@@ -526,17 +526,7 @@ impl<T: Send + 'static> Latest<T> {
     /// seen to join (a query sent before routes to it exist finds nothing,
     /// and its first publication may have gone by).
     pub fn ask(&self) -> Result<()> {
-        self.asker().ask()
-    }
-
-    /// What asks for the current message, apart from this.
-    fn asker(&self) -> Asker {
-        Asker {
-            session: self.session.clone(),
-            key_expr: self.key_expr.clone(),
-            offer: self.offer.clone(),
-            held: self.held.clone(),
-        }
+        self.asker.ask()
     }
 
     /// Forget the current value whenever the publisher whose liveliness
@@ -547,8 +537,9 @@ impl<T: Send + 'static> Latest<T> {
     pub fn forget_when_gone(&self, alive_key: &str) -> Result<Subscriber<()>> {
         let slot = self.slot.clone();
         let forgotten = self.forgotten.clone();
-        let key = self.key_expr.clone();
-        self.session
+        let key = self.asker.key_expr.clone();
+        self.asker
+            .session
             .liveliness()
             .declare_subscriber(alive_key)
             // Tokens already there too: a publisher that joined before this
@@ -754,7 +745,7 @@ impl Members {
     /// a learner's weights can overtake its liveliness token, and are then
     /// rejected as a stranger's; its board answers again once it is known.
     pub fn ask_on_join<T: Send + 'static>(&self, latest: &Latest<T>) {
-        let ask = latest.asker();
+        let ask = latest.asker.clone();
         let hook: Hook = Arc::new(move || {
             if let Err(e) = ask.ask() {
                 tracing::warn!("{e:#}");

@@ -179,6 +179,14 @@ pub fn role(role: &str, cfg: &Path, out: &Path, rendezvous: &str, extra: &[&str]
     Proc::spawn(role, cmd.args(extra))
 }
 
+/// The learner `role` of `cfg` (the rendezvous), writing its summary to
+/// `<out>/learner.json`, whose path comes back with it.
+pub fn learner_with_summary(cfg: &Path, out: &Path, rendezvous: &str) -> (Proc, PathBuf) {
+    let summary = out.join("learner.json");
+    let args = ["--summary", summary.to_str().unwrap()];
+    (role("learner", cfg, out, rendezvous, &args), summary)
+}
+
 /// Episode returns in recorded order, from a recording.
 /// Every episode's return in a run's recording (all its segments).
 pub fn episode_returns(path: &Path) -> Vec<f64> {
